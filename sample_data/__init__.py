@@ -1,0 +1,1 @@
+"""Scenario files shipped with telemetry_tools (load with importlib.resources)."""

@@ -1,0 +1,1 @@
+"""Message schemas of the telemetry log (the source of truth, shipped in the wheel)."""

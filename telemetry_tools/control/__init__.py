@@ -1,0 +1,1 @@
+"""Predictive controllers and baselines (pure numpy/scipy: no files, no rerun)."""

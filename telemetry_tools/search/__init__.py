@@ -1,0 +1,1 @@
+"""Hyper-parameter search over the replay scorer: full grids and simulated annealing."""

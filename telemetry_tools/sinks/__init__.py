@@ -1,0 +1,1 @@
+"""Where results go: rerun recordings, tables (pandas), figures (matplotlib)."""

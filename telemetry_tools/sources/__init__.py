@@ -1,0 +1,1 @@
+"""Where telemetry comes from: simulated atmospheres, bench emulators, array files, AOT FITS."""
