@@ -1,0 +1,94 @@
+"""``tt replay``: train EOF on a log's first frames, replay the rest next to the baselines."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from telemetry_tools.cli import add_common
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "replay", help="replay a log through an EOF filter and the baselines",
+        description="Train an EOF predictive filter on frames [start-n+1, start+l+lag) of a log "
+        "and score it, the no-prediction hold and an integrator on the frames after them "
+        "(median / mean / p90 of the per-frame residual RMS over the pupil, nm, piston removed).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("log", nargs="?", default="telemetry.mcap", help="MCAP log to replay")
+    p.add_argument("--l", type=int, default=60000, help="training length: number of histories")
+    p.add_argument("--n", type=int, default=5, help="history length: frames per history")
+    p.add_argument("--alpha", default=None,
+                   help="regularisation in data units squared (nm² for phase), or relative to "
+                   "the mean eigenvalue of D Dᵀ with the suffix rel, e.g. 1e-6rel (default: "
+                   "1 rad² at 500 nm = 6333 nm², the paper's choice, for nm data; 1e-6rel else)")
+    p.add_argument("--lag", type=int, default=None,
+                   help="frames between measurement and correction (default: the log's lag)")
+    p.add_argument("--target", choices=["state", "increment"], default="state",
+                   help="fit x(t+lag) (state) or the change x(t+lag) - x(t) (increment, "
+                   "shrinks toward no prediction)")
+    p.add_argument("--start", type=int, default=None,
+                   help="first training prediction time (position); default n - 1")
+    p.add_argument("--eval", type=int, default=None,
+                   help="evaluation frames after the training window (default: all remaining)")
+    p.add_argument("--channel", default=None, help="stream to replay (default /wfs/phase)")
+    p.add_argument("--baseline", action="append", choices=["no_prediction", "integrator"],
+                   help="baselines to run (repeatable; default both)")
+    p.add_argument("--gain", type=float, default=0.2, help="integrator gain")
+    p.add_argument("--leak", type=float, default=0.0, help="integrator leak")
+    p.add_argument("--gain-scan", action="store_true",
+                   help="scan the integrator gain and report the best one")
+    p.add_argument("--rrd", default="replay.rrd", help="rerun recording to write ('' for none)")
+    p.add_argument("--map-every", type=int, default=100,
+                   help="log input / prediction / residual maps of every k-th evaluation frame")
+    add_common(p, json_flag=True, force=True)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from telemetry_tools.control.eof import parse_alpha
+    from telemetry_tools.errors import TTError
+    from telemetry_tools.fileio import check_output
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.replay import default_alpha, format_table, load, replay
+
+    if args.alpha is not None:
+        alpha = parse_alpha(args.alpha)
+        if isinstance(alpha, int | float) and alpha < 0:
+            raise TTError(f"--alpha must be >= 0 (got {args.alpha})")
+    if args.map_every < 1:
+        raise TTError(f"--map-every must be at least 1 (got {args.map_every})")
+    if args.rrd:
+        check_output(args.rrd, args.force)  # fail before the work, not after it
+    reader = LogReader(args.log)
+    lag = args.lag
+    if lag is None:
+        lag = int(float(reader.metadata.get("telemetry_tools", {}).get("lag_frames", 2)))
+    tel = load(reader, args.channel, quiet=args.quiet)
+    if args.alpha is None:
+        alpha = default_alpha(tel.units)
+    res = replay(tel, l=args.l, n=args.n, alpha=alpha,
+                 lag=lag, start=args.start, eval=args.eval, target=args.target,
+                 baselines=tuple(args.baseline or ("no_prediction", "integrator")),
+                 gain=args.gain, leak=args.leak, gain_scan=args.gain_scan,
+                 map_every=args.map_every, quiet=args.quiet)
+    if args.rrd:
+        from telemetry_tools.sinks.rerun import rrd_recording
+        from telemetry_tools.sinks.rerun_replay import log_replay, replay_blueprint
+
+        params = {k: v for k, v in res.params.items() if not k.startswith("_")}
+        with rrd_recording(args.rrd, "tt_replay", params, force=args.force,
+                           blueprint=replay_blueprint(res)) as rec:
+            log_replay(rec, res)
+    out = res.to_json()
+    out.pop("_frames", None)
+    out["rrd"] = args.rrd or None
+    if args.json:
+        json.dump(out, sys.stdout, indent=1, default=float)
+        sys.stdout.write("\n")
+    else:
+        print(format_table(res))
+        if args.rrd:
+            print(f"recording: {args.rrd}   (open it with: rerun {args.rrd})")
+    return 0

@@ -1,0 +1,441 @@
+"""The replay engine: recorded stream -> controllers -> per-frame residuals -> summary.
+
+The chronological split (the one definition that replay, grid and annealing share):
+
+* ``start`` is the first training *prediction time* ``t`` (the newest frame of the first training
+  history); the default is ``n - 1``, the first time with a full history.
+* training uses the prediction times ``[start, start + l)``, i.e. frames
+  ``[start - n + 1, start + l + lag)``;
+* evaluation uses the prediction times ``[start + l, start + l + E)``; the scored (target) frames
+  are ``[start + l + lag, start + l + lag + E)``, all after every training frame.
+
+Positions here index the loaded frames; with dropped frames, histories never straddle a gap.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+
+
+@dataclass(frozen=True)
+class Split:
+    """Where training and evaluation sit in a stream of ``total`` frames (positions)."""
+
+    total: int
+    l: int  # noqa: E741 - the paper's name
+    n: int
+    lag: int
+    start: int
+    eval: int
+
+    @property
+    def train_t(self) -> tuple[int, int]:
+        """Training prediction times ``[a, b)``."""
+        return self.start, self.start + self.l
+
+    @property
+    def eval_t(self) -> tuple[int, int]:
+        """Evaluation prediction times ``[a, b)``."""
+        a = self.start + self.l
+        return a, a + self.eval
+
+    @property
+    def train_frames(self) -> tuple[int, int]:
+        """Frames the training reads, ``[a, b)``."""
+        return self.start - self.n + 1, self.start + self.l + self.lag
+
+    @property
+    def eval_frames(self) -> tuple[int, int]:
+        """Scored (target) frames, ``[a, b)``."""
+        a, b = self.eval_t
+        return a + self.lag, b + self.lag
+
+
+def split(total: int, l: int, n: int, lag: int, start: int | None = None,  # noqa: E741
+          eval: int | None = None) -> Split:
+    """Validate hyper-parameters against the frames available and place the windows.
+
+    Raises
+    ------
+    TTError
+        With one line that says what does not fit and what would.
+    """
+    if total < 1:
+        raise TTError("the log has no frames; ingest some telemetry first (tt ingest)")
+    if n < 1:
+        raise TTError(f"history length n must be at least 1 (got {n})")
+    if lag < 1:
+        raise TTError(f"lag must be at least 1 frame (got {lag})")
+    if l < 1:
+        raise TTError(f"training length l must be at least 1 (got {l})")
+    if start is None:
+        start = n - 1
+    if start < n - 1:
+        raise TTError(f"--start {start} leaves no room for a history of n = {n} frames; "
+                      f"use --start {n - 1} or more")
+    room = total - (start + l + lag)
+    if room < 1:
+        largest = total - start - lag - 1
+        hint = f"the largest l that fits is {largest}" if largest >= 1 else "no l fits"
+        raise TTError(f"l + n + lag = {l + n + lag} does not fit the {total} frames available "
+                      f"(start {start}); {hint}")
+    if eval is None:
+        eval = room
+    if eval < 1:
+        raise TTError(f"--eval must be at least 1 frame (got {eval})")
+    if eval > room:
+        raise TTError(f"--eval {eval} is more than the {room} frames after the training window; "
+                      f"use --eval {room} or a smaller l")
+    return Split(total, l, n, lag, start, eval)
+
+
+@dataclass
+class Telemetry:
+    """A stream loaded for replay: valid points only, in the log's units (nm)."""
+
+    X: np.ndarray  # (T, m) float32
+    frames: np.ndarray  # (T,) int64 frame numbers
+    times_ns: np.ndarray  # (T,) int64
+    mask: np.ndarray | None  # (ny, nx) bool for maps; None for vectors
+    rate: float
+    units: str
+    channel: str
+    path: str
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+    def to_map(self, rows: np.ndarray) -> np.ndarray:
+        """Put valid-point rows ``(k, m)`` back on the pupil grid ``(k, ny, nx)`` (NaN outside)."""
+        if self.mask is None:
+            return rows
+        out = np.full((rows.shape[0], *self.mask.shape), np.nan, dtype=np.float32)
+        out[:, self.mask] = rows
+        return out
+
+
+def default_channel(reader: Any) -> str:
+    """The stream to replay: the pupil maps if present, else pseudo-open-loop or DM commands."""
+    for topic in ("/wfs/phase", "/pol/commands", "/truth/phase"):
+        if topic in reader.channels:
+            return topic
+    raise TTError(f"{reader.path} has no phase or POL channel "
+                  f"(channels: {', '.join(sorted(reader.channels)) or 'none'}); "
+                  "pass --channel")
+
+
+def load(reader: Any, channel: str | None = None, stop: int | None = None,
+         quiet: bool = True) -> Telemetry:
+    """Read ``channel`` of an open :class:`~telemetry_tools.log.reader.LogReader` into memory.
+
+    Only the valid pupil points are kept (the mask attachment), as float32 ``(T, m)``.
+    ``stop`` limits reading to the first ``stop`` frames (positions).
+    """
+    from telemetry_tools.progress import Progress
+
+    channel = channel or default_channel(reader)
+    if channel not in reader.channels:
+        raise TTError(f"channel {channel} is not in {reader.path} "
+                      f"(channels: {', '.join(sorted(reader.channels))})")
+    info = reader.channels[channel]
+    total = int(info.count) if stop is None else min(int(info.count), int(stop))
+    if total < 1:
+        raise TTError(f"{reader.path} has no frames on {channel}; ingest some telemetry first")
+    meta = reader.metadata
+    tt_meta = meta.get("telemetry_tools", {})
+    mask = None
+    if info.kind == "image":
+        if "pupil_mask.npy" in reader.attachments:
+            mask = reader.array_attachment("pupil_mask.npy").astype(bool)
+        else:
+            mask = np.ones(info.shape, dtype=bool)
+        keep = mask.ravel()
+        m = int(keep.sum())
+    else:
+        keep = None
+        m = int(np.prod(info.shape))
+    X = np.empty((total, m), dtype=np.float32)
+    frames = np.empty(total, dtype=np.int64)
+    times = np.empty(total, dtype=np.int64)
+    pos = 0
+    with Progress(total, f"read {channel}", quiet=quiet) as bar:
+        for block in reader.iter_blocks(channel):
+            k = min(len(block.frames), total - pos)
+            if k <= 0:
+                break
+            data = block.data[:k]
+            X[pos:pos + k] = data[:, keep] if keep is not None else data
+            frames[pos:pos + k] = block.frames[:k]
+            times[pos:pos + k] = block.times_ns[:k]
+            pos += k
+            bar.update(k)
+    if pos < total:
+        X, frames, times = X[:pos], frames[:pos], times[:pos]
+    if not np.all(np.isfinite(X[: min(pos, 1000)])):
+        raise TTError(f"{channel} of {reader.path} holds NaN or inf values inside the pupil")
+    rate = float(tt_meta.get("rate_hz", "nan"))
+    if not np.isfinite(rate) and len(times) > 1:
+        rate = 1e9 / float(np.median(np.diff(times)))
+    return Telemetry(X=X, frames=frames, times_ns=times, mask=mask, rate=rate,
+                     units=tt_meta.get("units", "nm"), channel=channel, path=str(reader.path),
+                     metadata=meta)
+
+
+RAD2_500NM_IN_NM2 = (500.0 / (2 * np.pi)) ** 2  # 1 rad² of phase at 500 nm, in nm² of OPD
+
+
+def default_alpha(units: str) -> float | str:
+    """The paper's α = 1 rad² (at 500 nm) for OPD in nm; a relative α for other units."""
+    return RAD2_500NM_IN_NM2 if units == "nm" else "1e-6rel"
+
+
+def contiguous_runs(frames: np.ndarray) -> list[tuple[int, int]]:
+    """Positions ``[a, b)`` of the gap-free stretches of a frame-number sequence."""
+    if len(frames) == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    edges = np.concatenate([[0], breaks, [len(frames)]])
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def drop_gap_windows(frames: np.ndarray, n: int, lag: int) -> np.ndarray:
+    """Boolean (T,) mask of prediction times whose history and target lie in one gap-free stretch."""
+    ok = np.zeros(len(frames), dtype=bool)
+    for a, b in contiguous_runs(frames):
+        lo, hi = a + n - 1, b - lag
+        if hi > lo:
+            ok[lo:hi] = True
+    return ok
+
+
+@dataclass
+class ControllerResult:
+    """Per-frame residual RMS of one controller over the evaluation frames."""
+
+    name: str
+    label: str
+    rms_nm: np.ndarray
+    summary: dict[str, float]
+
+
+@dataclass
+class ReplayResult:
+    """Everything a replay produced; sinks turn it into tables, JSON and rerun recordings."""
+
+    params: dict[str, Any]
+    split: Split
+    target_frames: np.ndarray
+    controllers: dict[str, ControllerResult]
+    eof_info: dict[str, Any]
+    maps: dict[str, np.ndarray]
+    map_frames: np.ndarray
+    spectrum: np.ndarray | None
+    timings: dict[str, float]
+    warnings: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        """The machine-readable summary (``tt replay --json``)."""
+        ctrl = {k: {kk: (float(vv) if kk != "frames" else int(vv)) for kk, vv in c.summary.items()}
+                | {"label": c.label} for k, c in self.controllers.items()}
+        out = dict(self.params)
+        out.update({
+            "train_frames": list(map(int, self.frame_range(self.split.train_frames))),
+            "eval_frames": list(map(int, self.frame_range(self.split.eval_frames))),
+            "controllers": ctrl,
+            "ratios": self.ratios(),
+            "eof": self.eof_info,
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "warnings": self.warnings,
+        })
+        return out
+
+    def frame_range(self, pos: tuple[int, int]) -> tuple[int, int]:
+        """Positions to frame numbers (``[first, last + 1)``)."""
+        fr = self.params["_frames"]
+        return int(fr[pos[0]]), int(fr[pos[1] - 1]) + 1
+
+    def ratios(self) -> dict[str, dict[str, float]]:
+        """Median RMS of each baseline over that of each other controller (> 1: it does better)."""
+        out: dict[str, dict[str, float]] = {}
+        for name, c in self.controllers.items():
+            out[name] = {f"vs_{b}": float(self.controllers[b].summary["median_rms_nm"]
+                                          / c.summary["median_rms_nm"])
+                         for b in self.controllers if b != name}
+        return out
+
+
+def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 2,  # noqa: E741
+           start: int | None = None, eval: int | None = None, target: str = "state",
+           baselines: tuple[str, ...] = ("no_prediction", "integrator"), gain: float = 0.2,
+           leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
+           max_maps: int = 200, quiet: bool = True) -> ReplayResult:
+    """Train EOF on the training window of ``tel`` and score it and the baselines after it.
+
+    Parameters
+    ----------
+    tel : Telemetry
+        The loaded stream (see :func:`load`).
+    l, n, alpha, lag, target
+        EOF hyper-parameters; ``alpha`` in data units squared or relative (``"1e-6rel"``).
+    start, eval
+        Placement of the windows (see :func:`split`).
+    baselines : tuple of str
+        Any of ``"no_prediction"``, ``"integrator"``.
+    map_every : int
+        Keep input / prediction / residual maps of every ``map_every``-th evaluation frame.
+    """
+    from telemetry_tools import metrics
+    from telemetry_tools.control.baselines import Hold, Integrator, gain_scan as run_gain_scan
+    from telemetry_tools.control.eof import EOF
+
+    sp = split(len(tel.X), l, n, lag, start, eval)
+    notes: list[str] = []
+    runs = contiguous_runs(tel.frames)
+    if len(runs) > 1:
+        valid = drop_gap_windows(tel.frames, n, lag)
+        a, b = sp.train_t
+        if not valid[a:b].all() or not valid[slice(*sp.eval_t)].all():
+            raise TTError(f"the log has {len(runs) - 1} gap(s) inside the replay windows; "
+                          "replay a gap-free stretch (see tt info) with --start / --eval")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    model = EOF(n=n, alpha=alpha, lag=lag, target=target)
+    a, b = sp.train_frames
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        block = 8192
+        from telemetry_tools.progress import Progress
+        with Progress(b - a, "train EOF", quiet=quiet) as bar:
+            for s in range(a, b, block):
+                e = min(s + block, b)
+                model.partial_fit(tel.X[s:e])
+                bar.update(e - s)
+        model.finalize() if hasattr(model, "finalize") else None
+    notes.extend(str(w.message) for w in caught)
+    timings["train"] = time.perf_counter() - t0
+
+    # Evaluation: histories may reach back into the training frames (they are past measurements).
+    ea, eb = sp.eval_t
+    t1 = time.perf_counter()
+    Xe = tel.X[ea - n + 1: eb + lag]
+    pred = model.predict(Xe)[: eb - ea]  # predictions made at t = ea … eb-1 for t + lag
+    truth = tel.X[ea + lag: eb + lag]
+    resid_eof = truth.astype(np.float64) - pred
+    controllers: dict[str, ControllerResult] = {}
+    rms = metrics.rms(resid_eof)
+    controllers["eof"] = ControllerResult(
+        "eof", f"EOF (n={n}, l={l})", rms, metrics.summary(rms))
+    timings["eof_eval"] = time.perf_counter() - t1
+
+    resid: dict[str, np.ndarray] = {"eof": resid_eof}
+    if "no_prediction" in baselines:
+        r = Hold(lag=lag).residuals(tel.X, ea, eb)
+        rr_ = metrics.rms(r)
+        controllers["no_prediction"] = ControllerResult(
+            "no_prediction", "no prediction (hold)", rr_, metrics.summary(rr_))
+        resid["no_prediction"] = r
+    if "integrator" in baselines:
+        t2 = time.perf_counter()
+        g = gain
+        if gain_scan:
+            gains, med, best = run_gain_scan(tel.X, ea, eb, leak=leak, lag=lag)
+            g = float(best)
+            notes.append(f"integrator gain scan: best gain {g:.3f} "
+                         f"({min(med):.2f} nm median) over {len(gains)} gains")
+        r = Integrator(gain=g, leak=leak, lag=lag).residuals(tel.X, ea, eb)
+        rr_ = metrics.rms(r)
+        controllers["integrator"] = ControllerResult(
+            "integrator", f"integrator (g={g:.3g}{', leak=' + format(leak, 'g') if leak else ''})",
+            rr_, metrics.summary(rr_))
+        resid["integrator"] = r
+        timings["integrator"] = time.perf_counter() - t2
+
+    # Maps of every k-th evaluation frame for the recording.
+    idx = np.arange(0, eb - ea, max(1, map_every))[:max_maps]
+    maps = {"input": tel.to_map(truth[idx])}
+    maps["prediction/eof"] = tel.to_map(pred[idx].astype(np.float32))
+    for name, r in resid.items():
+        maps[f"residual/{name}"] = tel.to_map(r[idx].astype(np.float32))
+    target_frames = tel.frames[ea + lag: eb + lag]
+
+    eof_info = {
+        "m": int(tel.X.shape[1]),
+        "mn": int(tel.X.shape[1] * n),
+        "n_train": int(getattr(model, "n_train_", l)),
+        "rank": int(getattr(model, "rank_", -1)),
+        "alpha_abs": float(getattr(model, "alpha_", float("nan"))),
+        "eigenvalue_min": float(model.eigenvalues_[0]) if hasattr(model, "eigenvalues_") else None,
+        "eigenvalue_max": float(model.eigenvalues_[1]) if hasattr(model, "eigenvalues_") else None,
+    }
+    if eof_info["rank"] >= 0 and eof_info["rank"] < eof_info["mn"]:
+        notes.append(f"D Dᵀ is rank-deficient: effective rank {eof_info['rank']} < m·n = "
+                     f"{eof_info['mn']}; the filter is under-determined (use a larger l, "
+                     "--target increment, or a larger alpha)")
+    ratio = controllers["eof"].summary["median_rms_nm"] / controllers.get(
+        "no_prediction", controllers["eof"]).summary["median_rms_nm"]
+    if "no_prediction" in controllers and ratio > 1:
+        notes.append(f"EOF is worse than no prediction here ({ratio:.2f}× its median RMS): "
+                     f"l = {l} is too short for m·n = {eof_info['mn']} (EOF needs l of tens of "
+                     "times m·n); try a larger l, a smaller n, or --target increment")
+    spectrum = getattr(model, "spectrum_", None)
+    params = {
+        "log": tel.path, "channel": tel.channel, "units": tel.units, "rate_hz": tel.rate,
+        "l": l, "n": n, "alpha": alpha if isinstance(alpha, str) else float(alpha), "lag": lag,
+        "target": target, "start": sp.start, "eval": sp.eval, "gain": gain, "leak": leak,
+        "_frames": tel.frames,
+    }
+    timings["total"] = time.perf_counter() - t0
+    return ReplayResult(params=params, split=sp, target_frames=target_frames,
+                        controllers=controllers, eof_info=eof_info, maps=maps,
+                        map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
+                        warnings=_dedupe(notes))
+
+
+def _dedupe(items: list[str]) -> list[str]:
+    seen: dict[str, None] = {}
+    for it in items:
+        seen.setdefault(it, None)
+    return list(seen)
+
+
+def format_table(res: ReplayResult) -> str:
+    """A readable summary table for the terminal."""
+    p, sp = res.params, res.split
+    tr, ev = res.frame_range(sp.train_frames), res.frame_range(sp.eval_frames)
+    info = res.eof_info
+    lines = [
+        f"replay of {p['log']}  {p['channel']}  (m = {info['m']} points, {p['rate_hz']:g} Hz, "
+        f"units {p['units']})",
+        f"train: frames {tr[0]}–{tr[1]}  (l = {p['l']} histories, n = {p['n']}, lag = {p['lag']}, "
+        f"alpha = {p['alpha']}"
+        + (f" = {info['alpha_abs']:.4g} {p['units']}²" if isinstance(p["alpha"], str) else "")
+        + f", target {p['target']})",
+        f"eval:  frames {ev[0]}–{ev[1]}  ({sp.eval} frames)",
+    ]
+    if info.get("eigenvalue_max") is not None:
+        lines.append(f"D Dᵀ: eigenvalues {info['eigenvalue_min']:.3g} … {info['eigenvalue_max']:.3g}"
+                     f" {p['units']}², effective rank {info['rank']} of m·n = {info['mn']}")
+    names = list(res.controllers)
+    base = [b for b in ("no_prediction", "integrator") if b in res.controllers]
+    head = f"{'controller':<30}{'median nm':>11}{'mean nm':>10}{'p90 nm':>10}"
+    head += "".join(f"{'gain vs ' + ('hold' if b == 'no_prediction' else 'integ.'):>16}"
+                    for b in base)
+    lines += ["", head, "-" * len(head)]
+    for name in names:
+        c = res.controllers[name]
+        s = c.summary
+        row = (f"{c.label:<30}{s['median_rms_nm']:>11.2f}{s['mean_rms_nm']:>10.2f}"
+               f"{s['p90_rms_nm']:>10.2f}")
+        for b in base:
+            row += (f"{'—':>16}" if b == name else
+                    f"{res.controllers[b].summary['median_rms_nm'] / s['median_rms_nm']:>15.2f}×")
+        lines.append(row)
+    lines.append(f"\n(train {res.timings['train']:.2f} s, total {res.timings['total']:.2f} s)")
+    for w in res.warnings:
+        lines.append(f"warning: {w}")
+    return "\n".join(lines)
