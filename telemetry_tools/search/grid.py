@@ -1,0 +1,174 @@
+"""Full grids over ``l × n (× alpha)`` and the range syntax of the command line.
+
+:func:`run_grid` hands every cell of the space to the scorer in one batch, so a scorer that
+shares work (the EOF scorer: one streaming pass, one Cholesky per ``l`` per ``alpha`` for every
+``n``) does so across the whole grid. The result is a pandas DataFrame with one row per cell and
+the optimum (lowest median residual RMS).
+
+Ranges (``--l``, ``--n``, ``--alpha``):
+
+- ``start:stop:count``: ``count`` evenly spaced values from ``start`` to ``stop`` inclusive,
+  rounded to integers for ``l`` and ``n``; geometric spacing for ``alpha`` (a scale parameter);
+- ``start:stop`` (integers only): every integer from ``start`` to ``stop``;
+- ``a,b,c``: a list, strictly increasing; a single number is a one-value axis.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+from telemetry_tools.search.scorer import CellScore, Scorer, SearchSpace
+
+COLUMNS = ("l", "n", "alpha", "lag", "start", "eval", "median_nm", "mean_nm", "p90_nm",
+           "seconds")
+
+
+def _number(text: str, integer: bool, flag: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise TTError(f"{flag} value {text!r} is not a number; use start:stop:count or a,b,c"
+                      ) from None
+    if not math.isfinite(v):
+        raise TTError(f"{flag} value {text!r} is not finite")
+    if integer and v != int(v):
+        raise TTError(f"{flag} value {text!r} must be a whole number of frames")
+    return v
+
+
+def parse_range(text: str, integer: bool = True, name: str = "l",
+                minimum: float = 1) -> tuple:
+    """Parse a range of the command line into a strictly increasing tuple.
+
+    Parameters
+    ----------
+    text : str
+        ``start:stop:count``, ``start:stop`` (integers) or ``a,b,c``.
+    integer : bool
+        Integer axis (``l``, ``n``: linear spacing, rounded) or real (``alpha``: geometric).
+    name : str
+        The option name for messages (``l`` gives ``--l``).
+    minimum : float
+        Smallest allowed value.
+    """
+    flag = f"--{name}"
+    t = (text or "").strip()
+    if not t:
+        raise TTError(f"{flag} is empty; give start:stop:count (e.g. 5000:60000:12) or a list a,b,c")
+    if ":" in t:
+        parts = [p.strip() for p in t.split(":")]
+        if len(parts) not in (2, 3) or not all(parts):
+            raise TTError(f"{flag} {t!r} is not start:stop or start:stop:count")
+        a, b = (_number(p, integer, flag) for p in parts[:2])
+        if b < a:
+            raise TTError(f"{flag} {t!r} is reversed (stop {parts[1]} < start {parts[0]}); "
+                          f"write {parts[1]}:{parts[0]}" + (f":{parts[2]}" if len(parts) == 3
+                                                            else ""))
+        if len(parts) == 2:
+            if not integer:
+                raise TTError(f"{flag} {t!r} needs a count for a real axis: start:stop:count")
+            values = list(range(int(a), int(b) + 1))
+        else:
+            cnt = _number(parts[2], True, flag)
+            if cnt < 1:
+                raise TTError(f"{flag} {t!r} asks for {int(cnt)} values; the count must be >= 1")
+            cnt = int(cnt)
+            if cnt == 1 and a != b:
+                raise TTError(f"{flag} {t!r} asks for 1 value between two different ends; "
+                              f"give a count >= 2 or a single value")
+            if integer:
+                raw = np.linspace(a, b, cnt)
+                values = [int(v) for v in np.rint(raw)]
+                if len(set(values)) != len(values):
+                    raise TTError(f"{flag} {t!r} repeats values after rounding to whole frames; "
+                                  f"use a count of at most {int(b - a) + 1}")
+            else:
+                if a <= 0 and cnt > 1:
+                    raise TTError(f"{flag} {t!r} is spaced geometrically and needs start > 0; "
+                                  "list 0 explicitly (e.g. 0,0.1,1,10)")
+                values = [float(v) for v in np.geomspace(a, b, cnt)] if cnt > 1 else [a]
+                if len(set(values)) != len(values):
+                    raise TTError(f"{flag} {t!r} repeats a value; give a count of 1 or "
+                                  "different ends")
+    else:
+        items = [p.strip() for p in t.split(",")]
+        if not all(items):
+            raise TTError(f"{flag} {t!r} has an empty item; write a,b,c")
+        values = [_number(p, integer, flag) for p in items]
+        values = [int(v) for v in values] if integer else [float(v) for v in values]
+        for x, y in zip(values, values[1:], strict=False):
+            if y <= x:
+                raise TTError(f"{flag} {t!r} is not strictly increasing ({y:g} after {x:g}); "
+                              "list values in increasing order without repeats")
+    if values[0] < minimum:
+        raise TTError(f"{flag} {t!r} goes below {minimum:g}; every value must be >= {minimum:g}")
+    return tuple(values)
+
+
+def space_from_args(l_text: str, n_text: str, alpha_text: str = "1") -> SearchSpace:
+    """A SearchSpace from the three range strings of the command line."""
+    return SearchSpace(parse_range(l_text, True, "l"), parse_range(n_text, True, "n"),
+                       parse_range(alpha_text, False, "alpha", minimum=0.0))
+
+
+@dataclass
+class GridResult:
+    """A finished grid: one row per cell (``frame``), the optimum, the per-cell scores."""
+
+    frame: Any
+    space: SearchSpace
+    scores: list[CellScore]
+    params: dict[str, Any] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def optimum(self) -> dict[str, Any]:
+        """The row with the lowest median RMS (the first in grid order if several tie)."""
+        k = int(np.argmin(self.frame["median_nm"].to_numpy()))
+        row = self.frame.iloc[k]
+        return {"l": int(row["l"]), "n": int(row["n"]), "alpha": float(row["alpha"]),
+                "median_nm": float(row["median_nm"]), "mean_nm": float(row["mean_nm"]),
+                "p90_nm": float(row["p90_nm"])}
+
+    def median_table(self, alpha: float | None = None) -> Any:
+        """``l`` rows × ``n`` columns of median RMS (nm) for one alpha (default the optimum's)."""
+        a = self.optimum["alpha"] if alpha is None else float(alpha)
+        sel = self.frame[np.isclose(self.frame["alpha"].to_numpy(), a, rtol=1e-12, atol=0)]
+        return sel.pivot(index="l", columns="n", values="median_nm")
+
+    def array(self, column: str = "median_nm") -> np.ndarray:
+        """A column as an array of ``space.shape`` (frame rows are in grid C order)."""
+        return self.frame[column].to_numpy(dtype=np.float64).reshape(self.space.shape)
+
+
+def run_grid(scorer: Scorer, space: SearchSpace | None = None, quiet: bool = True) -> GridResult:
+    """Score every cell of ``space`` (default the scorer's) in one batch; see module docs."""
+    import pandas as pd
+
+    space = scorer.space if space is None else space
+    cells = space.cells()
+    t0 = time.perf_counter()
+    if not quiet:
+        import sys
+        print(f"grid: {len(space.l)} l × {len(space.n)} n × {len(space.alpha)} alpha = "
+              f"{space.size} cells", file=sys.stderr)
+    scores = scorer.evaluate(cells)
+    seconds = time.perf_counter() - t0
+    params = dict(scorer.describe())
+    rows = []
+    for s in scores:
+        rows.append({"l": s.cell.l, "n": s.cell.n, "alpha": s.cell.alpha,
+                     "lag": params.get("lag", np.nan), "start": params.get("start", np.nan),
+                     "eval": s.extra.get("frames", params.get("eval", np.nan)),
+                     "median_nm": s.median, "mean_nm": s.mean, "p90_nm": s.p90,
+                     "seconds": s.seconds})
+    frame = pd.DataFrame(rows, columns=list(COLUMNS))
+    params.update({"grid_seconds": seconds, **{f"space_{k}": v for k, v in
+                                                space.as_dict().items()}})
+    return GridResult(frame, space, scores, params, seconds)

@@ -1,0 +1,462 @@
+"""One scorer interface for every hyper-parameter search (grid, annealing, later Optuna).
+
+A *cell* is one point ``(l, n, alpha)`` of a discrete search space. A *scorer* turns a batch of
+cells into scores (median / mean / p90 residual RMS in nm over the evaluation frames; the median
+is the objective). Searches only talk to this interface, so a grid, an annealer and an external
+optimiser plug in side by side, and a scorer can share work inside a batch (the EOF scorer builds
+every ``n`` of one ``l`` from one Cholesky factor).
+
+- :class:`SearchSpace`, :class:`Cell`, :class:`CellScore`: the vocabulary.
+- :class:`Scorer`: the protocol (``space``, ``evaluate(cells)``, ``describe()``).
+- :class:`CachingScorer`: evaluates each distinct cell once and counts the distinct filter builds.
+- :class:`FunctionScorer`: any ``f(cell) -> nm`` (synthetic objectives, tests).
+- :class:`TableScorer`: lookups in a grid that is already known (annealing statistics).
+- :class:`EOFScorer`: EOF filters on a frames array, built on the ``control`` numerics.
+
+Pure numpy (pandas only inside :meth:`TableScorer.from_frame`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+
+AXES = ("l", "n", "alpha")
+
+
+@dataclass(frozen=True, order=True)
+class Cell:
+    """One point of the search space: training length ``l`` (histories), history length ``n``
+    (frames), regularisation ``alpha`` (data units squared, nm²)."""
+
+    l: int  # noqa: E741 - the paper's name
+    n: int
+    alpha: float = 1.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"l": int(self.l), "n": int(self.n), "alpha": float(self.alpha)}
+
+
+def _strictly_increasing(name: str, values: Sequence[float]) -> None:
+    if len(values) == 0:
+        raise TTError(f"the {name} axis is empty; give at least one value (e.g. --{name} 5)")
+    if any(b <= a for a, b in zip(values, values[1:], strict=False)):
+        raise TTError(f"the {name} axis {list(values)} is not strictly increasing; "
+                      "list the values in increasing order without repeats")
+
+
+@dataclass(frozen=True)
+class SearchSpace:
+    """A discrete grid ``l × n × alpha``; every axis strictly increasing.
+
+    Cells are indexed by integer triples ``(i_l, i_n, i_alpha)``; the order of :meth:`cells`
+    is C order (``l`` slowest, ``alpha`` fastest).
+    """
+
+    l: tuple[int, ...]  # noqa: E741
+    n: tuple[int, ...]
+    alpha: tuple[float, ...] = (1.0,)
+
+    def __post_init__(self) -> None:
+        ls = tuple(int(v) for v in self.l)
+        ns = tuple(int(v) for v in self.n)
+        als = tuple(float(v) for v in self.alpha)
+        object.__setattr__(self, "l", ls)
+        object.__setattr__(self, "n", ns)
+        object.__setattr__(self, "alpha", als)
+        for name, vals in (("l", ls), ("n", ns), ("alpha", als)):
+            _strictly_increasing(name, vals)
+        if ls[0] < 1 or ns[0] < 1:
+            raise TTError(f"l and n must be at least 1 (got l from {ls[0]}, n from {ns[0]})")
+        if als[0] < 0 or not all(math.isfinite(a) for a in als):
+            raise TTError(f"alpha must be finite and >= 0 (got {list(als)})")
+
+    # -- shape and indexing -------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (len(self.l), len(self.n), len(self.alpha))
+
+    @property
+    def size(self) -> int:
+        return len(self.l) * len(self.n) * len(self.alpha)
+
+    def values(self, axis: str) -> tuple:
+        """The values of axis ``"l"``, ``"n"`` or ``"alpha"``."""
+        if axis not in AXES:
+            raise KeyError(axis)
+        return getattr(self, axis)
+
+    @property
+    def free_axes(self) -> tuple[int, ...]:
+        """Indices (into :data:`AXES`) of the axes with more than one value: where moves happen."""
+        return tuple(k for k, s in enumerate(self.shape) if s > 1)
+
+    def cell_at(self, index: Sequence[int]) -> Cell:
+        i, j, k = (int(v) for v in index)
+        return Cell(self.l[i], self.n[j], self.alpha[k])
+
+    def index_of(self, cell: Cell) -> tuple[int, int, int]:
+        """The integer index of ``cell``; TTError if it is not on the grid."""
+        try:
+            return (self.l.index(int(cell.l)), self.n.index(int(cell.n)),
+                    _float_index(self.alpha, cell.alpha))
+        except ValueError:
+            raise TTError(f"cell l={cell.l}, n={cell.n}, alpha={cell.alpha:g} is not on the grid "
+                          f"(l in {list(self.l)}, n in {list(self.n)}, alpha in "
+                          f"{list(self.alpha)}); choose grid values") from None
+
+    def cells(self) -> list[Cell]:
+        return [Cell(a, b, c) for a in self.l for b in self.n for c in self.alpha]
+
+    def contains(self, cell: Cell) -> bool:
+        try:
+            self.index_of(cell)
+        except TTError:
+            return False
+        return True
+
+    def as_dict(self) -> dict[str, list]:
+        return {"l": list(self.l), "n": list(self.n), "alpha": list(self.alpha)}
+
+
+def _float_index(values: tuple[float, ...], x: float) -> int:
+    for k, v in enumerate(values):
+        if v == x or abs(v - x) <= 1e-12 * max(abs(v), abs(x)):
+            return k
+    raise ValueError(x)
+
+
+@dataclass(frozen=True)
+class CellScore:
+    """The score of one cell: statistics of the per-frame residual RMS (nm) over evaluation.
+
+    ``seconds`` is the wall time attributed to the cell (work shared by several cells is split
+    evenly among them). ``rms`` is the per-frame series when the scorer keeps it.
+    """
+
+    cell: Cell
+    median: float
+    mean: float
+    p90: float
+    seconds: float = 0.0
+    rms: np.ndarray | None = field(default=None, repr=False, compare=False)
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def score(self) -> float:
+        """The objective: median residual RMS in nm."""
+        return self.median
+
+
+@runtime_checkable
+class Scorer(Protocol):
+    """What a search needs: a space and a batch evaluation (lower score is better)."""
+
+    space: SearchSpace
+
+    def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
+        """Scores for ``cells`` in the same order. Implementations may share work in a batch."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """Parameters that define the scores (lag, eval frames, start, data provenance…)."""
+        ...
+
+
+class CachingScorer:
+    """Wraps a scorer: each distinct cell is evaluated once; counts builds and hits.
+
+    Attributes
+    ----------
+    builds : int
+        Distinct cells handed to the inner scorer (= filter builds for an EOF scorer).
+    calls : int
+        Cells asked for in all (including repeats).
+    """
+
+    def __init__(self, scorer: Scorer) -> None:
+        self.inner = scorer
+        self.space = scorer.space
+        self.cache: dict[Cell, CellScore] = {}
+        self.builds = 0
+        self.calls = 0
+
+    def _key(self, cell: Cell) -> Cell:
+        # Normalise through the grid index so 1.0 and 1.0000000000001 share a cache entry.
+        return self.space.cell_at(self.space.index_of(cell))
+
+    def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
+        keys = [self._key(c) for c in cells]
+        self.calls += len(keys)
+        missing = list(dict.fromkeys(k for k in keys if k not in self.cache))
+        if missing:
+            for k, s in zip(missing, self.inner.evaluate(missing), strict=True):
+                self.cache[k] = s
+            self.builds += len(missing)
+        return [self.cache[k] for k in keys]
+
+    def score(self, cell: Cell) -> float:
+        """Median RMS (nm) of one cell."""
+        return self.evaluate([cell])[0].median
+
+    def is_cached(self, cell: Cell) -> bool:
+        return self._key(cell) in self.cache
+
+    def describe(self) -> dict[str, Any]:
+        return self.inner.describe()
+
+
+class FunctionScorer:
+    """A scorer from a function ``f(cell) -> nm`` (median = mean = p90 = f(cell)).
+
+    ``evaluations`` counts calls of ``f`` so tests can check a cache in front of it.
+    """
+
+    def __init__(self, space: SearchSpace, fn: Callable[[Cell], float],
+                 name: str = "function") -> None:
+        self.space = space
+        self.fn = fn
+        self.name = name
+        self.evaluations = 0
+
+    def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
+        out = []
+        for c in cells:
+            t0 = time.perf_counter()
+            v = float(self.fn(c))
+            self.evaluations += 1
+            out.append(CellScore(c, v, v, v, time.perf_counter() - t0))
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return {"scorer": self.name}
+
+
+class TableScorer:
+    """Scores looked up in a grid that is already known (every cell present).
+
+    Parameters
+    ----------
+    space : SearchSpace
+    median, mean, p90 : arrays of ``space.shape`` in nm (mean / p90 default to the median).
+    params : dict
+        What produced the table (kept for :meth:`describe`).
+    """
+
+    def __init__(self, space: SearchSpace, median: np.ndarray, mean: np.ndarray | None = None,
+                 p90: np.ndarray | None = None, params: dict[str, Any] | None = None) -> None:
+        self.space = space
+        self.median = np.asarray(median, dtype=np.float64).reshape(space.shape)
+        self.mean = self.median if mean is None else np.asarray(mean, float).reshape(space.shape)
+        self.p90 = self.median if p90 is None else np.asarray(p90, float).reshape(space.shape)
+        if not np.all(np.isfinite(self.median)):
+            raise TTError("the grid table has missing or non-finite median values; "
+                          "recompute it with tt grid")
+        self.params = dict(params or {})
+
+    @classmethod
+    def from_frame(cls, df: Any, params: dict[str, Any] | None = None) -> TableScorer:
+        """From a grid DataFrame (columns ``l, n, alpha, median_nm`` [, ``mean_nm, p90_nm``])."""
+        need = {"l", "n", "median_nm"}
+        if not need <= set(df.columns):
+            raise TTError(f"grid table lacks columns {sorted(need - set(df.columns))}; "
+                          "give a table written by tt grid")
+        df = df.copy()
+        if "alpha" not in df.columns:
+            df["alpha"] = 1.0
+        space = SearchSpace(tuple(sorted(set(int(v) for v in df["l"]))),
+                            tuple(sorted(set(int(v) for v in df["n"]))),
+                            tuple(sorted(set(float(v) for v in df["alpha"]))))
+        arrays = {c: np.full(space.shape, np.nan) for c in ("median_nm", "mean_nm", "p90_nm")}
+        seen = np.zeros(space.shape, dtype=bool)
+        for row in df.itertuples(index=False):
+            idx = space.index_of(Cell(int(row.l), int(row.n), float(row.alpha)))
+            if seen[idx]:
+                raise TTError(f"grid table has cell l={row.l}, n={row.n}, alpha={row.alpha} "
+                              "twice; give one row per cell")
+            seen[idx] = True
+            for c in arrays:
+                if c in df.columns:
+                    arrays[c][idx] = getattr(row, c)
+        if not seen.all():
+            raise TTError(f"grid table covers {int(seen.sum())} of the {space.size} cells of its "
+                          "l × n × alpha grid; give a complete grid from tt grid")
+        mean = arrays["mean_nm"] if "mean_nm" in df.columns else None
+        p90 = arrays["p90_nm"] if "p90_nm" in df.columns else None
+        return cls(space, arrays["median_nm"], mean, p90, params)
+
+    def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
+        out = []
+        for c in cells:
+            idx = self.space.index_of(c)
+            out.append(CellScore(self.space.cell_at(idx), float(self.median[idx]),
+                                 float(self.mean[idx]), float(self.p90[idx])))
+        return out
+
+    def optimum(self) -> tuple[Cell, float]:
+        """The best cell and its median (the first one in C order if several tie)."""
+        flat = int(np.argmin(self.median))
+        idx = np.unravel_index(flat, self.space.shape)
+        return self.space.cell_at(idx), float(self.median[idx])
+
+    def describe(self) -> dict[str, Any]:
+        return {"scorer": "table", **self.params}
+
+
+# -- the EOF scorer ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class GridSplit:
+    """Where the data of a grid go (the replay split with ``start`` shared by every cell).
+
+    Training prediction times of cell ``l`` are ``[start, start + l)``; its evaluation prediction
+    times ``[start + l, start + l + eval)``, targets ``lag`` frames later.
+    """
+
+    frames: int
+    start: int
+    lag: int
+    eval: int
+
+    def last_frame(self, l: int) -> int:  # noqa: E741
+        """One past the last frame a cell with training length ``l`` reads."""
+        return self.start + l + self.lag + self.eval
+
+    def largest_l(self) -> int:
+        """The largest training length that fits the log with this start, lag and eval."""
+        return self.frames - self.start - self.lag - self.eval
+
+
+def grid_split(frames: int, space: SearchSpace, lag: int = 2, eval_frames: int | None = None,
+               start: int | None = None) -> GridSplit:
+    """Check that every cell of ``space`` fits ``frames`` frames and fix start and eval.
+
+    ``start`` defaults to ``n_max - 1`` (so every ``n`` trains on the same prediction times);
+    ``eval_frames`` defaults to what the largest ``l`` leaves, so every cell is scored on the same
+    number of frames. Raises TTError naming the largest ``l`` that fits otherwise.
+    """
+    n_max, l_max = max(space.n), max(space.l)
+    if lag < 1:
+        raise TTError(f"lag must be at least 1 frame (got {lag})")
+    if start is None:
+        start = n_max - 1
+    if start < n_max - 1:
+        raise TTError(f"start {start} is too early for n = {n_max}: a history needs n - 1 = "
+                      f"{n_max - 1} earlier frames; use --start {n_max - 1} or later")
+    if eval_frames is None:
+        eval_frames = frames - start - l_max - lag
+        if eval_frames < 1:
+            fit = frames - start - lag - 1
+            raise TTError(f"the largest cell (l = {l_max}) does not fit the log: {frames} frames "
+                          f"with start {start} and lag {lag} leave no evaluation frame; the "
+                          f"largest l that fits is {max(fit, 0)}")
+    if eval_frames < 1:
+        raise TTError(f"--eval must be at least 1 frame (got {eval_frames})")
+    split = GridSplit(frames, int(start), int(lag), int(eval_frames))
+    if split.last_frame(l_max) > frames:
+        raise TTError(f"the largest cell (l = {l_max}) does not fit the log: it needs "
+                      f"{split.last_frame(l_max)} frames (start {start} + l + lag {lag} + eval "
+                      f"{eval_frames}) but the log has {frames}; the largest l that fits is "
+                      f"{max(split.largest_l(), 0)}")
+    return split
+
+
+class EOFScorer:
+    """EOF filters scored on a frames array, every cell exactly as ``tt replay`` scores it.
+
+    One streaming pass accumulates the lag covariances with a checkpoint at every ``l`` of the
+    space (training windows share ``start``), then for each ``(l, alpha)`` of a batch one
+    Cholesky factor serves every ``n`` and the evaluation frames are scored for all ``n``
+    together. Single cells (annealing) reuse the same checkpoints.
+
+    Parameters
+    ----------
+    frames : array (T, m)
+        Valid pupil points (or modal coefficients) per frame, nm.
+    space : SearchSpace
+    lag : int
+        Frames between the newest frame of a history and its target.
+    eval_frames : int, optional
+        Evaluation frames per cell; default what the largest ``l`` leaves.
+    start : int, optional
+        First training prediction time, shared by every cell; default ``n_max - 1``.
+    keep_series : bool
+        Keep each cell's per-frame RMS series (``CellScore.rms``).
+    quiet : bool
+        No progress bar.
+    info : dict, optional
+        Provenance to report in :meth:`describe` (log path, channel…).
+    """
+
+    def __init__(self, frames: np.ndarray, space: SearchSpace, lag: int = 2,
+                 eval_frames: int | None = None, start: int | None = None,
+                 keep_series: bool = True, quiet: bool = True,
+                 info: dict[str, Any] | None = None) -> None:
+        x = np.asarray(frames)
+        if x.ndim != 2 or x.shape[1] == 0:
+            raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+        self.frames = x
+        self.space = space
+        self.split = grid_split(x.shape[0], space, lag, eval_frames, start)
+        self.lag = self.split.lag
+        self.keep_series = keep_series
+        self.quiet = quiet
+        self.info = dict(info or {})
+        self._engine: Any = None
+        self.accumulate_seconds = 0.0
+
+    # The covariance engine is built on first use: annealing may never need the largest l.
+    def _get_engine(self) -> Any:
+        if self._engine is None:
+            from telemetry_tools.control.covariance import GridCovariance
+
+            t0 = time.perf_counter()
+            self._engine = GridCovariance(
+                n_max=max(self.space.n), lag=self.lag, start=self.split.start,
+                checkpoints=self.space.l,
+            ).fit(self.frames, quiet=self.quiet)
+            self.accumulate_seconds = time.perf_counter() - t0
+        return self._engine
+
+    def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
+        from telemetry_tools.metrics import summary
+
+        engine = self._get_engine()
+        cells = list(cells)
+        for c in cells:
+            self.space.index_of(c)
+        groups: dict[tuple[int, float], list[int]] = {}
+        for k, c in enumerate(cells):
+            groups.setdefault((int(c.l), float(c.alpha)), []).append(k)
+        out: list[CellScore | None] = [None] * len(cells)
+        for (l, alpha), members in groups.items():  # noqa: E741
+            ns = sorted({int(cells[k].n) for k in members})
+            t0 = time.perf_counter()
+            series = engine.score(self.frames, l=l, ns=ns, alpha=alpha,
+                                  eval_frames=self.split.eval)
+            per_cell = (time.perf_counter() - t0) / len(ns)
+            for k in members:
+                c = cells[k]
+                r = np.asarray(series[int(c.n)], dtype=np.float64)
+                s = summary(r)
+                out[k] = CellScore(c, s["median_rms_nm"], s["mean_rms_nm"], s["p90_rms_nm"],
+                                   per_cell, r if self.keep_series else None,
+                                   {"frames": s["frames"]})
+        return [o for o in out if o is not None]
+
+    def describe(self) -> dict[str, Any]:
+        return {"scorer": "eof", "lag": self.lag, "start": self.split.start,
+                "eval": self.split.eval, "frames": self.split.frames,
+                "points": int(self.frames.shape[1]), **self.info}
+
+
+def as_cells(space: SearchSpace, items: Iterable[Sequence[int]]) -> list[Cell]:
+    """Cells from integer indices."""
+    return [space.cell_at(i) for i in items]
