@@ -1,0 +1,757 @@
+"""Read frame telemetry back from an MCAP log: numpy blocks, exact frame-range seeks, CRC checks.
+
+Reading never builds per-message Python objects. For each chunk the reader decompresses the
+records once, takes the message offsets of one channel from the chunk's message index, checks the
+layout of all of them at once (opcode, channel, length, the bytes that precede the float32 data)
+and copies the data rows into a preallocated array with a few strided copies. A frame range is
+found through the chunk index and the per-chunk frame ranges the writer stores
+(``telemetry_tools.frames``); logs without that record are scanned chunk by chunk.
+
+Damage is reported as :class:`~telemetry_tools.log.errors.DamagedLog` naming what is broken
+(truncated file, summary CRC, a chunk that does not decompress or fails its CRC, ...).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.log import schemas as sch
+from telemetry_tools.log.errors import DamagedLog, LogError
+from telemetry_tools.log.writer import FRAMES_RECORD, MAGIC
+
+_FOOTER_LEN = 9 + 20
+_OP = {"header": 0x01, "footer": 0x02, "schema": 0x03, "channel": 0x04, "message": 0x05,
+       "chunk": 0x06, "message_index": 0x07, "chunk_index": 0x08, "attachment": 0x09,
+       "attachment_index": 0x0A, "statistics": 0x0B, "metadata": 0x0C, "metadata_index": 0x0D,
+       "summary_offset": 0x0E, "data_end": 0x0F}
+_MSG_FIXED = 9 + 22  # record header + channel, sequence, log_time, publish_time
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    """What a channel holds: ``kind`` is ``"image"`` or ``"vector"``; ``shape`` is (ny, nx) or
+    (length,); frames are counted from the messages' frame counters."""
+
+    topic: str
+    kind: str
+    shape: tuple[int, ...]
+    count: int
+    first_frame: int
+    last_frame: int
+    units: str = ""
+    schema: str = ""
+    frames_expected: int | None = None
+    metadata: dict[str, str] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def m(self) -> int:
+        """Values per frame (ny * nx for images)."""
+        return int(np.prod(self.shape)) if self.shape else 0
+
+
+@dataclass
+class Block:
+    """Consecutive messages of one channel: ``data[i]`` is frame ``frames[i]`` at ``times_ns[i]``."""
+
+    frames: np.ndarray
+    times_ns: np.ndarray
+    data: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.frames.shape[0])
+
+
+# ------------------------------------------------------------------------------------------------
+# Low-level record helpers (shared with recovery)
+# ------------------------------------------------------------------------------------------------
+
+@dataclass
+class RawChunk:
+    """A chunk record parsed from the file (compressed records not yet expanded)."""
+
+    offset: int
+    length: int  # whole record, opcode and length included
+    start_time: int
+    end_time: int
+    uncompressed_size: int
+    crc: int
+    compression: str
+    data: bytes | memoryview
+
+
+def parse_chunk(buf: bytes | memoryview, pos: int, limit: int | None = None) -> RawChunk:
+    """Parse the chunk record at ``buf[pos]``; ValueError if it is not a consistent chunk."""
+    limit = len(buf) if limit is None else limit
+    if pos + 9 + 36 > limit or buf[pos] != _OP["chunk"]:
+        raise ValueError("no chunk record here")
+    (length,) = struct.unpack_from("<Q", buf, pos + 1)
+    end = pos + 9 + length
+    if end > limit:
+        raise ValueError(f"chunk record runs past byte {limit}")
+    start_t, end_t, usize, crc, clen = struct.unpack_from("<QQQII", buf, pos + 9)
+    if clen > 16:
+        raise ValueError("implausible compression name")
+    p = pos + 9 + 32
+    comp = bytes(buf[p:p + clen]).decode("ascii", "replace")
+    (rlen,) = struct.unpack_from("<Q", buf, p + clen)
+    p += clen + 8
+    if p + rlen != end:
+        raise ValueError("chunk lengths are inconsistent")
+    if comp not in ("", "zstd", "lz4"):
+        raise ValueError(f"unknown chunk compression {comp!r}")
+    return RawChunk(pos, 9 + length, start_t, end_t, usize, crc, comp, buf[p:end])
+
+
+def expand_chunk(chunk: RawChunk, validate_crc: bool) -> bytes:
+    """Decompressed records of a chunk; ValueError naming the problem if they cannot be had."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        try:
+            data = zstandard.ZstdDecompressor().decompress(
+                chunk.data, max_output_size=chunk.uncompressed_size)
+        except zstandard.ZstdError as exc:
+            raise ValueError(f"cannot be decompressed (zstd: {exc})") from None
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        try:
+            data = lz4.frame.decompress(chunk.data)
+        except RuntimeError as exc:
+            raise ValueError(f"cannot be decompressed (lz4: {exc})") from None
+    else:
+        data = bytes(chunk.data)
+    if len(data) != chunk.uncompressed_size:
+        raise ValueError(f"decompresses to {len(data)} bytes instead of {chunk.uncompressed_size}")
+    if validate_crc and chunk.crc and zlib.crc32(data) != chunk.crc:
+        raise ValueError("fails its CRC check")
+    return data
+
+
+def walk_records(data: bytes | memoryview) -> Iterator[tuple[int, int, int]]:
+    """(opcode, start of body, end of body) of consecutive records; ValueError on overrun."""
+    pos, n = 0, len(data)
+    unpack = struct.Struct("<BQ").unpack_from
+    while pos < n:
+        if pos + 9 > n:
+            raise ValueError(f"record header cut at byte {pos}")
+        op, length = unpack(data, pos)
+        end = pos + 9 + length
+        if end > n:
+            raise ValueError(f"record at byte {pos} runs past the end")
+        yield op, pos + 9, end
+        pos = end
+
+
+def read_record(op: int, body: bytes | memoryview) -> Any:
+    """Parse one record body with ``mcap.records``."""
+    from mcap import records as r
+    from mcap.data_stream import ReadDataStream
+
+    cls = {_OP["schema"]: r.Schema, _OP["channel"]: r.Channel, _OP["chunk_index"]: r.ChunkIndex,
+           _OP["attachment_index"]: r.AttachmentIndex, _OP["statistics"]: r.Statistics,
+           _OP["metadata"]: r.Metadata, _OP["metadata_index"]: r.MetadataIndex,
+           _OP["attachment"]: r.Attachment, _OP["header"]: r.Header,
+           _OP["data_end"]: r.DataEnd, _OP["summary_offset"]: r.SummaryOffset}.get(op)
+    if cls is None:
+        return None
+    stream = ReadDataStream(io.BytesIO(bytes(body)))
+    rec = cls.read(stream)
+    if stream.count != len(body):
+        raise ValueError(f"{cls.__name__} record has {len(body) - stream.count} stray bytes")
+    return rec
+
+
+def attachment_crc_ok(body: bytes | memoryview) -> bool:
+    """Whether an attachment record body matches its own CRC (0 = not computed)."""
+    (crc,) = struct.unpack_from("<I", body, len(body) - 4)
+    return crc == 0 or zlib.crc32(body[:-4]) == crc
+
+
+def _gather(arr: np.ndarray, off: np.ndarray, n: int, dtype: str) -> np.ndarray:
+    return arr[off[:, None] + np.arange(n)].view(dtype).ravel()
+
+
+def message_layout(data: bytes, offsets: np.ndarray, cid: int, codec: sch.Codec | None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Check messages of channel ``cid`` at ``offsets`` in decompressed ``data``, vectorised.
+
+    Returns (sequence, log_time, start of the float32 data or None when the payloads are not laid
+    out by our codec). ValueError when the records are not messages of that channel.
+    """
+    arr = np.frombuffer(data, np.uint8)
+    off = offsets.astype(np.int64)
+    if off.size == 0:
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
+    if off.min() < 0 or off.max() + _MSG_FIXED > arr.size:
+        raise ValueError("message index points outside the chunk")
+    if (arr[off] != _OP["message"]).any():
+        raise ValueError("message index does not point at message records")
+    lens = _gather(arr, off + 1, 8, "<u8").astype(np.int64)
+    if (_gather(arr, off + 9, 2, "<u2") != cid).any():
+        raise ValueError("message index points at another channel's messages")
+    end = off + 9 + lens
+    if (lens < 22).any() or (end > arr.size).any():
+        raise ValueError("message record length out of range")
+    seq = _gather(arr, off + 11, 4, "<u4").astype(np.int64)
+    logt = _gather(arr, off + 15, 8, "<u8").astype(np.int64)
+    if codec is None:
+        return seq, logt, None
+    p = len(codec.data_prefix)
+    dstart = end - codec.nbytes
+    if (dstart - p < off + _MSG_FIXED).any():
+        return seq, logt, None
+    pre = arr[(dstart - p)[:, None] + np.arange(p)]
+    if (pre != np.frombuffer(codec.data_prefix, np.uint8)).any():
+        return seq, logt, None
+    fpos = dstart - p - 8 if codec.schema == sch.IMAGE_SCHEMA else off + _MSG_FIXED + 1
+    if (_gather(arr, fpos, 8, "<u8").astype(np.int64) != seq).any():
+        return seq, logt, None
+    return seq, logt, dstart
+
+
+def copy_rows(data: bytes, dstart: np.ndarray, nbytes: int, out: np.ndarray) -> None:
+    """Copy ``len(dstart)`` rows of ``nbytes`` from ``data`` into ``out`` (uint8 (k, nbytes)),
+    one strided copy per run of equally spaced messages (record sizes change only when a
+    timestamp varint grows, so a chunk holds a handful of runs)."""
+    arr = np.frombuffer(data, np.uint8)
+    k = dstart.size
+    if k == 0:
+        return
+    if k > 1:
+        step = np.diff(dstart)
+        if (step < nbytes).any():
+            raise ValueError("message data overlap")
+        # step[p:q] constant => rows p..q-1 are equally spaced; the last row is copied alone
+        bounds = [0, *(np.flatnonzero(np.diff(step)) + 1).tolist(), k - 1]
+        for p, q in zip(bounds[:-1], bounds[1:], strict=False):
+            view = np.lib.stride_tricks.as_strided(arr[dstart[p]:], shape=(q - p, nbytes),
+                                                   strides=(int(step[p]), 1), writeable=False)
+            out[p:q] = view
+    last = int(dstart[-1])
+    out[k - 1] = arr[last:last + nbytes]
+
+
+def _slow_rows(data: bytes, offsets: np.ndarray, codec: sch.Codec) -> tuple[np.ndarray, list[int]]:
+    """Data rows and payload frame counters by parsing each message (logs from other writers)."""
+    data_field = 6 if codec.schema == sch.IMAGE_SCHEMA else 4
+    out = np.empty((offsets.size, codec.length), "<f4")
+    frames = []
+    for i, o in enumerate(offsets.tolist()):
+        (length,) = struct.unpack_from("<Q", data, o + 1)
+        fields = sch.parse_fields(memoryview(data)[o + _MSG_FIXED:o + 9 + length])
+        raw = fields.get(data_field, b"")
+        if len(raw) != codec.nbytes:
+            raise ValueError(f"message holds {len(raw)} data bytes instead of {codec.nbytes}")
+        out[i] = np.frombuffer(raw, "<f4")
+        frames.append(int(fields.get(codec.frame_field, -1)))
+    return out, frames
+
+
+# ------------------------------------------------------------------------------------------------
+# The reader
+# ------------------------------------------------------------------------------------------------
+
+class LogReader:
+    """Random access to an MCAP telemetry log.
+
+    Parameters
+    ----------
+    path : path
+        The ``.mcap`` file.
+    validate_crcs : bool
+        Check every chunk read against its CRC (~10 % slower). Compressed chunks carry their own
+        checksum, so damage inside them is detected either way; :meth:`verify` checks everything.
+
+    Raises
+    ------
+    DamagedLog
+        The file is truncated or its summary / indexes are damaged.
+    LogError
+        The file cannot be opened or is not an MCAP log.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], validate_crcs: bool = False) -> None:
+        self.path = Path(path)
+        self.validate_crcs = bool(validate_crcs)
+        try:
+            self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
+        except OSError as exc:
+            raise LogError(f"cannot open {self.path}: {exc.strerror or exc}") from None
+        try:
+            self.size = os.fstat(self._f.fileno()).st_size
+            self._load_summary()
+            self._load_metadata()
+            self._load_channels()
+        except BaseException:
+            self._f.close()
+            raise
+
+    @classmethod
+    def summary_only(cls, path: str | os.PathLike[str]) -> LogReader | None:
+        """A reader with only the summary (and the metadata, if readable) loaded, or None when the
+        summary is missing or damaged. Recovery uses it for hints; channels are not loaded."""
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.validate_crcs = False
+        try:
+            self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
+        except OSError:
+            return None
+        try:
+            self.size = os.fstat(self._f.fileno()).st_size
+            self._load_summary()
+        except (LogError, DamagedLog, OSError):
+            self._f.close()
+            return None
+        try:
+            self._load_metadata()
+        except DamagedLog:
+            self.metadata, self._frame_table = {}, {}
+        return self
+
+    # ------------------------------------------------------------------ context
+
+    def close(self) -> None:
+        """Close the file."""
+        self._f.close()
+
+    def __enter__(self) -> LogReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _damaged(self, what: str, offset: int | None = None) -> DamagedLog:
+        return DamagedLog(self.path, what, offset)
+
+    def _pread(self, offset: int, n: int) -> bytes:
+        self._f.seek(offset)
+        data = self._f.read(n)
+        if len(data) != n:
+            raise self._damaged(f"truncated at byte {self.size} (needed bytes {offset}-"
+                                f"{offset + n})", self.size)
+        return data
+
+    # ------------------------------------------------------------------ opening
+
+    def _load_summary(self) -> None:
+        size = self.size
+        head = self._f.read(8)
+        if head != MAGIC:
+            same = sum(a == b for a, b in zip(head, MAGIC, strict=False))
+            if len(head) == 8 and same >= 6:
+                raise self._damaged("the MCAP magic at byte 0 is damaged", 0)
+            if head == MAGIC[:len(head)]:
+                raise self._damaged(f"truncated at byte {size} (summary missing)", size)
+            raise LogError(f"{self.path} is not an MCAP log (it does not start with the MCAP "
+                           "magic); give a log written by `tt ingest`")
+        if size < 8 + _FOOTER_LEN + 8:
+            raise self._damaged(f"truncated at byte {size} (summary missing)", size)
+        tail = self._pread(size - _FOOTER_LEN - 8, _FOOTER_LEN + 8)
+        footer, magic = tail[:_FOOTER_LEN], tail[_FOOTER_LEN:]
+        footer_ok = footer[0] == _OP["footer"] and footer[1:9] == struct.pack("<Q", 20)
+        if magic != MAGIC or not footer_ok:
+            near = sum(a == b for a, b in zip(magic, MAGIC, strict=False)) >= 7
+            if near and footer_ok:
+                raise self._damaged(f"the closing MCAP magic at byte {size - 8} is damaged",
+                                    size - 8)
+            if magic == MAGIC:
+                raise self._damaged(f"the footer at byte {size - 8 - _FOOTER_LEN} is damaged",
+                                    size - 8 - _FOOTER_LEN)
+            raise self._damaged(f"truncated at byte {size} (summary missing)", size)
+        summary_start, summary_offset_start, summary_crc = struct.unpack_from("<QQI", footer, 9)
+        footer_pos = size - _FOOTER_LEN - 8
+        if summary_start == 0:
+            raise self._damaged("the log has no summary section (no chunk index)")
+        if not 8 <= summary_start <= footer_pos or not (
+                summary_offset_start == 0 or summary_start <= summary_offset_start <= footer_pos):
+            raise self._damaged(f"the footer at byte {footer_pos} points outside the file",
+                                footer_pos)
+        summary = self._pread(summary_start, footer_pos - summary_start)
+        if summary_crc and zlib.crc32(footer[:25], zlib.crc32(summary)) != summary_crc:
+            raise self._damaged(f"the summary section (bytes {summary_start}-{footer_pos}) fails "
+                                "its CRC check", summary_start)
+        self.summary_start = summary_start
+        self.schemas: dict[int, Any] = {}
+        self._channel_records: dict[int, Any] = {}
+        self.chunk_indexes: list[Any] = []
+        self.attachment_indexes: list[Any] = []
+        self.metadata_indexes: list[Any] = []
+        self.statistics: Any = None
+        try:
+            for op, a, b in walk_records(summary):
+                rec = read_record(op, memoryview(summary)[a:b])
+                if op == _OP["schema"]:
+                    self.schemas[rec.id] = rec
+                elif op == _OP["channel"]:
+                    self._channel_records[rec.id] = rec
+                elif op == _OP["chunk_index"]:
+                    self.chunk_indexes.append(rec)
+                elif op == _OP["attachment_index"]:
+                    self.attachment_indexes.append(rec)
+                elif op == _OP["metadata_index"]:
+                    self.metadata_indexes.append(rec)
+                elif op == _OP["statistics"]:
+                    self.statistics = rec
+        except Exception as exc:  # a damaged summary that still matched its CRC (or had none)
+            raise self._damaged(f"the summary section cannot be parsed ({exc})",
+                                summary_start) from None
+        self.chunk_indexes.sort(key=lambda c: c.chunk_start_offset)
+        for ci in self.chunk_indexes:
+            if ci.chunk_start_offset + ci.chunk_length > summary_start:
+                raise self._damaged("a chunk index entry points past the data section",
+                                    ci.chunk_start_offset)
+        self._chunk_by_offset = {ci.chunk_start_offset: ci for ci in self.chunk_indexes}
+
+    def _load_metadata(self) -> None:
+        self.metadata: dict[str, dict[str, str]] = {}
+        for mi in sorted(self.metadata_indexes, key=lambda m: m.offset):
+            raw = self._pread(mi.offset, mi.length)
+            try:
+                if raw[0] != _OP["metadata"]:
+                    raise ValueError("not a metadata record")
+                (length,) = struct.unpack_from("<Q", raw, 1)
+                if 9 + length != mi.length:
+                    raise ValueError("length differs from its index")
+                rec = read_record(_OP["metadata"], memoryview(raw)[9:])
+            except Exception as exc:
+                raise self._damaged(f"metadata record {mi.name!r} at byte {mi.offset} is "
+                                    f"unreadable ({exc})", mi.offset) from None
+            self.metadata.setdefault(rec.name, {}).update(rec.metadata)
+        self._frame_table: dict[str, dict[str, Any]] = {}
+        table = self.metadata.pop(FRAMES_RECORD, None)
+        if table is not None:
+            try:
+                self._frame_table = {t: json.loads(v) for t, v in table.items()}
+            except ValueError:
+                raise self._damaged(f"the {FRAMES_RECORD} metadata record is not valid "
+                                    "JSON") from None
+
+    def _load_channels(self) -> None:
+        self.channels: dict[str, ChannelInfo] = {}
+        self._cid: dict[str, int] = {}
+        self._codecs: dict[str, sch.Codec | None] = {}
+        for cid, rec in sorted(self._channel_records.items()):
+            meta = dict(rec.metadata)
+            schema = self.schemas.get(rec.schema_id)
+            schema_name = schema.name if schema is not None else ""
+            kind = meta.get("kind", "other")
+            shape: tuple[int, ...] = ()
+            codec = None
+            if kind in ("image", "vector") and "shape" in meta:
+                try:
+                    shape = tuple(int(s) for s in meta["shape"].split(","))
+                    codec = sch.codec_for(schema_name, shape)
+                except (ValueError, sch.SchemaError):
+                    kind, codec = "other", None
+            else:
+                kind = "other"
+            self._cid[rec.topic] = cid
+            self._codecs[rec.topic] = codec
+            entry = self._frame_table.get(rec.topic)
+            if entry is None:
+                frames = self._scan_frames(rec.topic)
+                count = int(frames.size)
+                first = int(frames[0]) if count else -1
+                last = int(frames[-1]) if count else -1
+            else:
+                count, first, last = int(entry["count"]), int(entry["first"]), int(entry["last"])
+            expected = meta.get("frames_expected")
+            self.channels[rec.topic] = ChannelInfo(
+                topic=rec.topic, kind=kind, shape=shape, count=count, first_frame=first,
+                last_frame=last, units=meta.get("units", ""), schema=schema_name,
+                frames_expected=int(expected) if expected and expected.isdigit() else None,
+                metadata=meta)
+        if self.statistics is not None:
+            for topic, cid in self._cid.items():
+                n = self.statistics.channel_message_counts.get(cid, 0)
+                if n != self.channels[topic].count:
+                    raise self._damaged(f"{topic}: the statistics count {n} messages but the "
+                                        f"frame table {self.channels[topic].count}")
+
+    # ------------------------------------------------------------------ metadata, attachments
+
+    @property
+    def rate_hz(self) -> float | None:
+        """Frame rate from the ``telemetry_tools`` metadata, if recorded."""
+        value = self.metadata.get("telemetry_tools", {}).get("rate_hz")
+        try:
+            return float(value) if value is not None else None
+        except ValueError:
+            return None
+
+    @property
+    def attachments(self) -> dict[str, bytes]:
+        """Every attachment's bytes by name (each checked against its CRC)."""
+        return {ai.name: self._attachment(ai) for ai in self.attachment_indexes}
+
+    def _attachment(self, ai: Any) -> bytes:
+        raw = self._pread(ai.offset, ai.length)
+        try:
+            if raw[0] != _OP["attachment"]:
+                raise ValueError("not an attachment record")
+            body = memoryview(raw)[9:]
+            if not attachment_crc_ok(body):
+                raise ValueError("fails its CRC check")
+            rec = read_record(_OP["attachment"], body)
+        except Exception as exc:
+            raise self._damaged(f"attachment {ai.name!r} at byte {ai.offset} {exc}",
+                                ai.offset) from None
+        return rec.data
+
+    def array_attachment(self, name: str) -> np.ndarray:
+        """An attachment written with ``add_array_attachment`` (``.npy`` bytes) as an array."""
+        for ai in self.attachment_indexes:
+            if ai.name == name:
+                return np.load(io.BytesIO(self._attachment(ai)), allow_pickle=False)
+        raise LogError(f"{self.path.name} has no attachment {name!r} (it has: "
+                       f"{', '.join(a.name for a in self.attachment_indexes) or 'none'})")
+
+    # ------------------------------------------------------------------ chunks
+
+    def _info(self, topic: str) -> ChannelInfo:
+        try:
+            return self.channels[topic]
+        except KeyError:
+            raise LogError(f"{self.path.name} has no channel {topic} (it has: "
+                           f"{', '.join(self.channels) or 'none'})") from None
+
+    def _chunk_label(self, ci: Any) -> str:
+        n = self.chunk_indexes.index(ci) if ci in self.chunk_indexes else -1
+        spans = []
+        for topic, entry in self._frame_table.items():
+            for off, f0, f1, _k in entry.get("chunks", []):
+                if off == ci.chunk_start_offset:
+                    spans.append(f"frames {f0}-{f1} of {topic}")
+        where = f" ({', '.join(spans)})" if spans else ""
+        return f"chunk {n} at byte {ci.chunk_start_offset}{where}"
+
+    def _read_chunk(self, ci: Any, validate: bool | None = None) -> tuple[bytes, bytes, int]:
+        """(decompressed records, raw message-index region, file offset of that region)."""
+        validate = self.validate_crcs if validate is None else validate
+        raw = self._pread(ci.chunk_start_offset, ci.chunk_length + ci.message_index_length)
+        try:
+            chunk = parse_chunk(raw, 0, ci.chunk_length)
+            if chunk.length != ci.chunk_length or chunk.uncompressed_size != ci.uncompressed_size:
+                raise ValueError("does not match its chunk index entry")
+            data = expand_chunk(chunk, validate)
+        except ValueError as exc:
+            raise self._damaged(f"{self._chunk_label(ci)} {exc}", ci.chunk_start_offset) from None
+        return data, raw[ci.chunk_length:], ci.chunk_start_offset + ci.chunk_length
+
+    def _message_offsets(self, ci: Any, cid: int, index_region: bytes, region_offset: int,
+                         data: bytes) -> np.ndarray:
+        pos = ci.message_index_offsets.get(cid)
+        if pos is None:  # no index: walk the records
+            try:
+                return np.array([a - 9 for op, a, _ in walk_records(data)
+                                 if op == _OP["message"]
+                                 and struct.unpack_from("<H", data, a)[0] == cid], np.int64)
+            except ValueError as exc:
+                raise self._damaged(f"{self._chunk_label(ci)}: {exc}",
+                                    ci.chunk_start_offset) from None
+        p = pos - region_offset
+        try:
+            if p < 0 or p + 15 > len(index_region) or index_region[p] != _OP["message_index"]:
+                raise ValueError("message index record missing")
+            length, chan, rlen = struct.unpack_from("<QHI", index_region, p + 1)
+            if chan != cid or rlen != length - 6 or rlen % 16 or p + 9 + length > len(
+                    index_region):
+                raise ValueError("message index record is inconsistent")
+        except (ValueError, struct.error) as exc:
+            raise self._damaged(f"{self._chunk_label(ci)}: {exc}", pos) from None
+        pairs = np.frombuffer(index_region, "<u8", count=rlen // 8, offset=p + 15)
+        return pairs[1::2].astype(np.int64)
+
+    def _chunks_for(self, topic: str, start: int | None, stop: int | None) -> list[Any]:
+        cid = self._cid[topic]
+        entry = self._frame_table.get(topic)
+        if entry is not None:
+            out = []
+            for off, f0, f1, _k in entry["chunks"]:
+                if (start is None or f1 >= start) and (stop is None or f0 < stop):
+                    ci = self._chunk_by_offset.get(off)
+                    if ci is None:
+                        raise self._damaged(f"the frame table names a chunk at byte {off} that "
+                                            "the chunk index lacks", off)
+                    out.append(ci)
+            return out
+        return [ci for ci in self.chunk_indexes
+                if not ci.message_index_offsets or cid in ci.message_index_offsets]
+
+    def _iter_chunk_messages(self, topic: str, start: int | None, stop: int | None
+                             ) -> Iterator[tuple[bytes, np.ndarray, np.ndarray, np.ndarray,
+                                                 np.ndarray | None, np.ndarray]]:
+        """Per chunk: (records, frames, times, data starts or None, offsets) in [start, stop)."""
+        cid = self._cid[topic]
+        codec = self._codecs[topic]
+        for ci in self._chunks_for(topic, start, stop):
+            data, region, region_off = self._read_chunk(ci)
+            offs = self._message_offsets(ci, cid, region, region_off, data)
+            try:
+                seq, logt, dstart = message_layout(data, offs, cid, codec)
+            except ValueError as exc:
+                raise self._damaged(f"{self._chunk_label(ci)}: {exc}",
+                                    ci.chunk_start_offset) from None
+            if seq.size > 1 and (np.diff(seq) <= 0).any():
+                order = np.argsort(seq, kind="stable")
+                seq, logt, offs = seq[order], logt[order], offs[order]
+                dstart = None if dstart is None else dstart[order]
+            a = 0 if start is None else int(np.searchsorted(seq, start, "left"))
+            b = seq.size if stop is None else int(np.searchsorted(seq, stop, "left"))
+            if b > a:
+                yield (data, seq[a:b], logt[a:b], None if dstart is None else dstart[a:b],
+                       offs[a:b])
+
+    def _fill(self, topic: str, codec: sch.Codec, data: bytes, dstart: np.ndarray | None,
+              offs: np.ndarray, out: np.ndarray, seq: np.ndarray) -> None:
+        if dstart is not None:
+            copy_rows(data, dstart, codec.nbytes, out.view(np.uint8).reshape(out.shape[0], -1))
+            return
+        try:
+            rows, frames = _slow_rows(data, offs, codec)
+        except ValueError as exc:
+            raise self._damaged(f"{topic}: {exc}") from None
+        if any(f not in (-1, s) for f, s in zip(frames, seq.tolist(), strict=True)):
+            raise self._damaged(f"{topic}: payload frame counters differ from the message "
+                                "sequence numbers")
+        out[:] = rows
+
+    def _require_frames(self, topic: str) -> sch.Codec:
+        self._info(topic)
+        codec = self._codecs[topic]
+        if codec is None:
+            raise LogError(f"{topic} in {self.path.name} is not a frame channel written by "
+                           "telemetry_tools (no image/vector shape)")
+        return codec
+
+    def iter_blocks(self, topic: str, start: int | None = None, stop: int | None = None,
+                    block: int = 4096) -> Iterator[Block]:
+        """Yield the frames of ``topic`` in ``[start, stop)`` as blocks of up to ``block`` rows.
+
+        ``data`` is float32 ``(k, m)`` (maps flattened row-major); ``frames`` and ``times_ns`` are
+        int64. Only the chunks that hold the range are read.
+        """
+        codec = self._require_frames(topic)
+        if block < 1:
+            raise ValueError("block must be >= 1")
+        m = codec.length
+        buf = np.empty((block, m), np.float32)
+        fbuf = np.empty(block, np.int64)
+        tbuf = np.empty(block, np.int64)
+        j = 0
+        for data, seq, logt, dstart, offs in self._iter_chunk_messages(topic, start, stop):
+            i = 0
+            while i < seq.size:
+                n = min(block - j, seq.size - i)
+                sl = slice(i, i + n)
+                self._fill(topic, codec, data, None if dstart is None else dstart[sl], offs[sl],
+                           buf[j:j + n], seq[sl])
+                fbuf[j:j + n] = seq[sl]
+                tbuf[j:j + n] = logt[sl]
+                j += n
+                i += n
+                if j == block:
+                    yield Block(fbuf, tbuf, buf)
+                    buf = np.empty((block, m), np.float32)
+                    fbuf = np.empty(block, np.int64)
+                    tbuf = np.empty(block, np.int64)
+                    j = 0
+        if j:
+            yield Block(fbuf[:j].copy(), tbuf[:j].copy(), buf[:j].copy())
+
+    def read(self, topic: str, start: int | None = None, stop: int | None = None) -> Block:
+        """All frames of ``topic`` in ``[start, stop)`` as one :class:`Block`."""
+        codec = self._require_frames(topic)
+        parts = list(self._iter_chunk_messages(topic, start, stop))
+        total = sum(p[1].size for p in parts)
+        out = np.empty((total, codec.length), np.float32)
+        frames = np.empty(total, np.int64)
+        times = np.empty(total, np.int64)
+        j = 0
+        for data, seq, logt, dstart, offs in parts:
+            n = seq.size
+            self._fill(topic, codec, data, dstart, offs, out[j:j + n], seq)
+            frames[j:j + n] = seq
+            times[j:j + n] = logt
+            j += n
+        return Block(frames, times, out)
+
+    def _scan_frames(self, topic: str) -> np.ndarray:
+        parts = [seq for _, seq, _, _, _ in self._iter_chunk_messages(topic, None, None)]
+        return np.concatenate(parts) if parts else np.empty(0, np.int64)
+
+    def gaps(self, topic: str) -> list[tuple[int, int]]:
+        """Missing frames of ``topic`` between its first and last frame: (first missing, count)."""
+        self._info(topic)
+        entry = self._frame_table.get(topic)
+        if entry is not None:
+            return [(int(a), int(n)) for a, n in entry["gaps"]]
+        frames = self._scan_frames(topic)
+        d = np.diff(frames)
+        return [(int(frames[j]) + 1, int(d[j]) - 1) for j in np.flatnonzero(d > 1)]
+
+    # ------------------------------------------------------------------ integrity
+
+    def verify(self, progress: Any = None) -> dict[str, Any]:
+        """Check every byte: each chunk (decompression, CRC, message layout), each attachment,
+        the frame table against the messages, and the data-section CRC.
+
+        Returns a small report dict; raises DamagedLog naming the first damage found.
+        """
+        checked = 0
+        for ci in self.chunk_indexes:
+            data, region, region_off = self._read_chunk(ci, validate=True)
+            for topic, cid in self._cid.items():
+                if ci.message_index_offsets and cid not in ci.message_index_offsets:
+                    continue
+                offs = self._message_offsets(ci, cid, region, region_off, data)
+                try:
+                    seq, _, dstart = message_layout(data, offs, cid, self._codecs[topic])
+                except ValueError as exc:
+                    raise self._damaged(f"{self._chunk_label(ci)}: {exc}",
+                                        ci.chunk_start_offset) from None
+                entry = self._frame_table.get(topic)
+                if entry is not None and seq.size:
+                    spans = [c for c in entry["chunks"] if c[0] == ci.chunk_start_offset]
+                    if not spans or spans[0][1:] != [int(seq[0]), int(seq[-1]), int(seq.size)]:
+                        raise self._damaged(f"{self._chunk_label(ci)}: its {topic} frames do not "
+                                            "match the frame table", ci.chunk_start_offset)
+            checked += 1
+            if progress is not None:
+                progress.update(1)
+        for ai in self.attachment_indexes:
+            self._attachment(ai)
+        # the data-end record sits just before the summary
+        de = self._pread(self.summary_start - 13, 13)
+        if de[0] != _OP["data_end"] or de[1:9] != struct.pack("<Q", 4):
+            raise self._damaged(f"the data-end record at byte {self.summary_start - 13} is "
+                                "damaged", self.summary_start - 13)
+        (want,) = struct.unpack_from("<I", de, 9)
+        if want:
+            crc = 0
+            self._f.seek(0)
+            left = self.summary_start - 13
+            while left > 0:
+                piece = self._f.read(min(left, 8 << 20))
+                if not piece:
+                    raise self._damaged(f"truncated at byte {self.size}", self.size)
+                crc = zlib.crc32(piece, crc)
+                left -= len(piece)
+            if crc != want:
+                raise self._damaged("a byte outside the chunks (a message index, metadata or "
+                                    "attachment record) is damaged: the data section fails its "
+                                    "CRC check")
+        return {"chunks": checked, "attachments": len(self.attachment_indexes),
+                "data_crc": bool(want)}
