@@ -371,10 +371,17 @@ def grid_split(frames: int, space: SearchSpace, lag: int = 2, eval_frames: int |
 class EOFScorer:
     """EOF filters scored on a frames array, every cell exactly as ``tt replay`` scores it.
 
-    One streaming pass accumulates the lag covariances with a checkpoint at every ``l`` of the
-    space (training windows share ``start``), then for each ``(l, alpha)`` of a batch one
-    Cholesky factor serves every ``n`` and the evaluation frames are scored for all ``n``
-    together. Single cells (annealing) reuse the same checkpoints.
+    Training windows of all cells share ``start`` and nest in ``l``, so one streaming pass of
+    lag covariances (:mod:`telemetry_tools.control.covariance`) serves the whole grid; for each
+    ``(l, alpha)`` one Cholesky factor of the ``n_max`` equations serves every ``n`` and the
+    evaluation frames are scored for all ``n`` together.
+
+    Two ways to use it, picked automatically:
+
+    - a batch that spans every ``l`` of the space (a grid) streams once and scores each ``l`` when
+      the pass reaches it, keeping one set of sums in memory;
+    - anything else (annealing asks for one cell at a time) first accumulates and keeps the sums
+      of every ``l`` of the space (``(n_max + lag)·m²`` float64 each), then scores cells on demand.
 
     Parameters
     ----------
@@ -393,6 +400,11 @@ class EOFScorer:
         No progress bar.
     info : dict, optional
         Provenance to report in :meth:`describe` (log path, channel…).
+
+    Attributes
+    ----------
+    timings_ : dict
+        Seconds spent accumulating covariances and scoring.
     """
 
     def __init__(self, frames: np.ndarray, space: SearchSpace, lag: int = 2,
@@ -410,51 +422,125 @@ class EOFScorer:
         self.quiet = quiet
         self.info = dict(info or {})
         self._engine: Any = None
-        self.accumulate_seconds = 0.0
+        self.timings_: dict[str, float] = {"accumulate": 0.0, "score": 0.0}
 
-    # The covariance engine is built on first use: annealing may never need the largest l.
-    def _get_engine(self) -> Any:
+    @property
+    def n_max(self) -> int:
+        return max(self.space.n)
+
+    def _stored_engine(self) -> Any:
+        """Sums of every ``l`` of the space, accumulated once (for cell-by-cell use)."""
         if self._engine is None:
             from telemetry_tools.control.covariance import GridCovariance
 
             t0 = time.perf_counter()
-            self._engine = GridCovariance(
-                n_max=max(self.space.n), lag=self.lag, start=self.split.start,
-                checkpoints=self.space.l,
-            ).fit(self.frames, quiet=self.quiet)
-            self.accumulate_seconds = time.perf_counter() - t0
+            self._engine = GridCovariance(self.n_max, self.lag, self.split.start,
+                                          self.space.l).fit(self.frames, quiet=self.quiet)
+            self.timings_["accumulate"] += time.perf_counter() - t0
         return self._engine
 
-    def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
-        from telemetry_tools.metrics import summary
+    def _score_sums(self, sums: Any, l: int, alphas: Sequence[float],  # noqa: E741
+                    ns_by_alpha: dict[float, list[int]]) -> dict[tuple[float, int], np.ndarray]:
+        """Per-frame RMS of cells ``(l, alpha, n)`` from the lag sums of ``l``."""
+        from telemetry_tools.control.eof import FactoredFilters
 
-        engine = self._get_engine()
+        out: dict[tuple[float, int], np.ndarray] = {}
+        n_top = max(max(v) for v in ns_by_alpha.values())
+        eq = sums.equations(n_top)
+        t0 = self.split.start + l
+        for k, a in enumerate(alphas):
+            ns = ns_by_alpha[a]
+            # The factorisation may overwrite the assembled equations only for the last alpha.
+            last = k == len(alphas) - 1
+            e = eq.leading(max(ns)) if last else _copy_equations(eq.leading(max(ns)))
+            ff = FactoredFilters(e, a, overwrite=True)
+            for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns).items():
+                out[(a, int(n))] = np.asarray(r, dtype=np.float64)
+        return out
+
+    def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
         cells = list(cells)
         for c in cells:
             self.space.index_of(c)
-        groups: dict[tuple[int, float], list[int]] = {}
-        for k, c in enumerate(cells):
-            groups.setdefault((int(c.l), float(c.alpha)), []).append(k)
-        out: list[CellScore | None] = [None] * len(cells)
-        for (l, alpha), members in groups.items():  # noqa: E741
-            ns = sorted({int(cells[k].n) for k in members})
-            t0 = time.perf_counter()
-            series = engine.score(self.frames, l=l, ns=ns, alpha=alpha,
-                                  eval_frames=self.split.eval)
-            per_cell = (time.perf_counter() - t0) / len(ns)
-            for k in members:
-                c = cells[k]
-                r = np.asarray(series[int(c.n)], dtype=np.float64)
-                s = summary(r)
-                out[k] = CellScore(c, s["median_rms_nm"], s["mean_rms_nm"], s["p90_rms_nm"],
-                                   per_cell, r if self.keep_series else None,
-                                   {"frames": s["frames"]})
-        return [o for o in out if o is not None]
+        if not cells:
+            return []
+        # (l) -> alpha -> sorted ns wanted
+        want: dict[int, dict[float, list[int]]] = {}
+        for c in cells:
+            want.setdefault(int(c.l), {}).setdefault(float(c.alpha), []).append(int(c.n))
+        for per_a in want.values():
+            for a in per_a:
+                per_a[a] = sorted(set(per_a[a]))
+        series: dict[tuple[int, float, int], np.ndarray] = {}
+        seconds: dict[tuple[int, float, int], float] = {}
+        if self._engine is None and set(want) == set(self.space.l):
+            self._stream_batch(want, series, seconds)
+        else:
+            engine = self._stored_engine()
+            for l, per_a in want.items():  # noqa: E741
+                t0 = time.perf_counter()
+                got = self._score_sums(engine.sums(l), l, sorted(per_a), per_a)
+                dt = time.perf_counter() - t0
+                self.timings_["score"] += dt
+                for (a, n), r in got.items():
+                    series[(l, a, n)] = r
+                    seconds[(l, a, n)] = dt / len(got)
+        return [self._cell_score(c, series[(int(c.l), float(c.alpha), int(c.n))],
+                                 seconds[(int(c.l), float(c.alpha), int(c.n))]) for c in cells]
+
+    def _stream_batch(self, want: dict[int, dict[float, list[int]]],
+                      series: dict[tuple[int, float, int], np.ndarray],
+                      seconds: dict[tuple[int, float, int], float]) -> None:
+        """One pass; score each ``l`` when the pass reaches it, then drop its sums."""
+        from telemetry_tools.control.covariance import LagCovariances
+        from telemetry_tools.progress import Progress
+
+        x = self.frames
+        ls = sorted(want)
+        acc = LagCovariances(x.shape[1], self.n_max, self.lag, checkpoints=ls)
+        a = self.split.start - self.n_max + 1
+        b = self.split.start + ls[-1] + self.lag
+        step = 4096
+        t_seg = time.perf_counter()
+        with Progress(b - a, "grid", quiet=self.quiet) as bar:
+            for s in range(a, b, step):
+                e = min(s + step, b)
+                for snap in acc.update(x[s:e]):
+                    t1 = time.perf_counter()
+                    self.timings_["accumulate"] += t1 - t_seg
+                    per_a = want[snap.l]
+                    got = self._score_sums(snap, snap.l, sorted(per_a), per_a)
+                    t2 = time.perf_counter()
+                    self.timings_["score"] += t2 - t1
+                    # A cell's share: the pass since the previous l plus this l's scoring.
+                    share = (t2 - t_seg) / len(got)
+                    for (al, n), r in got.items():
+                        series[(snap.l, al, n)] = r
+                        seconds[(snap.l, al, n)] = share
+                    t_seg = time.perf_counter()
+                bar.update(e - s)
+        self.timings_["accumulate"] += time.perf_counter() - t_seg
+
+    def _cell_score(self, c: Cell, r: np.ndarray, seconds: float) -> CellScore:
+        from telemetry_tools.metrics import summary
+
+        s = summary(r)
+        return CellScore(c, s["median_rms_nm"], s["mean_rms_nm"], s["p90_rms_nm"], seconds,
+                         r if self.keep_series else None, {"frames": s["frames"]})
 
     def describe(self) -> dict[str, Any]:
         return {"scorer": "eof", "lag": self.lag, "start": self.split.start,
                 "eval": self.split.eval, "frames": self.split.frames,
                 "points": int(self.frames.shape[1]), **self.info}
+
+
+def _copy_equations(eq: Any) -> Any:
+    import copy
+
+    out = copy.copy(eq)
+    out.gram = np.array(eq.gram, order="F", copy=True)
+    out.cross = np.array(eq.cross, copy=True)
+    return out
 
 
 def as_cells(space: SearchSpace, items: Iterable[Sequence[int]]) -> list[Cell]:
