@@ -284,6 +284,7 @@ class LogReader:
     def __init__(self, path: str | os.PathLike[str], validate_crcs: bool = False) -> None:
         self.path = Path(path)
         self.validate_crcs = bool(validate_crcs)
+        self._attachments: dict[str, bytes] | None = None
         try:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError as exc:
@@ -493,8 +494,10 @@ class LogReader:
 
     @property
     def attachments(self) -> dict[str, bytes]:
-        """Every attachment's bytes by name (each checked against its CRC)."""
-        return {ai.name: self._attachment(ai) for ai in self.attachment_indexes}
+        """Every attachment's bytes by name (each checked against its CRC; read once)."""
+        if self._attachments is None:
+            self._attachments = {ai.name: self._attachment(ai) for ai in self.attachment_indexes}
+        return self._attachments
 
     def _attachment(self, ai: Any) -> bytes:
         raw = self._pread(ai.offset, ai.length)

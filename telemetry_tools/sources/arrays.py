@@ -1,0 +1,358 @@
+"""Array files as telemetry: ``.npy``, ``.npz``, FITS cubes and HDF5 datasets.
+
+A source is ``(frames, ny, nx)`` pupil maps or ``(frames, m)`` vectors of any real numeric dtype.
+Big files are streamed: ``.npy`` through a memory map, FITS through astropy's memory map, HDF5
+through h5py slicing, so memory stays at one block whatever the file size. ``.npz`` members are
+read whole (zip members cannot be mapped).
+
+Spec syntax: ``file.npy``, ``file.npz`` (its only array) or ``file.npz:name``, ``file.fits`` (the
+first HDU with a 2-D or 3-D array) or ``file.fits:EXT`` (HDU index or name), ``file.h5`` (its only
+dataset) or ``file.h5:/group/dataset``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+
+NPY_SUFFIXES = (".npy",)
+NPZ_SUFFIXES = (".npz",)
+FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz")
+HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf", ".he5")
+ARRAY_SUFFIXES = NPY_SUFFIXES + NPZ_SUFFIXES + FITS_SUFFIXES + HDF5_SUFFIXES
+
+
+def _suffix(path: str | os.PathLike[str]) -> str:
+    name = os.path.basename(os.fspath(path)).lower()
+    for s in sorted(ARRAY_SUFFIXES, key=len, reverse=True):
+        if name.endswith(s):
+            return s
+    return Path(name).suffix
+
+
+def split_spec(spec: str | os.PathLike[str]) -> tuple[Path, str | None]:
+    """``"file.h5:/a/b"`` -> (Path("file.h5"), "/a/b"); a plain path -> (path, None)."""
+    text = os.fspath(spec)
+    if os.path.exists(text):
+        return Path(text), None
+    head, sep, tail = text.rpartition(":")
+    if sep and head and _suffix(head) in ARRAY_SUFFIXES:
+        return Path(head), tail or None
+    return Path(text), None
+
+
+def is_array_spec(spec: str | os.PathLike[str]) -> bool:
+    """Whether ``spec`` names a file this module reads (by its suffix)."""
+    path, _ = split_spec(spec)
+    return _suffix(path) in ARRAY_SUFFIXES
+
+
+def file_sha256(path: str | os.PathLike[str], chunk: int = 8 << 20) -> str:
+    """SHA-256 of a file, read in pieces."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            while piece := fh.read(chunk):
+                h.update(piece)
+    except OSError as exc:
+        raise TTError(f"cannot read {path}: {exc.strerror or exc}") from None
+    return h.hexdigest()
+
+
+@dataclass
+class ArraySource:
+    """An opened array file: shape ``(frames, ny, nx)`` (kind ``"image"``) or ``(frames, m)``
+    (kind ``"vector"``), read in blocks by :meth:`blocks`."""
+
+    path: Path
+    member: str | None
+    array: Any  # np.ndarray / np.memmap / h5py.Dataset / FITS data (sliceable)
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    attrs: dict[str, Any] = field(default_factory=dict)
+    _closer: Any = None
+
+    @property
+    def kind(self) -> str:
+        return "image" if len(self.shape) == 3 else "vector"
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.shape[0])
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        return tuple(int(s) for s in self.shape[1:])
+
+    @property
+    def label(self) -> str:
+        return f"{self.path}:{self.member}" if self.member else str(self.path)
+
+    def blocks(self, block: int = 4096) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(first frame, float32 block)``; TTError at the first frame holding NaN/inf."""
+        for a in range(0, self.n_frames, block):
+            try:
+                raw = np.asarray(self.array[a:a + block])
+            except (OSError, ValueError) as exc:
+                raise TTError(f"cannot read frames {a}-{a + block - 1} of {self.label}: "
+                              f"{exc}") from None
+            out = raw.astype(np.float32)  # cast (and byte-swap big-endian FITS) in one go
+            bad = ~np.isfinite(out.reshape(out.shape[0], -1)).all(axis=1)
+            if bad.any():
+                j = int(np.flatnonzero(bad)[0])
+                row = out[j]
+                what = "NaN" if np.isnan(row).any() else "inf"
+                if np.isfinite(raw[j]).all():  # finite in the file, too large for float32
+                    what = "a value too large for float32"
+                raise TTError(f"{self.label}: frame {a + j} contains {what}; replace it (e.g. "
+                              "zeros outside the pupil) or cut the array before that frame")
+            yield a, out
+
+    def close(self) -> None:
+        if self._closer is not None:
+            self._closer()
+            self._closer = None
+
+    def __enter__(self) -> ArraySource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _check(src: ArraySource) -> ArraySource:
+    if src.dtype.kind not in "iuf":
+        src.close()
+        raise TTError(f"{src.label} holds {src.dtype} values; give real numbers (float or int)")
+    if len(src.shape) not in (2, 3):
+        src.close()
+        raise TTError(f"{src.label} has shape {tuple(src.shape)} (rank {len(src.shape)}); "
+                      "expected (frames, ny, nx) pupil maps or (frames, m) vectors")
+    if any(s < 1 for s in src.shape):
+        src.close()
+        raise TTError(f"{src.label} has shape {tuple(src.shape)}: no frames to ingest")
+    return src
+
+
+def open_array(spec: str | os.PathLike[str]) -> ArraySource:
+    """Open an array file for streaming (see the module docstring for the spec syntax)."""
+    path, member = split_spec(spec)
+    if not path.exists():
+        raise TTError(f"{path} does not exist")
+    if path.is_dir():
+        raise TTError(f"{path} is a folder; give an array file (.npy, .npz, .fits, .h5)")
+    if not os.access(path, os.R_OK):
+        raise TTError(f"cannot read {path}: permission denied")
+    suffix = _suffix(path)
+    if suffix in NPY_SUFFIXES:
+        return _check(_open_npy(path, member))
+    if suffix in NPZ_SUFFIXES:
+        return _check(_open_npz(path, member))
+    if suffix in FITS_SUFFIXES:
+        return _check(_open_fits(path, member))
+    if suffix in HDF5_SUFFIXES:
+        return _check(_open_hdf5(path, member))
+    raise TTError(f"{path}: unknown array format {suffix or '(no suffix)'}; use .npy, .npz, "
+                  ".fits or .h5")
+
+
+def _open_npy(path: Path, member: str | None) -> ArraySource:
+    if member:
+        raise TTError(f"{path}: a .npy file holds one array; drop ':{member}'")
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise TTError(f"cannot read {path} as .npy: {exc}") from None
+    return ArraySource(path, None, arr, tuple(arr.shape), arr.dtype)
+
+
+def _open_npz(path: Path, member: str | None) -> ArraySource:
+    import zipfile
+
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise TTError(f"cannot read {path} as .npz: {exc}") from None
+    names = list(npz.files)
+    if member is None:
+        if len(names) != 1:
+            npz.close()
+            raise TTError(f"{path} holds {len(names)} arrays ({', '.join(names) or 'none'}); "
+                          f"name one as {path}:NAME")
+        member = names[0]
+    if member not in names:
+        npz.close()
+        raise TTError(f"{path} has no array {member!r} (it has: {', '.join(names)})")
+    try:
+        arr = npz[member]
+    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+        npz.close()
+        raise TTError(f"cannot read {member!r} from {path}: {exc}") from None
+    npz.close()
+    return ArraySource(path, member if len(names) > 1 else None, arr, tuple(arr.shape),
+                       arr.dtype)
+
+
+def _open_fits(path: Path, member: str | None) -> ArraySource:
+    from astropy.io import fits
+
+    try:
+        hdul = fits.open(path, memmap=True)
+    except (OSError, ValueError, TypeError) as exc:
+        raise TTError(f"cannot read {path} as FITS: {exc}") from None
+    try:
+        if member is not None:
+            key: Any = int(member) if member.lstrip("-").isdigit() else member
+            try:
+                hdu = hdul[key]
+            except (KeyError, IndexError):
+                raise TTError(f"{path} has no HDU {member!r} ({len(hdul)} HDUs)") from None
+        else:
+            hdu = next((h for h in hdul if getattr(h, "is_image", False)
+                        and h.header.get("NAXIS", 0) in (2, 3)), None)
+            if hdu is None:
+                raise TTError(f"{path} has no 2-D or 3-D image HDU; give (frames, ny, nx) "
+                              "maps or (frames, m) vectors")
+        if not getattr(hdu, "is_image", False):
+            raise TTError(f"HDU {member!r} of {path} is a table, not an image array")
+        data = hdu.data
+        if data is None:
+            raise TTError(f"HDU {member!r} of {path} holds no data")
+        header = dict(hdu.header)
+    except BaseException:
+        hdul.close()
+        raise
+    attrs = {k: header[k] for k in ("RATE_HZ", "BUNIT") if k in header}
+    return ArraySource(path, member, data, tuple(data.shape), data.dtype.newbyteorder("="),
+                       attrs, hdul.close)
+
+
+def _open_hdf5(path: Path, member: str | None) -> ArraySource:
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise TTError(f"cannot read {path} as HDF5: {exc}") from None
+    try:
+        if member is None:
+            found: list[str] = []
+            f.visititems(lambda n, o: found.append(n) if isinstance(o, h5py.Dataset) else None)
+            if len(found) != 1:
+                raise TTError(f"{path} holds {len(found)} datasets "
+                              f"({', '.join('/' + n for n in found[:10]) or 'none'}); name one "
+                              f"as {path}:/PATH")
+            member = "/" + found[0]
+        obj = f.get(member)
+        if not isinstance(obj, h5py.Dataset):
+            raise TTError(f"{path} has no dataset {member!r}")
+        attrs = {k: obj.attrs[k] for k in ("rate_hz", "units") if k in obj.attrs}
+    except BaseException:
+        f.close()
+        raise
+    return ArraySource(path, member, obj, tuple(obj.shape), obj.dtype, attrs, f.close)
+
+
+def load_mask(spec: str | os.PathLike[str]) -> np.ndarray:
+    """A pupil mask from an array file: 2-D, boolean or 0/1 values."""
+    with open_mask_source(spec) as src:
+        arr = np.asarray(src.array[...])
+    if arr.ndim != 2:
+        raise TTError(f"mask {spec} has shape {arr.shape}; give a 2-D (ny, nx) array")
+    if arr.dtype != bool:
+        if not np.isin(arr, (0, 1)).all():
+            raise TTError(f"mask {spec} holds values other than 0 and 1; give a boolean array")
+        arr = arr.astype(bool)
+    if not arr.any():
+        raise TTError(f"mask {spec} selects no pixel")
+    return arr
+
+
+def open_mask_source(spec: str | os.PathLike[str]) -> ArraySource:
+    """Like :func:`open_array` without the rank check (masks are 2-D)."""
+    path, member = split_spec(spec)
+    if not path.exists():
+        raise TTError(f"mask {path} does not exist")
+    suffix = _suffix(path)
+    opener = {**dict.fromkeys(NPY_SUFFIXES, _open_npy), **dict.fromkeys(NPZ_SUFFIXES, _open_npz),
+              **dict.fromkeys(FITS_SUFFIXES, _open_fits),
+              **dict.fromkeys(HDF5_SUFFIXES, _open_hdf5)}.get(suffix)
+    if opener is None:
+        raise TTError(f"mask {path}: unknown format {suffix or '(no suffix)'}; use .npy, .npz, "
+                      ".fits or .h5")
+    return opener(path, member)
+
+
+def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | None,
+                 units: str | None = None, mask: str | os.PathLike[str] | np.ndarray | None = None,
+                 topic: str | None = None, progress: Any = None, block: int = 4096
+                 ) -> dict[str, str]:
+    """Stream an array file into an open ``LogWriter``.
+
+    Maps go to ``/wfs/phase`` (``foxglove.RawImage``), vectors to ``/pol/commands`` unless
+    ``topic`` says otherwise. Frames are numbered from 0 with ``log_time = frame / rate``.
+    The pupil mask (given, or the pixels that are non-zero in any frame) is attached as
+    ``pupil_mask.npy``. Returns the ``telemetry_tools`` metadata record written.
+    """
+    from telemetry_tools import __version__
+    from telemetry_tools.log.schemas import schema_version
+
+    src = open_array(spec)
+    with src:
+        if rate_hz is None:
+            rate_hz = src.attrs.get("rate_hz", src.attrs.get("RATE_HZ"))
+            if rate_hz is None:
+                raise TTError(f"{src.label} does not record its frame rate; give --rate HZ")
+        rate_hz = float(rate_hz)
+        if not np.isfinite(rate_hz) or rate_hz <= 0:
+            raise TTError(f"--rate must be a positive number of frames per second (got "
+                          f"{rate_hz:g})")
+        units = units or str(src.attrs.get("units", src.attrs.get("BUNIT", "nm")))
+        mask_arr = None
+        if mask is not None:
+            mask_arr = mask if isinstance(mask, np.ndarray) else load_mask(mask)
+            if src.kind == "image" and mask_arr.shape != src.frame_shape:
+                raise TTError(f"mask has shape {mask_arr.shape} but the maps are "
+                              f"{src.frame_shape}; give a mask of the maps' shape")
+        topic = topic or ("/wfs/phase" if src.kind == "image" else "/pol/commands")
+        sha = file_sha256(src.path)
+        fs = src.frame_shape
+        meta = {
+            "schema_version": schema_version(), "rate_hz": repr(rate_hz), "units": units,
+            "wavelength_nm": "500.0", "diameter_m": "", "lag_frames": "",
+            "n_pix": str(fs[0]) if src.kind == "image" and fs[0] == fs[1] else "",
+            "obstruction": "", "source": "array", "scenario_toml": "", "seed": "",
+            "source_file": os.path.basename(src.label), "source_sha256": sha,
+            "created_by": f"telemetry_tools {__version__}", "frames": str(src.n_frames),
+            "source_dtype": str(src.dtype), "source_shape": ",".join(map(str, src.shape)),
+        }
+        writer.add_metadata("telemetry_tools", meta)
+        if src.kind == "image":
+            writer.add_image_channel(topic, fs[0], fs[1], units=units,
+                                     frames_expected=src.n_frames)
+        else:
+            writer.add_vector_channel(topic, fs[0], units=units, frames_expected=src.n_frames)
+        if mask_arr is not None:
+            writer.add_array_attachment("pupil_mask.npy", mask_arr.astype(bool))
+        nonzero = np.zeros(fs, bool) if src.kind == "image" and mask_arr is None else None
+        dt = 1e9 / rate_hz
+        for a, data in src.blocks(block):
+            frames = np.arange(a, a + data.shape[0], dtype=np.int64)
+            writer.write(topic, frames, np.round(frames * dt).astype(np.int64), data)
+            if nonzero is not None:
+                nonzero |= (data != 0).any(axis=0)
+            if progress is not None:
+                progress.update(data.shape[0])
+        if nonzero is not None:
+            # no mask given: the pupil is where the maps are ever non-zero
+            writer.add_array_attachment("pupil_mask.npy", nonzero if nonzero.any() else
+                                        np.ones(fs, bool))
+    return meta
