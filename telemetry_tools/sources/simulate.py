@@ -1,0 +1,369 @@
+"""Scenario TOML -> frames of pupil OPD: the frozen-flow simulator's front end.
+
+A scenario file describes the telescope, the sampling and the turbulent layers::
+
+    name = "default"
+    type = "simulate"          # or "bench" (handled by telemetry_tools.sources.bench)
+    diameter = 10.0            # m
+    n_pix = 24                 # samples across the pupil
+    obstruction = 0.0          # fraction of the diameter
+    rate = 1000.0              # Hz
+    frames = 70000
+    lag = 2                    # frames, recorded as metadata for replay
+    seed = 1
+    # r0 = 0.10                # total r0 (m at 500 nm) when layers give a weight instead of r0
+    remove_modes = ["piston", "tip", "tilt"]
+
+    [[layers]]
+    r0 = 0.10                  # m at 500 nm  (or weight = 0.6 with a total r0)
+    L0 = inf                   # outer scale, m; inf = Kolmogorov
+    speed = 10.0               # m/s
+    direction = 0.0            # degrees, counter-clockwise from +x (pixel columns)
+    altitude = 0.0             # m
+
+:func:`simulate` yields blocks of float32 OPD maps in nm (500 nm phase * 500 / 2 pi), zeros
+outside the pupil, with the listed modes removed over the valid points.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib.resources
+import math
+import os
+import sys
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+from telemetry_tools.sources import pupil
+from telemetry_tools.sources.atmosphere import WAVELENGTH_NM, FrozenFlow, Layer, resolve_r0
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+SCENARIO_TYPES = ("simulate", "bench")
+
+_TOP_KEYS = ("name", "description", "type", "diameter", "n_pix", "obstruction", "rate", "frames",
+             "lag", "seed", "r0", "remove_modes", "layers")
+_LAYER_KEYS = ("r0", "weight", "L0", "speed", "direction", "altitude")
+
+
+def _number(key: str, value: Any, unit: str, *, positive: bool = False, minimum: float | None = None,
+            below: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TTError(f"{key} must be a number ({unit}), got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise TTError(f"{key} must be finite ({unit}), got {value!r}")
+    if positive and v <= 0:
+        raise TTError(f"{key} must be > 0 ({unit}), got {value!r}")
+    if minimum is not None and v < minimum:
+        raise TTError(f"{key} must be >= {minimum:g} ({unit}), got {value!r}")
+    if below is not None and v >= below:
+        raise TTError(f"{key} must be < {below:g} ({unit}), got {value!r}")
+    return v
+
+
+def _integer(key: str, value: Any, unit: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)) or \
+            (isinstance(value, float) and not value.is_integer()):
+        raise TTError(f"{key} must be a whole number ({unit}), got {value!r}")
+    v = int(value)
+    if v < minimum:
+        raise TTError(f"{key} must be >= {minimum} ({unit}), got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A simulated telemetry run: telescope, sampling, turbulence and seed.
+
+    Parameters
+    ----------
+    layers : tuple of Layer
+        Turbulent layers (at least one).
+    name, description : str
+        Labels recorded in the log.
+    diameter : float
+        Telescope diameter, m.
+    n_pix : int
+        Samples across the pupil.
+    obstruction : float
+        Central obstruction, fraction of the diameter, in [0, 1).
+    rate : float
+        Frame rate, Hz.
+    frames : int
+        Number of frames.
+    lag : int
+        Control lag in frames (recorded for replay; does not change the frames).
+    seed : int
+        Seed of every random draw.
+    r0 : float, optional
+        Total r0 (m at 500 nm) when layers carry weights.
+    remove_modes : tuple of str
+        Modes removed from every frame over the valid points (see ``pupil.MODE_NAMES``).
+    source_text : str, optional
+        The TOML text this scenario was read from (recorded as provenance).
+    """
+
+    layers: tuple[Layer, ...] = ()
+    name: str = "scenario"
+    description: str = ""
+    diameter: float = 10.0
+    n_pix: int = 48
+    obstruction: float = 0.0
+    rate: float = 1000.0
+    frames: int = 70_000
+    lag: int = 2
+    seed: int = 0
+    r0: float | None = None
+    remove_modes: tuple[str, ...] = pupil.PTT
+    source_text: str | None = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        for key in ("name", "description"):
+            if not isinstance(getattr(self, key), str):
+                raise TTError(f"{key} must be a string, got {getattr(self, key)!r}")
+        set_(self, "diameter", _number("diameter", self.diameter, "m", positive=True))
+        set_(self, "n_pix", _integer("n_pix", self.n_pix, "samples across the pupil", 2))
+        set_(self, "obstruction", _number("obstruction", self.obstruction,
+                                          "fraction of the diameter", minimum=0.0, below=1.0))
+        set_(self, "rate", _number("rate", self.rate, "Hz", positive=True))
+        set_(self, "frames", _integer("frames", self.frames, "frames", 1))
+        set_(self, "lag", _integer("lag", self.lag, "frames", 1))
+        set_(self, "seed", _integer("seed", self.seed, "integer", 0))
+        if self.r0 is not None:
+            set_(self, "r0", _number("r0", self.r0, "m at 500 nm", positive=True))
+        modes = self.remove_modes
+        if isinstance(modes, str) or not all(isinstance(m, str) for m in modes):
+            raise TTError(f"remove_modes must be a list of mode names, got {modes!r}")
+        for m in modes:
+            if m not in pupil.MODE_NAMES:
+                raise TTError(f"remove_modes: unknown mode {m!r}; choose from "
+                              f"{', '.join(pupil.MODE_NAMES)}")
+        set_(self, "remove_modes", tuple(modes))
+        layers = (self.layers,) if isinstance(self.layers, Layer) else tuple(self.layers)
+        if not layers:
+            raise TTError("a scenario needs at least one [[layers]] table")
+        for ly in layers:
+            if not isinstance(ly, Layer):
+                raise TTError(f"layers must be Layer objects, got {type(ly).__name__}")
+        set_(self, "layers", layers)
+        resolve_r0(layers, self.r0)
+        mask = pupil.circular_mask(self.n_pix, self.obstruction)
+        if mask.sum() < len(self.remove_modes) + 1:
+            raise TTError(f"n_pix = {self.n_pix} with obstruction = {self.obstruction:g} leaves "
+                          f"{int(mask.sum())} valid points, too few; raise n_pix")
+
+    @property
+    def r0_layers(self) -> list[float]:
+        """r0 of each layer, m at 500 nm."""
+        return resolve_r0(self.layers, self.r0)
+
+    @property
+    def r0_total(self) -> float:
+        """Combined r0, ``(sum r0_i^(-5/3))^(-3/5)``, m at 500 nm."""
+        return float(sum(r ** (-5.0 / 3.0) for r in self.r0_layers) ** (-3.0 / 5.0))
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with some fields changed (validated again; the source text is dropped)."""
+        changes.setdefault("source_text", None)
+        return dataclasses.replace(self, **changes)
+
+    def to_toml(self) -> str:
+        """The scenario as TOML text that :func:`load_scenario` reads back to an equal Scenario."""
+        def val(v: Any) -> str:
+            if isinstance(v, bool):
+                return "true" if v else "false"
+            if isinstance(v, int):
+                return str(v)
+            if isinstance(v, float):
+                if math.isinf(v):
+                    return "inf" if v > 0 else "-inf"
+                return repr(v)
+            if isinstance(v, str):
+                return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            if isinstance(v, (tuple, list)):
+                return "[" + ", ".join(val(x) for x in v) + "]"
+            raise TypeError(type(v))
+
+        lines = [f"name = {val(self.name)}", f"description = {val(self.description)}",
+                 'type = "simulate"']
+        for key in ("diameter", "n_pix", "obstruction", "rate", "frames", "lag", "seed"):
+            lines.append(f"{key} = {val(getattr(self, key))}")
+        if self.r0 is not None:
+            lines.append(f"r0 = {val(self.r0)}")
+        lines.append(f"remove_modes = {val(list(self.remove_modes))}")
+        for ly in self.layers:
+            lines += ["", "[[layers]]"]
+            for key in _LAYER_KEYS:
+                v = getattr(ly, key)
+                if v is not None:
+                    lines.append(f"{key} = {val(v)}")
+        return "\n".join(lines) + "\n"
+
+
+def _read(path_or_text: str | os.PathLike[str]) -> tuple[str, str]:
+    """(text, label) from a path or from TOML text (a str with a newline or '=' is text)."""
+    if isinstance(path_or_text, os.PathLike) or (
+            isinstance(path_or_text, str) and "\n" not in path_or_text and "=" not in path_or_text):
+        path = Path(path_or_text)
+        if not path.is_file():
+            raise TTError(f"scenario file {path} not found; give the path of a .toml scenario")
+        try:
+            return path.read_text(encoding="utf-8"), path.name
+        except (OSError, UnicodeDecodeError) as exc:
+            raise TTError(f"cannot read scenario {path}: {exc}".replace("\n", " ")) from None
+    if not isinstance(path_or_text, str):
+        raise TTError(f"give a scenario path or TOML text, got {type(path_or_text).__name__}")
+    return path_or_text, "scenario"
+
+
+def _parse(text: str, label: str) -> dict[str, Any]:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise TTError(f"{label}: not valid TOML: {exc}".replace("\n", " ")) from None
+    kind = data.get("type", "simulate")
+    if kind not in SCENARIO_TYPES:
+        raise TTError(f"{label}: type must be one of {', '.join(SCENARIO_TYPES)}, got {kind!r}")
+    return data
+
+
+def _unknown(label: str, key: str, where: str, allowed: tuple[str, ...]) -> TTError:
+    near = difflib.get_close_matches(key, allowed, n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    return TTError(f"{label}: unknown key {key!r} in {where}{hint}; allowed keys: "
+                   f"{', '.join(allowed)}")
+
+
+def scenario_type(path_or_text: str | os.PathLike[str]) -> str:
+    """The ``type`` of a scenario file or text: ``"simulate"`` (default) or ``"bench"``."""
+    text, label = _read(path_or_text)
+    return str(_parse(text, label).get("type", "simulate"))
+
+
+def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
+    """Read and validate a ``type = "simulate"`` scenario from a TOML path or TOML text.
+
+    Every problem (unknown key, wrong type, out-of-range value, bad TOML) raises
+    :class:`~telemetry_tools.errors.TTError` with one line naming the key and its table.
+    """
+    text, label = _read(path_or_text)
+    data = _parse(text, label)
+    if data.get("type", "simulate") == "bench":
+        raise TTError(f'{label} is a bench scenario (type = "bench"); load it with '
+                      f"telemetry_tools.sources.bench, or check scenario_type() first")
+    for key in data:
+        if key not in _TOP_KEYS:
+            raise _unknown(label, key, "the top level", _TOP_KEYS)
+    raw_layers = data.get("layers")
+    if raw_layers is None:
+        raise TTError(f"{label}: no [[layers]] table; add at least one turbulent layer")
+    if not isinstance(raw_layers, list) or not all(isinstance(t, dict) for t in raw_layers):
+        raise TTError(f"{label}: layers must be an array of tables, written [[layers]]")
+    layers = []
+    for i, table in enumerate(raw_layers, start=1):
+        for key in table:
+            if key not in _LAYER_KEYS:
+                raise _unknown(label, key, f"[[layers]] #{i}", _LAYER_KEYS)
+        try:
+            layers.append(Layer(**table))
+        except TTError as exc:
+            raise TTError(f"{label}: [[layers]] #{i}: {exc}") from None
+    kwargs = {k: v for k, v in data.items() if k not in ("layers", "type")}
+    if "remove_modes" in kwargs and isinstance(kwargs["remove_modes"], list):
+        kwargs["remove_modes"] = tuple(kwargs["remove_modes"])
+    try:
+        return Scenario(layers=tuple(layers), source_text=text, **kwargs)
+    except TTError as exc:
+        raise TTError(f"{label}: {exc}") from None
+
+
+def default_scenario_path() -> Path:
+    """Path of the shipped default scenario (``sample_data/default.toml``)."""
+    return Path(str(importlib.resources.files("telemetry_tools.sample_data").joinpath(
+        "default.toml")))
+
+
+def make_flow(scenario: Scenario) -> FrozenFlow:
+    """The :class:`FrozenFlow` behind a scenario (raw phase, no mask, no mode removal)."""
+    return FrozenFlow(scenario.layers, r0=scenario.r0, diameter=scenario.diameter,
+                      n_pix=scenario.n_pix, rate=scenario.rate, seed=scenario.seed)
+
+
+def simulate(scenario: Scenario, block: int = 1000) -> Iterator[np.ndarray]:
+    """Stream the scenario's frames as OPD maps in nm.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    block : int
+        Frames per yielded array (the last one may be shorter).
+
+    Yields
+    ------
+    numpy.ndarray, float32, shape (k, n_pix, n_pix)
+        OPD in nm at the pupil, zeros outside the mask, ``scenario.remove_modes`` removed over
+        the valid points (in float64, before the cast).
+    """
+    if isinstance(block, bool) or int(block) != block or block < 1:
+        raise TTError(f"block must be a whole number of frames >= 1, got {block!r}")
+    block = int(block)
+    n = scenario.n_pix
+    flow = make_flow(scenario)
+    mask = pupil.circular_mask(n, scenario.obstruction)
+    valid = np.flatnonzero(mask.ravel())
+    basis = pupil.mode_basis(mask, scenario.remove_modes)
+    nm_per_rad = WAVELENGTH_NM / (2.0 * np.pi)
+    phase = np.empty((block, n, n))
+    remaining = scenario.frames
+    while remaining > 0:
+        k = min(block, remaining)
+        ph = flow.step(k, out=phase[:k])
+        x = ph.reshape(k, n * n).take(valid, axis=1)              # (k, m) float64
+        if basis.shape[1]:
+            x -= (x @ basis) @ basis.T
+        x *= nm_per_rad
+        frames = np.zeros((k, n * n), dtype=np.float32)
+        frames[:, valid] = x
+        remaining -= k
+        yield frames.reshape(k, n, n)
+
+
+def scenario_metadata(scenario: Scenario) -> dict[str, str]:
+    """Metadata strings for the log's ``telemetry_tools`` record (provenance included)."""
+    text = scenario.source_text if scenario.source_text is not None else scenario.to_toml()
+    return {
+        "source": "simulate",
+        "rate_hz": repr(float(scenario.rate)),
+        "units": "nm",
+        "wavelength_nm": f"{WAVELENGTH_NM:g}",
+        "diameter_m": repr(float(scenario.diameter)),
+        "lag_frames": str(scenario.lag),
+        "n_pix": str(scenario.n_pix),
+        "obstruction": repr(float(scenario.obstruction)),
+        "seed": str(scenario.seed),
+        "scenario_toml": text,
+        "scenario_name": scenario.name,
+        "frames": str(scenario.frames),
+        "r0_m": repr(scenario.r0_total),
+        "remove_modes": ",".join(scenario.remove_modes),
+    }
+
+
+def describe(scenario: Scenario) -> Mapping[str, Any]:
+    """A short JSON-friendly summary (for ``tt ingest --json`` and logs)."""
+    return {"name": scenario.name, "frames": scenario.frames, "n_pix": scenario.n_pix,
+            "rate_hz": scenario.rate, "diameter_m": scenario.diameter,
+            "r0_m": scenario.r0_total, "layers": len(scenario.layers),
+            "duration_s": scenario.frames / scenario.rate}
