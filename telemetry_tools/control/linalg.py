@@ -191,12 +191,13 @@ def ridge_df(eigenvalues: np.ndarray, alpha: float) -> float:
 
 
 def ridge_df_from_factor(L: np.ndarray, alpha: float, sizes: list[int] | None = None,
-                         probes: int = 64, seed: int = 0) -> list[float]:
+                         probes: int = 64, seed: int = 0,
+                         exact_max: int = EXACT_RANK_MAX) -> list[float]:
     """Effective rank ``N − α·tr((gram + αI)⁻¹)`` from the Cholesky factor, for leading sizes.
 
     ``tr(A⁻¹) = ‖L⁻¹‖²_F`` and ``L⁻¹`` of a leading block is the leading block of ``L⁻¹``, so one
     pass gives every leading size. Exact (a triangular inverse of a copy, ``N³/3`` flops) for
-    ``N ≤ EXACT_RANK_MAX``; above, a Hutchinson estimate with ``probes`` Rademacher vectors
+    ``N ≤ exact_max`` (default ``EXACT_RANK_MAX``); above, a Hutchinson estimate with ``probes`` Rademacher vectors
     (``N²·probes`` flops; standard deviation ≈ ``√(2·(N − df)/probes)``). ``L`` is not modified.
     """
     from scipy.linalg import blas, lapack
@@ -206,7 +207,7 @@ def ridge_df_from_factor(L: np.ndarray, alpha: float, sizes: list[int] | None = 
     if alpha <= 0:
         return [float(s) for s in sizes]
     with blas_guard(N):
-        if N <= EXACT_RANK_MAX:
+        if N <= exact_max:
             Linv, info = lapack.dtrtri(np.array(L, order="F"), lower=1, overwrite_c=1)
             if info != 0:  # pragma: no cover
                 raise RuntimeError(f"dtrtri failed (info = {info})")
@@ -222,16 +223,25 @@ def ridge_df_from_factor(L: np.ndarray, alpha: float, sizes: list[int] | None = 
     return [float(s - alpha * sq[s - 1] / probes) for s in sizes]
 
 
-def largest_eigenvalue(apply: Callable[[np.ndarray], np.ndarray], N: int, block: int = 16,
-                       iters: int = 12, seed: int = 0) -> float:
-    """Largest eigenvalue of a symmetric positive semi-definite operator (subspace iteration).
+def largest_eigenvalue(apply: Callable[[np.ndarray], np.ndarray], N: int, block: int = 8,
+                       iters: int = 60, tol: float = 1e-6, seed: int = 0) -> float:
+    """Largest eigenvalue of a symmetric positive semi-definite operator (LOBPCG).
 
-    ``apply(V)`` maps an ``(N, block)`` array to ``A V``. Rayleigh–Ritz on the final block; the
-    estimate is a lower bound that converges like ``(λ_{block+1}/λ₁)^{2·iters}``.
+    ``apply(V)`` maps an ``(N, k)`` array to ``A V``. A block method, so each step is a few
+    BLAS-3 products; for a matrix it costs about ``2·N²·block`` flops per iteration. The result
+    is a Rayleigh quotient, a lower bound of the true value, typically within 1e-6 relative.
     """
+    from scipy.sparse.linalg import LinearOperator, lobpcg
+
     rng = np.random.default_rng(seed)
-    V = rng.standard_normal((N, min(block, N)))
-    for _ in range(iters):
-        V, _ = np.linalg.qr(apply(V))
-    AV = apply(V)
-    return float(np.linalg.eigvalsh(V.T @ AV).max())
+    k = min(block, max(N // 5, 1))
+    if N < 5 * k or N <= 64:  # small: lobpcg is meant for large problems
+        M = apply(np.eye(N))
+        return float(np.linalg.eigvalsh(0.5 * (M + M.T))[-1])
+    op = LinearOperator((N, N), matvec=lambda v: apply(v.reshape(N, 1)).ravel(),
+                        matmat=apply, dtype=np.float64)
+    X0 = rng.standard_normal((N, k))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "did not converge" only means less than tol
+        w, _ = lobpcg(op, X0, largest=True, tol=tol, maxiter=iters)
+    return float(np.max(w))
