@@ -12,6 +12,7 @@ import pytest
 from telemetry_tools.errors import TTError
 from telemetry_tools.search.grid import parse_range, run_grid, space_from_args
 from telemetry_tools.search.scorer import (
+    CachingScorer,
     Cell,
     FunctionScorer,
     SearchSpace,
@@ -246,3 +247,109 @@ def test_grid_recording_verifies_and_holds_the_cells(tmp_path):
     t = tensors[0]
     assert t["shape"] == [4, 5] and t["names"] == ["l", "n"]
     np.testing.assert_array_equal(np.reshape(t["buffer"], (4, 5)), res.array()[:, :, 0])
+
+
+# -- EOF cells: shared-work grid == single-cell fit == replay ------------------------------------
+
+def frozen_frames(T: int = 2400, side: int = 6, speed: float = 0.41, seed: int = 1) -> np.ndarray:
+    """(T, side²) float32 OPD (nm): a smooth random screen translated ``speed`` px per frame."""
+    rng = np.random.default_rng(seed)
+    L = side + int(np.ceil(speed * T)) + 4
+    k = np.fft.rfftfreq(4 * L)
+    # von Kármán-like amplitude spectrum with an outer scale of ~ the aperture
+    amp = (k ** 2 + (1.0 / side) ** 2) ** (-11 / 12)
+    amp[0] = 0.0
+    rows = []
+    for _ in range(side):
+        c = amp * (rng.standard_normal(len(k)) + 1j * rng.standard_normal(len(k)))
+        rows.append(np.fft.irfft(c)[:L])
+    screen = np.array(rows)
+    x = np.arange(side)
+    out = np.empty((T, side * side))
+    for t in range(T):
+        pos = x + speed * t
+        i = np.floor(pos).astype(int)
+        f = pos - i
+        out[t] = (screen[:, i] * (1 - f) + screen[:, i + 1] * f).ravel()
+    # piston removed, ~50 nm RMS, 0.3 nm of measurement noise (keeps D Dᵀ reasonably conditioned)
+    out -= out.mean(axis=1, keepdims=True)
+    out *= 50.0 / out.std()
+    out += rng.normal(0.0, 0.3, out.shape)
+    return out.astype(np.float32)
+
+
+def naive_cell(X, l, n, alpha, lag, start, E):  # noqa: E741
+    """The paper's formula for one cell, forming D: F = P Dᵀ (D Dᵀ + αI)⁻¹, then score."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    from telemetry_tools.control.covariance import history_matrix
+    from telemetry_tools.metrics import rms
+
+    x = X.astype(np.float64)
+    D = history_matrix(x, n, start, start + l)
+    P = x[start + lag:start + l + lag].T
+    G = D @ D.T + alpha * np.eye(D.shape[0])
+    F = cho_solve(cho_factor(G), D @ P.T).T
+    H = history_matrix(x, n, start + l, start + l + E)
+    truth = x[start + l + lag:start + l + lag + E]
+    return rms(truth - (F @ H).T)
+
+
+EOF_SPACE = SearchSpace((300, 700, 1500), (1, 2, 4), (10.0, 6333.0))
+
+
+@pytest.fixture(scope="module")
+def eof_grid():
+    from telemetry_tools.search.scorer import EOFScorer
+
+    X = frozen_frames()
+    sc = EOFScorer(X, EOF_SPACE, lag=2)
+    return X, sc, run_grid(sc)
+
+
+def test_every_grid_cell_equals_the_single_cell_formula(eof_grid):
+    X, sc, res = eof_grid
+    start, E = sc.split.start, sc.split.eval
+    assert start == 3 and E == len(X) - 3 - 1500 - 2
+    assert len(res.scores) == EOF_SPACE.size
+    for s in res.scores:
+        c = s.cell
+        ref = naive_cell(X, c.l, c.n, c.alpha, 2, start, E)
+        np.testing.assert_allclose(s.rms, ref, rtol=1e-6)
+        assert s.median == pytest.approx(np.median(ref), rel=1e-6)
+        assert s.p90 == pytest.approx(np.percentile(ref, 90), rel=1e-6)
+    # frozen flow: EOF beats holding the last frame by a wide margin, and a second frame of
+    # history (the wind's direction) helps at every l
+    hold = np.median(np.sqrt(np.var(X[start + 1500 + 2:].astype(float)
+                                    - X[start + 1500:-2].astype(float), axis=1)))
+    assert res.optimum["median_nm"] * 3 < hold
+    med = res.array("median_nm")
+    assert np.all(med[:, 1, :] < med[:, 0, :])
+
+
+def test_single_cell_path_equals_grid_path(eof_grid):
+    """Annealing asks for cells one at a time (stored checkpoints); same numbers as the grid."""
+    from telemetry_tools.search.scorer import EOFScorer
+
+    X, sc, res = eof_grid
+    lazy = CachingScorer(EOFScorer(X, EOF_SPACE, lag=2))
+    by_cell = {s.cell: s for s in res.scores}
+    for c in (Cell(700, 2, 6333.0), Cell(1500, 4, 10.0), Cell(300, 1, 10.0),
+              Cell(700, 2, 6333.0)):
+        got = lazy.evaluate([c])[0]
+        np.testing.assert_allclose(got.rms, by_cell[c].rms, rtol=1e-9)
+    assert lazy.builds == 3 and lazy.calls == 4
+
+
+def test_grid_cells_equal_replay(eof_grid):
+    from telemetry_tools.replay import Telemetry, replay
+
+    X, sc, res = eof_grid
+    fr = np.arange(len(X), dtype=np.int64)
+    tel = Telemetry(X=X, frames=fr, times_ns=fr * 1_000_000, mask=None, rate=1000.0,
+                    units="nm", channel="/test", path="memory")
+    by_cell = {s.cell: s for s in res.scores}
+    for c in (Cell(300, 4, 10.0), Cell(1500, 2, 6333.0), Cell(700, 1, 6333.0)):
+        r = replay(tel, l=c.l, n=c.n, alpha=c.alpha, lag=2, start=sc.split.start,
+                   eval=sc.split.eval, baselines=())
+        np.testing.assert_allclose(by_cell[c].rms, r.controllers["eof"].rms_nm, rtol=1e-6)

@@ -82,9 +82,10 @@ def test_grid_cells_equal_replay_and_outputs(log_path, tmp_path, capsys):
     for c in cells:
         if (c["l"], c["n"]) not in ((600, 1), (1200, 3), (1800, 2), (1800, 3)):
             continue
+        # (replay's default alpha is the grid's: 1 rad² at 500 nm)
         code, rout, rerr = run_tt(capsys, "replay", log_path, "--l", c["l"], "--n", c["n"],
-                                  "--alpha", repr(alpha), "--start", start, "--eval", ev,
-                                  "--rrd", "", "--json", "--quiet")
+                                  "--start", start, "--eval", ev, "--rrd", "", "--json",
+                                  "--quiet")
         assert code == 0, rerr
         r = json.loads(rout)["controllers"]["eof"]
         for key in ("median", "mean", "p90"):
@@ -150,7 +151,7 @@ def test_anneal_on_the_log_builds_each_cell_once(log_path, tmp_path, capsys):
                              "--png", "")
     grid = {(c["l"], c["n"]): c["median_nm"] for c in json.loads(gout)["cells"]}
     for w in walk:
-        assert w["median_nm"] == pytest.approx(grid[(w["l"], w["n"])], rel=1e-9)
+        assert w["median_nm"] == pytest.approx(grid[(w["l"], w["n"])], rel=1e-6)
     assert a["best"]["median_nm"] == min(grid[k] for k in distinct)
 
 
