@@ -290,7 +290,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         Keep input / prediction / residual maps of every ``map_every``-th evaluation frame.
     """
     from telemetry_tools import metrics
-    from telemetry_tools.control.baselines import Hold, Integrator, gain_scan as run_gain_scan
+    from telemetry_tools.control.baselines import Hold, Integrator
+    from telemetry_tools.control.baselines import gain_scan as run_gain_scan
     from telemetry_tools.control.eof import EOF
 
     sp = split(len(tel.X), l, n, lag, start, eval)
@@ -315,7 +316,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                 e = min(s + block, b)
                 model.partial_fit(tel.X[s:e])
                 bar.update(e - s)
-        model.finalize() if hasattr(model, "finalize") else None
+        model.finalize(release=True)
     notes.extend(str(w.message) for w in caught)
     timings["train"] = time.perf_counter() - t0
 
@@ -372,10 +373,6 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         "eigenvalue_min": float(model.eigenvalues_[0]) if hasattr(model, "eigenvalues_") else None,
         "eigenvalue_max": float(model.eigenvalues_[1]) if hasattr(model, "eigenvalues_") else None,
     }
-    if eof_info["rank"] >= 0 and eof_info["rank"] < eof_info["mn"]:
-        notes.append(f"D Dᵀ is rank-deficient: effective rank {eof_info['rank']} < m·n = "
-                     f"{eof_info['mn']}; the filter is under-determined (use a larger l, "
-                     "--target increment, or a larger alpha)")
     ratio = controllers["eof"].summary["median_rms_nm"] / controllers.get(
         "no_prediction", controllers["eof"]).summary["median_rms_nm"]
     if "no_prediction" in controllers and ratio > 1:

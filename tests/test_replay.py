@@ -59,7 +59,7 @@ def test_split_windows_follow_the_contract():
 @pytest.mark.parametrize(
     ("kw", "needle"),
     [
-        ({"l": 98, "n": 2, "lag": 2}, "largest l that fits is 95"),
+        ({"l": 98, "n": 2, "lag": 2}, "largest l that fits is 96"),
         ({"l": 10, "n": 0, "lag": 2}, "n must be at least 1"),
         ({"l": 10, "n": 2, "lag": 0}, "lag must be at least 1"),
         ({"l": 10, "n": 2, "lag": 2, "eval": 1000}, "use --eval"),

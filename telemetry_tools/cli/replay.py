@@ -53,10 +53,10 @@ def run(args: argparse.Namespace) -> int:
     from telemetry_tools.log.reader import LogReader
     from telemetry_tools.replay import default_alpha, format_table, load, replay
 
+    alpha: float | str | None = None
     if args.alpha is not None:
-        alpha = parse_alpha(args.alpha)
-        if isinstance(alpha, int | float) and alpha < 0:
-            raise TTError(f"--alpha must be >= 0 (got {args.alpha})")
+        value, relative = parse_alpha(args.alpha)  # raises a one-line error for bad values
+        alpha = args.alpha if relative else value
     if args.map_every < 1:
         raise TTError(f"--map-every must be at least 1 (got {args.map_every})")
     if args.rrd:
