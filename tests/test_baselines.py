@@ -185,6 +185,23 @@ def test_integrator_vs_hold_on_frozen_flow():
     assert hold / hold1 == pytest.approx(2.0, rel=0.01)
 
 
+def test_reference_case_on_the_simulator():
+    """DESIGN reference: 48 px, r0 = 15 cm, 11 m/s, 10 m, 1 kHz, lag 2, PTT removed:
+    no prediction 24.0 nm, integrator g = 0.2 57 nm (2.4x worse)."""
+    from telemetry_tools.sources.atmosphere import WAVELENGTH_NM, FrozenFlow, Layer
+    from telemetry_tools.sources.pupil import circular_mask, mode_basis, remove_modes
+
+    flow = FrozenFlow([Layer(speed=11.0)], r0=0.15, diameter=10.0, n_pix=48, rate=1000.0, seed=3)
+    mask = circular_mask(48)
+    X = flow.step(3000)[:, mask] * (WAVELENGTH_NM / (2 * np.pi))
+    X = remove_modes(X, mode_basis(mask)).astype(np.float32)
+    hold = np.median(rms(Hold(2).residuals(X, 500, 2998)))
+    integ = np.median(rms(Integrator(0.2, lag=2).residuals(X, 500, 2998)))
+    assert hold == pytest.approx(24.0, rel=0.15)       # one 3 s realisation: loose
+    assert integ == pytest.approx(57.0, rel=0.15)
+    assert integ / hold == pytest.approx(57.0 / 24.0, rel=0.05)
+
+
 def test_gain_scan_matches_single_gain_runs_and_finds_interior_best():
     X = frozen_flow(1500)
     gains = np.array([0.05, 0.2, 0.4, 0.6, 0.8, 1.0, 1.1])
