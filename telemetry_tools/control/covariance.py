@@ -292,13 +292,17 @@ class LagCovariances:
                 self._flush()
         return out
 
-    def sums(self) -> LagSums:
-        """The sums of the window received so far (``l = frames_seen - K`` histories)."""
+    def sums(self, copy: bool = True) -> LagSums:
+        """The sums of the window received so far (``l = frames_seen - K`` histories).
+
+        ``copy=False`` shares the accumulator's arrays (saves ``(K+1)·m²`` numbers) for a caller
+        that will not add frames afterwards.
+        """
         if self.l < 1:
             raise TTError(f"not enough frames for one training history: got {self.frames_seen}, "
                           f"need at least n + lag = {self.K + 1}")
         self._flush()
-        return self._snapshot(self.l)
+        return self._snapshot(self.l, copy)
 
     def _flush(self) -> None:
         if not self._n_pending:
@@ -308,7 +312,10 @@ class LagCovariances:
         new = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
         self._pending, self._n_pending = [], 0
         K = self.K
-        W = np.concatenate([self._carry, np.asarray(new, dtype=np.float64)])
+        c = self._carry.shape[0]
+        W = np.empty((c + new.shape[0], self.m))  # float64 whatever the input (one copy)
+        W[:c] = self._carry
+        W[c:] = new
         if self._head.shape[0] < K:
             self._head = W[:K].copy()
         if W.shape[0] <= K:
@@ -323,12 +330,18 @@ class LagCovariances:
             blas.dgemm(1.0, Xk.T, Y.T, beta=1.0, c=self.S[k].T, trans_b=1, overwrite_c=1)
         self._carry = W[-K:].copy()
 
-    def _snapshot(self, l: int) -> LagSums:  # noqa: E741
-        S = self.S.copy()
-        # dsyrk filled one triangle of S_0 (the upper one in Fortran order = lower in C order).
+    def _snapshot(self, l: int, copy: bool = True) -> LagSums:  # noqa: E741
+        S = self.S.copy() if copy else self.S
+        # dsyrk fills one triangle of S_0 (the upper one in Fortran order = lower in C order);
+        # mirroring it is harmless to later updates, which only ever touch that triangle.
         S0 = S[0]
-        iu = np.triu_indices(self.m, 1)
-        S0[iu] = S0.T[iu]
+        m, step = self.m, 256
+        for j0 in range(0, m, step):  # row blocks: no m² index arrays
+            j1 = min(j0 + step, m)
+            S0[j0:j1, j1:] = S0[j1:, j0:j1].T
+            d = S0[j0:j1, j0:j1]
+            iu = np.triu_indices(j1 - j0, 1)
+            d[iu] = d.T[iu]
         return LagSums(S, self._head.copy(), self._carry.copy(), int(l), self.n, self.lag)
 
 

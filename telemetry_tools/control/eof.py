@@ -410,10 +410,13 @@ class EOF:
         if self._fitted is None:
             if self._acc is None:
                 raise AttributeError("this EOF is not fitted yet: call fit or partial_fit")
-            sums = self._acc.sums()
+            # Without release the accumulator may go on, so its sums are copied.
+            sums = self._acc.sums(copy=not release)
             if release:
                 self._acc, self._released = None, True
-            self._fitted = self._solve(sums.equations(target=self.target))
+            eq = sums.equations(target=self.target)
+            del sums  # the lag covariances are not needed for the solve: free them first
+            self._fitted = self._solve(eq)
         return self
 
     def _solve(self, eq: NormalEquations) -> dict[str, Any]:
@@ -440,7 +443,7 @@ class EOF:
         else:
             gram = eq.gram
             with blas_guard(N):
-                ev_max = largest_eigenvalue(lambda V: gram @ V, N)
+                ev_max = largest_eigenvalue(lambda V: gram @ V, N, iters=30)
         sol = solve_ridge(eq.gram, eq.cross, alpha, overwrite=True)
         if sol.method == "eigh":
             lam = sol.eigenvalues
@@ -456,7 +459,7 @@ class EOF:
                 return out
 
             with blas_guard(N):
-                mu = largest_eigenvalue(apply_inv, N)
+                mu = largest_eigenvalue(apply_inv, N, iters=20)
             ev = (max(1.0 / mu - alpha, 0.0), ev_max)
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
