@@ -10,6 +10,8 @@ Prints two tables:
    extrapolated linearly to all ``m`` points — it is marked "(extrapolated)".
 2. Gain scan over G gains: all gains in one pass with a (G, m) state against one
    ``Integrator.residuals`` + ``metrics.rms`` per gain (same medians, checked).
+3. Rolling EOF retrains: lag covariances updated incrementally (add the entering frames,
+   subtract the leaving ones) against re-fitting every window with ``EOF.fit``.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import time
 import numpy as np
 
 from telemetry_tools.control.baselines import Integrator, gain_scan
+from telemetry_tools.control.rolling import RollingEOF
 from telemetry_tools.metrics import rms
 
 
@@ -65,6 +68,8 @@ def main() -> None:
     ap.add_argument("--gains", type=int, default=20)
     ap.add_argument("--naive-points", type=int, default=8,
                     help="points the naive loop really runs (then extrapolated)")
+    ap.add_argument("--rolling-l", type=int, default=20_000)
+    ap.add_argument("--rolling-every", type=int, default=1_000)
     args = ap.parse_args()
     from scipy.signal import lfilter
 
@@ -110,6 +115,26 @@ def main() -> None:
         t_one, one_meds = _timed(lambda X=X: one_at_a_time(X, gains, lag), 2)
         rel = float(np.max(np.abs(res.median_rms_nm - one_meds) / one_meds))
         print(f"{m:>6} {t_vec:>11.3f} {t_one:>14.3f} {t_one / t_vec:>8.2f}x {rel:>12.1e}")
+
+    import warnings
+
+    m, n, l, every, R = 448, 2, args.rolling_l, args.rolling_every, 5  # noqa: E741
+    X = np.cumsum(rng.standard_normal((l + (R + 1) * every, m)), axis=0).astype(np.float32)
+    t0 = l + n - 1
+    t1 = t0 + R * every
+    print()
+    print(f"Rolling EOF, m = {m}, n = {n}, l = {l}, every = {every}, {R} trainings (times in s)")
+    hdr = f"{'incremental':>11} {'refit':>8} {'speed-up':>9} {'max rel diff':>12}"
+    print(hdr)
+    print("-" * len(hdr))
+    kw = dict(n=n, alpha=1.0, lag=lag, l=l, every=every)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # random-walk data: EOF's rank warnings are not the point
+        t_inc, r_inc = _timed(lambda: RollingEOF(**kw, incremental=True).residuals(X, t0, t1), 1)
+        t_ref, r_ref = _timed(lambda: RollingEOF(**kw, incremental=False).residuals(X, t0, t1), 1)
+    rel = float(np.abs(r_inc - r_ref).max() / np.abs(r_ref).max())
+    print(f"{t_inc:>11.3f} {t_ref:>8.3f} {t_ref / t_inc:>8.2f}x {rel:>12.1e}")
+    print("both include the same solves and predictions; the first window is accumulated in full")
 
 
 if __name__ == "__main__":
