@@ -235,3 +235,25 @@ def convergence_png(best_so_far: np.ndarray, optimum: float, path: str | Path,
     ax.legend()
     ax.set_title(title or "simulated annealing convergence")
     return _save(fig, path, force, dpi)
+
+
+def heatmap_panels_png(panels: Sequence[tuple[np.ndarray, Sequence[int], Sequence[int], str]],
+                       path: str | Path, force: bool = False, title: str | None = None,
+                       panel_size: tuple[float, float] = (6.0, 5.0), dpi: int = DPI) -> Path:
+    """Heat maps side by side (the paper's three-panel figures): ``(values, l, n, title)`` each.
+
+    Each panel has its own colour scale and its optimum boxed.
+    """
+    plt = _pyplot()
+    k = len(panels)
+    fig, axes = plt.subplots(1, k, figsize=(panel_size[0] * k, panel_size[1]),
+                             layout="constrained", squeeze=False)
+    for ax, (values, l_values, n_values, sub) in zip(axes[0], panels, strict=True):
+        v = np.asarray(values, dtype=np.float64)
+        opt = tuple(int(x) for x in np.unravel_index(np.nanargmin(v), v.shape))
+        _draw_heatmap(ax, v, l_values, n_values, opt)
+        ax.set_title(f"{sub}\nbest l = {int(l_values[opt[0]]):,}, n = {n_values[opt[1]]}: "
+                     f"{_fmt(v[opt])} nm", fontsize=10)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path, force, dpi)

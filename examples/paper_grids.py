@@ -1,0 +1,123 @@
+"""The paper's six heat maps (Fowler et al., EOF hyper-parameters, Figures 3 and 4) and their optima.
+
+    python examples/paper_grids.py [--out paper_grids] [--l 20000,40000,60000] [--n 1:6]
+                                   [--eval 10000] [--only r0-15cm_v11,...]
+
+For each shipped paper scenario (``sample_data/paper_*.toml``: one Kolmogorov frozen-flow layer,
+10 m pupil at 48 × 48 px, 1 kHz, lag 2, piston / tip / tilt removed, no noise) it runs the same
+commands a user would type::
+
+    tt ingest sample_data/paper_r0-15cm_v11.toml -o OUT/paper_r0-15cm_v11.mcap
+    tt grid OUT/paper_r0-15cm_v11.mcap --l 20000,40000,60000 --n 1:6 --eval 10000 \\
+        -o OUT/paper_r0-15cm_v11
+
+(each grid writes CSV, Parquet, a heat map PNG and a rerun recording), then draws the paper's two
+three-panel figures from the tables — ``OUT/fig3_same_speed.png`` (r0 = 10 / 15 / 20 cm at
+11 m/s) and ``OUT/fig4_same_r0.png`` (7 / 11 / 14 m/s at r0 = 15 cm; the r0 = 15 cm, 11 m/s map is
+in both, so five grids make six panels) — and prints the optimum table (best l, best n per
+scenario).
+
+Cost: 48 px means m = 1 804 points, so n = 6 is N = m·n = 10 824 unknowns per output: per l one
+Cholesky (4·10¹¹ flop) and scoring 10 000 frames for every n (≈ 1.6·10¹² flop), plus one streaming
+pass (≈ 3·10¹² flop). Three l values and n = 1…6 are ≈ 10¹³ flop per scenario: several minutes
+each on two idle cores (the runtime of each step is printed). The paper's grids went to n = 10
+and 20 l values; ``--n 1:8`` (N = 14 432) roughly doubles the cost, and above N = 12 000 BLAS
+runs on one thread (an OpenBLAS fault guard), so it is slower still. Logs are ≈ 0.9 GB each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SAME_SPEED = ("r0-10cm_v11", "r0-15cm_v11", "r0-20cm_v11")  # Figure 3: 11 m/s
+SAME_R0 = ("r0-15cm_v7", "r0-15cm_v11", "r0-15cm_v14")  # Figure 4: r0 = 15 cm
+
+
+def tt(*args: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "telemetry_tools", *args]
+    print("$ tt " + " ".join(args), flush=True)
+    return subprocess.run(cmd, check=True, capture_output=True, text=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="paper_grids", help="folder for logs, tables and figures")
+    ap.add_argument("--l", default="20000,40000,60000", help="training lengths (tt grid syntax)")
+    ap.add_argument("--n", default="1:6", help="history lengths (tt grid syntax)")
+    ap.add_argument("--eval", default="10000", help="evaluation frames per cell (the paper: 10 000)")
+    ap.add_argument("--only", default=None, help="comma list of scenarios (e.g. r0-15cm_v11)")
+    args = ap.parse_args()
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = sorted({*SAME_SPEED, *SAME_R0})
+    if args.only:
+        names = [s.strip() for s in args.only.split(",")]
+    rows = []
+    for name in names:
+        toml = REPO / "sample_data" / f"paper_{name}.toml"
+        log = out / f"paper_{name}.mcap"
+        t0 = time.perf_counter()
+        if not log.exists():
+            tt("ingest", str(toml), "-o", str(log), "--quiet")
+        t_ingest = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        p = tt("grid", str(log), "--l", args.l, "--n", args.n, "--eval", args.eval,
+               "-o", str(out / f"paper_{name}"), "--json", "--quiet", "--force")
+        t_grid = time.perf_counter() - t0
+        res = json.loads(p.stdout)
+        o = res["optimum"]
+        cells = res["cells"]
+        # the best n at the largest l, and the best l for each n (the paper: always the largest)
+        l_max = max(c["l"] for c in cells)
+        best_l_per_n = {}
+        for n in sorted({c["n"] for c in cells}):
+            col = [c for c in cells if c["n"] == n]
+            best_l_per_n[n] = min(col, key=lambda c: c["median_nm"])["l"]
+        rows.append({"scenario": name, "best_l": o["l"], "best_n": o["n"],
+                     "median_nm": o["median_nm"], "l_max": l_max,
+                     "best_l_is_largest_for_every_n": all(v == l_max
+                                                          for v in best_l_per_n.values()),
+                     "ingest_s": t_ingest, "grid_s": t_grid})
+        print(f"  {name}: best l = {o['l']}, n = {o['n']}: {o['median_nm']:.3f} nm "
+              f"(ingest {t_ingest:.0f} s, grid {t_grid:.0f} s)", flush=True)
+
+    # The paper's three-panel figures from the tables just written.
+    from telemetry_tools.search.scorer import TableScorer
+    from telemetry_tools.sinks.figures import heatmap_panels_png
+    from telemetry_tools.sinks.tables import read_table
+
+    def panel(name: str, label: str):
+        df, _ = read_table(out / f"paper_{name}.csv")
+        ts = TableScorer.from_frame(df)
+        return ts.median[:, :, 0], ts.space.l, ts.space.n, label
+
+    done = {r["scenario"] for r in rows}
+    if set(SAME_SPEED) <= done:
+        heatmap_panels_png([panel(s, f"r0 = {s[2:4]} cm, 11 m/s") for s in SAME_SPEED],
+                           out / "fig3_same_speed.png", force=True,
+                           title="EOF median residual RMS (nm), wind 11 m/s")
+        print(f"figure: {out / 'fig3_same_speed.png'}")
+    if set(SAME_R0) <= done:
+        heatmap_panels_png([panel(s, f"r0 = 15 cm, {s.split('_v')[1]} m/s") for s in SAME_R0],
+                           out / "fig4_same_r0.png", force=True,
+                           title="EOF median residual RMS (nm), r0 = 15 cm")
+        print(f"figure: {out / 'fig4_same_r0.png'}")
+
+    print(f"\n{'scenario':<14}{'best l':>8}{'best n':>8}{'median nm':>11}"
+          f"{'best l = largest for every n':>30}{'grid s':>9}")
+    for r in rows:
+        print(f"{r['scenario']:<14}{r['best_l']:>8}{r['best_n']:>8}{r['median_nm']:>11.3f}"
+              f"{('yes' if r['best_l_is_largest_for_every_n'] else 'no'):>30}"
+              f"{r['grid_s']:>9.0f}")
+    (out / "optima.json").write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
