@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.cli import add_common
-from telemetry_tools.cli.grid import add_search_data_options
+from telemetry_tools.cli.grid import HelpFormatter, add_search_data_options
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "and scored once (as tt replay with --start n_max-1). With --runs R it repeats from "
         "seeds S … S+R-1 and reports the fraction of runs within 0.1 nm of the best cell and at "
         "it, per step. With --grid TABLE every step is a lookup in a grid from tt grid.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     add_search_data_options(p, None, None)
     p.add_argument("--grid", default=None, metavar="TABLE",
                    help="anneal over a precomputed grid (CSV or Parquet from tt grid) instead of "
@@ -35,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the first run")
     p.add_argument("--runs", type=int, default=1, help="runs from seeds S, S+1, …")
     p.add_argument("--start-cell", default=None, metavar="L,N[,ALPHA]",
-                   help="preset start cell (default: a random cell per run)")
+                   help="preset start cell (default: a random cell for each run)")
     p.add_argument("--tol", type=float, default=0.1,
                    help="tolerance (nm) of the convergence statistics")
     p.add_argument("-o", "--output", default="anneal", metavar="PREFIX",

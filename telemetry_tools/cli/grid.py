@@ -11,15 +11,25 @@ from typing import Any
 from telemetry_tools.cli import add_common
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Show defaults, except where the help already says it or there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is None or action.default is False or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
                             n_default: str | None) -> None:
     """Options shared by ``tt grid`` and ``tt anneal``: the log, the axes, the split."""
     p.add_argument("log", nargs="?", default="telemetry.mcap", help="MCAP log to search on")
     p.add_argument("--l", dest="l_range", default=l_default, metavar="RANGE",
                    help="training lengths (histories): start:stop:count (evenly spaced, "
-                   "rounded), start:stop (every integer) or a,b,c")
+                   "rounded), start:stop (every integer) or a,b,c (default: 5000:60000:12)")
     p.add_argument("--n", dest="n_range", default=n_default, metavar="RANGE",
-                   help="history lengths (frames), same syntax")
+                   help="history lengths (frames), same syntax (default: 1:10)")
     p.add_argument("--alpha", dest="alpha_range", default=None, metavar="RANGE",
                    help="regularisation in nm² (data units squared): a value, a,b,c, or "
                    "start:stop:count spaced geometrically (default: 1 rad² at 500 nm = 6333 nm², "
@@ -114,7 +124,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "per-frame residual RMS over the pupil, nm, piston removed). One streaming pass and one "
         "Cholesky factor per l and alpha serve every n. Writes PREFIX.csv, PREFIX.parquet, a heat "
         "map PREFIX.png and a rerun recording PREFIX.rrd.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     add_search_data_options(p, "5000:60000:12", "1:10")
     p.add_argument("-o", "--output", default="grid", metavar="PREFIX",
                    help="prefix of the output files")
