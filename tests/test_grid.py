@@ -318,6 +318,13 @@ def test_every_grid_cell_equals_the_single_cell_formula(eof_grid):
         np.testing.assert_allclose(s.rms, ref, rtol=1e-6)
         assert s.median == pytest.approx(np.median(ref), rel=1e-6)
         assert s.p90 == pytest.approx(np.percentile(ref, 90), rel=1e-6)
+    # the hold column is "no prediction" on each cell's own evaluation frames
+    from telemetry_tools.metrics import rms
+
+    for row in res.frame.itertuples():
+        a = start + row.l
+        ref = np.median(rms(X[a + 2:a + 2 + E].astype(np.float64) - X[a:a + E]))
+        assert row.hold_nm == pytest.approx(ref, rel=1e-12)
     # frozen flow: EOF beats holding the last frame by a wide margin, and a second frame of
     # history (the wind's direction) helps at every l
     hold = np.median(np.sqrt(np.var(X[start + 1500 + 2:].astype(float)

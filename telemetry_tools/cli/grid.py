@@ -151,15 +151,19 @@ def format_grid(result: Any) -> str:
         lines.append(f"alpha = {a:g} {p.get('units', 'nm')}²" if p.get("units") else
                      f"alpha = {a:g}")
         corner = "l \\ n"
-        head = f"{corner:>8}" + "".join(f"{n:>9d}" for n in space.n)
+        head = f"{corner:>8}" + "".join(f"{n:>9d}" for n in space.n) + f"  | {'hold':>8}"
         lines.append(head)
+        hold = result.array("hold_nm")
         for i, l in enumerate(space.l):  # noqa: E741
             lines.append(f"{l:>8d}" + "".join(f"{med[i, j, k]:>9.3f}"
-                                             for j in range(len(space.n))))
+                                             for j in range(len(space.n)))
+                         + f"  | {hold[i, 0, k]:>8.3f}")
     o = result.optimum
     lines += ["", f"optimum: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: median "
               f"{o['median_nm']:.4g} nm (mean {o['mean_nm']:.4g}, p90 {o['p90_nm']:.4g})",
-              f"{space.size} cells in {result.seconds:.1f} s"]
+              f"{space.size} cells in {result.seconds:.1f} s (hold = no prediction on the same "
+             "evaluation frames)"]
+    lines += [f"warning: {w}" for w in p.get("warnings", [])]
     return "\n".join(lines)
 
 

@@ -166,7 +166,12 @@ def read_record(op: int, body: bytes | memoryview) -> Any:
     if cls is None:
         return None
     stream = ReadDataStream(io.BytesIO(bytes(body)))
-    rec = cls.read(stream)
+    try:
+        rec = cls.read(stream)
+    except ValueError:
+        raise
+    except Exception as exc:  # mcap's EndOfFile and friends: the body is too short
+        raise ValueError(f"{cls.__name__} record cut short ({type(exc).__name__})") from None
     if stream.count != len(body):
         raise ValueError(f"{cls.__name__} record has {len(body) - stream.count} stray bytes")
     return rec

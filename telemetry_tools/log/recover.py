@@ -124,23 +124,36 @@ class RecoveryReport:
 
 
 class _Walker:
+    """Where records start: known exactly from an intact summary, else found by scanning."""
+
     def __init__(self, buf: Any, size: int, hints: LogReader | None, report: RecoveryReport):
         self.buf = buf
         self.size = size
         self.hints = hints
         self.report = report
-        self.hint_offsets = sorted(ci.chunk_start_offset for ci in hints.chunk_indexes) \
-            if hints is not None else []
+        starts: set[int] = set()
+        if hints is not None:  # the summary passed its CRC: its offsets can be trusted
+            for ci in hints.chunk_indexes:
+                starts.add(ci.chunk_start_offset)
+                starts.update(ci.message_index_offsets.values())
+            starts.update(m.offset for m in hints.metadata_indexes)
+            starts.update(a.offset for a in hints.attachment_indexes)
+            starts.add(hints.summary_start - 13)  # the data-end record
+        self.starts = sorted(starts)
         self.data_end = hints.summary_start if hints is not None else size
 
-    def next_chunk(self, after: int) -> int | None:
-        """Start of the next intact-looking chunk after byte ``after``."""
-        for off in self.hint_offsets:
-            if off > after:
-                return off
-        if self.hint_offsets:
-            return None
-        buf, pos = self.buf, after
+    def next_known(self, after: int) -> int | None:
+        """The first known record start after byte ``after`` (None without a summary)."""
+        import bisect
+
+        i = bisect.bisect_right(self.starts, after)
+        return self.starts[i] if i < len(self.starts) else None
+
+    def next_start(self, after: int) -> int | None:
+        """Start of the next record to trust after damage at byte ``after``."""
+        if self.starts:
+            return self.next_known(after)
+        buf, pos = self.buf, after + 1
         while True:
             pos = buf.find(b"\x06", pos, self.size)
             if pos < 0:
@@ -240,10 +253,11 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     def register(w: LogWriter, cid: int) -> str | None:
         if cid in registered:
             return registered[cid]
-        ch = channels.get(cid) or fallback_channels.get(cid)
+        # the summary's copies passed its CRC: prefer them to the data section's
+        ch = fallback_channels.get(cid) or channels.get(cid)
         if ch is None:
             return None
-        sc = schemas.get(ch.schema_id) or fallback_schemas.get(ch.schema_id)
+        sc = fallback_schemas.get(ch.schema_id) or schemas.get(ch.schema_id)
         if ch.schema_id and sc is None:
             return None
         w.add_raw_channel(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
@@ -263,8 +277,15 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
             break
         op, length = struct.unpack_from("<BQ", buf, pos)
         end = pos + 9 + length
+        known = walker.next_known(pos)
+        if known is not None and known < end:
+            # the record would swallow a record the summary knows of: its length is damaged
+            report.damaged_ranges.append((pos, known, f"{_NAMES.get(op, 'unknown')} record "
+                                          "with a damaged length"))
+            pos = known
+            continue
         if op not in _NAMES or length > _MAX_RECORD or end > size:
-            nxt = walker.next_chunk(pos)
+            nxt = walker.next_start(pos)
             if nxt is None:
                 if end > size or op not in _NAMES:
                     report.truncated_at = size
@@ -293,7 +314,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                 if not cut and _plausible(buf, end, size):
                     pos = end  # the chunk's length is intact: carry on right after it
                     continue
-                nxt = walker.next_chunk(pos)
+                nxt = walker.next_start(pos)
                 if nxt is None:
                     if cut:
                         report.truncated_at = size
@@ -356,7 +377,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
             elif op == _OP["message"]:
                 raise ValueError("message outside a chunk")
         except (ValueError, struct.error, UnicodeDecodeError) as exc:
-            nxt = walker.next_chunk(pos)
+            nxt = walker.next_start(pos)
             what = f"{_NAMES[op]} record unreadable ({exc})"
             if nxt is None:
                 report.damaged_ranges.append((pos, size, what))
@@ -441,7 +462,7 @@ def _summarise(report: RecoveryReport, hints: LogReader | None, channels: dict,
                frames: dict[str, list[int]]) -> None:
     table = hints._frame_table if hints is not None else {}
     for cid, topic in sorted(registered.items()):
-        ch = channels.get(cid) or fallback_channels.get(cid)
+        ch = fallback_channels.get(cid) or channels.get(cid)
         got = np.asarray(frames.get(topic, []), np.int64)
         entry = table.get(topic)
         expected = None

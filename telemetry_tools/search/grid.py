@@ -26,7 +26,7 @@ from telemetry_tools.errors import TTError
 from telemetry_tools.search.scorer import CellScore, Scorer, SearchSpace
 
 COLUMNS = ("l", "n", "alpha", "lag", "start", "eval", "median_nm", "mean_nm", "p90_nm",
-           "seconds")
+           "hold_nm", "seconds")
 
 
 def _number(text: str, integer: bool, flag: str) -> float:
@@ -119,7 +119,13 @@ def space_from_args(l_text: str, n_text: str, alpha_text: str = "1") -> SearchSp
 
 @dataclass
 class GridResult:
-    """A finished grid: one row per cell (``frame``), the optimum, the per-cell scores."""
+    """A finished grid: one row per cell (``frame``), the optimum, the per-cell scores.
+
+    ``frame`` columns: ``l, n, alpha, lag, start, eval, median_nm, mean_nm, p90_nm`` (the cell's
+    per-frame residual RMS statistics), ``hold_nm`` (median RMS of no prediction on the same
+    evaluation frames, NaN when the scorer has no data), ``seconds`` (the cell's share of the
+    wall time).
+    """
 
     frame: Any
     space: SearchSpace
@@ -161,14 +167,20 @@ def run_grid(scorer: Scorer, space: SearchSpace | None = None, quiet: bool = Tru
     scores = scorer.evaluate(cells)
     seconds = time.perf_counter() - t0
     params = dict(scorer.describe())
+    # The baseline each cell must beat: no prediction on the same evaluation frames.
+    hold: dict[int, float] = {}
+    if hasattr(scorer, "hold_rms"):
+        hold = {int(v): float(np.median(scorer.hold_rms(v))) for v in space.l}
     rows = []
     for s in scores:
         rows.append({"l": s.cell.l, "n": s.cell.n, "alpha": s.cell.alpha,
                      "lag": params.get("lag", np.nan), "start": params.get("start", np.nan),
                      "eval": s.extra.get("frames", params.get("eval", np.nan)),
                      "median_nm": s.median, "mean_nm": s.mean, "p90_nm": s.p90,
-                     "seconds": s.seconds})
+                     "hold_nm": hold.get(int(s.cell.l), np.nan), "seconds": s.seconds})
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
     params.update({"grid_seconds": seconds, **{f"space_{k}": v for k, v in
                                                 space.as_dict().items()}})
+    if getattr(scorer, "warnings_", None):
+        params["warnings"] = list(scorer.warnings_)
     return GridResult(frame, space, scores, params, seconds)

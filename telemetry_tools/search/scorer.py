@@ -405,6 +405,8 @@ class EOFScorer:
     ----------
     timings_ : dict
         Seconds spent accumulating covariances and scoring.
+    warnings_ : list of str
+        Distinct numerical warnings raised while scoring (e.g. an eigen-decomposition fallback).
     """
 
     def __init__(self, frames: np.ndarray, space: SearchSpace, lag: int = 2,
@@ -423,6 +425,7 @@ class EOFScorer:
         self.info = dict(info or {})
         self._engine: Any = None
         self.timings_: dict[str, float] = {"accumulate": 0.0, "score": 0.0}
+        self.warnings_: list[str] = []
 
     @property
     def n_max(self) -> int:
@@ -473,18 +476,28 @@ class EOFScorer:
                 per_a[a] = sorted(set(per_a[a]))
         series: dict[tuple[int, float, int], np.ndarray] = {}
         seconds: dict[tuple[int, float, int], float] = {}
-        if self._engine is None and set(want) == set(self.space.l):
-            self._stream_batch(want, series, seconds)
-        else:
-            engine = self._stored_engine()
-            for l, per_a in want.items():  # noqa: E741
-                t0 = time.perf_counter()
-                got = self._score_sums(engine.sums(l), l, sorted(per_a), per_a)
-                dt = time.perf_counter() - t0
-                self.timings_["score"] += dt
-                for (a, n), r in got.items():
-                    series[(l, a, n)] = r
-                    seconds[(l, a, n)] = dt / len(got)
+        import warnings
+
+        # Numerical warnings (a factor that fell back to an eigen-decomposition) are collected
+        # once each in ``warnings_`` for the caller to report, not printed per cell.
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if self._engine is None and set(want) == set(self.space.l):
+                self._stream_batch(want, series, seconds)
+            else:
+                engine = self._stored_engine()
+                for l, per_a in want.items():  # noqa: E741
+                    t0 = time.perf_counter()
+                    got = self._score_sums(engine.sums(l), l, sorted(per_a), per_a)
+                    dt = time.perf_counter() - t0
+                    self.timings_["score"] += dt
+                    for (a, n), r in got.items():
+                        series[(l, a, n)] = r
+                        seconds[(l, a, n)] = dt / len(got)
+        for w in caught:
+            text = str(w.message)
+            if text not in self.warnings_:
+                self.warnings_.append(text)
         return [self._cell_score(c, series[(int(c.l), float(c.alpha), int(c.n))],
                                  seconds[(int(c.l), float(c.alpha), int(c.n))]) for c in cells]
 
@@ -527,6 +540,16 @@ class EOFScorer:
         s = summary(r)
         return CellScore(c, s["median_rms_nm"], s["mean_rms_nm"], s["p90_rms_nm"], seconds,
                          r if self.keep_series else None, {"frames": s["frames"]})
+
+    def hold_rms(self, l: int) -> np.ndarray:  # noqa: E741
+        """Per-frame RMS of "no prediction" (hold the frame measured at ``t`` until ``t + lag``)
+        on the evaluation frames of training length ``l``: the baseline a cell must beat."""
+        from telemetry_tools.metrics import rms
+
+        a = self.split.start + int(l)
+        E, lag = self.split.eval, self.lag
+        x = self.frames
+        return rms(np.asarray(x[a + lag:a + lag + E], np.float64) - x[a:a + E])
 
     def describe(self) -> dict[str, Any]:
         return {"scorer": "eof", "lag": self.lag, "start": self.split.start,

@@ -26,6 +26,7 @@ towards +y) is the direction the screen moves: ``phase(x, t) = screen(x - v t)``
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -165,6 +166,24 @@ def resolve_r0(layers: Iterable[Layer], r0: float | None) -> list[float]:
     return [total * (float(w) / wsum) ** (-3.0 / 5.0) for w in weights]  # type: ignore[arg-type]
 
 
+_CONTROLLER = None
+_MATRICES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _one_blas_thread():
+    """Context limiting BLAS to one thread: the extrusion is many small matrix-vector products,
+    for which OpenBLAS threads cost more than they give (2x slower measured on 2 busy cores)."""
+    global _CONTROLLER
+    try:
+        if _CONTROLLER is None:
+            from threadpoolctl import ThreadpoolController
+
+            _CONTROLLER = ThreadpoolController()
+        return _CONTROLLER.limit(limits=1, user_api="blas")
+    except Exception:  # threadpoolctl missing or unable to inspect: run as is
+        return contextlib.nullcontext()
+
+
 def _snap(v: float) -> float:
     # Exact zeros / ones for axis-aligned winds, so those take the exact fast path.
     for target in (0.0, 1.0, -1.0):
@@ -184,7 +203,8 @@ class _ExtrudedScreen:
         self.L0_px = L0 / dx
         self.kolmogorov = math.isinf(L0)
         self.e = speed * dt / dx      # screen rows crossed per frame
-        self.rng = np.random.default_rng(seed)
+        main_seed, self._start_seed = seed.spawn(2)
+        self.rng = np.random.default_rng(main_seed)
 
         # Pupil pixel centres in the wind frame (u along the motion, w across), pixels.
         th = math.radians(direction)
@@ -224,12 +244,16 @@ class _ExtrudedScreen:
         self.st_d = np.asarray(sd, dtype=np.intp)
         self.st_c = np.asarray(sc, dtype=np.intp)
         self._flat = -self.st_d * self.W + self.st_c   # stencil offsets in the flat buffer
+        self._zidx = self._flat + self.depth_max * self.W  # ... from the start of the last dm rows
+        self._z = np.empty(len(self.st_d))
         self._mats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.A, self.B = self._kriging(self.depth_max)
 
         # Row a(p, F) = F e + a_off - u_p of the screen under pixel p at frame F.  a_off puts the
-        # pupil's first rows after the start-up rows, so it only ever sees full-stencil rows.
-        self.a_off = self.depth_max + self.umax
+        # pupil's first rows 2 depth_max rows in, past the start-up transient (exact covariance
+        # propagation: rows >= 2 depth_max are within 1 % of the model at every lag).
+        self.row0 = 2 * self.depth_max
+        self.a_off = self.row0 + self.umax
         base = self.a_off - u
         self.ib = np.floor(base).astype(np.intp)
         self.fb = base - self.ib
@@ -266,6 +290,18 @@ class _ExtrudedScreen:
         """A (W, nz) and B (W, W) for a new row given stencil points with depth <= ``depth``."""
         if depth in self._mats:
             return self._mats[depth]
+        # Screens of the same geometry and turbulence share their matrices (many seeds, reset()).
+        key = (self.W, self.st_d.tobytes(), self.st_c.tobytes(), depth, self.r0_px, self.L0_px)
+        if key not in _MATRICES:
+            if len(_MATRICES) >= 256:
+                _MATRICES.pop(next(iter(_MATRICES)))
+            A, B = self._solve_kriging(depth)
+            A.flags.writeable = B.flags.writeable = False
+            _MATRICES[key] = (A, B)
+        self._mats[depth] = _MATRICES[key]
+        return self._mats[depth]
+
+    def _solve_kriging(self, depth: int) -> tuple[np.ndarray, np.ndarray]:
         W = self.W
         xc = np.arange(W, dtype=np.float64)
         cxx = self._cov(np.abs(xc[:, None] - xc[None, :]))
@@ -297,18 +333,18 @@ class _ExtrudedScreen:
         sigma = 0.5 * (sigma + sigma.T)
         lam, vec = np.linalg.eigh(sigma)
         B = vec * np.sqrt(np.clip(lam, 0.0, None))
-        self._mats[depth] = (A, B)
         return A, B
 
     # -- drawing rows ----------------------------------------------------------------------------
-    def _normals(self) -> np.ndarray:
-        # Drawn in fixed-size batches so the stream does not depend on how frames are blocked.
+    def _noise_row(self) -> np.ndarray:
+        """B xi for the next full-stencil row. Normals are drawn, and multiplied by B, in fixed
+        batches of rows, so the stream does not depend on how frames are blocked."""
         if self._ni >= len(self._noise):
-            self._noise = self.rng.standard_normal((_NOISE_ROWS, self.W))
+            self._noise = self.rng.standard_normal((_NOISE_ROWS, self.W)) @ self.B.T
             self._ni = 0
-        xi = self._noise[self._ni]
+        row = self._noise[self._ni]
         self._ni += 1
-        return xi
+        return row
 
     def _make_room(self) -> None:
         # Drop rows neither the stencil nor the pupil will read again (amortised: the buffer is
@@ -325,26 +361,30 @@ class _ExtrudedScreen:
 
     def _start(self) -> None:
         # Start-up rows condition on the part of the stencil that exists already; the matrices
-        # change only when a new stencil depth becomes available.
+        # change only when a new stencil depth becomes available. They draw from their own
+        # stream so the main stream's batches line up the same way for every seed.
+        rng = np.random.default_rng(self._start_seed)
         levels = sorted(set(self.st_d.tolist()))
         while self.Q < self.depth_max:
             depth = max([d for d in levels if d <= self.Q], default=0)
             A, B = self._kriging(depth)
-            if depth == 0:
-                row = B @ self._normals()
-            else:
+            row = B @ rng.standard_normal(self.W)
+            if depth:
                 sel = self.st_d <= depth
-                z = self.buf.ravel()[(self.Q - self.bs) * self.W + self._flat[sel]]
-                row = A @ z + B @ self._normals()
+                row += A @ self.buf.ravel()[(self.Q - self.bs) * self.W + self._flat[sel]]
             self._append(row)
 
     def _extrude_to(self, q: int) -> None:
-        """Draw rows until global row ``q`` exists."""
-        A, B, W, flat = self.A, self.B, self.W, self._flat
+        """Draw rows until global row ``q`` exists: row = A z + B xi, z = stencil values."""
+        A, dm, z = self.A, self.depth_max, self._z
         while self.Q <= q:
             self._make_room()
-            z = self.buf.ravel()[(self.Q - self.bs) * W + flat]
-            self.buf[self.Q - self.bs] = A @ z + B @ self._normals()
+            top = self.Q - self.bs
+            # The last depth_max rows are contiguous: a fixed index picks the stencil from them.
+            np.take(self.buf[top - dm:top].reshape(-1), self._zidx, out=z)
+            row = self.buf[top]
+            np.dot(A, z, out=row)
+            row += self._noise_row()
             self.Q += 1
 
     # -- rendering -------------------------------------------------------------------------------
@@ -373,7 +413,7 @@ class _ExtrudedScreen:
         R = whole.astype(np.intp)
         if self.axis_aligned:
             # Every pixel shares the fraction phi: blend whole screen rows, then transpose/flip.
-            rows = (R + (self.depth_max - self.bs))[:, None] + np.arange(n + 1)
+            rows = (R + (self.row0 - self.bs))[:, None] + np.arange(n + 1)
             g = self.buf[rows]                            # (k, n + 1, W = n) whole rows
             val = np.subtract(g[:, 1:], g[:, :n])
             val *= phi[:, None, None]
@@ -438,7 +478,7 @@ class _ExtrudedScreen:
 
     @property
     def nbytes(self) -> int:
-        arrays = [self.buf, self.A, self.B, self._noise, self.ib, self.fb, self.c0, self.g, self._pix,
+        arrays = [self.buf, self.A, self.B, self._noise, self._z, self._zidx, self.ib, self.fb, self.c0, self.g, self._pix,
                   self.st_d, self.st_c, self._flat]
         arrays += [m for pair in self._mats.values() for m in pair]
         return int(sum(a.nbytes for a in arrays))
@@ -510,10 +550,11 @@ class FrozenFlow:
             else np.random.SeedSequence(self.seed)
         children = ss.spawn(len(self.layers))
         dx = self.diameter / self.n_pix
-        self._screens = [
-            _ExtrudedScreen(self.n_pix, dx, r0, ly.L0, ly.speed, ly.direction, 1.0 / self.rate,
-                            child)
-            for ly, r0, child in zip(self.layers, self.r0_layers_, children, strict=True)]
+        with _one_blas_thread():
+            self._screens = [
+                _ExtrudedScreen(self.n_pix, dx, r0, ly.L0, ly.speed, ly.direction,
+                                1.0 / self.rate, child)
+                for ly, r0, child in zip(self.layers, self.r0_layers_, children, strict=True)]
         self._kmax = min(s.kmax for s in self._screens)
         self.frame = 0
 
@@ -541,12 +582,14 @@ class FrozenFlow:
             out = np.empty((k, n, n))
         elif out.shape != (k, n, n) or out.dtype != np.float64:
             raise TTError(f"out must be float64 with shape {(k, n, n)}, got {out.dtype} {out.shape}")
-        done = 0
-        while done < k:
-            kk = min(self._kmax, k - done)
-            view = out[done:done + kk]
-            for i, s in enumerate(self._screens):
-                s.render(self.frame + done, kk, view, add=i > 0)
-            done += kk
+        rows = sum(s.e for s in self._screens) * k
+        with _one_blas_thread() if rows > 16 else contextlib.nullcontext():
+            done = 0
+            while done < k:
+                kk = min(self._kmax, k - done)
+                view = out[done:done + kk]
+                for i, s in enumerate(self._screens):
+                    s.render(self.frame + done, kk, view, add=i > 0)
+                done += kk
         self.frame += k
         return out
