@@ -1,0 +1,636 @@
+"""A closed AO loop in actuator space, with any controller inside it (pure numpy).
+
+Loop model (one frame = one WFS exposure; the convention of ``baselines.Integrator`` and of
+the AOT ``delay`` keyword)
+---------------------------------------------------------------------------------------------
+``x(t)`` is the disturbance in actuator space (the turbulence the bench puts on its DM), ``c(t)``
+the command the controller computes from exposure ``t``, ``c_a(t)`` the shape on the mirror
+during exposure ``t``. With a latency ``τ = d + f`` frames (``d = floor(τ) >= 1``, ``0 <= f < 1``)
+command ``c(j)`` is on the mirror from ``j + τ`` to ``j + τ + 1``, so exposure ``t`` sees
+
+    c_a(t) = (1 − f) · c(t − d) + f · c(t − d − 1).
+
+The sensor measures ``s(t) = D (x(t) − c_a(t)) + n(t)`` and the controller receives the
+reconstruction ``r(t) = R s(t) = y(t) − M c_a(t)`` with ``M = R D`` and ``y(t) = R (D x(t) + n(t))``,
+which does not depend on the loop and is computed in blocks. Only the recursion is sequential.
+
+An integrator is linear and time-invariant, so when ``M`` is diagonal in a known basis (it is for
+a Tikhonov control matrix ``R = (DᵀD + λI)⁻¹Dᵀ``: ``M = V diag(σ²/(σ² + λ)) Vᵀ`` with ``V`` the
+eigenvectors of ``DᵀD``) the recursion runs mode by mode with element-wise operations: a few
+microseconds per frame instead of an ``m × m`` mat-vec. Other controllers (a predictor) run the
+general path: one ``M c_a`` mat-vec plus the controller's own work per frame.
+
+:func:`closed_loop_check` trains EOF on pseudo-open-loop data from an integrator run, closes the
+loop with it on the same turbulence and noise, and compares the loop's residual with what the
+open-loop replay of the POL predicted.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+
+
+def split_latency(latency: float) -> tuple[int, float]:
+    """``(d, f)`` with ``latency = d + f``, ``d >= 1`` whole frames and ``0 <= f < 1``.
+
+    A fraction within 1e-9 of a whole number is rounded to it, so 2.0000000001 is 2 frames.
+    """
+    tau = float(latency)
+    if not math.isfinite(tau) or tau < 1.0:
+        raise TTError(f"loop latency must be a number of frames >= 1 (a real loop cannot use a "
+                      f"measurement before it is read out), got {latency!r}")
+    d = math.floor(tau + 1e-9)
+    f = tau - d
+    if abs(f) < 1e-9:
+        f = 0.0
+    return int(d), float(f)
+
+
+class Controller(Protocol):
+    """What the loop asks of a controller, once per frame."""
+
+    def reset(self, m: int) -> None:
+        """Forget all state; ``m`` actuators."""
+
+    def update(self, r: np.ndarray, applied: np.ndarray) -> np.ndarray:
+        """Command ``c(t)`` from the reconstruction ``r(t)`` and the shape ``c_a(t)`` on the mirror.
+
+        Must return an array the loop may keep (not a buffer the controller reuses).
+        """
+
+
+class IntegratorController:
+    """``c(t) = (1 − leak) c(t − 1) + gain · r(t)``: the classic AO integrator.
+
+    Parameters
+    ----------
+    gain : float
+        Loop gain (0.2 on the SEAL-like bench).
+    leak : float
+        Fraction of the previous command forgotten each frame, in [0, 1].
+    """
+
+    def __init__(self, gain: float = 0.2, leak: float = 0.0) -> None:
+        self.gain = gain
+        self.leak = leak
+
+    def _check(self) -> tuple[float, float]:
+        g, leak = float(self.gain), float(self.leak)
+        if not (math.isfinite(g) and g >= 0.0):
+            raise TTError(f"integrator gain must be a finite number >= 0, got {self.gain!r}")
+        if not 0.0 <= leak <= 1.0:
+            raise TTError(f"integrator leak must be between 0 and 1, got {self.leak!r}")
+        return g, leak
+
+    def reset(self, m: int) -> None:
+        self._check()
+        self.c_ = np.zeros(m)
+
+    def prime(self, last_command: np.ndarray) -> None:
+        """Continue from a loop whose last command was ``last_command``."""
+        self.c_ = np.array(last_command, dtype=np.float64)
+
+    def update(self, r: np.ndarray, applied: np.ndarray) -> np.ndarray:
+        g, leak = self._check()
+        c = self.c_ * (1.0 - leak) if leak else self.c_.copy()
+        c += g * r
+        self.c_ = c
+        return c
+
+
+class PredictiveController:
+    """Command = a linear prediction of the pseudo-open-loop (POL) wavefront ``lag`` frames ahead.
+
+    Each frame the controller rebuilds ``POL(t) = r(t) + ĉ_a(t)``, the reconstruction plus the shape
+    it believes is on the mirror (from its own command history and ``latency``, as
+    :mod:`telemetry_tools.control.pol` does offline), keeps the last ``n`` of them and applies
+    ``filter_ @ [POL(t), POL(t − 1), …, POL(t − n + 1)]``.
+
+    Parameters
+    ----------
+    filter_ : array (m, m * n)
+        Prediction filter, columns grouped newest frame first (the layout of ``EOF.filter_``).
+    n : int
+        History length.
+    latency : float, optional
+        Latency the controller assumes for ``ĉ_a``; ``None`` uses the true shape on the mirror.
+    mix : float
+        Fraction of the prediction in the command; the rest is an integrator on ``r(t)`` with
+        ``gain`` (``mix = 1``: pure prediction).
+    gain : float
+        Integrator gain used for the ``1 − mix`` part.
+    """
+
+    def __init__(self, filter_: np.ndarray, n: int, latency: float | None = None,
+                 mix: float = 1.0, gain: float = 0.2) -> None:
+        self.filter_ = filter_
+        self.n = n
+        self.latency = latency
+        self.mix = mix
+        self.gain = gain
+
+    def reset(self, m: int) -> None:
+        F = np.ascontiguousarray(self.filter_, dtype=np.float64)
+        n = int(self.n)
+        if F.shape != (m, m * n):
+            raise TTError(f"prediction filter has shape {F.shape} but a loop with {m} actuators and "
+                          f"history {n} needs ({m}, {m * n}); train it on this loop's POL data")
+        if not 0.0 <= float(self.mix) <= 1.0:
+            raise TTError(f"mix must be between 0 and 1, got {self.mix!r}")
+        self._F = F
+        self._m, self._n = m, n
+        self._lat = None if self.latency is None else split_latency(self.latency)
+        depth = 2 if self._lat is None else self._lat[0] + 1
+        # Own commands, newest first: cmd_[j] = c(t − 1 − j).
+        self.cmd_ = np.zeros((depth, m))
+        # POL history newest first, stored twice over so every window is one contiguous slice.
+        self._h = np.zeros(2 * m * n)
+        self._pos = 0
+        self._filled = 0
+        self.c_ = np.zeros(m)
+
+    def prime(self, pol_history: np.ndarray, commands: np.ndarray) -> None:
+        """Continue a run: past POL frames ``(k, m)`` and past commands ``(j, m)``, oldest first."""
+        for p in np.asarray(pol_history, dtype=np.float64)[-self._n:]:
+            self._push(p)
+        c = np.asarray(commands, dtype=np.float64)[::-1][:self.cmd_.shape[0]]
+        self.cmd_[:c.shape[0]] = c
+        if c.shape[0]:
+            self.c_ = c[0].copy()
+
+    def _push(self, p: np.ndarray) -> None:
+        m, n = self._m, self._n
+        self._pos = (self._pos - 1) % n
+        i = self._pos * m
+        self._h[i:i + m] = p
+        self._h[i + m * n:i + m * n + m] = p
+        self._filled = min(self._filled + 1, n)
+
+    def update(self, r: np.ndarray, applied: np.ndarray) -> np.ndarray:
+        if self._lat is None:
+            ca = applied
+        else:
+            d, f = self._lat
+            h = self.cmd_
+            ca = (1.0 - f) * h[d - 1] + f * h[d] if f else h[d - 1]
+        pol = r + ca
+        self._push(pol)
+        if self._filled < self._n:
+            # Not enough history yet: hold the latest POL (the "no prediction" command).
+            pred = pol
+        else:
+            i = self._pos * self._m
+            pred = self._F @ self._h[i:i + self._m * self._n]
+        mix = float(self.mix)
+        if mix == 1.0:
+            c = pred
+        else:
+            c = mix * pred + (1.0 - mix) * (self.c_ + float(self.gain) * r)
+        self.c_ = c
+        self.cmd_[1:] = self.cmd_[:-1]
+        self.cmd_[0] = c
+        return c
+
+
+@dataclass
+class LoopBlock:
+    """Streams of ``k`` frames of a closed-loop run (float64)."""
+
+    commands: np.ndarray
+    """``c(t)`` computed from exposure ``t``, (k, m)."""
+    _applied: object
+    slopes: np.ndarray | None = None
+    """``s(t) = D (x(t) − c_a(t)) + n(t)``, (k, n_s), when the run was given ``x`` and ``n``."""
+
+    @property
+    def applied(self) -> np.ndarray:
+        """``c_a(t)`` on the mirror during exposure ``t``, (k, m) (computed on first access)."""
+        if isinstance(self._applied, _Lazy):
+            self._applied = self._applied()
+        return self._applied
+
+
+class _Lazy:
+    """Actuator-space ``applied`` computed only if someone reads it (saves a product)."""
+
+    def __init__(self, modalT: np.ndarray, V: np.ndarray) -> None:
+        self.modalT, self.V = modalT, V
+
+    def __call__(self) -> np.ndarray:
+        return self.modalT.T @ self.V.T
+
+
+def _eigh_1thread(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # Two OpenBLAS threads on a busy 2-core machine made this 40x slower (3.3 s vs 0.08 s).
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return np.linalg.eigh(a)
+
+
+class ClosedLoop:
+    """The loop recursion as an explicit stepping object (state: the last ``d + 1`` commands).
+
+    Parameters
+    ----------
+    interaction_matrix : array (n_s, m)
+        Slopes per unit command (``D``).
+    control_matrix : array (m, n_s)
+        Reconstructor (``R``).
+    latency : float
+        Frames from exposure to command, possibly fractional (see the module docstring).
+    modes : tuple (V, mu), optional
+        Orthonormal ``V`` with ``R D = V diag(mu) Vᵀ``; found automatically for a Tikhonov ``R``.
+        Enables the fast mode-by-mode path for :class:`IntegratorController`.
+    """
+
+    def __init__(self, interaction_matrix: np.ndarray, control_matrix: np.ndarray,
+                 latency: float = 2.0, modes: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        D = np.asarray(interaction_matrix, dtype=np.float64)
+        R = np.asarray(control_matrix, dtype=np.float64)
+        if D.ndim != 2 or R.ndim != 2 or R.shape != (D.shape[1], D.shape[0]):
+            raise TTError(f"control matrix {R.shape} does not match interaction matrix {D.shape}: "
+                          "it must be (actuators, slopes) for a (slopes, actuators) interaction "
+                          "matrix")
+        self.D = D
+        self.R = R
+        self.M = R @ D
+        self.m = D.shape[1]
+        self.d, self.f = split_latency(latency)
+        self.latency = float(latency)
+        self.V, self.mu = self._find_modes(modes)
+        if self.V is not None:
+            self._VR = self.V.T @ R               # noise → modal reconstruction
+            self._DV = D @ self.V                 # modal residual → slopes
+        self.reset()
+
+    def _find_modes(self, modes):
+        m = self.m
+        if modes is not None:
+            V = np.asarray(modes[0], dtype=np.float64)
+            mu = np.asarray(modes[1], dtype=np.float64)
+        else:
+            # A Tikhonov (or truncated-SVD) reconstructor makes R D diagonal in the eigenbasis of
+            # DᵀD; anything else falls back to the general path.
+            _, V = _eigh_1thread(self.D.T @ self.D)
+            mu = np.einsum("ij,ij->j", V, self.M @ V)
+        if V.shape != (m, m) or mu.shape != (m,):
+            return None, None
+        ortho = np.abs(V.T @ V - np.eye(m)).max()
+        off = np.abs(V.T @ self.M @ V - np.diag(mu)).max()
+        if ortho > 1e-8 or off > 1e-8 * max(1.0, np.abs(mu).max()):
+            return None, None
+        return V, mu
+
+    @property
+    def has_modes(self) -> bool:
+        """Whether the fast integrator path is available."""
+        return self.V is not None
+
+    def reset(self) -> None:
+        """Flat mirror, no commands in flight."""
+        # hist_[j] = c(t − 1 − j) for the next frame t (j = 0 … d): newest first.
+        self.hist_ = np.zeros((self.d + 1, self.m))
+
+    def applied_from_history(self) -> np.ndarray:
+        """``c_a`` for the next frame from the commands in flight."""
+        d, f = self.d, self.f
+        h = self.hist_
+        return (1.0 - f) * h[d - 1] + f * h[d] if f else h[d - 1].copy()
+
+    @staticmethod
+    def _ready(controller: Controller, m: int) -> None:
+        if not getattr(controller, "_tt_ready", False):
+            controller.reset(m)
+            controller._tt_ready = True
+
+    def run(self, y: np.ndarray, controller: Controller,
+            on_frame: Callable[[int, np.ndarray, np.ndarray], None] | None = None) -> LoopBlock:
+        """Advance ``k`` frames given the reconstructed disturbance ``y (k, m) = R (D x + n)``.
+
+        General path: one ``M c_a`` mat-vec and one controller update per frame. The controller
+        keeps its state between calls (it is reset the first time it is used).
+        """
+        y = np.asarray(y, dtype=np.float64)
+        if y.ndim != 2 or y.shape[1] != self.m:
+            raise TTError(f"disturbance has shape {y.shape}, expected (frames, {self.m})")
+        self._ready(controller, self.m)
+        k, m = y.shape
+        d, f = self.d, self.f
+        cmd = np.empty((k, m))
+        app = np.empty((k, m))
+        h = self.hist_
+        M = self.M
+        for j in range(k):
+            ca = (1.0 - f) * h[d - 1] + f * h[d] if f else h[d - 1]
+            r = y[j] - M @ ca
+            c = controller.update(r, ca)
+            app[j] = ca
+            cmd[j] = c
+            h[1:] = h[:-1]
+            h[0] = c
+            if on_frame is not None:
+                on_frame(j, r, c)
+        return LoopBlock(commands=cmd, _applied=app)
+
+    def run_disturbance(self, x: np.ndarray, noise: np.ndarray,
+                        controller: Controller) -> LoopBlock:
+        """Advance ``k`` frames with disturbance ``x (k, m)`` and slope noise ``noise (k, n_s)``.
+
+        Returns commands, applied shapes and the slopes the WFS measured. An
+        :class:`IntegratorController` on a loop with modes runs mode by mode (``lfilter``);
+        anything else runs :meth:`run`.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        noise = np.asarray(noise, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.m or noise.shape != (x.shape[0], self.D.shape[0]):
+            raise TTError(f"disturbance {x.shape} and noise {noise.shape} must be (frames, "
+                          f"{self.m}) and (frames, {self.D.shape[0]})")
+        self._ready(controller, self.m)
+        if isinstance(controller, IntegratorController) and self.has_modes:
+            return self._integrator_modal(x, noise, controller)
+        s_dist = x @ self.D.T
+        s_dist += noise
+        blk = self.run(s_dist @ self.R.T, controller)
+        s_dist -= blk.applied @ self.D.T
+        blk.slopes = s_dist
+        return blk
+
+    def _integrator_modal(self, x: np.ndarray, noise: np.ndarray,
+                          ctl: IntegratorController) -> LoopBlock:
+        """The integrator mode by mode: ``c̃_j(t) = a c̃_j(t−1) + g (ỹ_j(t) − μ_j c̃_{a,j}(t))``.
+
+        Each mode is an IIR filter ``g / (1 − a z⁻¹ + gμ(1−f) z⁻ᵈ + gμf z⁻ᵈ⁻¹)`` run by
+        ``scipy.signal.lfilter`` over the whole block, its state rebuilt from the commands in
+        flight (so blocks, copies and the general path all continue one another exactly).
+        """
+        from scipy.signal import lfilter
+
+        g, leak = ctl._check()
+        a_leak = 1.0 - leak
+        k, m = x.shape
+        d, f = self.d, self.f
+        V, mu = self.V, self.mu
+        # Work with modes along rows, frames along columns: lfilter then runs on contiguous
+        # rows and every product below is one BLAS call with transposed operands, no copies.
+        xtT = V.T @ x.T                           # x̃ᵀ (m, k)
+        ytT = self._VR @ noise.T                  # ỹᵀ = μ x̃ᵀ + Vᵀ R nᵀ
+        ytT += mu[:, None] * xtT
+        N = d + 1 if f else d
+        A = np.zeros((m, max(N, 1) + 1))
+        A[:, 0] = 1.0
+        A[:, 1] -= a_leak
+        A[:, d] += g * mu * (1.0 - f)
+        if f:
+            A[:, d + 1] += g * mu * f
+        N = A.shape[1] - 1
+        # Past outputs = the commands in flight (newest first); the integrator continues from
+        # the loop's last command.
+        hm = self.hist_ @ V                       # (d + 1, m) modal
+        past = hm[:N]
+        zi = np.zeros((m, N))
+        for q in range(N):
+            zi[:, q] = -np.einsum("ji,ij->j", A[:, q + 1:], past[:N - q])
+        full = np.empty((m, d + 1 + k))           # modal commands, the d + 1 in flight first
+        full[:, :d + 1] = hm[::-1].T
+        b = np.array([g])
+        for j in range(m):
+            full[j, d + 1:], _ = lfilter(b, A[j], ytT[j], zi=zi[j])
+        # Column d + 1 + i is c(t_i): c(t_i − d) is column i + 1, c(t_i − d − 1) column i.
+        if f:
+            appT = (1.0 - f) * full[:, 1:k + 1]
+            appT += f * full[:, 0:k]
+        else:
+            appT = full[:, 1:k + 1]
+        residT = xtT
+        residT -= appT                            # x̃ − c̃_a
+        slopes = residT.T @ self._DV.T
+        slopes += noise
+        cmd = full[:, d + 1:].T @ V.T
+        self.hist_ = full[:, -(d + 1):][:, ::-1].T @ V.T
+        ctl.c_ = cmd[-1].copy() if k else ctl.c_
+        return LoopBlock(commands=cmd, _applied=_Lazy(appT, V), slopes=slopes)
+
+    def copy(self) -> ClosedLoop:
+        """An independent copy (same matrices, same commands in flight)."""
+        new = copy.copy(self)
+        new.hist_ = self.hist_.copy()
+        return new
+
+
+@dataclass
+class ClosedLoopCheck:
+    """EOF inside the loop against what the open-loop POL replay predicted (nm, medians)."""
+
+    eof_closed_loop_nm: float
+    """EOF in the loop, residual seen by the WFS (``R s`` through the influence functions)."""
+    eof_replay_nm: float
+    """Open-loop replay of the same filter on the POL data: ``POL(t + lag) − prediction(t)``."""
+    integrator_closed_loop_nm: float
+    """The integrator in the loop, residual seen by the WFS."""
+    integrator_replay_nm: float
+    """``baselines.Integrator`` replayed on the POL data."""
+    eof_closed_loop_true_nm: float
+    """EOF in the loop, true residual ``x − c_a`` (only an emulator knows it)."""
+    integrator_closed_loop_true_nm: float
+    """Integrator in the loop, true residual."""
+    hold_replay_nm: float
+    """No prediction replayed on the POL data."""
+    latency_frames: float
+    """Latency used for the POL (estimated from the data unless given)."""
+    l: int  # noqa: E741 - the paper's name
+    n: int
+    alpha: float
+    lag: int
+    eval_frames: int
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def gain_closed_loop(self) -> float:
+        """Integrator / EOF residual in the loop (> 1: EOF better)."""
+        return self.integrator_closed_loop_nm / self.eof_closed_loop_nm
+
+    @property
+    def gain_replay(self) -> float:
+        """Integrator / EOF residual in the replay."""
+        return self.integrator_replay_nm / self.eof_replay_nm
+
+    def as_dict(self) -> dict:
+        """Plain numbers for ``--json`` output."""
+        out = {k: getattr(self, k) for k in (
+            "eof_closed_loop_nm", "eof_replay_nm", "integrator_closed_loop_nm",
+            "integrator_replay_nm", "eof_closed_loop_true_nm", "integrator_closed_loop_true_nm",
+            "hold_replay_nm", "latency_frames", "l", "n", "alpha", "lag", "eval_frames")}
+        out["gain_closed_loop"] = self.gain_closed_loop
+        out["gain_replay"] = self.gain_replay
+        out.update(self.extra)
+        return out
+
+
+class LoopPlant(Protocol):
+    """What :func:`closed_loop_check` needs from an emulated system (``sources.bench.Bench``)."""
+
+    loop: ClosedLoop
+
+    def disturbance(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Next ``k`` frames: ``x (k, m)`` disturbance in actuator space, ``n (k, n_s)`` noise."""
+
+    def copy(self) -> LoopPlant:
+        """An independent copy with the same future disturbance."""
+
+
+def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarray], *,
+                      l: int = 60_000, n: int = 5, alpha: float = 1.0, lag: int | None = None,  # noqa: E741
+                      eval_frames: int = 10_000, gain: float = 0.2, leak: float = 0.0,
+                      latency: float | None = None, mix: float = 1.0, block: int = 4096,
+                      quiet: bool = True) -> ClosedLoopCheck:
+    """Train EOF on POL from an integrator run, close the loop with it, compare with the replay.
+
+    Timeline (frames of the plant): the integrator runs frames ``[0, T0)`` with
+    ``T0 = n − 1 + l + lag`` (the training split of ``replay.split`` with ``start = n − 1``:
+    training prediction times ``[n − 1, n − 1 + l)``). From ``T0`` the plant is copied: one copy
+    keeps the integrator, the other switches to EOF, both for ``eval_frames`` frames of the same
+    turbulence and noise. The replay numbers score the integrator run's POL on the same frames.
+
+    Parameters
+    ----------
+    plant : LoopPlant
+        A fresh emulated system (its loop must be at frame 0).
+    rms_nm : callable
+        ``(k, m) actuator-space residuals -> (k,)`` RMS in nm (``pol.DMMetric.rms_nm``).
+    l, n, alpha, lag
+        EOF hyper-parameters (``lag`` default: the loop latency rounded to whole frames).
+    eval_frames : int
+        Frames in the comparison window.
+    gain, leak : float
+        The integrator (the bench's default: gain 0.2).
+    latency : float, optional
+        Latency for the POL; default estimated from the training data (``pol.estimate_latency``).
+    mix : float
+        Prediction fraction of the EOF command (see :class:`PredictiveController`).
+    """
+    from telemetry_tools.control import pol as polmod
+    from telemetry_tools.control.baselines import Hold, Integrator
+    from telemetry_tools.control.eof import EOF
+    from telemetry_tools.progress import Progress
+
+    loop = plant.loop
+    if lag is None:
+        lag = max(1, int(round(loop.latency)))
+    l, n, lag, E = int(l), int(n), int(lag), int(eval_frames)  # noqa: E741
+    if l < 1 or n < 1 or lag < 1 or E < 1:
+        raise TTError(f"closed-loop check needs l, n, lag, eval_frames >= 1, got l={l} n={n} "
+                      f"lag={lag} eval_frames={E}")
+    T0 = n - 1 + l + lag
+    total = T0 + 2 * E
+    m = loop.m
+    R, D = loop.R, loop.D
+
+    integ = IntegratorController(gain, leak)
+    slopes = np.empty((T0 + E, R.shape[1]), dtype=np.float32)
+    cmds = np.empty((T0 + E, m), dtype=np.float32)
+    truth_err = np.empty((E, m))
+    int_wfs = np.empty((E, m))
+    eof_wfs = np.empty((E, m))
+    eof_true = np.empty((E, m))
+
+    def advance(p, ctl, k):
+        x, noise = p.disturbance(k)
+        y = (x @ D.T + noise) @ R.T
+        blk = p.loop.run(y, ctl)
+        s = (x - blk.applied) @ D.T + noise
+        return x, s, blk
+
+    with Progress(total, "closed-loop check", quiet=quiet) as prog:
+        t = 0
+        while t < T0:
+            k = min(block, T0 - t)
+            _, s, blk = advance(plant, integ, k)
+            slopes[t:t + k] = s
+            cmds[t:t + k] = blk.commands
+            t += k
+            prog.update(k)
+        branch = plant.copy()
+        branch_integ = copy.deepcopy(integ)
+        # Integrator branch: the recording continues (its POL is what the replay scores).
+        t = 0
+        while t < E:
+            k = min(block, E - t)
+            x, s, blk = advance(plant, integ, k)
+            slopes[T0 + t:T0 + t + k] = s
+            cmds[T0 + t:T0 + t + k] = blk.commands
+            truth_err[t:t + k] = x - blk.applied
+            int_wfs[t:t + k] = s @ R.T
+            t += k
+            prog.update(k)
+
+        # POL of the integrator run (training and replay), latency from the training part only.
+        train_frames = np.arange(T0, dtype=np.int64)
+        if latency is None:
+            est = polmod.estimate_latency(slopes[:T0], cmds[:T0], R,
+                                          frames=train_frames)
+            latency_used = est.latency
+        else:
+            latency_used = float(latency)
+        frames_all = np.arange(T0 + E, dtype=np.int64)
+        pf, P = polmod.reconstruct(slopes, cmds, R, latency_used, frames=frames_all,
+                                   dtype=np.float64)
+        # POL frames start after the first d + 1 frames; index POL by frame number.
+        off = int(pf[0])
+        if not np.array_equal(pf, np.arange(off, T0 + E)):
+            raise TTError("internal: POL frames of a gap-free run are not contiguous")
+        start = max(n - 1, off + n - 1) - off      # first prediction time, in POL rows
+        train = P[:start - (n - 1) + l + n - 1 + lag] if start == n - 1 else None
+        X = P                                     # rows = frames off … T0 + E − 1
+        t_train0 = start
+        Xtrain = X[t_train0 - n + 1:t_train0 + l + lag]
+        model = EOF(n=n, alpha=alpha, lag=lag).fit(Xtrain)
+        del train
+
+        # Replay on the evaluation window: prediction times t with targets t + lag in
+        # [T0, T0 + E) (frame numbers), i.e. the frames the loops are compared on.
+        p0 = T0 - lag - off                       # POL row of the first prediction time
+        p1 = p0 + E
+        hist = X[p0 - n + 1:p1]
+        pred = model.predict(hist)                # predictions made at rows p0 … p1 − 1
+        if pred.shape[0] != E:
+            raise TTError(f"internal: EOF.predict returned {pred.shape[0]} rows, expected {E}")
+        eof_rep = X[p0 + lag:p1 + lag] - pred
+        int_rep = Integrator(gain=gain, leak=leak, lag=lag).residuals(X, p0, p1)
+        hold_rep = Hold(lag=lag).residuals(X, p0, p1)
+
+        # EOF in the loop, from the state at T0 (same commands in flight, same POL history).
+        d, f = split_latency(latency_used)
+        ctl = PredictiveController(model.filter_, n, mix=mix, gain=gain)
+        ctl.reset(m)
+        ctl._tt_ready = True
+        ctl.prime(X[T0 - off - n:T0 - off], last_command=branch_integ.c_)
+        t = 0
+        while t < E:
+            k = min(block, E - t)
+            x, s, blk = advance(branch, ctl, k)
+            eof_wfs[t:t + k] = s @ R.T
+            eof_true[t:t + k] = x - blk.applied
+            t += k
+            prog.update(k)
+
+    def med(a):
+        return float(np.median(rms_nm(a)))
+
+    return ClosedLoopCheck(
+        eof_closed_loop_nm=med(eof_wfs), eof_replay_nm=med(eof_rep),
+        integrator_closed_loop_nm=med(int_wfs), integrator_replay_nm=med(int_rep),
+        eof_closed_loop_true_nm=med(eof_true), integrator_closed_loop_true_nm=med(truth_err),
+        hold_replay_nm=med(hold_rep), latency_frames=float(latency_used), l=l, n=n,
+        alpha=float(alpha), lag=lag, eval_frames=E,
+        extra={"eof_rank": int(getattr(model, "rank_", -1)),
+               "loop_latency_frames": float(loop.latency),
+               "pol_latency_split": [d, f]})
