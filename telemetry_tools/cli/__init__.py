@@ -36,6 +36,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Show defaults, except where the help already says it or there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is None or action.default is False or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def add_common(p: argparse.ArgumentParser, json_flag: bool = True, force: bool = False) -> None:
     """Options every command shares."""
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar on stderr")

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.cli import add_common
-from telemetry_tools.cli.grid import HelpFormatter, add_search_data_options
+from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli.grid import add_search_data_options
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -8,17 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from telemetry_tools.cli import add_common
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Show defaults, except where the help already says it or there is none to show."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        if action.default is None or action.default is False or "default" in text:
-            return text
-        return super()._get_help_string(action)
+from telemetry_tools.cli import HelpFormatter, add_common
 
 
 def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,

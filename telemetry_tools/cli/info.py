@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from telemetry_tools.cli import add_common
+from telemetry_tools.cli import HelpFormatter, add_common
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -16,7 +16,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "duration, frame rate, provenance (scenario and seed, or source file and SHA-256) and "
         "attachments. Every chunk and CRC is checked unless --no-verify is given; a damaged log "
         "is reported with the `tt recover` command that rescues it.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("log", nargs="?", default="telemetry.mcap", help="MCAP log")
     p.add_argument("--no-verify", action="store_true",
                    help="skip the full integrity check (read the summary only)")

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from telemetry_tools.cli import add_common
+from telemetry_tools.cli import HelpFormatter, add_common
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(frames, ny, nx) pupil maps (OPD) or (frames, m) vectors. Without SOURCE the default "
         "scenario shipped with the package (D/r0 = 100, one 10 m/s layer, 24 px, 1 kHz, lag 2, "
         "70 000 frames) is simulated. The log appears under OUT only when complete.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("source", nargs="?", default=None,
                    help="scenario .toml, AOT .fits or array file (default: the shipped default "
                    "scenario)")
@@ -55,7 +55,8 @@ def _source_kind(source: Path) -> str:
         return "scenario"
     if any(name.endswith(s) for s in FITS_SUFFIXES) and _member is None and path.exists():
         try:
-            from telemetry_tools.sources import aot
+            # (not ``from ... import aot``: without the module that raises a plain ImportError)
+            import telemetry_tools.sources.aot as aot
         except ModuleNotFoundError as exc:
             if exc.name != "telemetry_tools.sources.aot":
                 raise

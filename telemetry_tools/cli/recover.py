@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from telemetry_tools.cli import add_common
+from telemetry_tools.cli import HelpFormatter, add_common
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -16,7 +16,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "that decompresses and passes its CRC, with the schemas, channels, metadata and "
         "attachments, and write them into a new, complete log. Prints what was lost: chunks, "
         "byte ranges and missing frame ranges per channel.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("log", help="damaged MCAP log")
     p.add_argument("-o", "--output", default=None,
                    help="new log (default: LOG with .recovered.mcap)")

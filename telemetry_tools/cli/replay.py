@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from telemetry_tools.cli import add_common
+from telemetry_tools.cli import HelpFormatter, add_common
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -15,7 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Train an EOF predictive filter on frames [start-n+1, start+l+lag) of a log "
         "and score it, the no-prediction hold and an integrator on the frames after them "
         "(median / mean / p90 of the per-frame residual RMS over the pupil, nm, piston removed).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("log", nargs="?", default="telemetry.mcap", help="MCAP log to replay")
     p.add_argument("--l", type=int, default=60000, help="training length: number of histories")
     p.add_argument("--n", type=int, default=5, help="history length: frames per history")
