@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -104,7 +105,8 @@ class ArraySource:
             except (OSError, ValueError) as exc:
                 raise TTError(f"cannot read frames {a}-{a + block - 1} of {self.label}: "
                               f"{exc}") from None
-            out = raw.astype(np.float32)  # cast (and byte-swap big-endian FITS) in one go
+            with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
+                out = raw.astype(np.float32)  # cast (and byte-swap big-endian FITS) in one go
             bad = ~np.isfinite(out.reshape(out.shape[0], -1)).all(axis=1)
             if bad.any():
                 j = int(np.flatnonzero(bad)[0])
@@ -164,9 +166,22 @@ def open_array(spec: str | os.PathLike[str]) -> ArraySource:
                   ".fits or .h5")
 
 
+def _check_magic(path: Path, magic: bytes, what: str) -> None:
+    # numpy reads a file of the wrong kind as a pickle and then talks about pickles; say what it is
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(magic))
+    except OSError as exc:
+        raise TTError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if head != magic:
+        raise TTError(f"cannot read {path} as {what}: it does not start like one (not a {what} "
+                      "file, or damaged)")
+
+
 def _open_npy(path: Path, member: str | None) -> ArraySource:
     if member:
         raise TTError(f"{path}: a .npy file holds one array; drop ':{member}'")
+    _check_magic(path, b"\x93NUMPY", ".npy")
     try:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
@@ -177,6 +192,7 @@ def _open_npy(path: Path, member: str | None) -> ArraySource:
 def _open_npz(path: Path, member: str | None) -> ArraySource:
     import zipfile
 
+    _check_magic(path, b"PK", ".npz")
     try:
         npz = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
@@ -204,10 +220,22 @@ def _open_npz(path: Path, member: str | None) -> ArraySource:
 def _open_fits(path: Path, member: str | None) -> ArraySource:
     from astropy.io import fits
 
-    try:
-        hdul = fits.open(path, memmap=True)
-    except (OSError, ValueError, TypeError) as exc:
-        raise TTError(f"cannot read {path} as FITS: {exc}") from None
+    # astropy warns (on stderr) about a truncated file and then fails on the data; catch both
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            hdul = fits.open(path, memmap=True)
+        except (OSError, ValueError, TypeError) as exc:
+            raise TTError(f"cannot read {path} as FITS: {exc}") from None
+        try:
+            return _fits_source(path, member, hdul)
+        except (OSError, ValueError, TypeError) as exc:  # (_fits_source closed the file)
+            trunc = any("truncated" in str(w.message) for w in caught)
+            raise TTError(f"cannot read {path} as FITS: "
+                          f"{'the file is truncated' if trunc else exc}") from None
+
+
+def _fits_source(path: Path, member: str | None, hdul: Any) -> ArraySource:
     try:
         if member is not None:
             key: Any = int(member) if member.lstrip("-").isdigit() else member
@@ -330,7 +358,8 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
             "wavelength_nm": "500.0", "diameter_m": "", "lag_frames": "",
             "n_pix": str(fs[0]) if src.kind == "image" and fs[0] == fs[1] else "",
             "obstruction": "", "source": "array", "scenario_toml": "", "seed": "",
-            "source_file": os.path.basename(src.label), "source_sha256": sha,
+            "source_file": src.path.name + (f":{src.member}" if src.member else ""),
+            "source_sha256": sha,
             "created_by": f"telemetry_tools {__version__}", "frames": str(src.n_frames),
             "source_dtype": str(src.dtype), "source_shape": ",".join(map(str, src.shape)),
         }
