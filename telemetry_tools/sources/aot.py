@@ -196,33 +196,50 @@ def _readable_copy(path: Path, drop: list[str]) -> Iterator[Path]:
 
 def _read_system(path: Path) -> tuple[Any, list[str]]:
     """``aotpy.AOSystem`` of ``path`` and the reader's warnings; TTError on unreadable files."""
-    import aotpy
-    from aotpy.io.fits._file import AOTVerificationException
-
     notes: list[str] = []
-    try:
-        drop = _unreferenced_images(path)
-    except OSError as exc:
-        raise TTError(f"cannot read {path.name} as FITS: {exc}") from None
-    if drop:
-        notes.append(f"left out {len(drop)} image HDU(s) that nothing references: "
-                     f"{', '.join(drop[:5])}")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        with _readable_copy(path, drop) as readable:
+        try:
+            system = _aotpy_read(path, path)
+        except _StrayImages:
+            # aotpy crashes on a named image HDU that nothing references; scanning for them
+            # costs a pass over every table, so it is done only when the reader has failed
             try:
-                system = aotpy.AOSystem.read_from_file(
-                    readable, file_type="fits", externals="enforce",
-                    externals_directory=str(path.parent))
-            except AOTVerificationException as exc:
-                raise TTError(f"{path.name} is not a valid AOT file: "
-                              f"{_one_line(exc)}") from None
-            except (ValueError, KeyError, TypeError, OSError, IndexError) as exc:
-                raise TTError(f"aotpy cannot read {path.name}: {_one_line(exc)}") from None
+                drop = _unreferenced_images(path)
+            except OSError as exc:
+                raise TTError(f"cannot read {path.name} as FITS: {exc}") from None
+            if not drop:
+                raise TTError(f"aotpy cannot read {path.name}: an image HDU it cannot "
+                              "place") from None
+            notes.append(f"left out {len(drop)} image HDU(s) that nothing references: "
+                         f"{', '.join(drop[:5])}")
+            with _readable_copy(path, drop) as readable:
+                system = _aotpy_read(readable, path)
     for w in caught:
         if issubclass(w.category, UserWarning):
             notes.append(_one_line(w.message))
     return system, notes
+
+
+class _StrayImages(Exception):
+    pass
+
+
+def _aotpy_read(readable: Path, path: Path) -> Any:
+    import aotpy
+    from aotpy.io.fits._file import AOTVerificationException
+
+    try:
+        return aotpy.AOSystem.read_from_file(readable, file_type="fits", externals="enforce",
+                                             externals_directory=str(path.parent))
+    except AOTVerificationException as exc:
+        raise TTError(f"{path.name} is not a valid AOT file: {_one_line(exc)}") from None
+    except ValueError as exc:
+        if "can only append an HDU" in str(exc):
+            raise _StrayImages() from None
+        raise TTError(f"aotpy cannot read {path.name}: {_one_line(exc)}") from None
+    except (KeyError, TypeError, OSError, IndexError) as exc:
+        raise TTError(f"aotpy cannot read {path.name}: {_one_line(exc)}") from None
 
 
 def _one_line(obj: object) -> str:
@@ -564,16 +581,36 @@ def ingest_aot(path: str | os.PathLike[str], writer: Any, quiet: bool = True) ->
     them) ``atmosphere``. Dropped frames (gaps in the frame numbers, or in the time stamps when
     there are no frame numbers) stay gaps in the log, which ``tt info`` lists.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
+    p = Path(path)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        # hashlib releases the GIL: the file is hashed while aotpy reads it and the log is written
+        sha = pool.submit(file_sha256, p)
+        aot = read_aot(p)
+        meta = _ingest_streams(p, aot, writer, quiet)
+        meta["source_sha256"] = sha.result()
+    writer.add_metadata("telemetry_tools", meta)
+    writer.add_metadata("aot", _aot_record(aot))
+    if aot.atmosphere:
+        writer.add_metadata("atmosphere", aot.atmosphere)
+    if aot.notes and not quiet:
+        more = f" (+{len(aot.notes) - 1} more, see the log's aot metadata)" \
+            if len(aot.notes) > 1 else ""
+        print(f"tt ingest: note: {p.name}: {aot.notes[0]}{more}", file=sys.stderr)
+    return meta
+
+
+def _ingest_streams(p: Path, aot: AOTLoop, writer: Any, quiet: bool) -> dict[str, str]:
+    """Attachments, channels and frames of ``aot`` into ``writer``; the top metadata record."""
     from telemetry_tools import __version__
     from telemetry_tools.log.schemas import schema_version
     from telemetry_tools.progress import Progress
 
-    p = Path(path)
-    aot = read_aot(p)
     rate = aot.rate_hz
     meta = {
         "schema_version": schema_version(), "rate_hz": repr(rate), "units": aot.command_units,
-        "source": "aot", "source_file": p.name, "source_sha256": file_sha256(p),
+        "source": "aot", "source_file": p.name, "source_sha256": "",
         "created_by": f"telemetry_tools {__version__}", "loop": {True: "closed",
                                                                   False: "open"}.get(
             aot.closed, "unknown"),
@@ -590,19 +627,6 @@ def ingest_aot(path: str | os.PathLike[str], writer: Any, quiet: bool = True) ->
         meta["wavelength_nm"] = repr(float(aot.atmosphere["wavelength_m"]) * 1e9)
     if "pupil_mask.npy" in aot.arrays:
         meta["n_pix"] = str(aot.arrays["pupil_mask.npy"].shape[0])
-    aot_meta = dict(aot.system)
-    aot_meta.update({
-        "rate_source": aot.rate_source, "wfs_dimensions": str(aot.dimensions),
-        "n_subapertures": str(aot.n_subapertures), "n_slopes": str(aot.n_slopes),
-        "n_actuators": str(aot.n_actuators), "slope_units": aot.slope_units,
-        "command_units": aot.command_units, "slope_dtype": aot.slopes.dtype.str,
-        "command_dtype": aot.commands.dtype.str,
-        "slope_time_origin": "unix" if aot.slope_times_ns is not None else "first frame",
-        "notes": json.dumps(aot.notes[:20]),
-    })
-    if aot.delay_frames is not None:
-        aot_meta["loop_delay_frames"] = repr(aot.delay_frames)
-
     for name, arr in aot.arrays.items():
         writer.add_array_attachment(name, arr)
     writer.add_vector_channel(SLOPES, aot.n_slopes, units=aot.slope_units,
@@ -621,15 +645,24 @@ def ingest_aot(path: str | os.PathLike[str], writer: Any, quiet: bool = True) ->
                 j = min(i + _BLOCK, data.shape[0])
                 writer.write(topic, frames[i:j], times[i:j], data[i:j])
                 bar.update(j - i)
-    writer.add_metadata("telemetry_tools", meta)
-    writer.add_metadata("aot", aot_meta)
-    if aot.atmosphere:
-        writer.add_metadata("atmosphere", aot.atmosphere)
-    if aot.notes and not quiet:
-        more = f" (+{len(aot.notes) - 1} more, see the log's aot metadata)" \
-            if len(aot.notes) > 1 else ""
-        print(f"tt ingest: note: {p.name}: {aot.notes[0]}{more}", file=sys.stderr)
     return meta
+
+
+def _aot_record(aot: AOTLoop) -> dict[str, str]:
+    """The ``aot`` metadata record: what identifies the loop in the file, and how it was read."""
+    aot_meta = dict(aot.system)
+    aot_meta.update({
+        "rate_source": aot.rate_source, "wfs_dimensions": str(aot.dimensions),
+        "n_subapertures": str(aot.n_subapertures), "n_slopes": str(aot.n_slopes),
+        "n_actuators": str(aot.n_actuators), "slope_units": aot.slope_units,
+        "command_units": aot.command_units, "slope_dtype": aot.slopes.dtype.str,
+        "command_dtype": aot.commands.dtype.str,
+        "slope_time_origin": "unix" if aot.slope_times_ns is not None else "first frame",
+        "notes": json.dumps(aot.notes[:20]),
+    })
+    if aot.delay_frames is not None:
+        aot_meta["loop_delay_frames"] = repr(aot.delay_frames)
+    return aot_meta
 
 
 # ---------------------------------------------------------------------------- export
