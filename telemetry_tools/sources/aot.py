@@ -276,7 +276,8 @@ def seconds_to_ns(ts: np.ndarray) -> np.ndarray:
 
 
 def ns_to_seconds(ns: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`seconds_to_ns` (exact for every float64 Unix time it produced)."""
+    """Inverse of :func:`seconds_to_ns`: gives back the very float64 for present-day Unix times
+    (their float64 step, ~240 ns, is far above the 0.5 ns rounding)."""
     ns = np.asarray(ns, dtype=np.int64)
     return (ns // _NS).astype(np.float64) + (ns % _NS) / 1e9
 
