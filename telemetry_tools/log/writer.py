@@ -52,7 +52,8 @@ def compress(kind: str, data: bytes | bytearray, level: int | None = None) -> by
     if kind == "zstd":
         import zstandard
 
-        return zstandard.ZstdCompressor(level=3 if level is None else level, write_checksum=True,
+        # level 1: float32 maps compress no better at 3 (sizes within 0.3 %) and twice as fast
+        return zstandard.ZstdCompressor(level=1 if level is None else level, write_checksum=True,
                                         write_content_size=True).compress(data)
     if kind == "lz4":
         import lz4.frame
@@ -94,7 +95,7 @@ class LogWriter:
     chunk_size : int
         Uncompressed bytes per chunk (seek granularity; ~1 MiB is a good trade-off).
     level : int, optional
-        Compression level (zstd default 3, lz4 default 0).
+        Compression level (zstd default 1, lz4 default 0).
     threads : int
         Compression worker threads (0 = compress in the calling thread).
 

@@ -1,0 +1,181 @@
+"""MCAP telemetry log speed: write / read MB/s per compression against np.save / np.load of the
+same frames, seeking a 100-frame range, and ``tt ingest`` of the default scenario end to end.
+
+Frames are simulated once (float32 OPD maps, zeros outside the pupil) and held in memory; every
+writer writes them to a file in one temporary folder (page cache, no fsync, the same for np.save).
+MB/s counts raw frame bytes (frames x ny x nx x 4) per second, so the rows compare directly.
+Reads are of the file just written (warm page cache) and return the same float32 array.
+
+- ``read``: ``LogReader.read`` of every frame; ``read+crc``: the same with CRC validation;
+- ``seek 100``: open the log and read frames [T/2, T/2 + 100) through the chunk index (median of
+  20), against slicing a memory-mapped .npy;
+- ``tt ingest``: the console command in a fresh process, default scenario (70 000 frames of
+  24 x 24), the ``<= 10 s`` target on 2 cores; with its parts (simulate alone, write alone).
+
+    python benchmarks/bench_log.py
+    python benchmarks/bench_log.py --quick      # fewer frames, no end-to-end ingest
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def frames_for(n_pix: int, count: int) -> np.ndarray:
+    from telemetry_tools.sources.atmosphere import Layer
+    from telemetry_tools.sources.simulate import Scenario, simulate
+
+    sc = Scenario(layers=(Layer(r0=0.1, speed=10.0),), n_pix=n_pix, frames=count, seed=2)
+    return np.concatenate(list(simulate(sc, block=5000)))
+
+
+def write_mcap(path: Path, x: np.ndarray, compression: str) -> float:
+    from telemetry_tools.log.writer import write_log
+
+    t = time.perf_counter()
+    with write_log(path, force=True, compression=compression) as w:
+        w.add_metadata("telemetry_tools", {"rate_hz": "1000.0", "units": "nm"})
+        w.add_image_channel("/wfs/phase", x.shape[1], x.shape[2], frames_expected=len(x))
+        for a in range(0, len(x), 4096):
+            fr = np.arange(a, min(a + 4096, len(x)), dtype=np.int64)
+            w.write("/wfs/phase", fr, fr * 1_000_000, x[a:a + 4096])
+    return time.perf_counter() - t
+
+
+def read_mcap(path: Path, validate: bool) -> tuple[float, np.ndarray]:
+    from telemetry_tools.log.reader import LogReader
+
+    t = time.perf_counter()
+    with LogReader(path, validate_crcs=validate) as r:
+        data = r.read("/wfs/phase").data
+    return time.perf_counter() - t, data
+
+
+def seek_mcap(path: Path, start: int, reps: int = 20) -> float:
+    from telemetry_tools.log.reader import LogReader
+
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        with LogReader(path) as r:
+            b = r.read("/wfs/phase", start, start + 100)
+        times.append(time.perf_counter() - t)
+        assert b.frames[0] == start and len(b) == 100
+    return statistics.median(times)
+
+
+def seek_npy(path: Path, start: int, reps: int = 20) -> float:
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a = np.array(np.load(path, mmap_mode="r")[start:start + 100])
+        times.append(time.perf_counter() - t)
+        assert a.shape[0] == 100
+    return statistics.median(times)
+
+
+def table_for(n_pix: int, count: int, folder: Path) -> None:
+    x = frames_for(n_pix, count)
+    raw_mb = x.nbytes / 1e6
+    print(f"\n## {count:,} frames of {n_pix} x {n_pix} float32 ({raw_mb:,.0f} MB raw)")
+    header = (f"{'format':<10} {'file MB':>8} {'ratio':>6} {'write s':>8} {'write MB/s':>11} "
+              f"{'read s':>7} {'read MB/s':>10} {'read+crc s':>11} {'seek 100 ms':>12}")
+    print(header)
+    print("-" * len(header))
+    mid = count // 2
+    npy = folder / "frames.npy"
+    t = time.perf_counter()
+    np.save(npy, x)
+    w_np = time.perf_counter() - t
+    t = time.perf_counter()
+    back = np.load(npy)
+    r_np = time.perf_counter() - t
+    assert np.array_equal(back, x)
+    del back
+    s_np = seek_npy(npy, mid)
+    npy_mb = npy.stat().st_size / 1e6
+    for comp in ("zstd", "lz4", "none"):
+        path = folder / f"frames_{comp}.mcap"
+        w = min(write_mcap(path, x, comp) for _ in range(2))
+        r, data = read_mcap(path, False)
+        r = min(r, read_mcap(path, False)[0])
+        assert np.array_equal(data.reshape(x.shape).view(np.uint32), x.view(np.uint32))
+        del data
+        rc, _ = read_mcap(path, True)
+        s = seek_mcap(path, mid)
+        mb = path.stat().st_size / 1e6
+        print(f"{'mcap ' + comp:<10} {mb:>8,.1f} {mb / raw_mb:>6.2f} {w:>8.3f} "
+              f"{raw_mb / w:>11,.0f} {r:>7.3f} {raw_mb / r:>10,.0f} {rc:>11.3f} "
+              f"{s * 1e3:>12.2f}")
+        path.unlink()
+    print(f"{'np.save':<10} {npy_mb:>8,.1f} {npy_mb / raw_mb:>6.2f} {w_np:>8.3f} "
+          f"{raw_mb / w_np:>11,.0f} {r_np:>7.3f} {raw_mb / r_np:>10,.0f} {'-':>11} "
+          f"{s_np * 1e3:>12.2f}")
+    npy.unlink()
+
+
+def ingest_table(folder: Path) -> None:
+    from telemetry_tools.sources.simulate import default_scenario_path, load_scenario, simulate
+
+    sc = load_scenario(default_scenario_path())
+    t = time.perf_counter()
+    x = np.concatenate(list(simulate(sc)))
+    sim = time.perf_counter() - t
+    write = min(write_mcap(folder / "w.mcap", x, "zstd") for _ in range(2))
+    del x
+    out = folder / "telemetry.mcap"
+    env = dict(os.environ, RERUN_ANALYTICS="off")
+    walls = []
+    for _ in range(3):
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "telemetry_tools", "ingest", "-o", str(out),
+                        "--force", "-q"], check=True, env=env, cwd=folder)
+        walls.append(time.perf_counter() - t)
+    size = out.stat().st_size / 1e6
+    print(f"\n## tt ingest, default scenario ({sc.frames:,} frames of {sc.n_pix} x {sc.n_pix}, "
+          f"zstd), {os.cpu_count()} cores")
+    header = f"{'step':<44} {'s':>7}"
+    print(header)
+    print("-" * len(header))
+    print(f"{'simulate alone (in process)':<44} {sim:>7.2f}")
+    print(f"{'write alone (in process, frames in memory)':<44} {write:>7.2f}")
+    print(f"{'tt ingest (fresh process, best of 3)':<44} {min(walls):>7.2f}")
+    print(f"{'tt ingest (fresh process, worst of 3)':<44} {max(walls):>7.2f}")
+    print(f"# {size:,.1f} MB written; target <= 10 s: "
+          f"{'met' if max(walls) <= 10 else 'NOT met'} ({10 / min(walls):.1f}x margin)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer frames, no end-to-end ingest")
+    args = ap.parse_args()
+    import mcap
+
+    from telemetry_tools import __version__
+
+    print(f"# MCAP log: telemetry_tools {__version__}, mcap {getattr(mcap, '__version__', '?')}, "
+          f"numpy {np.__version__}; MB/s of raw float32 frame bytes; warm page cache")
+    folder = Path(tempfile.mkdtemp(prefix="tt-bench-log-"))
+    try:
+        if args.quick:
+            table_for(24, 10_000, folder)
+        else:
+            table_for(24, 70_000, folder)
+            table_for(48, 20_000, folder)
+            ingest_table(folder)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
