@@ -9,8 +9,9 @@ folder unless ``--log`` is given) it scores the 12 × 10 grid l = 5 000…60 000
 three ways:
 
 1. the grid: one streaming pass of lag covariances with a checkpoint at every l, one Cholesky
-   factor per l serving every n, the evaluation frames scored for all n together
-   (:class:`telemetry_tools.search.scorer.EOFScorer`);
+   factor per l serving every n, the evaluation frames scored for all n in one pass over them
+   (running sums over ``z = L⁻¹ h`` or explicit filters, whichever needs fewer flops:
+   :func:`telemetry_tools.control.eof.score_costs`) (:class:`telemetry_tools.search.scorer.EOFScorer`);
 2. its single largest cell (l = 60 000, n = 10) through the same numerics on its own
    (:func:`telemetry_tools.control.eof.residual_rms`) — the grid's time over this is how many
    "largest cells" the whole grid costs;
@@ -92,8 +93,23 @@ def naive_counts(m: int, l: int, n: int, E: int) -> dict[str, float]:  # noqa: E
             "predict": 2.0 * m * N * E}
 
 
-def grid_counts(m: int, ls: tuple[int, ...], n_max: int, lag: int, E: int) -> dict[str, float]:
+def score_counts(m: int, ns: tuple[int, ...], E: int, nl: int = 1) -> dict[str, float]:
+    """Flops of scoring E frames for every n in ns, ``nl`` times, in the scheme the code picks."""
+    from telemetry_tools.control.eof import score_costs
+
+    c = score_costs(m, ns, E)
+    top = m * max(ns)
+    if c["filters"] < c["running"]:
+        return {"F_n = G_n L_n⁻¹, each n (per l)": nl * sum(float(m) * (m * n) ** 2 for n in ns),
+                "F_n h_n, eval, each n (per l)": nl * sum(2.0 * m * m * n * E for n in ns)}
+    return {"z = L⁻¹ h, eval (per l)": nl * float(top) * top * E,
+            "Σ_b G_b z_b, all n (per l)": nl * 2.0 * m * top * E}
+
+
+def grid_counts(m: int, ls: tuple[int, ...], ns: tuple[int, ...], lag: int,
+                E: int) -> dict[str, float]:
     """Expected flops of the shared path."""
+    n_max = max(ns)
     K = n_max - 1 + lag
     N = m * n_max
     frames = max(ls) + K
@@ -101,8 +117,7 @@ def grid_counts(m: int, ls: tuple[int, ...], n_max: int, lag: int, E: int) -> di
             "assemble D Dᵀ (per l)": len(ls) * n_max * (n_max + 1) / 2 * 2.0 * (lag + n_max) * m * m,
             "Cholesky (per l)": len(ls) * N ** 3 / 3.0,
             "G = P Dᵀ L⁻ᵀ (per l)": len(ls) * float(m) * N * N,
-            "z = L⁻¹ h, eval (per l)": len(ls) * float(N) * N * E,
-            "Σ_b G_b z_b, all n (per l)": len(ls) * 2.0 * m * N * E}
+            **score_counts(m, ns, E, len(ls))}
 
 
 def main() -> None:
@@ -169,7 +184,7 @@ def main() -> None:
         measured.append(((l, n), st, float(np.median(r)), g.median))
 
     # -- tables ----------------------------------------------------------------------------------
-    gc = grid_counts(m, L_VALUES, max(N_VALUES), lag, E)
+    gc = grid_counts(m, L_VALUES, N_VALUES, lag, E)
     total_grid_flops = sum(gc.values())
     print("shared path, expected work:")
     for k, v in gc.items():
@@ -182,8 +197,8 @@ def main() -> None:
     acc, scr = sc.timings_["accumulate"], sc.timings_["score"]
     print(f"{'  of which the streaming pass':<44}{acc:>10.1f}")
     print(f"{f'  of which factor + score ({len(L_VALUES)} l)':<44}{scr:>10.1f}")
-    big_flops = (gc["stream lag covariances"] + (gc["Cholesky (per l)"] + gc["G = P Dᵀ L⁻ᵀ (per l)"]
-                 + gc["z = L⁻¹ h, eval (per l)"]) / len(L_VALUES) + 2.0 * m * m * max(N_VALUES) * E)
+    big_flops = (gc["stream lag covariances"] + (gc["Cholesky (per l)"] + gc["G = P Dᵀ L⁻ᵀ (per l)"])
+                 / len(L_VALUES) + sum(score_counts(m, (max(N_VALUES),), E).values()))
     print(f"{f'largest cell alone (l={max(L_VALUES)}, n={max(N_VALUES)})':<44}{t_big:>10.1f}{big_flops:>16.3g}"
           f"{big_flops / t_big / 1e9:>8.1f}")
     print(f"{'grid time / largest cell time':<44}{t_grid / t_big:>10.2f}"

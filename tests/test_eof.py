@@ -133,6 +133,22 @@ def test_every_n_from_one_factor_equals_separate_fits():
         assert ranks[n] == pytest.approx(np.sum(lam / (lam + alpha)), rel=1e-9)
     # the running-sum scoring really differs between n (prediction improves with history)
     assert np.median(scores[2]) < 0.95 * np.median(scores[1])
+    # both scoring schemes (running sums over z = L⁻¹h, explicit filters) agree, for all n,
+    # for a subset of n, and for the increment target
+    for ns in (None, [2, 4], [3]):
+        a = ff.residual_rms(X, t0, E, ns, chunk=128, scheme="running")
+        b = ff.residual_rms(X, t0, E, ns, chunk=97, scheme="filters")
+        assert sorted(a) == sorted(b) == sorted(ns or range(1, n_max + 1))
+        for n in a:
+            np.testing.assert_allclose(b[n], a[n], rtol=1e-9)
+            np.testing.assert_allclose(b[n], scores[n], rtol=1e-9)
+    inc = FactoredFilters(normal_equations(X, n_max, lag, start, l, "increment"), alpha)
+    a = inc.residual_rms(X, t0, E, scheme="running")
+    b = inc.residual_rms(X, t0, E, scheme="filters")
+    for n in a:
+        np.testing.assert_allclose(b[n], a[n], rtol=1e-9)
+    with pytest.raises(TTError, match="scheme"):
+        ff.residual_rms(X, t0, E, scheme="fast")
 
 
 def test_residual_rms_equals_a_single_fit_on_frozen_flow():

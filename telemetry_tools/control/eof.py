@@ -24,9 +24,13 @@ Public API
 - :class:`FactoredFilters` ``(equations, alpha)``: one Cholesky factor ``L`` of the ``n_max``
   system serves every ``n ≤ n_max`` (the factor of a leading block is the leading block of the
   factor; ``G = (P Dᵀ) L⁻ᵀ`` has leading columns equal to the smaller problem's).
-  ``filter(n)``, ``rank(ns)``, ``residual_rms(frames, t0, E, ns)`` → ``{n: (E,)}``: the prediction
-  for every ``n`` is a running sum over history blocks, ``F_n h = Σ_{b<n} G_b z_b`` with
-  ``z = L⁻¹ h_{n_max}``, so the evaluation frames are scored for all ``n`` in one pass.
+  ``filter(n)``, ``rank(ns)``, ``residual_rms(frames, t0, E, ns)`` → ``{n: (E,)}``, the
+  evaluation frames scored for every ``n`` in one pass over them, by whichever of two exact
+  schemes costs less (:func:`score_costs`): a running sum over history blocks,
+  ``F_n h = Σ_{b<n} G_b z_b`` with ``z = L⁻¹ h_{n_max}`` (``N²·E`` in a triangular solve plus
+  ``2·m·N·E``), or explicit filters (``m·N_n²`` each) applied by one GEMM per ``n``
+  (``2·m·N_n·E``) — the second wins for a few ``n`` (annealing, single cells) and for a whole
+  grid when ``N ≪ E``.
 - :class:`EigenFilters` ``(equations)``: one eigen-decomposition serves many α for one ``(l, n)``
   (``filter(alpha)``, ``residual_rms(frames, t0, E, alphas)``). It costs ≈ 7× a Cholesky solve
   once, then ``2·m·N²`` per filter (or ``2·m·N·E`` per scored α); it pays from ≈ 14 α values
@@ -68,6 +72,22 @@ from telemetry_tools.errors import TTError
 #: Up to this ``N`` :class:`EOF` computes the whole spectrum of ``D Dᵀ`` (exact extremes).
 SPECTRUM_EXACT_MAX = 2_000
 _SCORE_CHUNK = 1024
+#: Measured rate of a triangular solve with many right-hand sides over a GEMM of the same flops
+#: (OpenBLAS 0.3.31, 2 cores: ≈ 38 vs 52 GF/s); weights the two scoring schemes' flop counts.
+TRSM_SLOWDOWN = 1.35
+
+
+def score_costs(m: int, ns: Sequence[int], E: int) -> dict[str, float]:
+    """GEMM-equivalent flops of scoring ``E`` frames for every ``n`` in ``ns`` by each scheme.
+
+    ``"running"``: ``z = L⁻¹ h`` (``N_top²·E`` triangular) then ``Σ_b G_b z_b``
+    (``2·m·N_top·E``); ``"filters"``: ``F_n = G_n L_n⁻¹`` (``m·N_n²`` triangular) then
+    ``F_n h`` (``2·m·N_n·E``) for each ``n``.
+    """
+    top = m * max(ns)
+    running = TRSM_SLOWDOWN * top * top * E + 2.0 * m * top * E
+    filters = sum(TRSM_SLOWDOWN * m * (m * n) ** 2 + 2.0 * m * (m * n) * E for n in ns)
+    return {"running": running, "filters": filters}
 
 
 def parse_alpha(value: float | int | str) -> tuple[float, bool]:
@@ -217,13 +237,17 @@ class FactoredFilters:
             raise TTError(f"n = {n} is outside 1 … {self.n_max} for these filters")
 
     def residual_rms(self, frames: np.ndarray, t0: int, E: int | None = None,
-                     ns: Sequence[int] | None = None,
-                     chunk: int = _SCORE_CHUNK) -> dict[int, np.ndarray]:
+                     ns: Sequence[int] | None = None, chunk: int = _SCORE_CHUNK,
+                     scheme: str = "auto") -> dict[int, np.ndarray]:
         """Per-frame residual RMS (piston removed) for prediction times ``[t0, t0 + E)``.
 
         ``frames`` is the whole array (absolute indexing); targets are ``t + lag``. Returns
-        ``{n: (E,)}`` for every ``n`` in ``ns`` (default ``1 … n_max``).
+        ``{n: (E,)}`` for every ``n`` in ``ns`` (default ``1 … n_max``). ``scheme`` is
+        ``"running"``, ``"filters"`` or ``"auto"`` (the cheaper by :func:`score_costs`); both
+        give the same numbers to rounding.
         """
+        if scheme not in ("auto", "running", "filters"):
+            raise TTError(f"scheme must be 'auto', 'running' or 'filters', got {scheme!r}")
         from scipy.linalg import blas
 
         from telemetry_tools.control.linalg import blas_guard
@@ -238,6 +262,12 @@ class FactoredFilters:
         x, E = _eval_window(frames, t0, E, self.n_max, lag)
         k = m * nmax
         out = {n: np.empty(E) for n in ns}
+        if scheme == "auto":
+            cost = score_costs(m, ns, E)
+            scheme = "filters" if cost["filters"] < cost["running"] else "running"
+        if scheme == "filters":
+            self._score_with_filters(x, t0, E, ns, out, chunk)
+            return out
         L = self.L if nmax == self.n_max else self.L[:k, :k]
         if nmax != self.n_max:
             L = np.array(L, order="F")  # trsm needs a contiguous factor
@@ -259,6 +289,29 @@ class FactoredFilters:
                 if b + 1 in out:
                     out[b + 1][c0 - t0:c1 - t0] = _rms(R)
         return out
+
+
+    def _score_with_filters(self, x: np.ndarray, t0: int, E: int, ns: list[int],
+                            out: dict[int, np.ndarray], chunk: int) -> None:
+        """Explicit filters, one GEMM per ``n`` over the shared history rows of a chunk."""
+        from telemetry_tools.control.linalg import blas_guard
+
+        m, lag = self.m, self.lag
+        Fts = {n: self.filter(n).T for n in ns}  # (m·n, m) F-ordered: GEMM reads it in place
+        tmp = np.empty((min(chunk, E), m))
+        for c0 in range(t0, t0 + E, chunk):
+            c1 = min(c0 + chunk, t0 + E)
+            H = _histories(x, c0, c1, ns[-1])
+            Y = np.asarray(x[c0 + lag:c1 + lag], dtype=np.float64)
+            if self.target == "increment":
+                Y = Y - x[c0:c1]
+            R = tmp[:c1 - c0]
+            for n in ns:
+                k = m * n
+                with blas_guard(k):
+                    np.matmul(H[:, :k], Fts[n], out=R)  # a strided view: BLAS uses its lda
+                R -= Y  # the sign does not change the RMS
+                out[n][c0 - t0:c1 - t0] = _rms(R)
 
 
 class EigenFilters:
