@@ -11,7 +11,9 @@ like closed-loop telemetry). Then, best of ``--repeat``:
   data (aotpy maps the FITS data lazily, so without touching it the read would time nothing):
   the floor an AOT importer cannot beat;
 - ``tt ingest`` - the whole command (``main(["ingest", ...])``: SHA-256 of the file, aotpy read,
-  checks, MCAP log written and renamed into place), zstd and uncompressed;
+  checks, slopes + commands + pseudo-open-loop ``/pol/commands`` (latency scan on 20 000 frames,
+  ``R s + c`` on every frame) written to an MCAP log renamed into place), zstd and uncompressed,
+  and zstd on the same file without a control matrix (so no POL channel);
 - ``aotpy write`` - ``AOSystem.write_to_file`` of the same arrays from memory: the export floor;
 - ``tt export`` - the whole command (log read, AOSystem built, file written atomically).
 
@@ -59,7 +61,7 @@ def streams(T: int, n_s: int, m: int, seed: int) -> tuple[np.ndarray, np.ndarray
     return out[0], out[1]
 
 
-def build_system(slopes: np.ndarray, commands: np.ndarray, seed: int):
+def build_system(slopes: np.ndarray, commands: np.ndarray, seed: int, matrices: bool = True):
     import aotpy
 
     T, n_s = slopes.shape
@@ -78,10 +80,12 @@ def build_system(slopes: np.ndarray, commands: np.ndarray, seed: int):
                                                        unit="nm"))
     loop = aotpy.ControlLoop(
         "HO loop", input_sensor=wfs, commanded_corrector=dm, time=t, framerate=1000.0,
-        delay=2.0, commands=aotpy.Image("COMMANDS", commands, unit="nm"),
-        control_matrix=aotpy.Image("CM", rng.standard_normal((m, 2, sv)).astype(np.float32)),
-        interaction_matrix=aotpy.Image("IM", rng.standard_normal((sv, 2, m))
-                                       .astype(np.float32)))
+        delay=2.0, commands=aotpy.Image("COMMANDS", commands, unit="nm"))
+    if matrices:
+        loop.control_matrix = aotpy.Image(
+            "CM", (rng.standard_normal((m, 2, sv)) / np.sqrt(2 * sv)).astype(np.float32))
+        loop.interaction_matrix = aotpy.Image(
+            "IM", rng.standard_normal((sv, 2, m)).astype(np.float32))
     system.sources, system.wavefront_sensors = [ngs], [wfs]
     system.wavefront_correctors, system.loops = [dm], [loop]
     return system
@@ -115,6 +119,8 @@ def main() -> None:
             system = build_system(slopes, commands, seed=T)
             src = d / f"aot_{T}.fits"
             system.write_to_file(src, overwrite=True)
+            bare = d / f"aot_{T}_no_cm.fits"      # no control matrix: no /pol/commands
+            build_system(slopes, commands, seed=T, matrices=False).write_to_file(bare)
             data_mb = (slopes.nbytes + commands.nbytes) / 1e6
 
             def aotpy_read(src=src):
@@ -128,11 +134,16 @@ def main() -> None:
             def aotpy_write(system=system, out=d / "w.fits"):
                 system.write_to_file(out, overwrite=True)
 
-            logs = {c: d / f"aot_{T}_{c}.mcap" for c in ("zstd", "none")}
+            logs = {c: d / f"aot_{T}_{c}.mcap" for c in ("zstd", "none", "bare")}
 
-            def ingest(c, src=src, logs=logs):
+            def ingest(c, src=src, logs=logs, bare=bare):
+                if c == "bare":
+                    src, c = bare, "zstd"
+                    out = logs["bare"]
+                else:
+                    out = logs[c]
                 with contextlib.redirect_stdout(io.StringIO()):   # its one-line summary
-                    code = tt(["ingest", str(src), "-o", str(logs[c]), "--force", "-q",
+                    code = tt(["ingest", str(src), "-o", str(out), "--force", "-q",
                                "--compression", c])
                 assert code == 0
 
@@ -144,6 +155,7 @@ def main() -> None:
             floor_r = _timed(aotpy_read, args.repeat)
             t_zstd = _timed(lambda: ingest("zstd"), args.repeat)
             t_none = _timed(lambda: ingest("none"), args.repeat)
+            t_bare = _timed(lambda: ingest("bare"), args.repeat)
             floor_w = _timed(aotpy_write, args.repeat)
             t_exp = _timed(export, args.repeat)
             # the exported file must hold the very same commands
@@ -153,6 +165,7 @@ def main() -> None:
                 ("aotpy read (floor)", floor_r, floor_r, None),
                 ("tt ingest (zstd)", t_zstd, floor_r, logs["zstd"]),
                 ("tt ingest (none)", t_none, floor_r, logs["none"]),
+                ("tt ingest (zstd, no CM)", t_bare, floor_r, logs["bare"]),
                 ("aotpy write (floor)", floor_w, floor_w, d / "w.fits"),
                 ("tt export", t_exp, floor_w, d / f"back_{T}.fits"),
             ]
@@ -161,7 +174,7 @@ def main() -> None:
                 size = f"{out.stat().st_size / 1e6:7.1f}" if out is not None else f"{'-':>7}"
                 print(f"{T:>7} {fits_mb:>8.1f}  {label:<22} {t:>7.2f} {T / t:>10,.0f} "
                       f"{data_mb / t:>7.0f} {t / floor:>8.2f} {size}")
-            for p in list(logs.values()) + [d / "w.fits", d / f"back_{T}.fits", src]:
+            for p in list(logs.values()) + [d / "w.fits", d / f"back_{T}.fits", src, bare]:
                 p.unlink(missing_ok=True)
 
 

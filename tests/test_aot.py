@@ -125,7 +125,8 @@ def emulator_aot(tmp_path_factory):
     path = tmp_path_factory.mktemp("aot") / "emulator.fits"
     system.write_to_file(path)
     return {"path": path, "slopes": slopes, "commands": commands, "D": D, "R": R, "ifs": ifs,
-            "frames": frames, "sub": bench.wfs.subaperture_mask_, "sv": sv, "m": m}
+            "frames": frames, "sub": bench.wfs.subaperture_mask_, "sv": sv, "m": m,
+            "truth": blk.truth, "applied": blk.applied, "noise_nm": sc.noise_nm}
 
 
 def test_is_aot_tells_aot_from_plain_fits(emulator_aot, tmp_path):
@@ -223,6 +224,35 @@ def test_emulator_aot_ingest_export_round_trip(emulator_aot, tmp_path, capsys):
             assert np.array_equal(b1.data, b2.data)
             assert np.array_equal(b1.frames, b2.frames)
             assert np.array_equal(b1.times_ns, b2.times_ns)
+
+
+def test_pol_from_an_emulator_aot_file_recovers_the_turbulence(emulator_aot, tmp_path):
+    """/pol/commands = R s(t) + mirror shape at the recorded 2.3-frame delay ~ the true
+    turbulence on the DM, to within the slope noise propagated through R."""
+    from telemetry_tools.control import pol as polmod
+
+    e = emulator_aot
+    log = tmp_path / "pol.mcap"
+    assert main(["ingest", str(e["path"]), "-o", str(log), "-q"]) == 0
+    with LogReader(log) as r:
+        rec = r.metadata["pol"]
+        assert float(rec["latency_frames"]) == 2.3 and rec["latency_source"].startswith("recorded")
+        assert "estimated_latency_frames" in rec        # the scan ran and is reported
+        p = r.read("/pol/commands")
+        assert r.metadata["telemetry_tools"]["pol_latency_frames"] == "2.3"
+    # 2.3 frames needs the commands 2 and 3 frames back: the first 3 frames have no POL
+    assert p.frames.tolist() == e["frames"][3:].tolist()
+    R = e["R"].astype(np.float64)
+    f, ref = polmod.reconstruct(e["slopes"].reshape(2000, -1), e["commands"], R, 2.3,
+                                frames=e["frames"])
+    assert np.array_equal(f, p.frames)
+    np.testing.assert_allclose(p.data, ref, rtol=1e-5, atol=1e-4)
+    x = e["truth"][3:]
+    err = np.sqrt(np.mean((p.data - x) ** 2))
+    noise = e["noise_nm"] * np.sqrt(np.sum(R ** 2) / e["m"])   # per-actuator RMS of R n
+    mirror = np.sqrt(np.mean((e["applied"][3:] - x) ** 2))     # the closed-loop shape alone
+    assert err < 2.0 * noise and err < mirror / 1.5
+    assert err < 0.03 * np.sqrt(np.mean(x ** 2))
 
 
 def test_export_of_a_bench_log(tmp_path, capsys):

@@ -22,6 +22,8 @@ AOT (aotpy)                             log
                                         ``aot.loop_delay_frames`` (exact)
 ``AtmosphericParameters``               metadata record ``atmosphere`` (r0, L0, seeing, tau0,
                                         theta0, layer heights / weights / wind, JSON lists)
+R s(t) + c on the mirror (POL)          ``/pol/commands`` (for ``tt replay``) when the control
+                                        matrix is there; metadata record ``pol``
 ======================================  ==========================================================
 
 Values are copied, never rescaled, and their units travel with them (AOT asks for commands in m;
@@ -646,7 +648,89 @@ def _ingest_streams(p: Path, aot: AOTLoop, writer: Any, quiet: bool) -> dict[str
                 j = min(i + _BLOCK, data.shape[0])
                 writer.write(topic, frames[i:j], times[i:j], data[i:j])
                 bar.update(j - i)
+    pol = _write_pol(aot, writer, quiet)
+    if pol is not None:
+        meta["pol_latency_frames"] = pol["latency_frames"]
     return meta
+
+
+def _write_pol(aot: AOTLoop, writer: Any, quiet: bool) -> dict[str, str] | None:
+    """``/pol/commands`` (what ``tt replay`` trains on) when the file has what POL needs.
+
+    POL(t) = R s(t) + the command on the mirror during exposure t (possibly fractional latency),
+    with the loop delay the file records; the latency is also estimated from the data
+    (:func:`telemetry_tools.control.pol.estimate_latency`), reported, and used when the file
+    records none. Needs the control matrix and slopes and commands on the same frames;
+    otherwise a note says why there is no POL channel.
+    """
+    from telemetry_tools.control import pol as polmod
+    from telemetry_tools.progress import Progress
+
+    R = aot.arrays.get("control_matrix.npy")
+    why = None
+    if R is None:
+        why = "the file has no control matrix"
+    elif not np.array_equal(aot.slope_frames, aot.command_frames):
+        why = "measurements and commands are on different frames"
+    elif aot.closed is False:
+        why = "the loop was open (the commands did not act on the measurements)"
+    if why is not None:
+        aot.notes.append(f"no /pol/commands: {why}")
+        return None
+    R64 = np.asarray(R, dtype=np.float64)
+    frames = aot.command_frames
+    # The delay the file records is what the observatory measured or configured: POL uses it.
+    # The scan runs as a check (and is the fallback when the file records no delay).
+    recorded = aot.delay_frames if aot.delay_frames is not None and aot.delay_frames >= 1 \
+        else None
+    est, scan_error = None, ""
+    try:
+        # a check needs fewer frames than an estimate that POL will rely on
+        est = polmod.estimate_latency(aot.slopes, aot.commands, R64, frames=frames,
+                                      max_frames=5_000 if recorded is not None else 20_000)
+    except TTError as exc:
+        scan_error = _one_line(exc)
+    if recorded is not None:
+        latency, source = recorded, "recorded (AOT Loop.delay)"
+    elif est is not None:
+        latency, source = est.latency, "estimated (POL increment variance scan)"
+    else:
+        aot.notes.append(f"no /pol/commands: the file records no loop delay >= 1 frame and the "
+                         f"latency scan failed ({scan_error})")
+        return None
+    extra: dict[str, str] = {}
+    if est is not None:
+        extra = {"estimated_latency_frames": repr(est.latency), "latency_cost": repr(est.cost),
+                 "latency_contrast": repr(est.contrast()),
+                 "latency_frames_used": str(est.frames_used)}
+        if recorded is not None and abs(est.latency - recorded) > 0.5:
+            aot.notes.append(f"the latency scan finds {est.latency:.2f} frames, the file records "
+                             f"a loop delay of {recorded:g}; POL uses the recorded one")
+    else:
+        extra = {"latency_scan_error": scan_error}
+    rec = polmod.POLReconstructor(R64, latency)
+    dt = 1e9 / aot.rate_hz
+    times = aot.command_times_ns
+    T = frames.size
+    writer.add_vector_channel("/pol/commands", aot.n_actuators, units=aot.command_units,
+                              frames_expected=T)
+    done = 0
+    with Progress(T, "pseudo-open loop", quiet=quiet) as bar:
+        for i in range(0, T, 8192):
+            j = min(i + 8192, T)
+            pf, P = rec.step(frames[i:j], aot.slopes[i:j], aot.commands[i:j])
+            if pf.size:
+                pt = times[i:j][np.isin(frames[i:j], pf)] if times is not None else \
+                    np.round(pf * dt).astype(np.int64)
+                writer.write("/pol/commands", pf, pt, P)
+                done += pf.size
+            bar.update(j - i)
+    record = {"latency_frames": repr(float(latency)), "method": "commands",
+              "latency_source": source, "frames": str(done), **extra}
+    if aot.delay_frames is not None:
+        record["recorded_delay_frames"] = repr(aot.delay_frames)
+    writer.add_metadata("pol", record)
+    return record
 
 
 def _aot_record(aot: AOTLoop) -> dict[str, str]:
