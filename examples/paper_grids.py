@@ -17,12 +17,16 @@ three-panel figures from the tables — ``OUT/fig3_same_speed.png`` (r0 = 10 / 1
 in both, so five grids make six panels) — and prints the optimum table (best l, best n per
 scenario).
 
-Cost: 48 px means m = 1 804 points, so n = 6 is N = m·n = 10 824 unknowns per output: per l one
-Cholesky (4·10¹¹ flop) and scoring 10 000 frames for every n (≈ 1.6·10¹² flop), plus one streaming
-pass (≈ 3·10¹² flop). Three l values and n = 1…6 are ≈ 10¹³ flop per scenario: several minutes
-each on two idle cores (the runtime of each step is printed). The paper's grids went to n = 10
-and 20 l values; ``--n 1:8`` (N = 14 432) roughly doubles the cost, and above N = 12 000 BLAS
-runs on one thread (an OpenBLAS fault guard), so it is slower still. Logs are ≈ 0.9 GB each.
+Cost (printed before the run for the chosen grid and for the paper-size one): 48 px means
+m = 1 804 points, so n = 10 is N = m·n = 18 040 unknowns per output. Per l the grid needs one
+Cholesky (N³/3 = 2·10¹² flop at n = 10), ``P Dᵀ L⁻ᵀ`` (m·N², 6·10¹¹) and the scoring of 10 000
+evaluation frames for every n (N²·E + 2·m·N·E ≈ 4·10¹² flop), plus one streaming pass of lag
+covariances per scenario (≈ 4·10¹² flop); above N = 12 000 BLAS runs on one thread (an OpenBLAS
+fault guard). The paper-size grid (10 l × n = 1…10) is ≈ 7·10¹³ flop per scenario, ≈ 1 h of two
+idle cores each, ≈ 5 h for the five logs: it does not fit in half an hour. The default here is a
+reduced grid that still answers both questions — l = 20 000 / 40 000 / 60 000 (is the largest
+l always best?) and n = 1…6 (where is the best n, and does it move with r0 and wind speed?):
+≈ 10¹³ flop per scenario, about 5 minutes each on two idle cores. Logs are ≈ 0.5 GB each.
 """
 
 from __future__ import annotations
@@ -45,6 +49,35 @@ def tt(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, check=True, capture_output=True, text=True)
 
 
+def grid_flops(m: int, ls: list[int], ns: list[int], E: int, lag: int = 2) -> float:
+    """Expected flops of one ``tt grid`` run (the same counts as ``benchmarks/bench_grid.py``)."""
+    from telemetry_tools.control.eof import score_costs
+
+    n_max = max(ns)
+    K, N = n_max - 1 + lag, m * n_max
+    stream = (max(ls) + K) * 2.0 * m * m * (K + 0.5)
+    c = score_costs(m, ns, E)
+    if c["filters"] < c["running"]:
+        score = sum(m * (m * n) ** 2 + 2.0 * m * m * n * E for n in ns)
+    else:
+        score = N * N * E + 2.0 * m * N * E
+    return stream + len(ls) * (N ** 3 / 3.0 + m * N * N + score)
+
+
+def estimate(ls: list[int], ns: list[int], E: int, scenarios: int) -> None:
+    """Print the flop count and a time at 35 GF/s (2 threads) or 18 GF/s (1 thread, N > 12 000)."""
+    from telemetry_tools.control.linalg import SINGLE_THREAD_ABOVE
+
+    m = 1804
+    for what, a, b in (("this run", ls, ns),
+                       ("paper-size grid", list(range(6000, 60001, 6000)), list(range(1, 11)))):
+        f = grid_flops(m, a, b, E)
+        rate = 18e9 if m * max(b) > SINGLE_THREAD_ABOVE else 35e9
+        print(f"cost estimate, {what}: {len(a)} l × {len(b)} n: {f:.2g} flop per scenario, "
+              f"≈ {f / rate / 60:.0f} min each at {rate / 1e9:.0f} GF/s, "
+              f"≈ {scenarios * f / rate / 60:.0f} min for {scenarios} logs", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="paper_grids", help="folder for logs, tables and figures")
@@ -52,6 +85,9 @@ def main() -> None:
     ap.add_argument("--n", default="1:6", help="history lengths (tt grid syntax)")
     ap.add_argument("--eval", default="10000", help="evaluation frames per cell (the paper: 10 000)")
     ap.add_argument("--only", default=None, help="comma list of scenarios (e.g. r0-15cm_v11)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="use OUT/paper_NAME.json from an earlier run with the same grid instead "
+                    "of recomputing (to run the scenarios one at a time, then assemble)")
     args = ap.parse_args()
 
     out = Path(args.out)
@@ -59,6 +95,10 @@ def main() -> None:
     names = sorted({*SAME_SPEED, *SAME_R0})
     if args.only:
         names = [s.strip() for s in args.only.split(",")]
+    from telemetry_tools.search.grid import parse_range
+
+    estimate(list(parse_range(args.l, True, "l")), list(parse_range(args.n, True, "n")),
+             int(args.eval), len(names))
     rows = []
     for name in names:
         toml = REPO / "sample_data" / f"paper_{name}.toml"
@@ -67,11 +107,21 @@ def main() -> None:
         if not log.exists():
             tt("ingest", str(toml), "-o", str(log), "--quiet")
         t_ingest = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        p = tt("grid", str(log), "--l", args.l, "--n", args.n, "--eval", args.eval,
-               "-o", str(out / f"paper_{name}"), "--json", "--quiet", "--force")
-        t_grid = time.perf_counter() - t0
-        res = json.loads(p.stdout)
+        saved = out / f"paper_{name}.json"
+        res = json.loads(saved.read_text()) if args.reuse and saved.exists() else None
+        if res is not None and res.get("grid_args") != [args.l, args.n, args.eval]:
+            res = None  # an earlier run of another grid
+        if res is None:
+            t0 = time.perf_counter()
+            p = tt("grid", str(log), "--l", args.l, "--n", args.n, "--eval", args.eval,
+                   "-o", str(out / f"paper_{name}"), "--json", "--quiet", "--force")
+            res = json.loads(p.stdout)
+            res["grid_args"] = [args.l, args.n, args.eval]
+            res["wall_seconds"] = time.perf_counter() - t0
+            saved.write_text(json.dumps(res))
+        else:
+            print(f"  reusing {saved}", flush=True)
+        t_grid = res["wall_seconds"]
         o = res["optimum"]
         cells = res["cells"]
         # the best n at the largest l, and the best l for each n (the paper: always the largest)
