@@ -684,3 +684,49 @@ def test_rerun_mcap_convert_turns_phase_maps_into_f32_images(tmp_path, capsys):
     frames = read_frames(log)[0].data
     got = np.array([np.frombuffer(bytes(b), "<f4") for b in buffers])
     assert np.array_equal(got, frames)            # the same numbers, in frame order
+
+
+# -- the built package ----------------------------------------------------------------------------
+
+def test_built_package_holds_every_module_the_schemas_and_the_scenarios(tmp_path):
+    """Build the package as a wheel would (setuptools build_py from a copy of the sources) and
+    run ``tt ingest`` + ``tt info`` from the build alone: every subpackage, the schema texts and
+    the scenario files must be inside it (an editable install would hide a missing one)."""
+    pytest.importorskip("setuptools")
+    repo = Path(__file__).resolve().parents[1]
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("telemetry_tools", "schemas", "sample_data"):
+        shutil.copytree(repo / name, src / name,
+                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(repo / name, src / name)
+    lib = tmp_path / "lib"
+    p = subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "-q",
+                        "build_py", "--build-lib", str(lib)], cwd=src, capture_output=True,
+                       text=True, env=ENV, timeout=300)
+    assert p.returncode == 0, p.stderr
+    built = {q.relative_to(lib).as_posix() for q in lib.rglob("*") if q.is_file()}
+    wanted = {q.relative_to(repo).as_posix() for q in (repo / "telemetry_tools").rglob("*.py")}
+    assert wanted <= built, sorted(wanted - built)
+    for q in (repo / "schemas").iterdir():
+        if q.suffix in (".proto", ".json"):
+            assert f"telemetry_tools/schemas/{q.name}" in built
+    for q in SAMPLE_DATA.glob("*.toml"):
+        assert f"telemetry_tools/sample_data/{q.name}" in built
+    toml = tmp_path / "s.toml"
+    toml.write_text(small_toml(frames=30, n_pix=8))
+    code = ("import sys; sys.path.insert(0, sys.argv[1]);"
+            "import telemetry_tools, telemetry_tools.log.schemas as s;"
+            "assert telemetry_tools.__file__.startswith(sys.argv[1]), telemetry_tools.__file__;"
+            "assert str(s._schema_dir()).startswith(sys.argv[1]), s._schema_dir();"
+            "from telemetry_tools.cli import main;"
+            "sys.exit(main(['ingest', sys.argv[2], '-o', sys.argv[3], '-q']) or "
+            "main(['info', sys.argv[3], '--json', '-q']))")
+    work = tmp_path / "work"
+    work.mkdir()
+    p = subprocess.run([sys.executable, "-c", code, str(lib), str(toml), str(work / "s.mcap")],
+                       cwd=work, capture_output=True, text=True, env=ENV, timeout=120)
+    assert p.returncode == 0, p.stderr
+    info = json.loads(p.stdout.strip().splitlines()[-1])
+    assert info["frames"] == 30 and info["verified"] is True
