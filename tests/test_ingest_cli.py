@@ -340,8 +340,15 @@ def test_json_is_one_object_for_ingest_info_and_recover(tmp_path, capsys):
     assert code == 0
     assert "/wfs/phase" in out and "2,500" in out and "1000 Hz" in out and "seed 3" in out
     assert "all chunks and CRCs verified" in out and "lag 2 frames" in out
-    code, out, _ = tt(capsys, "ingest", toml, "-o", tmp_path / "t.mcap", "-q")
+    code, out, err = tt(capsys, "ingest", toml, "-o", tmp_path / "t.mcap", "-q")
     assert code == 0 and out.startswith(f"wrote {tmp_path / 't.mcap'}: 2,500 frames of /wfs/phase")
+    assert out.count("\n") == 1 and err == ""
+    # without --quiet the work shows a progress bar on stderr, never on stdout
+    code, out, err = tt(capsys, "ingest", toml, "-o", tmp_path / "t.mcap", "--force", "--json")
+    assert code == 0 and json.loads(out)["frames"] == {"/wfs/phase": 2500}
+    assert "simulate s.toml" in err and "100.0%" in err
+    code, out, err = tt(capsys, "info", log, "--json")
+    assert code == 0 and json.loads(out)["frames"] == 2500 and "verify" in err
 
 
 # -- array import round trips -----------------------------------------------------------------------
