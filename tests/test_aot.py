@@ -466,3 +466,65 @@ def test_separate_time_axes_for_slopes_and_commands(tmp_path):
                  "-q"]) == 0
     back = aotpy.AOSystem.read_from_file(tmp_path / "o.fits").loops[0]
     assert np.array_equal(back.input_sensor.measurements.data, s)
+
+
+def test_time_axes_are_written_as_lists(tmp_path):
+    """aotpy's writer fails on numpy arrays in ``Time`` (``if time.timestamps``); export hands
+    it lists, so a log whose frames come from numpy arrays still exports."""
+    s, c = random_streams(T=40)
+    system = make_system(s, c)
+    system.loops[0].time = aotpy.Time("array time", frame_numbers=np.arange(40),
+                                      timestamps=T0_UNIX + np.arange(40) / 1000.0)
+    with pytest.raises(ValueError, match="truth value of an array"):
+        system.write_to_file(tmp_path / "arrays.fits")
+    make_system(s, c).write_to_file(tmp_path / "lists.fits")
+    assert main(["ingest", str(tmp_path / "lists.fits"), "-o", str(tmp_path / "l.mcap"),
+                 "-q"]) == 0
+    assert main(["export", str(tmp_path / "l.mcap"), "-o", str(tmp_path / "o.fits"), "-q"]) == 0
+    back = aotpy.AOSystem.read_from_file(tmp_path / "o.fits").loops[0]
+    assert back.time.frame_numbers == list(range(40))
+
+
+def test_the_loop_with_the_most_actuators_is_used(tmp_path, capsys):
+    s, c = random_streams(T=60, sv=12, a=20)
+    system = make_system(s, c)
+    ttm = aotpy.TipTiltMirror("TTM", telescope=system.main_telescope)
+    tt_loop = aotpy.ControlLoop(
+        "TT loop", input_sensor=system.wavefront_sensors[0], commanded_corrector=ttm,
+        commands=aotpy.Image("TT COMMANDS", np.zeros((60, 2), np.float32)),
+        time=system.loops[0].time, framerate=1000.0, closed=False)
+    system.wavefront_correctors.append(ttm)
+    system.loops.insert(0, tt_loop)
+    system.write_to_file(tmp_path / "two.fits")
+    code, _, err = run_cli(["ingest", str(tmp_path / "two.fits"), "-o",
+                            str(tmp_path / "two.mcap")], capsys)
+    assert code == 0, err
+    assert "used loop 'HO loop'" in err and "TT loop" in err
+    with LogReader(tmp_path / "two.mcap") as r:
+        assert r.channels["/dm/commands"].shape == (20,)
+        assert r.metadata["aot"]["loop_uid"] == "HO loop"
+        assert np.array_equal(r.read("/dm/commands").data, c)
+
+
+def test_open_loop_or_no_control_matrix_gives_no_pol(tmp_path):
+    s, c = random_streams(T=60)
+    R = np.zeros((20, 2, 12), np.float32)
+    make_system(s, c, cm=R).write_to_file(tmp_path / "closed.fits")
+    system = make_system(s, c, cm=R)
+    system.loops[0].closed = False
+    system.write_to_file(tmp_path / "open.fits")
+    make_system(s, c).write_to_file(tmp_path / "nocm.fits")
+    for name, has_pol in (("closed", True), ("open", False), ("nocm", False)):
+        assert main(["ingest", str(tmp_path / f"{name}.fits"), "-o",
+                     str(tmp_path / f"{name}.mcap"), "-q"]) == 0
+        with LogReader(tmp_path / f"{name}.mcap") as r:
+            assert ("/pol/commands" in r.channels) is has_pol
+            assert r.metadata["telemetry_tools"]["loop"] == ("open" if name == "open"
+                                                             else "closed")
+            if has_pol:    # R = 0: POL is the mirror shape, 0.7 c(t-2) + 0.3 c(t-3)
+                p = r.read("/pol/commands")
+                np.testing.assert_allclose(p.data, 0.7 * c[1:-2] + 0.3 * c[:-3], rtol=1e-6,
+                                           atol=1e-6)
+            else:
+                notes = json.loads(r.metadata["aot"]["notes"])
+                assert any("no /pol/commands" in n for n in notes)
