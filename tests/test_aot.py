@@ -528,3 +528,16 @@ def test_open_loop_or_no_control_matrix_gives_no_pol(tmp_path):
             else:
                 notes = json.loads(r.metadata["aot"]["notes"])
                 assert any("no /pol/commands" in n for n in notes)
+
+
+@pytest.mark.parametrize("keep_bytes", [5_000, 40_000])
+def test_truncated_aot_file_is_one_line(keep_bytes, tmp_path, capsys):
+    s, c = random_streams()
+    make_system(s, c).write_to_file(tmp_path / "whole.fits")
+    data = (tmp_path / "whole.fits").read_bytes()
+    assert len(data) > keep_bytes
+    (tmp_path / "cut.fits").write_bytes(data[:keep_bytes])
+    code, _, err = run_cli(["ingest", str(tmp_path / "cut.fits"), "-o",
+                            str(tmp_path / "cut.mcap")], capsys)
+    assert_one_line_error(code, err, "ingest", "cut.fits")
+    assert not (tmp_path / "cut.mcap").exists()

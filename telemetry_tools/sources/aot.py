@@ -229,19 +229,21 @@ class _StrayImages(Exception):
 
 def _aotpy_read(readable: Path, path: Path) -> Any:
     import aotpy
-    from aotpy.io.fits._file import AOTVerificationException
 
     try:
         return aotpy.AOSystem.read_from_file(readable, file_type="fits", externals="enforce",
                                              externals_directory=str(path.parent))
-    except AOTVerificationException as exc:
-        raise TTError(f"{path.name} is not a valid AOT file: {_one_line(exc)}") from None
     except ValueError as exc:
         if "can only append an HDU" in str(exc):
             raise _StrayImages() from None
         raise TTError(f"aotpy cannot read {path.name}: {_one_line(exc)}") from None
     except (KeyError, TypeError, OSError, IndexError) as exc:
         raise TTError(f"aotpy cannot read {path.name}: {_one_line(exc)}") from None
+    except Exception as exc:
+        # aotpy's verification error lives in a private module: match it by name
+        if type(exc).__name__ == "AOTVerificationException":
+            raise TTError(f"{path.name} is not a valid AOT file: {_one_line(exc)}") from None
+        raise
 
 
 def _one_line(obj: object) -> str:
@@ -380,6 +382,9 @@ def read_aot(path: str | os.PathLike[str]) -> AOTLoop:
 
     meas = _image_data(wfs.measurements)
     cmds = _image_data(loop.commands)
+    if meas is None or cmds is None:
+        raise TTError(f"the {'measurements' if meas is None else 'commands'} image of loop "
+                      f"{loop.uid!r} in {name} holds no data")
     if meas.ndim not in (2, 3) or meas.shape[0] < 1:
         raise TTError(f"measurements of WFS {wfs.uid!r} in {name} have shape {_shape(meas)}; "
                       "expected (frames, d, subapertures) or (frames, values)")
