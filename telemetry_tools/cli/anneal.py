@@ -148,8 +148,9 @@ def _scorer(args: argparse.Namespace) -> tuple[Any, bool]:
         return TableScorer.from_frame(df, {"grid_params": params}), True
     from telemetry_tools.cli.grid import load_scorer, resolve_alpha
 
-    ls = parse_range(args.l_range or "5000:60000:12", True, "l")
-    ns = parse_range(args.n_range or "1:10", True, "n")
+    # Only an absent option takes the default: an empty --l "" is an error, as in tt grid.
+    ls = parse_range("5000:60000:12" if args.l_range is None else args.l_range, True, "l")
+    ns = parse_range("1:10" if args.n_range is None else args.n_range, True, "n")
     alphas = resolve_alpha(args.alpha_range) if args.alpha_range is not None else None
     return load_scorer(args, ls, ns, alphas, keep_series=False), False
 
