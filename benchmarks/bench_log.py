@@ -5,6 +5,7 @@ Frames are simulated once (float32 OPD maps, zeros outside the pupil) and held i
 writer writes them to a file in one temporary folder (page cache, no fsync, the same for np.save).
 MB/s counts raw frame bytes (frames x ny x nx x 4) per second, so the rows compare directly.
 Reads are of the file just written (warm page cache) and return the same float32 array.
+Every figure is the best of 2 runs (the machine is shared; the first run warms caches).
 
 - ``read``: ``LogReader.read`` of every frame; ``read+crc``: the same with CRC validation;
 - ``seek 100``: open the log and read frames [T/2, T/2 + 100) through the chunk index (median of
@@ -94,14 +95,16 @@ def table_for(n_pix: int, count: int, folder: Path) -> None:
     print("-" * len(header))
     mid = count // 2
     npy = folder / "frames.npy"
-    t = time.perf_counter()
-    np.save(npy, x)
-    w_np = time.perf_counter() - t
-    t = time.perf_counter()
-    back = np.load(npy)
-    r_np = time.perf_counter() - t
-    assert np.array_equal(back, x)
-    del back
+    w_np = r_np = float("inf")
+    for _ in range(2):          # best of 2, as for the logs
+        t = time.perf_counter()
+        np.save(npy, x)
+        w_np = min(w_np, time.perf_counter() - t)
+        t = time.perf_counter()
+        back = np.load(npy)
+        r_np = min(r_np, time.perf_counter() - t)
+        assert np.array_equal(back, x)
+        del back
     s_np = seek_npy(npy, mid)
     npy_mb = npy.stat().st_size / 1e6
     for comp in ("zstd", "lz4", "none"):
@@ -111,7 +114,7 @@ def table_for(n_pix: int, count: int, folder: Path) -> None:
         r = min(r, read_mcap(path, False)[0])
         assert np.array_equal(data.reshape(x.shape).view(np.uint32), x.view(np.uint32))
         del data
-        rc, _ = read_mcap(path, True)
+        rc = min(read_mcap(path, True)[0] for _ in range(2))
         s = seek_mcap(path, mid)
         mb = path.stat().st_size / 1e6
         print(f"{'mcap ' + comp:<10} {mb:>8,.1f} {mb / raw_mb:>6.2f} {w:>8.3f} "
@@ -139,7 +142,8 @@ def ingest_table(folder: Path) -> None:
     for _ in range(3):
         t = time.perf_counter()
         subprocess.run([sys.executable, "-m", "telemetry_tools", "ingest", "-o", str(out),
-                        "--force", "-q"], check=True, env=env, cwd=folder)
+                        "--force", "-q"], check=True, env=env, cwd=folder,
+                       stdout=subprocess.DEVNULL)
         walls.append(time.perf_counter() - t)
     size = out.stat().st_size / 1e6
     print(f"\n## tt ingest, default scenario ({sc.frames:,} frames of {sc.n_pix} x {sc.n_pix}, "
