@@ -109,6 +109,16 @@ class Telemetry:
     channel: str
     path: str
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    rms_fn: Any = None
+    """Per-frame RMS in nm of residual rows ``(k, m) -> (k,)``; None: ``metrics.rms``."""
+    space: str = "pupil"
+    """What a row holds: ``pupil`` points, ``actuator`` commands or ``modal`` coefficients."""
+
+    def rms(self, rows: np.ndarray) -> np.ndarray:
+        """Per-frame residual RMS in nm (through the influence functions for DM vectors)."""
+        from telemetry_tools import metrics
+
+        return metrics.rms(rows) if self.rms_fn is None else self.rms_fn(rows)
 
     def to_map(self, rows: np.ndarray) -> np.ndarray:
         """Put valid-point rows ``(k, m)`` back on the pupil grid ``(k, ny, nx)`` (NaN outside)."""
@@ -130,12 +140,18 @@ def default_channel(reader: Any) -> str:
 
 
 def load(reader: Any, channel: str | None = None, stop: int | None = None,
-         quiet: bool = True) -> Telemetry:
+         quiet: bool = True, space: str = "actuator") -> Telemetry:
     """Read ``channel`` of an open :class:`~telemetry_tools.log.reader.LogReader` into memory.
 
     Only the valid pupil points are kept (the mask attachment), as float32 ``(T, m)``.
-    ``stop`` limits reading to the first ``stop`` frames (positions).
+    ``stop`` limits reading to the first ``stop`` frames (positions). DM vectors (a channel
+    with as many values as the ``influence_functions.npy`` attachment has actuators, e.g. a bench
+    log's ``/pol/commands``) are scored in nm on the pupil through the influence functions;
+    ``space="modal"`` also turns them into modal coefficients (orthonormal DM modes over the
+    pupil, in nm) before the replay.
     """
+    if space not in ("actuator", "modal"):
+        raise TTError(f"space must be 'actuator' or 'modal', got {space!r}")
     from telemetry_tools.progress import Progress
 
     channel = channel or default_channel(reader)
@@ -181,9 +197,33 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     rate = float(tt_meta.get("rate_hz", "nan"))
     if not np.isfinite(rate) and len(times) > 1:
         rate = 1e9 / float(np.median(np.diff(times)))
+    rms_fn, kind = None, "pupil"
+    if mask is None and "influence_functions.npy" in reader.attachments:
+        IF = reader.array_attachment("influence_functions.npy")  # noqa: N806
+        if IF.shape[0] == m:
+            from telemetry_tools.control.pol import DMMetric
+
+            pm = reader.array_attachment("pupil_mask.npy") \
+                if "pupil_mask.npy" in reader.attachments else None
+            metric = DMMetric(IF, pm)
+            kind = space
+            if space == "modal":
+                X = metric.to_modes(X).astype(np.float32)
+                rms_fn = _modal_rms
+            else:
+                rms_fn = metric.rms_nm
+    elif space == "modal":
+        raise TTError(f"--space modal needs DM vectors with an influence_functions.npy "
+                      f"attachment; {channel} of {reader.path} is not one")
     return Telemetry(X=X, frames=frames, times_ns=times, mask=mask, rate=rate,
                      units=tt_meta.get("units", "nm"), channel=channel, path=str(reader.path),
-                     metadata=meta)
+                     metadata=meta, rms_fn=rms_fn, space=kind)
+
+
+def _modal_rms(rows: np.ndarray) -> np.ndarray:
+    """Pupil RMS of orthonormal modal coefficients in nm: their Euclidean norm."""
+    r = np.asarray(rows, dtype=np.float64)
+    return np.sqrt(np.einsum("ij,ij->i", r, r))
 
 
 RAD2_500NM_IN_NM2 = (500.0 / (2 * np.pi)) ** 2  # 1 rad² of phase at 500 nm, in nm² of OPD
@@ -328,7 +368,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     truth = tel.X[ea + lag: eb + lag]
     resid_eof = truth.astype(np.float64) - pred
     controllers: dict[str, ControllerResult] = {}
-    rms = metrics.rms(resid_eof)
+    rms = tel.rms(resid_eof)
     controllers["eof"] = ControllerResult(
         "eof", f"EOF (n={n}, l={l})", rms, metrics.summary(rms))
     timings["eof_eval"] = time.perf_counter() - t1
@@ -336,7 +376,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     resid: dict[str, np.ndarray] = {"eof": resid_eof}
     if "no_prediction" in baselines:
         r = Hold(lag=lag).residuals(tel.X, ea, eb)
-        rr_ = metrics.rms(r)
+        rr_ = tel.rms(r)
         controllers["no_prediction"] = ControllerResult(
             "no_prediction", "no prediction (hold)", rr_, metrics.summary(rr_))
         resid["no_prediction"] = r
@@ -349,7 +389,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
             notes.append(f"integrator gain scan: best gain {g:.3f} "
                          f"({min(med):.2f} nm median) over {len(gains)} gains")
         r = Integrator(gain=g, leak=leak, lag=lag).residuals(tel.X, ea, eb)
-        rr_ = metrics.rms(r)
+        rr_ = tel.rms(r)
         controllers["integrator"] = ControllerResult(
             "integrator", f"integrator (g={g:.3g}{', leak=' + format(leak, 'g') if leak else ''})",
             rr_, metrics.summary(rr_))
@@ -384,8 +424,11 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         "log": tel.path, "channel": tel.channel, "units": tel.units, "rate_hz": tel.rate,
         "l": l, "n": n, "alpha": alpha if isinstance(alpha, str) else float(alpha), "lag": lag,
         "target": target, "start": sp.start, "eval": sp.eval, "gain": gain, "leak": leak,
-        "_frames": tel.frames,
+        "_frames": tel.frames, "space": tel.space,
     }
+    pol_meta = tel.metadata.get("pol", {})
+    if pol_meta.get("latency_frames"):
+        params["pol_latency_frames"] = float(pol_meta["latency_frames"])
     timings["total"] = time.perf_counter() - t0
     return ReplayResult(params=params, split=sp, target_frames=target_frames,
                         controllers=controllers, eof_info=eof_info, maps=maps,
@@ -414,6 +457,12 @@ def format_table(res: ReplayResult) -> str:
         + f", target {p['target']})",
         f"eval:  frames {ev[0]}–{ev[1]}  ({sp.eval} frames)",
     ]
+    if p.get("space") in ("actuator", "modal"):
+        lat = p.get("pol_latency_frames")
+        lines.append(f"DM vectors in {p['space']} space, scored in nm on the pupil through the "
+                     "influence functions"
+                     + (f"; POL latency {lat:.3f} frames (estimated from the slopes and commands)"
+                        if lat is not None else ""))
     if info.get("eigenvalue_max") is not None:
         lines.append(f"D Dᵀ: eigenvalues {info['eigenvalue_min']:.3g} … {info['eigenvalue_max']:.3g}"
                      f" {p['units']}², effective rank {info['rank']} of m·n = {info['mn']}")

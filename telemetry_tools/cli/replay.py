@@ -39,6 +39,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--leak", type=float, default=0.0, help="integrator leak")
     p.add_argument("--gain-scan", action="store_true",
                    help="scan the integrator gain and report the best one")
+    p.add_argument("--space", choices=["actuator", "modal"], default="actuator",
+                   help="DM vectors (a bench log's /pol/commands): replay actuator commands or "
+                   "orthonormal modal coefficients; both are scored in nm on the pupil through "
+                   "the influence functions")
+    p.add_argument("--closed-loop", choices=["auto", "on", "off"], default="auto",
+                   help="closed-loop check (EOF run inside the emulated loop vs this replay, and "
+                   "the integrator in the loop): auto runs it on bench logs")
+    p.add_argument("--closed-loop-eval", type=int, default=10000,
+                   help="frames compared in the closed-loop check")
     p.add_argument("--rrd", default="replay.rrd", help="rerun recording to write ('' for none)")
     p.add_argument("--map-every", type=int, default=100,
                    help="log input / prediction / residual maps of every k-th evaluation frame")
@@ -65,7 +74,13 @@ def run(args: argparse.Namespace) -> int:
     lag = args.lag
     if lag is None:
         lag = int(float(reader.metadata.get("telemetry_tools", {}).get("lag_frames", 2)))
-    tel = load(reader, args.channel, quiet=args.quiet)
+    tel = load(reader, args.channel, quiet=args.quiet, space=args.space)
+    bench_log = reader.metadata.get("telemetry_tools", {}).get("source") == "bench"
+    if args.closed_loop == "on" and not bench_log:
+        raise TTError(f"--closed-loop on needs a bench log (tt ingest of a type = \"bench\" "
+                      f"scenario); {args.log} is not one")
+    if args.closed_loop_eval < 1:
+        raise TTError(f"--closed-loop-eval must be at least 1 (got {args.closed_loop_eval})")
     if args.alpha is None:
         alpha = default_alpha(tel.units)
     res = replay(tel, l=args.l, n=args.n, alpha=alpha,
@@ -81,14 +96,28 @@ def run(args: argparse.Namespace) -> int:
         with rrd_recording(args.rrd, "tt_replay", params, force=args.force,
                            blueprint=replay_blueprint(res)) as rec:
             log_replay(rec, res)
+    check = None
+    if bench_log and args.closed_loop != "off":
+        from telemetry_tools.sources.bench import closed_loop_check_for_log
+
+        check = closed_loop_check_for_log(
+            reader.metadata, l=args.l, n=args.n, alpha=float(res.eof_info["alpha_abs"]),
+            lag=lag, eval_frames=args.closed_loop_eval, quiet=args.quiet)
     out = res.to_json()
     out.pop("_frames", None)
     out["rrd"] = args.rrd or None
+    if check is not None:
+        out["closed_loop"] = check.as_dict()
     if args.json:
         json.dump(out, sys.stdout, indent=1, default=float)
         sys.stdout.write("\n")
     else:
         print(format_table(res))
+        if check is not None:
+            from telemetry_tools.control.closed_loop import format_check
+
+            print()
+            print(format_check(check))
         if args.rrd:
             print(f"recording: {args.rrd}   (open it with: rerun {args.rrd})")
     return 0

@@ -37,6 +37,9 @@ import numpy as np
 
 from telemetry_tools.errors import TTError
 
+#: Largest latency (frames) the closed-loop check's latency scan considers.
+_MAX_LATENCY = 6.0
+
 
 def split_latency(latency: float) -> tuple[int, float]:
     """``(d, f)`` with ``latency = d + f``, ``d >= 1`` whole frames and ``0 <= f < 1``.
@@ -529,108 +532,124 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     if l < 1 or n < 1 or lag < 1 or E < 1:
         raise TTError(f"closed-loop check needs l, n, lag, eval_frames >= 1, got l={l} n={n} "
                       f"lag={lag} eval_frames={E}")
-    T0 = n - 1 + l + lag
-    total = T0 + 2 * E
+    # POL needs the commands of up to ``max_latency + 1`` earlier frames; those leading frames
+    # are run but never enter training.
+    margin = int(math.floor(_MAX_LATENCY)) + 2
+    n_train_rows = n - 1 + l + lag                # POL frames the training reads
+    T0 = margin + n_train_rows                    # first compared frame
     m = loop.m
-    R, D = loop.R, loop.D
+    R = loop.R
 
     integ = IntegratorController(gain, leak)
     slopes = np.empty((T0 + E, R.shape[1]), dtype=np.float32)
     cmds = np.empty((T0 + E, m), dtype=np.float32)
-    truth_err = np.empty((E, m))
+    int_true = np.empty((E, m))
     int_wfs = np.empty((E, m))
     eof_wfs = np.empty((E, m))
     eof_true = np.empty((E, m))
 
-    def advance(p, ctl, k):
+    def advance(p: LoopPlant, ctl: Controller, k: int):
         x, noise = p.disturbance(k)
-        y = (x @ D.T + noise) @ R.T
-        blk = p.loop.run(y, ctl)
-        s = (x - blk.applied) @ D.T + noise
-        return x, s, blk
+        blk = p.loop.run_disturbance(x, noise, ctl)
+        return x, blk
 
-    with Progress(total, "closed-loop check", quiet=quiet) as prog:
+    with Progress(T0 + 2 * E, "closed-loop check", quiet=quiet) as prog:
         t = 0
         while t < T0:
             k = min(block, T0 - t)
-            _, s, blk = advance(plant, integ, k)
-            slopes[t:t + k] = s
+            _, blk = advance(plant, integ, k)
+            slopes[t:t + k] = blk.slopes
             cmds[t:t + k] = blk.commands
             t += k
             prog.update(k)
+        # Both branches see the same future turbulence and noise from the same loop state.
         branch = plant.copy()
-        branch_integ = copy.deepcopy(integ)
-        # Integrator branch: the recording continues (its POL is what the replay scores).
         t = 0
         while t < E:
             k = min(block, E - t)
-            x, s, blk = advance(plant, integ, k)
-            slopes[T0 + t:T0 + t + k] = s
+            x, blk = advance(plant, integ, k)
+            slopes[T0 + t:T0 + t + k] = blk.slopes
             cmds[T0 + t:T0 + t + k] = blk.commands
-            truth_err[t:t + k] = x - blk.applied
-            int_wfs[t:t + k] = s @ R.T
+            int_true[t:t + k] = x - blk.applied
+            int_wfs[t:t + k] = blk.slopes @ R.T
             t += k
             prog.update(k)
 
-        # POL of the integrator run (training and replay), latency from the training part only.
-        train_frames = np.arange(T0, dtype=np.int64)
+        # POL of the integrator run; the latency is estimated from the training part only.
         if latency is None:
             est = polmod.estimate_latency(slopes[:T0], cmds[:T0], R,
-                                          frames=train_frames)
+                                          interaction_matrix=loop.D)
             latency_used = est.latency
         else:
             latency_used = float(latency)
-        frames_all = np.arange(T0 + E, dtype=np.int64)
-        pf, P = polmod.reconstruct(slopes, cmds, R, latency_used, frames=frames_all,
-                                   dtype=np.float64)
-        # POL frames start after the first d + 1 frames; index POL by frame number.
-        off = int(pf[0])
-        if not np.array_equal(pf, np.arange(off, T0 + E)):
-            raise TTError("internal: POL frames of a gap-free run are not contiguous")
-        start = max(n - 1, off + n - 1) - off      # first prediction time, in POL rows
-        train = P[:start - (n - 1) + l + n - 1 + lag] if start == n - 1 else None
-        X = P                                     # rows = frames off … T0 + E − 1
-        t_train0 = start
-        Xtrain = X[t_train0 - n + 1:t_train0 + l + lag]
-        model = EOF(n=n, alpha=alpha, lag=lag).fit(Xtrain)
-        del train
+        pf, P = polmod.reconstruct(slopes, cmds, R, latency_used, dtype=np.float64)
+        off = int(pf[0])                          # POL row i is frame off + i
+        if off > margin or pf.size != T0 + E - off:
+            raise TTError(f"latency {latency_used:g} frames leaves no POL for the first "
+                          f"{off} frames; the check allows at most {_MAX_LATENCY:g}")
+        r0 = T0 - n_train_rows - off
+        model = EOF(n=n, alpha=alpha, lag=lag).fit(P[r0:r0 + n_train_rows])
 
-        # Replay on the evaluation window: prediction times t with targets t + lag in
-        # [T0, T0 + E) (frame numbers), i.e. the frames the loops are compared on.
-        p0 = T0 - lag - off                       # POL row of the first prediction time
+        # Open-loop replay on the compared frames: prediction rows p0 … p1 − 1 whose targets
+        # (lag rows later) are the frames [T0, T0 + E).
+        p0 = T0 - lag - off
         p1 = p0 + E
-        hist = X[p0 - n + 1:p1]
-        pred = model.predict(hist)                # predictions made at rows p0 … p1 − 1
-        if pred.shape[0] != E:
+        pred = model.predict(P[p0 - n + 1:p1])
+        if pred.shape[0] < E:
             raise TTError(f"internal: EOF.predict returned {pred.shape[0]} rows, expected {E}")
-        eof_rep = X[p0 + lag:p1 + lag] - pred
-        int_rep = Integrator(gain=gain, leak=leak, lag=lag).residuals(X, p0, p1)
-        hold_rep = Hold(lag=lag).residuals(X, p0, p1)
+        eof_rep = P[p0 + lag:p1 + lag] - pred[:E]
+        int_rep = Integrator(gain=gain, leak=leak, lag=lag).residuals(P, p0, p1)
+        hold_rep = Hold(lag=lag).residuals(P, p0, p1)
 
-        # EOF in the loop, from the state at T0 (same commands in flight, same POL history).
-        d, f = split_latency(latency_used)
+        # EOF in the loop from the state at T0: same commands in flight, same POL history.
         ctl = PredictiveController(model.filter_, n, mix=mix, gain=gain)
         ctl.reset(m)
         ctl._tt_ready = True
-        ctl.prime(X[T0 - off - n:T0 - off], last_command=branch_integ.c_)
+        ctl.prime(P[T0 - off - n:T0 - off], cmds[T0 - ctl.cmd_.shape[0]:T0])
         t = 0
         while t < E:
             k = min(block, E - t)
-            x, s, blk = advance(branch, ctl, k)
-            eof_wfs[t:t + k] = s @ R.T
+            x, blk = advance(branch, ctl, k)
+            eof_wfs[t:t + k] = blk.slopes @ R.T
             eof_true[t:t + k] = x - blk.applied
             t += k
             prog.update(k)
 
-    def med(a):
+    def med(a: np.ndarray) -> float:
         return float(np.median(rms_nm(a)))
 
+    d, f = split_latency(latency_used)
     return ClosedLoopCheck(
         eof_closed_loop_nm=med(eof_wfs), eof_replay_nm=med(eof_rep),
         integrator_closed_loop_nm=med(int_wfs), integrator_replay_nm=med(int_rep),
-        eof_closed_loop_true_nm=med(eof_true), integrator_closed_loop_true_nm=med(truth_err),
+        eof_closed_loop_true_nm=med(eof_true), integrator_closed_loop_true_nm=med(int_true),
         hold_replay_nm=med(hold_rep), latency_frames=float(latency_used), l=l, n=n,
         alpha=float(alpha), lag=lag, eval_frames=E,
         extra={"eof_rank": int(getattr(model, "rank_", -1)),
                "loop_latency_frames": float(loop.latency),
-               "pol_latency_split": [d, f]})
+               "pol_latency_split": [d, f], "first_compared_frame": T0})
+
+
+def format_check(check: ClosedLoopCheck) -> str:
+    """The closed-loop check as a small table for the terminal (medians, nm)."""
+    c = check
+    t0 = c.extra.get("first_compared_frame")
+    where = f"frames {t0}–{t0 + c.eval_frames}" if t0 is not None else f"{c.eval_frames} frames"
+    lines = [
+        f"closed-loop check: the emulated bench rerun from the log's scenario; EOF (n = {c.n}, "
+        f"l = {c.l}, alpha = {c.alpha:.4g}) trained on the POL of an integrator run (latency "
+        f"{c.latency_frames:.3f} frames, estimated), then run inside the loop; {where}",
+        f"{'controller':<24}{'replay nm':>12}{'loop (WFS) nm':>16}{'loop (true) nm':>16}",
+        "-" * 68,
+        f"{'EOF':<24}{c.eof_replay_nm:>12.2f}{c.eof_closed_loop_nm:>16.2f}"
+        f"{c.eof_closed_loop_true_nm:>16.2f}",
+        f"{'integrator':<24}{c.integrator_replay_nm:>12.2f}{c.integrator_closed_loop_nm:>16.2f}"
+        f"{c.integrator_closed_loop_true_nm:>16.2f}",
+        f"{'no prediction (hold)':<24}{c.hold_replay_nm:>12.2f}{'—':>16}{'—':>16}",
+        f"{'gain EOF vs integrator':<24}{c.gain_replay:>11.2f}×{c.gain_closed_loop:>15.2f}×"
+        f"{c.integrator_closed_loop_true_nm / c.eof_closed_loop_true_nm:>15.2f}×",
+        f"the replay predicted {c.eof_replay_nm:.2f} nm for EOF, the loop gave "
+        f"{c.eof_closed_loop_nm:.2f} nm at the WFS ({c.eof_closed_loop_true_nm:.2f} nm true "
+        "residual, which only an emulator knows)",
+    ]
+    return "\n".join(lines)

@@ -16,11 +16,11 @@ Frames may be missing (dropped by the recorder): ``POL(t)`` exists only when fra
 ``t − d`` (and ``t − d − 1`` when ``f > 0``) were all recorded, so a gap of ``g`` frames leaves a
 POL gap of ``g + d`` (or ``g + d + 1``) frames. Everything takes explicit frame numbers.
 
-The latency is estimated as cacao's open-loop probe does, by scanning it: a wrong latency leaves
-a copy of the loop's fast command increments in the POL, so the variance of the POL's frame-to-
-frame increments is smallest at the true latency. That variance is an exact quadratic in ``f``
-for each whole ``d`` (``ΔPOL = A_d + f B_d``), so the scan is three inner products per ``d`` and
-the minimum is found in closed form, not on a grid.
+The latency is estimated by scanning it (as cacao's latency probe scans time offsets), with
+a criterion built on the loop's own noise: at the true latency the pseudo-open-loop slopes
+``s(t) + D ĉ_a(t)`` no longer correlate with the past high-passed slopes, at a wrong one they keep a
+copy of the command increments (see :func:`estimate_latency`). The cost is an exact quadratic in
+``f`` for each whole ``d``, so the minimum is found in closed form, not on a grid.
 
 :class:`DMMetric` converts actuator-space vectors to nm RMS over the pupil (piston removed)
 through the influence functions, and to modal coefficients whose Euclidean norm is that RMS.
@@ -213,54 +213,77 @@ class LatencyEstimate:
     """Result of :func:`estimate_latency`."""
 
     latency: float
-    """Latency (frames) with the smallest POL increment variance."""
+    """Latency (frames) with the smallest cost."""
     cost: float
-    """That variance (mean over frames of ``|POL(t) − POL(t − 1)|²``, data units²)."""
+    """The cost there (sum of squared increment correlations, slope units⁴; 0 is perfect)."""
     taus: np.ndarray
     """Latencies of the reported scan curve."""
     costs: np.ndarray
-    """Increment variance at each of ``taus`` (exact, from the per-``d`` quadratics)."""
+    """Cost at each of ``taus`` (exact, from the per-``d`` quadratics)."""
     frames_used: int
     """Frame pairs that entered the scan."""
 
     def contrast(self) -> float:
-        """Cost at the worse whole-frame neighbour of the minimum over the minimum (>1: sharp)."""
-        lo = np.interp(math.floor(self.latency), self.taus, self.costs)
-        hi = np.interp(math.floor(self.latency) + 1, self.taus, self.costs)
-        return float(max(lo, hi) / self.cost) if self.cost > 0 else float("inf")
+        """Smallest cost one frame either side of the minimum over the minimum (>> 1: sharp)."""
+        near = [float(np.interp(t, self.taus, self.costs))
+                for t in (self.latency - 1.0, self.latency + 1.0)
+                if self.taus[0] - 1e-9 <= t <= self.taus[-1] + 1e-9]
+        if not near:
+            return float("nan")
+        return float(min(near) / self.cost) if self.cost > 0 else float("inf")
 
 
 def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: np.ndarray, *,
                      frames: np.ndarray | None = None, max_latency: float = 6.0,
                      interaction_matrix: np.ndarray | None = None, max_frames: int = 20_000,
-                     step: float = 0.05) -> LatencyEstimate:
+                     step: float = 0.05, lags: int = 8) -> LatencyEstimate:
     """Scan the loop latency in ``[1, max_latency]`` frames and return the best one.
 
-    The criterion is the mean squared frame-to-frame increment of the POL, computed over the
-    frames whose whole command history (``max_latency + 2`` frames back) was recorded, so
-    dropped frames never enter a difference.
+    Criterion (in slope space, where the measurement noise is white): the pseudo-open-loop
+    slopes ``y_τ(t) = s(t) + D ĉ_a,τ(t)`` are, at the true latency, ``D x(t) + n(t)``: turbulence
+    plus fresh noise, so their increments carry nothing of the loop's past. At a wrong latency
+    they keep a copy of the command increments, which the loop computed from earlier slopes. The
+    cost is ``Σ_k (mean_t Δy_τ(t) · Δ²s(t − k))²`` over ``k = 2 … lags + 1``: zero at the true
+    latency up to the turbulence's slow part (the second difference removes it). The noise of
+    frame ``t − 1`` never pairs with itself (``k >= 2``), so unlike the variance of the POL
+    increments this is unbiased however noisy the sensor is. For each whole ``d`` the cost is an
+    exact quadratic in the fraction ``f``, so the minimum is found in closed form.
 
     Parameters
     ----------
-    slopes, commands, control_matrix, frames, interaction_matrix
+    slopes, commands, control_matrix, frames
         As for :func:`reconstruct`.
+    interaction_matrix : array (n_s, m), optional
+        ``D``; default the pseudo-inverse of the control matrix.
     max_latency : float
         Largest latency considered (frames).
     max_frames : int
-        Use at most this many leading frames (the estimate converges long before 20 000).
+        Use at most this many leading frames (20 000 pin the latency to ~0.01 frame).
     step : float
         Spacing of the reported scan curve (the minimum itself is exact).
+    lags : int
+        Past frames the increments are correlated with.
+
+    Only frames whose whole window (``max_latency + lags + 4`` frames back) was recorded enter
+    the sums, so dropped frames never enter a difference.
     """
     s = np.asarray(slopes)
     c = np.asarray(commands)
     if s.ndim != 2 or c.ndim != 2 or s.shape[0] != c.shape[0]:
         raise TTError(f"slopes {s.shape} and commands {c.shape} must be (frames, values) arrays "
                       "with the same number of rows")
-    R, K = _check_matrices(control_matrix, interaction_matrix, s.shape[1], c.shape[1])
+    R, _ = _check_matrices(control_matrix, interaction_matrix, s.shape[1], c.shape[1])
+    if interaction_matrix is None:
+        D = np.linalg.pinv(R)
+    else:
+        D = np.asarray(interaction_matrix, dtype=np.float64)
     fr = _check_frames(frames, s.shape[0])
     Dmax = int(math.floor(float(max_latency)))
     if Dmax < 1:
         raise TTError(f"max_latency must be >= 1 frame, got {max_latency!r}")
+    lags = int(lags)
+    if lags < 1:
+        raise TTError(f"lags must be >= 1, got {lags}")
     fr = fr[:max_frames]
     s, c = s[:fr.size], c[:fr.size]
     if fr.size == 0:
@@ -268,41 +291,53 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     span = int(fr[-1] - fr[0] + 1)
     present = np.zeros(span, dtype=bool)
     present[fr - fr[0]] = True
-    m = c.shape[1]
-    # Dense grids (missing rows stay zero and are never used: see `ok` below).
-    rg = np.zeros((span, m))
-    cg = np.zeros((span, m))
+    ns = s.shape[1]
+    # Dense grids indexed by frame (missing rows stay zero and are never used: see `ok`).
+    sg = np.zeros((span, ns))
+    cg = np.zeros((span, ns))                    # commands seen through the sensor, D c
     for a in range(0, fr.size, _BLOCK):
         idx = fr[a:a + _BLOCK] - fr[0]
-        rg[idx] = np.asarray(s[a:a + _BLOCK], dtype=np.float64) @ R.T
-        cc = np.asarray(c[a:a + _BLOCK], dtype=np.float64)
-        cg[idx] = cc @ K.T if K is not None else cc
-    back = Dmax + 2                               # oldest frame needed: t − 1 − (Dmax + 1)
+        sg[idx] = s[a:a + _BLOCK]
+        cg[idx] = np.asarray(c[a:a + _BLOCK], dtype=np.float64) @ D.T
+    ds = np.zeros_like(sg)
+    ds[1:] = sg[1:] - sg[:-1]                    # Δs(t)
+    dcs = np.zeros_like(cg)
+    dcs[1:] = cg[1:] - cg[:-1]                   # Δ(Dc)(t)
+    u = np.zeros_like(ds)
+    u[1:] = ds[1:] - ds[:-1]                     # Δ²s(t)
+    del sg, cg
+    back = max(Dmax + 2, lags + 3)               # oldest frame a sum reaches
     if span <= back:
         raise TTError(f"only {span} frames; the latency scan up to {max_latency} frames needs "
                       f"more than {back}")
-    # t is usable when frames t − back … t are all present.
     run = np.convolve(present.astype(np.int64), np.ones(back + 1, dtype=np.int64), "full")[:span]
     ok = np.flatnonzero(run == back + 1)
     ok = ok[ok >= back]
     if ok.size < 16:
         raise TTError(f"only {ok.size} frames have {back} recorded frames before them; the "
                       "latency scan needs a longer gap-free stretch")
-    dr = rg[ok] - rg[ok - 1]
-    ds = {}
-
-    def dc(k: int) -> np.ndarray:                 # Δc(t − k) on the usable frames
-        if k not in ds:
-            ds[k] = cg[ok - k] - cg[ok - k - 1]
-        return ds[k]
-
+    ks = np.arange(2, lags + 2)
+    # S[k] = Σ Δs(t)·u(t−k), C[j, k] = Σ Δ(Dc)(t−j)·u(t−k), j = 1 … Dmax + 1.
+    S = np.zeros(ks.size)
+    C = np.zeros((Dmax + 2, ks.size))
+    for a in range(0, ok.size, _BLOCK):
+        t = ok[a:a + _BLOCK]
+        U = [u[t - k] for k in ks]
+        A = ds[t]
+        for i, Uk in enumerate(U):
+            S[i] += np.vdot(A, Uk)
+        for j in range(1, Dmax + 2):
+            A = dcs[t - j]
+            for i, Uk in enumerate(U):
+                C[j, i] += np.vdot(A, Uk)
     n = float(ok.size)
-    quads = []                                    # (d, S_AA, S_AB, S_BB) per whole latency
+    S /= n
+    C /= n
+    quads = []                                    # (d, aa, ab, bb): cost(f) = aa + 2f ab + f² bb
     for d in range(1, Dmax + 1):
-        A = dr + dc(d)
-        B = dc(d + 1) - dc(d)
-        quads.append((d, np.vdot(A, A) / n, np.vdot(A, B) / n, np.vdot(B, B) / n))
-        ds.pop(d - 1, None)
+        av = S + C[d]
+        bv = C[d + 1] - C[d]
+        quads.append((d, float(av @ av), float(av @ bv), float(bv @ bv)))
     best = (math.inf, 1.0)
     for d, aa, ab, bb in quads:
         fmax = 1.0 if d < Dmax else 0.0

@@ -247,7 +247,7 @@ _SECTIONS: dict[str, dict[str, tuple[type | tuple[type, ...], Any]]] = {
             "noise_nm": ((int, float), 1.0)},
     "control": {"gain": ((int, float), 0.2), "leak": ((int, float), 0.0),
                 "latency": ((int, float), 2.0), "regularisation": ((int, float), 1e-3)},
-    "record": {"truth_phase": (bool, True), "drop_frames": (list, []),
+    "record": {"truth_phase": (bool, False), "drop_frames": (list, []),
                "drop_rate": ((int, float), 0.0), "block": (int, 4096)},
 }
 
@@ -275,7 +275,7 @@ class BenchScenario:
     leak: float = 0.0
     latency: float = 2.0
     regularisation: float = 1e-3
-    truth_phase: bool = True
+    truth_phase: bool = False
     drop_frames: tuple = ()
     drop_rate: float = 0.0
     block: int = 4096
@@ -665,6 +665,7 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
         writer.add_image_channel("/truth/phase", npx, npx, units="nm", frames_expected=sc.frames)
     # The recorded control matrix is float32 on disk: reconstruct POL with exactly that one.
     R32 = bench.control_matrix.astype(np.float32).astype(np.float64)
+    D32 = bench.interaction_matrix.astype(np.float32).astype(np.float64)
     IF32 = IF.astype(np.float32)
 
     prog, own = _progress(progress, sc.frames)
@@ -700,7 +701,8 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
                 hf = np.concatenate([h.frames for h in held])
                 est = polmod.estimate_latency(np.concatenate([h.slopes for h in held]),
                                               np.concatenate([h.commands for h in held]),
-                                              R32, frames=hf)
+                                              R32, frames=hf,
+                                              interaction_matrix=D32)
                 rec = polmod.POLReconstructor(R32, est.latency)
                 todo, held = held, []
             else:
@@ -720,7 +722,7 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
     writer.add_metadata("bench", bmeta)
     writer.add_metadata("pol", {
         "latency_frames": repr(est.latency), "method": "commands",
-        "latency_source": "estimated (POL increment variance scan)",
+        "latency_source": "estimated (pol.estimate_latency scan)",
         "latency_cost": repr(est.cost), "latency_contrast": repr(est.contrast()),
         "latency_frames_used": str(est.frames_used), "frames": str(pol_frames),
         "true_latency_frames": repr(sc.latency),
