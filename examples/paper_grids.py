@@ -1,6 +1,7 @@
 """The paper's six heat maps (Fowler et al., EOF hyper-parameters, Figures 3 and 4) and their optima.
 
     python examples/paper_grids.py [--out paper_grids] [--l 20000,40000,60000] [--n 1:6]
+                                   [--logs DIR] [--reuse]
                                    [--eval 10000] [--only r0-15cm_v11,...]
 
 For each shipped paper scenario (``sample_data/paper_*.toml``: one Kolmogorov frozen-flow layer,
@@ -81,6 +82,8 @@ def estimate(ls: list[int], ns: list[int], E: int, scenarios: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="paper_grids", help="folder for logs, tables and figures")
+    ap.add_argument("--logs", default=None,
+                    help="folder of the logs (default --out): reuse the logs of another run")
     ap.add_argument("--l", default="20000,40000,60000", help="training lengths (tt grid syntax)")
     ap.add_argument("--n", default="1:6", help="history lengths (tt grid syntax)")
     ap.add_argument("--eval", default="10000", help="evaluation frames per cell (the paper: 10 000)")
@@ -102,7 +105,7 @@ def main() -> None:
     rows = []
     for name in names:
         toml = REPO / "sample_data" / f"paper_{name}.toml"
-        log = out / f"paper_{name}.mcap"
+        log = Path(args.logs or out) / f"paper_{name}.mcap"
         t0 = time.perf_counter()
         if not log.exists():
             tt("ingest", str(toml), "-o", str(log), "--quiet")
