@@ -25,6 +25,18 @@ def check_output(path: str | os.PathLike[str], force: bool) -> Path:
     return p
 
 
+def _publish(tmp: str, final: Path) -> None:
+    """Give ``tmp`` the mode a plainly created file would have, then rename it onto ``final``.
+
+    ``mkstemp`` creates files readable by the owner only; a log in a shared data folder must be
+    readable by colleagues as the umask allows.
+    """
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o666 & ~mask)
+    os.replace(tmp, final)
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike[str], force: bool = False) -> Iterator[BinaryIO]:
     """Open a temporary file beside ``path`` for binary writing; rename it onto ``path`` on success.
@@ -39,7 +51,7 @@ def atomic_output(path: str | os.PathLike[str], force: bool = False) -> Iterator
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, p)
+        _publish(tmp, p)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -55,7 +67,7 @@ def atomic_path(path: str | os.PathLike[str], force: bool = False,
     os.close(fd)
     try:
         yield Path(tmp)
-        os.replace(tmp, p)
+        _publish(tmp, p)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
