@@ -237,7 +237,8 @@ def test_pol_from_an_emulator_aot_file_recovers_the_turbulence(emulator_aot, tmp
     with LogReader(log) as r:
         rec = r.metadata["pol"]
         assert float(rec["latency_frames"]) == 2.3 and rec["latency_source"].startswith("recorded")
-        assert "estimated_latency_frames" in rec        # the scan ran and is reported
+        # the scan (a check here) finds the simulated fractional latency from the data
+        assert abs(float(rec["estimated_latency_frames"]) - 2.3) < 0.1
         p = r.read("/pol/commands")
         assert r.metadata["telemetry_tools"]["pol_latency_frames"] == "2.3"
     # 2.3 frames needs the commands 2 and 3 frames back: the first 3 frames have no POL
@@ -253,6 +254,22 @@ def test_pol_from_an_emulator_aot_file_recovers_the_turbulence(emulator_aot, tmp
     mirror = np.sqrt(np.mean((e["applied"][3:] - x) ** 2))     # the closed-loop shape alone
     assert err < 2.0 * noise and err < mirror / 1.5
     assert err < 0.03 * np.sqrt(np.mean(x ** 2))
+
+
+def test_pol_latency_comes_from_the_scan_when_the_file_records_no_delay(emulator_aot,
+                                                                         tmp_path):
+    e = emulator_aot
+    system = aotpy.AOSystem.read_from_file(e["path"])
+    system.loops[0].delay = None
+    system.write_to_file(tmp_path / "nodelay.fits")
+    assert main(["ingest", str(tmp_path / "nodelay.fits"), "-o", str(tmp_path / "nd.mcap"),
+                 "-q"]) == 0
+    with LogReader(tmp_path / "nd.mcap") as r:
+        rec = r.metadata["pol"]
+        assert rec["latency_source"].startswith("estimated")
+        assert abs(float(rec["latency_frames"]) - 2.3) < 0.1
+        assert "lag_frames" not in r.metadata["telemetry_tools"]
+        assert "/pol/commands" in r.channels
 
 
 def test_export_of_a_bench_log(tmp_path, capsys):

@@ -691,7 +691,9 @@ def _write_pol(aot: AOTLoop, writer: Any, quiet: bool) -> dict[str, str] | None:
     est, scan_error = None, ""
     try:
         # a check needs fewer frames than an estimate that POL will rely on
+        # with the file's interaction matrix the scan need not pseudo-invert R (an SVD)
         est = polmod.estimate_latency(aot.slopes, aot.commands, R64, frames=frames,
+                                      interaction_matrix=aot.arrays.get("interaction_matrix.npy"),
                                       max_frames=5_000 if recorded is not None else 20_000)
     except TTError as exc:
         scan_error = _one_line(exc)
