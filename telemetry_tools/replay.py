@@ -337,26 +337,41 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     sp = split(len(tel.X), l, n, lag, start, eval)
     notes: list[str] = []
     runs = contiguous_runs(tel.frames)
+    # Dropped frames: every history window (history + target) must lie inside one gap-free
+    # stretch; windows that span a gap are left out of training and evaluation alike.
+    train_runs = [sp.train_t]
+    keep_e = None
     if len(runs) > 1:
         valid = drop_gap_windows(tel.frames, n, lag)
         a, b = sp.train_t
-        if not valid[a:b].all() or not valid[slice(*sp.eval_t)].all():
-            raise TTError(f"the log has {len(runs) - 1} gap(s) inside the replay windows; "
-                          "replay a gap-free stretch (see tt info) with --start / --eval")
+        ea_, eb_ = sp.eval_t
+        if not valid[a:b].all() or not valid[ea_:eb_].all():
+            train_runs = [(a + p, a + q) for p, q in _true_runs(valid[a:b])]
+            keep_e = valid[ea_:eb_]
+            if not train_runs or not keep_e.any():
+                raise TTError(f"every {'training' if not train_runs else 'evaluation'} window "
+                              f"spans one of the log's {len(runs) - 1} gap(s); see tt info and "
+                              "choose --start / --l / --eval inside a gap-free stretch")
+            notes.append(f"{int((~valid[a:b]).sum())} training and {int((~keep_e).sum())} "
+                         f"evaluation windows span one of the log's {len(runs) - 1} gap(s) of "
+                         "dropped frames and were left out")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     model = EOF(n=n, alpha=alpha, lag=lag, target=target)
-    a, b = sp.train_frames
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         block = 8192
         from telemetry_tools.progress import Progress
-        with Progress(b - a, "train EOF", quiet=quiet) as bar:
-            for s in range(a, b, block):
-                e = min(s + block, b)
-                model.partial_fit(tel.X[s:e])
-                bar.update(e - s)
-        model.finalize(release=True)
+        if len(train_runs) == 1 and train_runs[0] == sp.train_t:
+            a, b = sp.train_frames
+            with Progress(b - a, "train EOF", quiet=quiet) as bar:
+                for s in range(a, b, block):
+                    e = min(s + block, b)
+                    model.partial_fit(tel.X[s:e])
+                    bar.update(e - s)
+            model.finalize(release=True)
+        else:
+            _fit_runs(model, tel.X, train_runs, n, lag, target, block, quiet)
     notes.extend(str(w.message) for w in caught)
     timings["train"] = time.perf_counter() - t0
 
@@ -396,13 +411,20 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         resid["integrator"] = r
         timings["integrator"] = time.perf_counter() - t2
 
+    target_frames = tel.frames[ea + lag: eb + lag]
+    if keep_e is not None:
+        # Only the windows inside a gap-free stretch are scored.
+        for c in controllers.values():
+            c.rms_nm = c.rms_nm[keep_e]
+            c.summary = metrics.summary(c.rms_nm)
+        resid = {k: r[keep_e] for k, r in resid.items()}
+        truth, pred, target_frames = truth[keep_e], pred[keep_e], target_frames[keep_e]
     # Maps of every k-th evaluation frame for the recording.
-    idx = np.arange(0, eb - ea, max(1, map_every))[:max_maps]
+    idx = np.arange(0, len(target_frames), max(1, map_every))[:max_maps]
     maps = {"input": tel.to_map(truth[idx])}
     maps["prediction/eof"] = tel.to_map(pred[idx].astype(np.float32))
     for name, r in resid.items():
         maps[f"residual/{name}"] = tel.to_map(r[idx].astype(np.float32))
-    target_frames = tel.frames[ea + lag: eb + lag]
 
     eof_info = {
         "m": int(tel.X.shape[1]),
@@ -434,6 +456,46 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                         controllers=controllers, eof_info=eof_info, maps=maps,
                         map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
                         warnings=_dedupe(notes))
+
+
+def _true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``[a, b)`` of the runs of True in a boolean array."""
+    m = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
+    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def _fit_runs(model: Any, X: np.ndarray, runs: list[tuple[int, int]], n: int, lag: int,
+              target: str, block: int, quiet: bool) -> None:
+    """Train ``model`` on the prediction times of several gap-free runs ``[a, b)`` (positions).
+
+    Each run streams its own frames ``[a - n + 1, b + lag)``; the normal equations of the runs
+    are summed (``D Dᵀ`` and ``P Dᵀ`` are sums over histories), so no history spans a gap.
+    """
+    from telemetry_tools.control.covariance import LagCovariances, NormalEquations
+    from telemetry_tools.progress import Progress
+
+    total = sum(b - a + n - 1 + lag for a, b in runs)
+    eq = None
+    with Progress(total, "train EOF", quiet=quiet) as bar:
+        for a, b in runs:
+            acc = LagCovariances(X.shape[1], n, lag, chunk=model.chunk)
+            for s in range(a - n + 1, b + lag, block):
+                e = min(s + block, b + lag)
+                acc.update(X[s:e])
+                bar.update(e - s)
+            q = acc.sums(copy=False).equations(target=target)
+            if eq is None:
+                eq = q
+            else:
+                eq = NormalEquations(np.asfortranarray(eq.gram + q.gram), eq.cross + q.cross,
+                                     eq.l + q.l, n, lag, eq.m, target,
+                                     eq.alpha_unit + q.alpha_unit)
+    assert eq is not None
+    # The same solve as EOF.finalize, on the summed equations.
+    model._validate()
+    model._fitted = model._solve(eq)
+    model._released = True
 
 
 def _dedupe(items: list[str]) -> list[str]:

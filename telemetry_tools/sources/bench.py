@@ -331,6 +331,15 @@ def _validate(sc: BenchScenario) -> None:
     pos("wfs.noise_nm", sc.noise_nm, allow_zero=True)
     pos("control.gain", sc.gain, allow_zero=True)
     pos("control.regularisation", sc.regularisation, allow_zero=True)
+    if not 0.0 < sc.coupling < 1.0:
+        raise TTError(f"bench scenario key dm.coupling must be between 0 and 1 (a MEMS is "
+                      f"0.15-0.3), got {sc.coupling}")
+    if sc.actuators < 2 or sc.subapertures < 2:
+        raise TTError(f"bench scenario keys dm.actuators and wfs.subapertures must be >= 2, got "
+                      f"{sc.actuators} and {sc.subapertures}")
+    if sc.pupil_pixels < sc.actuators:
+        raise TTError(f"bench scenario key dm.pupil_pixels ({sc.pupil_pixels}) must be >= "
+                      f"dm.actuators ({sc.actuators})")
     if not 0.0 <= sc.leak <= 1.0:
         raise TTError(f"bench scenario key control.leak must be in [0, 1], got {sc.leak}")
     if not (math.isfinite(sc.latency) and 1.0 <= sc.latency <= 20.0):

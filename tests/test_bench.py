@@ -1,0 +1,223 @@
+"""The bench emulator: DM / Shack-Hartmann physics, matrices, loop streaming, tt ingest round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from telemetry_tools.cli import main
+from telemetry_tools.errors import TTError
+from telemetry_tools.sources import bench as B
+
+SHORT = """
+type = "bench"
+name = "short"
+seed = 5
+frames = {frames}
+[[atmosphere.layers]]
+speed = 10.0
+[control]
+latency = {latency}
+[record]
+drop_frames = {drops}
+"""
+
+
+@pytest.fixture(scope="module")
+def bench() -> B.Bench:
+    return B.Bench(B.load_bench_scenario(B.default_bench_path()))
+
+
+def test_default_scenario_geometry(bench):
+    assert bench.m == 448                         # 24 across, circular pupil
+    assert 600 <= bench.n_slopes <= 680           # ~640 slopes (20 across)
+    assert bench.interaction_matrix.shape == (bench.n_slopes, bench.m)
+    assert bench.control_matrix.shape == (bench.m, bench.n_slopes)
+    assert bench.loop.has_modes
+
+
+def test_influence_function_coupling_at_the_neighbour():
+    # One pixel per actuator: pixel centres sit on the actuators.
+    dm = B.DeformableMirror(actuators=8, coupling=0.25, pupil_pixels=8, diameter=8.0)
+    IF = dm.influence_functions()
+    j = int(np.flatnonzero(np.all(np.isclose(dm.positions_, [0.5, 0.5]), axis=1))[0])
+    iy, ix = 4, 4                                 # pixel at (0.5, 0.5)
+    assert IF[j, iy, ix] == pytest.approx(1.0)
+    assert IF[j, iy, ix + 1] == pytest.approx(0.25)
+    assert IF[j, iy + 1, ix] == pytest.approx(0.25)
+    assert IF[j, iy + 1, ix + 1] == pytest.approx(0.25 ** 2)   # separable Gaussian
+    assert IF[j, iy, ix + 2] == pytest.approx(0.25 ** 4)
+
+
+def test_shack_hartmann_slopes_equal_the_integrated_gradient():
+    """Slope = (1/s) ∫ [W(x1, y) − W(x0, y)] dy, checked by quadrature on the Gaussian."""
+    dm = B.DeformableMirror(actuators=12, coupling=0.2, pupil_pixels=24, diameter=10.0)
+    sh = B.ShackHartmann(subapertures=10, diameter=10.0)
+    G = sh.response(dm)
+    sig = dm.sigma_
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        j = int(rng.integers(dm.n_actuators))
+        i = int(rng.integers(sh.n_valid))
+        a, b = dm.positions_[j]
+        y = np.linspace(sh.y0_[i], sh.y1_[i], 4001)
+        x = np.linspace(sh.x0_[i], sh.x1_[i], 4001)
+
+        def W(xx, yy, a=a, b=b):
+            return np.exp(-((xx - a) ** 2 + (yy - b) ** 2) / (2 * sig ** 2))
+
+        sx = np.trapezoid(W(sh.x1_[i], y) - W(sh.x0_[i], y), y) / sh.size_
+        sy = np.trapezoid(W(x, sh.y1_[i]) - W(x, sh.y0_[i]), x) / sh.size_
+        assert G[i, j] == pytest.approx(sx, rel=1e-6, abs=1e-9)
+        assert G[sh.n_valid + i, j] == pytest.approx(sy, rel=1e-6, abs=1e-9)
+
+
+def test_slopes_of_a_tilt():
+    """A wide Gaussian is locally a known gradient: slope = dW/dx · s at the sub-aperture."""
+    dm = B.DeformableMirror(actuators=4, coupling=0.999, pupil_pixels=8, diameter=10.0)
+    sh = B.ShackHartmann(subapertures=10, diameter=10.0)
+    G = sh.response(dm)
+    a, b = dm.positions_[0]
+    sig = dm.sigma_
+    xc = (sh.x0_ + sh.x1_) / 2
+    yc = (sh.y0_ + sh.y1_) / 2
+    W = np.exp(-((xc - a) ** 2 + (yc - b) ** 2) / (2 * sig ** 2))
+    gx = -(xc - a) / sig ** 2 * W
+    gy = -(yc - b) / sig ** 2 * W
+    np.testing.assert_allclose(G[:sh.n_valid, 0], gx * sh.size_, rtol=1e-3, atol=1e-9)
+    np.testing.assert_allclose(G[sh.n_valid:, 0], gy * sh.size_, rtol=1e-3, atol=1e-9)
+
+
+def test_interaction_matrix_by_poking_the_bench_equals_the_model(bench):
+    np.testing.assert_allclose(bench.interaction_matrix, bench.wfs.response(bench.dm),
+                               rtol=1e-12, atol=1e-15)
+    # Poke three actuators on the emulated bench (open loop: gain 0, no noise) and read slopes.
+    from telemetry_tools.control.closed_loop import ClosedLoop, IntegratorController
+
+    loop = ClosedLoop(bench.interaction_matrix, bench.control_matrix, 2.0)
+    x = np.zeros((3, bench.m))
+    for k, j in enumerate((0, 200, 447)):
+        x[k, j] = 50.0
+    blk = loop.run_disturbance(x, np.zeros((3, bench.n_slopes)), IntegratorController(0.0))
+    for k, j in enumerate((0, 200, 447)):
+        np.testing.assert_allclose(blk.slopes[k] / 50.0, bench.interaction_matrix[:, j],
+                                   atol=1e-12)
+
+
+def test_control_matrix_inverts_the_controllable_modes(bench):
+    D, R = bench.interaction_matrix, bench.control_matrix
+    w, V = np.linalg.eigh(D.T @ D)
+    lam = bench.scenario.regularisation * w.max()
+    good = w > 100 * lam
+    assert good.sum() > 0.6 * bench.m
+    RDV = (R @ D) @ V[:, good]
+    np.testing.assert_allclose(RDV, V[:, good], atol=0.011)     # μ = σ²/(σ²+λ) > 0.99
+    # and exactly the Tikhonov spectrum on every mode
+    mu = np.einsum("ij,ij->j", V, (R @ D) @ V)
+    np.testing.assert_allclose(mu, w / (w + lam), atol=1e-9)
+
+
+def test_bench_streams_do_not_depend_on_the_block_size():
+    sc = B.load_bench_scenario(SHORT.format(frames=100, latency=2.3, drops="[]"))
+    a = B.Bench(sc)
+    b = a.copy()
+    one = a.step(600)
+    parts = [b.step(k) for k in (250, 1, 349)]
+    np.testing.assert_allclose(np.concatenate([p.slopes for p in parts]), one.slopes,
+                               rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.concatenate([p.commands for p in parts]), one.commands,
+                               rtol=1e-9, atol=1e-9)
+
+
+def test_loop_corrects_and_turbulence_is_in_the_dm_range(bench):
+    b = bench.copy()
+    blk = b.step(3000)
+    met = b.metric()
+    truth = np.median(met.rms_nm(blk.truth))
+    resid = np.median(met.rms_nm(blk.truth[1000:] - blk.applied[1000:]))
+    assert 100 < truth < 500                      # tens of nm per actuator: the linear range
+    assert resid < truth / 10                     # the integrator closes the loop
+
+
+def test_bad_scenarios_are_one_line_errors():
+    with pytest.raises(TTError, match="unknown key 'gian'"):
+        B.load_bench_scenario('type = "bench"\n[control]\ngian = 0.2\n')
+    with pytest.raises(TTError, match="latency"):
+        B.load_bench_scenario('type = "bench"\n[control]\nlatency = 0.5\n')
+    with pytest.raises(TTError, match="coupling"):
+        B.load_bench_scenario('type = "bench"\n[dm]\ncoupling = 1.5\n')
+    with pytest.raises(TTError, match="drop_frames"):
+        B.load_bench_scenario('type = "bench"\n[record]\ndrop_frames = [[3]]\n')
+
+
+@pytest.fixture(scope="module")
+def short_log(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bench")
+    toml = d / "short.toml"
+    toml.write_text(SHORT.format(frames=3000, latency=2.3, drops="[[1000, 5], [2000, 1]]"))
+    out = d / "bench.mcap"
+    assert main(["ingest", str(toml), "-o", str(out), "-q"]) == 0
+    return toml, out
+
+
+def test_ingest_writes_streams_truth_and_matrices(short_log):
+    from telemetry_tools.log.reader import LogReader
+
+    toml, out = short_log
+    sc = B.load_bench_scenario(toml)
+    with LogReader(out) as r:
+        ch = r.channels
+        assert {"/wfs/slopes", "/dm/commands", "/truth/dm_projection", "/pol/commands"} <= set(ch)
+        assert "/truth/phase" not in ch               # off by default (record.truth_phase)
+        assert ch["/wfs/slopes"].shape == (632,) and ch["/dm/commands"].shape == (448,)
+        assert ch["/wfs/slopes"].count == 3000 - 6
+        assert r.gaps("/wfs/slopes") == [(1000, 5), (2000, 1)]
+        att = r.attachments
+        for name in ("interaction_matrix.npy", "control_matrix.npy", "influence_functions.npy",
+                     "pupil_mask.npy", "actuator_mask.npy", "subaperture_mask.npy"):
+            assert name in att
+        bench = B.Bench(sc)
+        np.testing.assert_array_equal(r.array_attachment("interaction_matrix.npy"),
+                                      bench.interaction_matrix.astype(np.float32))
+        np.testing.assert_array_equal(r.array_attachment("control_matrix.npy"),
+                                      bench.control_matrix.astype(np.float32))
+        assert r.array_attachment("influence_functions.npy").shape == (448, 48, 48)
+        meta = r.metadata
+        tt, bm, pm = meta["telemetry_tools"], meta["bench"], meta["pol"]
+        assert tt["source"] == "bench" and tt["loop"] == "closed" and tt["lag_frames"] == "2"
+        assert float(tt["rate_hz"]) == 1000.0
+        assert bm["n_actuators"] == "448" and bm["n_slopes"] == "632"
+        assert float(bm["gain"]) == 0.2 and float(bm["latency_frames"]) == 2.3
+        assert abs(float(pm["latency_frames"]) - 2.3) < 0.03   # estimated from the streams
+        # Round trip: the recorded streams are the emulator's, frame for frame.
+        blk = bench.step(3000)
+        keep = np.ones(3000, bool)
+        keep[1000:1005] = False
+        keep[2000] = False
+        s = r.read("/wfs/slopes")
+        np.testing.assert_array_equal(s.frames, np.flatnonzero(keep))
+        np.testing.assert_allclose(s.data, blk.slopes[keep].astype(np.float32), rtol=1e-6,
+                                   atol=1e-4)
+        c = r.read("/dm/commands")
+        np.testing.assert_allclose(c.data, blk.commands[keep].astype(np.float32), rtol=1e-6,
+                                   atol=1e-4)
+        t = r.read("/truth/dm_projection")
+        np.testing.assert_allclose(t.data, blk.truth[keep].astype(np.float32), rtol=1e-6,
+                                   atol=1e-3)
+
+
+def test_info_lists_the_gaps(short_log, capsys):
+    _, out = short_log
+    assert main(["info", str(out), "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "6 missing in 2 (1000-1004, 2000)" in text
+
+
+def test_ingest_refuses_to_overwrite(short_log, capsys):
+    toml, out = short_log
+    before = out.stat().st_mtime_ns
+    assert main(["ingest", str(toml), "-o", str(out), "-q"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("tt ingest: error:") and err.count("\n") == 1
+    assert out.stat().st_mtime_ns == before
+
