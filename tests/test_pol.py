@@ -1,0 +1,127 @@
+"""POL reconstruction from the emulator's closed-loop streams, latency estimation, DM metric."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from telemetry_tools.control import pol
+from telemetry_tools.errors import TTError
+from telemetry_tools.sources import bench as B
+
+
+def _run(latency: float, frames: int, noise: float = 1.0, seed: int = 2):
+    sc = B.load_bench_scenario(B.default_bench_path()).replace(latency=latency, noise_nm=noise,
+                                                               seed=seed)
+    b = B.Bench(sc)
+    return b, b.step(frames)
+
+
+@pytest.fixture(scope="module")
+def run2():
+    return _run(2.0, 6000)
+
+
+def test_pol_matches_the_true_turbulence_on_the_dm_within_the_noise(run2):
+    b, blk = run2
+    R, D = b.control_matrix, b.interaction_matrix
+    met = b.metric()
+    noise = blk.slopes - (blk.truth - blk.applied) @ D.T
+    pf, P = pol.reconstruct(blk.slopes, blk.commands, R, 2.0, dtype=np.float64)
+    assert pf[0] == 2 and pf[-1] == 5999              # needs c(t − 2): starts at frame d
+    x = blk.truth[pf]
+    Rn = noise[pf] @ R.T
+    err = np.median(met.rms_nm(P - x))
+    noise_nm = np.median(met.rms_nm(Rn))
+    truth_nm = np.median(met.rms_nm(x))
+    # Measured (seed 2): median POL error 1.66 nm on the pupil for 1.27 nm of propagated noise,
+    # on ~250 nm of turbulence; the excess is the loop residual in the modes the regularised R
+    # barely senses ((R D − I)(x − c_a)).
+    assert truth_nm > 100
+    assert err < 1.4 * noise_nm
+    # The "slopes" form R (s + D ĉ_a) is the turbulence seen through R D plus the noise, exactly.
+    pf2, P2 = pol.reconstruct(blk.slopes, blk.commands, R, 2.0, interaction_matrix=D,
+                              dtype=np.float64)
+    np.testing.assert_allclose(P2 - x @ (R @ D).T, Rn, atol=1e-8)
+
+
+def test_pol_with_a_fractional_latency_interpolates_the_commands():
+    b, blk = _run(2.3, 3000, noise=0.0)
+    R, D = b.control_matrix, b.interaction_matrix
+    pf, P = pol.reconstruct(blk.slopes, blk.commands, R, 2.3, interaction_matrix=D,
+                            dtype=np.float64)
+    assert pf[0] == 3                                  # needs c(t − 3)
+    np.testing.assert_allclose(P, blk.truth[pf] @ (R @ D).T, atol=1e-8)
+    # the wrong (whole) latency leaves a copy of the command increments
+    pw, Pw = pol.reconstruct(blk.slopes, blk.commands, R, 2.0, interaction_matrix=D,
+                             dtype=np.float64)
+    assert pw[0] == 2
+    assert np.abs(Pw[1:] - blk.truth[pf] @ (R @ D).T).max() > 1e-3
+
+
+def test_streaming_equals_whole_and_gaps_cost_d_more_frames(run2):
+    b, blk = run2
+    R = b.control_matrix
+    keep = np.ones(6000, bool)
+    keep[1000:1004] = False
+    fr = np.flatnonzero(keep)
+    s, c = blk.slopes[keep], blk.commands[keep]
+    pf, P = pol.reconstruct(s, c, R, 2.3, frames=fr)
+    rec = pol.POLReconstructor(R, 2.3)
+    parts = [rec.step(fr[a:e], s[a:e], c[a:e]) for a, e in ((0, 700), (700, 701), (701, 5996))]
+    np.testing.assert_array_equal(np.concatenate([p[0] for p in parts]), pf)
+    np.testing.assert_allclose(np.concatenate([p[1] for p in parts]), P, rtol=1e-6, atol=1e-5)
+    missing = sorted(set(range(3, 6000)) - set(pf.tolist()))
+    assert missing == list(range(1000, 1004 + 3))      # gap + d + 1 frames (fractional)
+    with pytest.raises(TTError, match="control matrix has shape"):
+        pol.reconstruct(s, c, R.T, 2.0)
+    with pytest.raises(TTError, match="latency"):
+        pol.reconstruct(s, c, R, 0.5)
+
+
+@pytest.mark.parametrize("latency", [2.0, 2.3, 1.5, 3.7])
+def test_estimated_latency_equals_the_simulated_one(latency):
+    b, blk = _run(latency, 8000, seed=4)
+    est = pol.estimate_latency(blk.slopes, blk.commands, b.control_matrix,
+                               interaction_matrix=b.interaction_matrix)
+    assert est.latency == pytest.approx(latency, abs=0.02)
+    assert est.contrast() > 5                          # a sharp minimum
+    # the scan curve has its minimum there too
+    assert abs(est.taus[np.argmin(est.costs)] - latency) <= 0.05 + 1e-9
+    # without the interaction matrix (pseudo-inverse of R) it lands within 0.1 frame
+    est2 = pol.estimate_latency(blk.slopes, blk.commands, b.control_matrix)
+    assert est2.latency == pytest.approx(latency, abs=0.1)
+
+
+def test_latency_scan_skips_dropped_frames():
+    b, blk = _run(2.3, 8000, seed=6)
+    keep = np.ones(8000, bool)
+    keep[[500, 501, 2500, 4000]] = False
+    keep[6000:6100] = False
+    fr = np.flatnonzero(keep)
+    est = pol.estimate_latency(blk.slopes[keep], blk.commands[keep], b.control_matrix,
+                               frames=fr, interaction_matrix=b.interaction_matrix)
+    assert est.latency == pytest.approx(2.3, abs=0.02)
+    assert est.frames_used < 8000 - 5 * 14
+
+
+def test_gap_free_stretches_and_valid_windows():
+    fr = np.array([0, 1, 2, 3, 5, 6, 7, 8, 9, 20])
+    assert pol.gap_free_stretches(fr) == [(0, 4), (5, 10), (20, 21)]
+    ok = pol.valid_windows(fr, n=2, lag=1)
+    # rows whose frames t-1, t, t+1 are consecutive
+    np.testing.assert_array_equal(ok, [False, True, True, False, False, True, True, True,
+                                       False, False])
+
+
+def test_dm_metric_is_the_pupil_rms_of_the_surface(run2):
+    b, blk = run2
+    met = b.metric()
+    IF = b.influence_functions()
+    mk = b.dm.pupil_mask_
+    c = blk.truth[:5]
+    surf = np.einsum("km,myx->kyx", c, IF)[:, mk]
+    surf -= surf.mean(axis=1, keepdims=True)
+    direct = np.sqrt((surf ** 2).mean(axis=1))
+    np.testing.assert_allclose(met.rms_nm(c), direct, rtol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(met.to_modes(c), axis=1), direct, rtol=1e-9)
