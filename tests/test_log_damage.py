@@ -159,7 +159,10 @@ def test_any_flipped_byte_is_detected_and_recovery_keeps_every_other_chunk(good,
     out = io.BytesIO()
     rep = recover(bad, out)
     fixed = _write(tmp_path, "flip_fixed.mcap", out.getvalue())
-    hit = [off for off, n in good["chunks"] if off <= pos < off + n]
+    # Bytes 9-24 of a chunk record are its message time range: a flip there leaves every message
+    # and its CRC intact, so recovery rightly keeps them (and rewrites the range).
+    hit = [off for off, n in good["chunks"] if off <= pos < off + n
+           and not off + 9 <= pos < off + 25]
     _check_recovered(fixed, good, _frames_in_chunks(good, lambda o: o not in hit))
     assert rep.damaged or not hit
 
