@@ -1,0 +1,191 @@
+"""The closed loop (modal integrator = general path, fractional latency), the closed-loop check,
+``tt replay`` on bench logs, and replay across dropped frames."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from telemetry_tools.cli import main
+from telemetry_tools.control.closed_loop import (
+    ClosedLoop,
+    IntegratorController,
+    closed_loop_check,
+    split_latency,
+)
+from telemetry_tools.sources import bench as B
+
+
+@pytest.fixture(scope="module")
+def bench() -> B.Bench:
+    return B.Bench(B.load_bench_scenario(B.default_bench_path()))
+
+
+class _Generic(IntegratorController):
+    """The same integrator, but not recognised by the loop's fast modal path."""
+
+
+@pytest.mark.parametrize("latency", [2.0, 2.3, 1.0])
+def test_modal_integrator_equals_the_per_frame_loop(bench, latency):
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((300, bench.m)).cumsum(axis=0)
+    nz = rng.standard_normal((300, bench.n_slopes))
+    fast = ClosedLoop(bench.interaction_matrix, bench.control_matrix, latency)
+    slow = ClosedLoop(bench.interaction_matrix, bench.control_matrix, latency)
+    assert fast.has_modes
+    a = [fast.run_disturbance(x[i:j], nz[i:j], c := IntegratorController(0.2))
+         for i, j in ((0, 100), (100, 300))]
+    del c
+    ctl = _Generic(0.2)
+    b = slow.run_disturbance(x, nz, ctl)
+    np.testing.assert_allclose(np.concatenate([p.commands for p in a]), b.commands,
+                               rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(np.concatenate([p.slopes for p in a]), b.slopes,
+                               rtol=1e-7, atol=1e-7)
+    # the shape on the mirror is the fractional mix of the commands d and d + 1 frames old
+    d, f = split_latency(latency)
+    c = b.commands
+    want = (1 - f) * c[10 - d] + f * c[10 - d - 1]
+    np.testing.assert_allclose(b.applied[10], want, atol=1e-9)
+
+
+def test_closed_loop_check_eof_beats_the_integrator_in_replay_and_loop():
+    sc = B.load_bench_scenario(B.default_bench_path())
+    bench = B.Bench(sc)
+    chk = closed_loop_check(bench, bench.metric().rms_nm, l=12000, n=2, alpha=6333.0,
+                            eval_frames=2000)
+    assert chk.latency_frames == pytest.approx(2.0, abs=0.02)
+    assert chk.eof_replay_nm < chk.integrator_replay_nm
+    assert chk.eof_closed_loop_nm < chk.integrator_closed_loop_nm
+    assert chk.eof_closed_loop_true_nm < chk.integrator_closed_loop_true_nm
+    # the open-loop replay predicts the loop to within 30 %
+    assert 0.7 < chk.eof_closed_loop_nm / chk.eof_replay_nm < 1.3
+    # an integrator replayed on POL with perfect sensing is the recorded loop itself
+    assert chk.integrator_replay_nm == pytest.approx(chk.integrator_closed_loop_nm, rel=0.02)
+
+
+def _hand_replay(X, frames, n, lag, l, alpha, start, rms_fn, eval_frames=None):  # noqa: E741
+    """Replay with the gap-spanning windows removed by hand: dense D, P and the ridge formula."""
+    T = len(frames)
+    ok = np.zeros(T, bool)
+    for t in range(n - 1, T - lag):
+        ok[t] = frames[t + lag] - frames[t - n + 1] == n - 1 + lag
+    X = np.asarray(X, dtype=np.float64)
+
+    def hist(t):
+        return np.concatenate([X[t - j] for j in range(n)])
+
+    train = [t for t in range(start, start + l) if ok[t]]
+    E = T - (start + l + lag) if eval_frames is None else eval_frames
+    ev = [t for t in range(start + l, start + l + E) if ok[t]]
+    Dm = np.stack([hist(t) for t in train], axis=1)
+    Pm = np.stack([X[t + lag] for t in train], axis=1)
+    F = np.linalg.solve(Dm @ Dm.T + alpha * np.eye(Dm.shape[0]), Dm @ Pm.T).T
+    resid = np.stack([X[t + lag] - F @ hist(t) for t in ev])
+    hold = np.stack([X[t + lag] - X[t] for t in ev])
+    return float(np.median(rms_fn(resid))), float(np.median(rms_fn(hold))), len(train), len(ev)
+
+
+def test_replay_across_dropped_frames_equals_removing_the_windows_by_hand(tmp_path, capsys):
+    """Open-loop phase log (pupil maps) with dropped frames."""
+    from telemetry_tools import metrics
+    from telemetry_tools.log.writer import write_log
+    from telemetry_tools.sources.pupil import circular_mask
+
+    rng = np.random.default_rng(3)
+    mask = circular_mask(8)
+    T = 1400
+    base = rng.standard_normal((T + 40, 8, 8)).cumsum(axis=0) * 5
+    keep = np.ones(T, bool)
+    keep[[300, 301, 302, 700, 1100, 1250]] = False
+    frames = np.flatnonzero(keep)
+    maps = (base[:T] * mask)[keep].astype(np.float32)
+    path = tmp_path / "gaps.mcap"
+    with write_log(path) as w:
+        w.add_metadata("telemetry_tools", {"rate_hz": "1000.0", "units": "nm", "lag_frames": "2"})
+        w.add_image_channel("/wfs/phase", 8, 8)
+        w.add_array_attachment("pupil_mask.npy", mask)
+        w.write("/wfs/phase", frames, frames * 1_000_000, maps)
+    assert main(["info", str(path), "-q"]) == 0
+    assert "6 missing in 4 (300-302, 700, 1100, ...)" in capsys.readouterr().out
+    l, n, alpha = 900, 2, 50.0  # noqa: E741
+    assert main(["replay", str(path), "--l", str(l), "--n", str(n), "--alpha", str(alpha),
+                 "--rrd", "", "--json", "-q"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    X = maps[:, mask]
+    eof, hold, n_train, n_eval = _hand_replay(X, frames, n, 2, l, alpha, n - 1, metrics.rms)
+    assert n_train < l and n_eval < len(frames) - l - n - 1
+    assert out["controllers"]["eof"]["frames"] == n_eval
+    assert out["controllers"]["eof"]["median_rms_nm"] == pytest.approx(eof, rel=1e-6)
+    assert out["controllers"]["no_prediction"]["median_rms_nm"] == pytest.approx(hold, rel=1e-9)
+    assert out["eof"]["n_train"] == n_train
+    assert any("gap" in w for w in out["warnings"])
+
+
+@pytest.fixture(scope="module")
+def bench_log(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cl")
+    toml = d / "b.toml"
+    toml.write_text(B.default_bench_path().read_text().replace("frames = 70000", "frames = 15000")
+                    .replace("drop_frames = []", "drop_frames = [[5000, 3], [9000, 1]]"))
+    out = d / "b.mcap"
+    assert main(["ingest", str(toml), "-o", str(out), "-q"]) == 0
+    return out
+
+
+def test_replay_of_a_bench_log_with_dropped_frames_equals_the_hand_result(bench_log, capsys):
+    from telemetry_tools.control.pol import DMMetric
+    from telemetry_tools.log.reader import LogReader
+
+    l, n, alpha = 6000, 1, 6333.0  # noqa: E741
+    assert main(["replay", str(bench_log), "--l", str(l), "--n", str(n), "--alpha", str(alpha),
+                 "--eval", "3000", "--rrd", "", "--closed-loop", "off", "--json", "-q"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    with LogReader(bench_log) as r:
+        blk = r.read("/pol/commands")
+        met = DMMetric(r.array_attachment("influence_functions.npy"),
+                       r.array_attachment("pupil_mask.npy"))
+    eof, hold, n_train, n_eval = _hand_replay(blk.data, blk.frames, n, 2, l, alpha, 0,
+                                              met.rms_nm, eval_frames=3000)
+    assert out["space"] == "actuator"
+    assert out["eof"]["n_train"] == n_train < l
+    assert out["controllers"]["eof"]["frames"] == n_eval < 3000
+    assert out["controllers"]["eof"]["median_rms_nm"] == pytest.approx(eof, rel=1e-6)
+    assert out["controllers"]["no_prediction"]["median_rms_nm"] == pytest.approx(hold, rel=1e-9)
+
+
+def test_tt_replay_on_a_bench_log_reports_latency_and_the_closed_loop_check(bench_log, capsys):
+    assert main(["replay", str(bench_log), "--l", "12000", "--n", "2", "--rrd", "",
+                 "--closed-loop-eval", "2000", "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "POL latency 2.000 frames" in text
+    assert "scored in nm on the pupil through the influence functions" in text
+    assert "closed-loop check" in text and "gain EOF vs integrator" in text
+    assert main(["replay", str(bench_log), "--l", "12000", "--n", "2", "--rrd", "",
+                 "--closed-loop-eval", "2000", "--json", "-q", "--space", "modal"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    c = out["controllers"]
+    assert c["eof"]["median_rms_nm"] < c["integrator"]["median_rms_nm"]
+    cl = out["closed_loop"]
+    assert cl["eof_closed_loop_nm"] < cl["integrator_closed_loop_nm"]
+    assert cl["eof_replay_nm"] < cl["integrator_replay_nm"]
+    assert out["pol_latency_frames"] == pytest.approx(2.0, abs=0.02)
+
+
+def test_closed_loop_on_a_non_bench_log_is_one_line(tmp_path, capsys):
+    from telemetry_tools.log.writer import write_log
+
+    path = tmp_path / "v.mcap"
+    with write_log(path) as w:
+        w.add_metadata("telemetry_tools", {"rate_hz": "1000.0", "units": "nm"})
+        w.add_vector_channel("/pol/commands", 4)
+        fr = np.arange(100)
+        w.write("/pol/commands", fr, fr * 1_000_000,
+                np.random.default_rng(0).standard_normal((100, 4)).astype(np.float32))
+    assert main(["replay", str(path), "--l", "50", "--n", "1", "--rrd", "",
+                 "--closed-loop", "on", "-q"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("tt replay: error: --closed-loop on needs a bench log")
+    assert err.count("\n") == 1
