@@ -113,6 +113,9 @@ class Telemetry:
     """Per-frame RMS in nm of residual rows ``(k, m) -> (k,)``; None: ``metrics.rms``."""
     space: str = "pupil"
     """What a row holds: ``pupil`` points, ``actuator`` commands or ``modal`` coefficients."""
+    map_fn: Any = None
+    """Rows ``(k, m) -> (k, ny, nx)`` pupil maps for vectors (DM commands through the influence
+    functions); None: vectors stay vectors."""
 
     def rms(self, rows: np.ndarray) -> np.ndarray:
         """Per-frame residual RMS in nm (through the influence functions for DM vectors)."""
@@ -123,10 +126,28 @@ class Telemetry:
     def to_map(self, rows: np.ndarray) -> np.ndarray:
         """Put valid-point rows ``(k, m)`` back on the pupil grid ``(k, ny, nx)`` (NaN outside)."""
         if self.mask is None:
-            return rows
+            return rows if self.map_fn is None else self.map_fn(rows)
         out = np.full((rows.shape[0], *self.mask.shape), np.nan, dtype=np.float32)
         out[:, self.mask] = rows
         return out
+
+
+def _surface_maps(IF: np.ndarray, pupil_mask: np.ndarray | None) -> Any:  # noqa: N803
+    """Actuator rows -> the mirror surface they make on the pupil grid (NaN outside the pupil)."""
+    a = IF.shape[0]
+    shape = IF.shape[1:] if IF.ndim == 3 else None
+    if shape is None:
+        return None
+    flat = np.asarray(IF, dtype=np.float32).reshape(a, -1)
+    outside = None if pupil_mask is None else ~np.asarray(pupil_mask, bool).reshape(-1)
+
+    def to_maps(rows: np.ndarray) -> np.ndarray:
+        out = np.asarray(rows, dtype=np.float32) @ flat
+        if outside is not None and outside.size == out.shape[1]:
+            out[:, outside] = np.nan
+        return out.reshape(-1, *shape)
+
+    return to_maps
 
 
 def default_channel(reader: Any) -> str:
@@ -197,7 +218,7 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     rate = float(tt_meta.get("rate_hz", "nan"))
     if not np.isfinite(rate) and len(times) > 1:
         rate = 1e9 / float(np.median(np.diff(times)))
-    rms_fn, kind = None, "pupil"
+    rms_fn, kind, map_fn = None, "pupil", None
     if mask is None and "influence_functions.npy" in reader.attachments:
         IF = reader.array_attachment("influence_functions.npy")  # noqa: N806
         if IF.shape[0] == m:
@@ -212,12 +233,13 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
                 rms_fn = _modal_rms
             else:
                 rms_fn = metric.rms_nm
+                map_fn = _surface_maps(IF, pm)
     elif space == "modal":
         raise TTError(f"--space modal needs DM vectors with an influence_functions.npy "
                       f"attachment; {channel} of {reader.path} is not one")
     return Telemetry(X=X, frames=frames, times_ns=times, mask=mask, rate=rate,
                      units=tt_meta.get("units", "nm"), channel=channel, path=str(reader.path),
-                     metadata=meta, rms_fn=rms_fn, space=kind)
+                     metadata=meta, rms_fn=rms_fn, space=kind, map_fn=map_fn)
 
 
 def _modal_rms(rows: np.ndarray) -> np.ndarray:

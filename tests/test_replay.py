@@ -179,3 +179,55 @@ def test_cli_replay_empty_log(tmp_path):
         w.add_image_channel("/wfs/phase", 4, 4)
     p = tt("replay", path, "--l", 10, "--n", 1, "--quiet", "--rrd", "")
     assert p.returncode == 1 and "no frames" in p.stderr, p.stderr
+
+
+def test_dm_vector_log_recording_shows_mirror_surfaces(tmp_path):
+    """A log of DM vectors (POL commands) with influence functions: scored in nm on the pupil, and the maps in
+    the recording are the mirror surfaces (commands through the influence functions)."""
+    from rerun.chunk import RrdReader
+
+    from telemetry_tools.log.writer import write_log
+
+    rng = np.random.default_rng(5)
+    a, ny, T = 16, 12, 1500
+    yy, xx = np.mgrid[:ny, :ny] - (ny - 1) / 2
+    pupil = np.hypot(yy, xx) <= ny / 2
+    centres = np.stack(np.meshgrid(np.linspace(-4.5, 4.5, 4), np.linspace(-4.5, 4.5, 4)), -1)
+    IF = np.exp(-((xx[None] - centres[..., 0].reshape(-1, 1, 1)) ** 2
+                  + (yy[None] - centres[..., 1].reshape(-1, 1, 1)) ** 2) / 4.0)  # (a, ny, nx)
+    # a slowly drifting command stream: predictable, so EOF must beat the hold
+    t = np.arange(T)[:, None]
+    cmds = (50 * np.sin(2 * np.pi * (t / 200 + rng.uniform(size=a)))).astype(np.float32)
+    path = tmp_path / "dm.mcap"
+    with write_log(path) as w:
+        w.add_metadata("telemetry_tools", {"rate_hz": "1000", "units": "nm", "lag_frames": "2"})
+        w.add_array_attachment("influence_functions.npy", IF.astype(np.float32))
+        w.add_array_attachment("pupil_mask.npy", pupil)
+        w.add_vector_channel("/pol/commands", a, units="nm")
+        fr = np.arange(T)
+        w.write("/pol/commands", fr, fr * 10**6, cmds)
+    rrd = tmp_path / "dm.rrd"
+    p = tt("replay", path, "--l", 1000, "--n", 2, "--alpha", "1e-9rel", "--json", "--quiet",
+           "--rrd", rrd, "--map-every", 100)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    eof, hold = (out["controllers"][k]["median_rms_nm"] for k in ("eof", "no_prediction"))
+    assert eof < 0.1 * hold
+    # hold residual in nm on the pupil, through the influence functions, piston removed
+    from telemetry_tools.control.pol import DMMetric
+
+    t0 = out["eval_frames"][0]
+    ref = DMMetric(IF, pupil).rms_nm(cmds[t0:] - cmds[t0 - 2:-2])
+    assert hold == pytest.approx(float(np.median(ref)), rel=1e-5)
+    buffers = []
+    for c in RrdReader(rrd).stream().to_chunks():
+        if c.entity_path == "/maps/input":
+            rb = c.to_record_batch()
+            fmt = rb.column("DepthImage:format").to_pylist()[0][0]
+            assert (fmt["height"], fmt["width"]) == (ny, ny)
+            buffers += [row[0] for row in rb.column("DepthImage:buffer").to_pylist()]
+    assert len(buffers) == 5
+    first = np.frombuffer(bytes(buffers[0]), "<f4").reshape(ny, ny)
+    want = np.tensordot(cmds[out["eval_frames"][0]], IF, axes=1)
+    np.testing.assert_allclose(first[pupil], want[pupil], rtol=1e-4, atol=1e-3)
+    assert np.all(first[~pupil] == 0)

@@ -53,6 +53,9 @@ def log_replay(rec: Any, res: Any) -> None:
         rec.set_time("frame", sequence=int(f))
         for key, stack in res.maps.items():
             lim = ranges[key.split("/")[0]]
+            if stack.ndim == 2:  # vectors without a pupil geometry (modal coefficients, slopes)
+                rec.log(f"/maps/{key}", rr.BarChart(np.asarray(stack[i], dtype=np.float64)))
+                continue
             img = np.nan_to_num(stack[i], nan=0.0).astype(np.float32)
             rec.log(f"/maps/{key}", rr.DepthImage(img, meter=1.0, colormap="turbo",
                                                   depth_range=(-lim, lim)))
