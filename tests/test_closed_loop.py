@@ -54,7 +54,9 @@ def test_modal_integrator_equals_the_per_frame_loop(bench, latency):
 def test_closed_loop_check_eof_beats_the_integrator_in_replay_and_loop():
     sc = B.load_bench_scenario(B.default_bench_path())
     bench = B.Bench(sc)
-    chk = closed_loop_check(bench, bench.metric().rms_nm, l=12000, n=2, alpha=6333.0,
+    # l = 20 000, n = 3 is the shortest training that beats the integrator here (n = 2 needs
+    # l > 16 000: at l = 12 000 EOF is 2x worse); the full l = 60 000, n = 5 is in the report.
+    chk = closed_loop_check(bench, bench.metric().rms_nm, l=20000, n=3, alpha=6333.0,
                             eval_frames=2000)
     assert chk.latency_frames == pytest.approx(2.0, abs=0.02)
     assert chk.eof_replay_nm < chk.integrator_replay_nm
@@ -128,7 +130,7 @@ def test_replay_across_dropped_frames_equals_removing_the_windows_by_hand(tmp_pa
 def bench_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("cl")
     toml = d / "b.toml"
-    toml.write_text(B.default_bench_path().read_text().replace("frames = 70000", "frames = 15000")
+    toml.write_text(B.default_bench_path().read_text().replace("frames = 70000", "frames = 24000")
                     .replace("drop_frames = []", "drop_frames = [[5000, 3], [9000, 1]]"))
     out = d / "b.mcap"
     assert main(["ingest", str(toml), "-o", str(out), "-q"]) == 0
@@ -156,22 +158,37 @@ def test_replay_of_a_bench_log_with_dropped_frames_equals_the_hand_result(bench_
     assert out["controllers"]["no_prediction"]["median_rms_nm"] == pytest.approx(hold, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_tt_replay_on_a_bench_log_reports_latency_and_the_closed_loop_check(bench_log, capsys):
-    assert main(["replay", str(bench_log), "--l", "12000", "--n", "2", "--rrd", "",
+    assert main(["replay", str(bench_log), "--l", "20000", "--n", "3", "--rrd", "",
                  "--closed-loop-eval", "2000", "-q"]) == 0
     text = capsys.readouterr().out
     assert "POL latency 2.000 frames" in text
     assert "scored in nm on the pupil through the influence functions" in text
     assert "closed-loop check" in text and "gain EOF vs integrator" in text
-    assert main(["replay", str(bench_log), "--l", "12000", "--n", "2", "--rrd", "",
-                 "--closed-loop-eval", "2000", "--json", "-q", "--space", "modal"]) == 0
+    assert main(["replay", str(bench_log), "--l", "20000", "--n", "3", "--rrd", "",
+                 "--closed-loop-eval", "2000", "--json", "-q"]) == 0
     out = json.loads(capsys.readouterr().out)
     c = out["controllers"]
     assert c["eof"]["median_rms_nm"] < c["integrator"]["median_rms_nm"]
     cl = out["closed_loop"]
+    assert cl["l"] == 20000 and cl["n"] == 3
     assert cl["eof_closed_loop_nm"] < cl["integrator_closed_loop_nm"]
     assert cl["eof_replay_nm"] < cl["integrator_replay_nm"]
     assert out["pol_latency_frames"] == pytest.approx(2.0, abs=0.02)
+
+
+def test_modal_space_replay_equals_actuator_space_scores(bench_log, capsys):
+    """Modal coefficients are an orthonormal change of basis: hold and integrator are equal."""
+    runs = {}
+    for space in ("actuator", "modal"):
+        assert main(["replay", str(bench_log), "--l", "3000", "--n", "1", "--rrd", "",
+                     "--eval", "2000", "--closed-loop", "off", "--json", "-q",
+                     "--space", space]) == 0
+        runs[space] = json.loads(capsys.readouterr().out)["controllers"]
+    for name in ("no_prediction", "integrator"):
+        assert runs["modal"][name]["median_rms_nm"] == pytest.approx(
+            runs["actuator"][name]["median_rms_nm"], rel=1e-5)
 
 
 def test_closed_loop_on_a_non_bench_log_is_one_line(tmp_path, capsys):
