@@ -6,7 +6,7 @@ The bench (numerical core, explicit stepping objects)
   Gaussian influence functions with ``coupling`` (the surface at a neighbour, 0.15-0.3 for a
   MEMS), sampled on a ``pupil_pixels`` grid (2 px per actuator at 48). One command unit gives
   1 nm of OPD at the actuator, so commands are in nm.
-- :class:`ShackHartmann`: ``subapertures`` across (20: ~320 valid, ~640 slopes), geometric
+- :class:`ShackHartmann`: ``subapertures`` across (20: 316 valid, 632 slopes), geometric
   slopes = the mean OPD gradient over each square sub-aperture times its width (nm), exact for
   Gaussian influence functions (closed form with ``erf``), x slopes then y slopes; Gaussian
   measurement noise ``noise_nm`` per slope from the seed.
