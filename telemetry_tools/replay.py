@@ -536,8 +536,8 @@ def format_table(res: ReplayResult) -> str:
         f"replay of {p['log']}  {p['channel']}  (m = {info['m']} points, {p['rate_hz']:g} Hz, "
         f"units {p['units']})",
         f"train: frames {tr[0]}–{tr[1]}  (l = {p['l']} histories, n = {p['n']}, lag = {p['lag']}, "
-        f"alpha = {p['alpha']}"
-        + (f" = {info['alpha_abs']:.4g} {p['units']}²" if isinstance(p["alpha"], str) else "")
+        + (f"alpha = {p['alpha']} = {info['alpha_abs']:.4g} {p['units']}²"
+           if isinstance(p["alpha"], str) else f"alpha = {p['alpha']:.6g} {p['units']}²")
         + f", target {p['target']})",
         f"eval:  frames {ev[0]}–{ev[1]}  ({sp.eval} frames)",
     ]

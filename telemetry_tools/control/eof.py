@@ -46,8 +46,10 @@ directions the data determine much better than the regulariser count 1, those α
 (with ``α = 0``: the number of eigenvalues above ``N·ε·λmax``). Exact for ``N ≤ 4 000``, above
 that a 64-probe Hutchinson estimate (± ≈ ``√(2(N − df)/64)``). Data with piston/tip/tilt removed
 have ``3n`` null directions, so ``full_rank_`` (``n`` × the numerical rank of one frame's
-covariance) is the rank such data can reach. :class:`EOF` warns when ``rank_ < 0.9·full_rank_``
-(more than a tenth of the history directions are not determined by the training data) and when
+covariance) is the rank such data can reach. :class:`EOF` warns when ``rank_ < 0.7·full_rank_``
+(almost a third of the history directions are not determined by the training data; on the
+paper's 48 px case the long, good windows reach 0.93-1.0 of it, the default 24 px case 0.80, the
+short windows where EOF is worse than no prediction 0.15-0.59) and when
 ``n_train_ < 10·m·n`` (EOF needs ``l`` of tens of times ``m·n`` before it beats no prediction).
 """
 
@@ -518,7 +520,7 @@ class EOF:
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
                   "eigenvalues_": ev, "rank_": rank, "full_rank_": full_rank,
                   "spectrum_": spectrum, "method_": sol.method, "m_": m}
-        if rank < 0.9 * full_rank:
+        if rank < 0.7 * full_rank:
             warnings.warn(
                 f"EOF: D Dᵀ is rank-deficient: effective rank {rank} of m·n = {N} (m = {m}, "
                 f"n = {n}; these data reach at most {full_rank}) at α = {alpha:.4g}; the filter "
