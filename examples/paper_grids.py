@@ -133,10 +133,13 @@ def main() -> None:
         for n in sorted({c["n"] for c in cells}):
             col = [c for c in cells if c["n"] == n]
             best_l_per_n[n] = min(col, key=lambda c: c["median_nm"])["l"]
-        rows.append({"scenario": name, "best_l": o["l"], "best_n": o["n"],
+        at_lmax = {c["n"]: c["median_nm"] for c in cells if c["l"] == l_max}
+        rows.append({"scenario": name, "best_l": o["l"], "best_n": o["n"], "at_lmax": at_lmax,
                      "median_nm": o["median_nm"], "l_max": l_max,
                      "best_l_is_largest_for_every_n": all(v == l_max
                                                           for v in best_l_per_n.values()),
+                     # an optimum on the largest n may only mean the grid stops too early
+                     "best_n_is_largest_on_grid": o["n"] == max(best_l_per_n),
                      "ingest_s": t_ingest, "grid_s": t_grid})
         print(f"  {name}: best l = {o['l']}, n = {o['n']}: {o['median_nm']:.3f} nm "
               f"(ingest {t_ingest:.0f} s, grid {t_grid:.0f} s)", flush=True)
@@ -153,7 +156,7 @@ def main() -> None:
 
     done = {r["scenario"] for r in rows}
     if set(SAME_SPEED) <= done:
-        heatmap_panels_png([panel(s, f"r0 = {s[2:4]} cm, 11 m/s") for s in SAME_SPEED],
+        heatmap_panels_png([panel(s, f"r0 = {s.split('-')[1].split('cm')[0]} cm, 11 m/s") for s in SAME_SPEED],
                            out / "fig3_same_speed.png", force=True,
                            title="EOF median residual RMS (nm), wind 11 m/s")
         print(f"figure: {out / 'fig3_same_speed.png'}")
@@ -164,11 +167,18 @@ def main() -> None:
         print(f"figure: {out / 'fig4_same_r0.png'}")
 
     print(f"\n{'scenario':<14}{'best l':>8}{'best n':>8}{'median nm':>11}"
-          f"{'best l = largest for every n':>30}{'grid s':>9}")
+          f"{'best l = largest for every n':>30}{'best n = grid edge':>20}{'grid s':>9}")
     for r in rows:
         print(f"{r['scenario']:<14}{r['best_l']:>8}{r['best_n']:>8}{r['median_nm']:>11.3f}"
               f"{('yes' if r['best_l_is_largest_for_every_n'] else 'no'):>30}"
+              f"{('yes' if r['best_n_is_largest_on_grid'] else 'no'):>20}"
               f"{r['grid_s']:>9.0f}")
+    ns = sorted({n for r in rows for n in r["at_lmax"]})
+    print("\nmedian residual RMS (nm) at the largest l, by n (the curve whose minimum is best n)")
+    print(f"{'scenario':<14}" + "".join(f"{'n=' + str(n):>8}" for n in ns))
+    for r in rows:
+        print(f"{r['scenario']:<14}" + "".join(
+            f"{r['at_lmax'][n]:>8.3f}" if n in r["at_lmax"] else f"{'':>8}" for n in ns))
     (out / "optima.json").write_text(json.dumps(rows, indent=1))
 
 
