@@ -28,6 +28,15 @@ idle cores each, ≈ 5 h for the five logs: it does not fit in half an hour. The
 reduced grid that still answers both questions — l = 20 000 / 40 000 / 60 000 (is the largest
 l always best?) and n = 1…6 (where is the best n, and does it move with r0 and wind speed?):
 ≈ 10¹³ flop per scenario, about 5 minutes each on two idle cores. Logs are ≈ 0.5 GB each.
+
+On these noise-free logs every scenario's best cell on that grid is l = 60 000 and the largest n,
+so a second stage extends n at the largest l only, reusing the logs::
+
+    python examples/paper_grids.py --out paper_n8 --logs paper_grids --l 60000 --n 1:8 --reuse
+
+(N = 14 432, ≈ 8·10¹² flop, 2–5 minutes per scenario) and prints the RMS-vs-n curves at
+l = 60 000 side by side: where each curve flattens is where the best n lies, and it moves with
+wind speed and r0.
 """
 
 from __future__ import annotations
