@@ -221,3 +221,14 @@ def test_ingest_refuses_to_overwrite(short_log, capsys):
     assert err.startswith("tt ingest: error:") and err.count("\n") == 1
     assert out.stat().st_mtime_ns == before
 
+
+
+def test_random_drops_come_from_the_seed():
+    text = SHORT.format(frames=100, latency=2.0, drops="[[10, 3]]") + "drop_rate = 0.02\n"
+    sc = B.load_bench_scenario(text)
+    a, b = B.Bench(sc).step(4000).recorded, B.Bench(sc).step(4000).recorded
+    np.testing.assert_array_equal(a, b)
+    assert not a[10:13].any()
+    assert 40 < (~a).sum() < 130                       # 3 + ~2 % of 4 000
+    other = B.Bench(sc.replace(seed=6)).step(4000).recorded
+    assert not np.array_equal(a, other)
