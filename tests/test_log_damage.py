@@ -243,3 +243,16 @@ def test_not_an_mcap_file(tmp_path):
         recover(p, io.BytesIO())
     with pytest.raises(TTError, match="cannot open"):
         LogReader(tmp_path / "missing.mcap")
+
+
+def test_flips_in_the_records_before_the_first_chunk_lose_no_frames(good, tmp_path):
+    """Header, schema and channel records precede the chunks; the summary repeats them, so a
+    flipped byte there (e.g. a channel id) must cost no frame and must not define a topic twice."""
+    first_chunk = min(off for off, _ in good["chunks"])
+    everything = _frames_in_chunks(good, lambda o: True)
+    for pos in range(8, first_chunk, 5):
+        bad = _write(tmp_path, "flip.mcap", _flip(good["raw"], pos))
+        out = io.BytesIO()
+        recover(bad, out)
+        fixed = _write(tmp_path, "flip_fixed.mcap", out.getvalue())
+        _check_recovered(fixed, good, everything)

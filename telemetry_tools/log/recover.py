@@ -236,6 +236,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     writer: LogWriter | None = None
     pending: list[tuple[str, Any]] = []  # metadata / attachments met before the first chunk
     registered: dict[int, str] = {}
+    rejected: set[int] = set()
     frames: dict[str, list[int]] = {}
     skipped_unknown = 0
     out_of_order = 0
@@ -253,12 +254,21 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     def register(w: LogWriter, cid: int) -> str | None:
         if cid in registered:
             return registered[cid]
+        if cid in rejected:
+            return None
         # the summary's copies passed its CRC: prefer them to the data section's
         ch = fallback_channels.get(cid) or channels.get(cid)
         if ch is None:
             return None
         sc = fallback_schemas.get(ch.schema_id) or schemas.get(ch.schema_id)
         if ch.schema_id and sc is None:
+            return None
+        if ch.topic in frames:
+            # A second definition of a topic already written: a damaged copy of the channel
+            # record (e.g. a flipped id). The first, intact one stands.
+            report.lost_records.append(f"a damaged second definition of channel {ch.topic} "
+                                       f"(id {cid})")
+            rejected.add(cid)
             return None
         w.add_raw_channel(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
                           sc.data if sc else b"", ch.message_encoding, dict(ch.metadata))
