@@ -35,8 +35,11 @@ so a second stage extends n at the largest l only, reusing the logs::
     python examples/paper_grids.py --out paper_n8 --logs paper_grids --l 60000 --n 1:8 --reuse
 
 (N = 14 432, ≈ 8·10¹² flop, 2–5 minutes per scenario) and prints the RMS-vs-n curves at
-l = 60 000 side by side: where each curve flattens is where the best n lies, and it moves with
-wind speed and r0.
+l = 60 000 side by side. Measured (Dec 2026): the best n is still the largest one in every
+scenario (7 m/s too, up to n = 10), but the curves differ with wind speed — at 7 m/s the gain
+from n = 5 to 8 is 1.5 %, at 14 m/s 27 % and growing — while across r0 at 11 m/s they are
+scaled copies (ratio ≈ (r0 ratio)^(5/6) at every n), so on noise-free frozen flow the best n
+does not move with r0 here.
 """
 
 from __future__ import annotations
