@@ -182,30 +182,14 @@ def test_cli_replay_empty_log(tmp_path):
 
 
 def test_dm_vector_log_recording_shows_mirror_surfaces(tmp_path):
-    """A log of DM vectors (POL commands) with influence functions: scored in nm on the pupil, and the maps in
-    the recording are the mirror surfaces (commands through the influence functions)."""
+    """A log of DM vectors (POL commands) with influence functions: scored in nm on the pupil,
+    and the maps in the recording are the mirror surfaces (commands through the influence
+    functions)."""
+    from dm_logs import write_dm_vector_log
     from rerun.chunk import RrdReader
 
-    from telemetry_tools.log.writer import write_log
-
-    rng = np.random.default_rng(5)
-    a, ny, T = 16, 12, 1500
-    yy, xx = np.mgrid[:ny, :ny] - (ny - 1) / 2
-    pupil = np.hypot(yy, xx) <= ny / 2
-    centres = np.stack(np.meshgrid(np.linspace(-4.5, 4.5, 4), np.linspace(-4.5, 4.5, 4)), -1)
-    IF = np.exp(-((xx[None] - centres[..., 0].reshape(-1, 1, 1)) ** 2
-                  + (yy[None] - centres[..., 1].reshape(-1, 1, 1)) ** 2) / 4.0)  # (a, ny, nx)
-    # a slowly drifting command stream: predictable, so EOF must beat the hold
-    t = np.arange(T)[:, None]
-    cmds = (50 * np.sin(2 * np.pi * (t / 200 + rng.uniform(size=a)))).astype(np.float32)
-    path = tmp_path / "dm.mcap"
-    with write_log(path) as w:
-        w.add_metadata("telemetry_tools", {"rate_hz": "1000", "units": "nm", "lag_frames": "2"})
-        w.add_array_attachment("influence_functions.npy", IF.astype(np.float32))
-        w.add_array_attachment("pupil_mask.npy", pupil)
-        w.add_vector_channel("/pol/commands", a, units="nm")
-        fr = np.arange(T)
-        w.write("/pol/commands", fr, fr * 10**6, cmds)
+    path, cmds, IF, pupil = write_dm_vector_log(tmp_path / "dm.mcap")
+    ny = pupil.shape[0]
     rrd = tmp_path / "dm.rrd"
     p = tt("replay", path, "--l", 1000, "--n", 2, "--alpha", "1e-9rel", "--json", "--quiet",
            "--rrd", rrd, "--map-every", 100)

@@ -195,3 +195,26 @@ def test_cli_subprocess_exit_codes(log_path, tmp_path):
     p = subprocess.run([sys.executable, "-m", "telemetry_tools", "grid", "--help"],
                        capture_output=True, text=True, env=env)
     assert p.returncode == 0 and "start:stop:count" in p.stdout
+
+
+def test_grid_on_dm_vectors_scores_in_nm_like_replay(tmp_path, capsys):
+    """On a log of DM vectors, grid cells are scored in nm on the pupil through the influence
+    functions, exactly as tt replay scores them (actuator and modal space)."""
+    from dm_logs import write_dm_vector_log
+
+    path, *_ = write_dm_vector_log(tmp_path / "dm.mcap")
+    for space in ("actuator", "modal"):
+        code, out, err = run_tt(capsys, "grid", path, "--l", "800,1000", "--n", "1:2",
+                                "--alpha", "1e-3", "--space", space, "-o", tmp_path / space,
+                                "--png", "", "--rrd", "", "--json", "--quiet")
+        assert code == 0, err
+        cells = json.loads(out)["cells"]
+        start, ev = cells[0]["start"], cells[0]["eval"]
+        for c in cells:
+            code, rout, rerr = run_tt(capsys, "replay", path, "--l", c["l"], "--n", c["n"],
+                                      "--alpha", "1e-3", "--space", space, "--start", start,
+                                      "--eval", ev, "--rrd", "", "--json", "--quiet")
+            assert code == 0, rerr
+            r = json.loads(rout)["controllers"]
+            assert c["median_nm"] == pytest.approx(r["eof"]["median_rms_nm"], rel=1e-6)
+            assert c["hold_nm"] == pytest.approx(r["no_prediction"]["median_rms_nm"], rel=1e-6)

@@ -32,7 +32,12 @@ def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
     p.add_argument("--start", type=int, default=None,
                    help="first training prediction time, shared by every cell "
                    "(default: n_max - 1)")
-    p.add_argument("--channel", default=None, help="stream to use (default /wfs/phase)")
+    p.add_argument("--channel", default=None,
+                   help="stream to use (default /wfs/phase, else a bench or AOT log's "
+                   "/pol/commands)")
+    p.add_argument("--space", choices=["actuator", "modal"], default="actuator",
+                   help="DM vectors: fit actuator commands or orthonormal DM modes; either way "
+                   "scored in nm on the pupil through the influence functions, as tt replay")
 
 
 def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ...],
@@ -58,16 +63,17 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
                       f"(channels: {', '.join(sorted(reader.channels))})")
     # Check the fit on the frame count before reading any frame.
     sp = grid_split(int(reader.channels[ch].count), space, lag, args.eval, args.start)
-    tel = load(reader, ch, stop=sp.last_frame(max(space.l)), quiet=args.quiet)
+    tel = load(reader, ch, stop=sp.last_frame(max(space.l)), quiet=args.quiet,
+               space=getattr(args, "space", "actuator"))
     first = sp.start - max(space.n) + 1
     runs = contiguous_runs(tel.frames[first:])
     if len(runs) > 1:
         raise TTError(f"the log has {len(runs) - 1} gap(s) inside the grid's frames; search a "
                       "gap-free stretch (see tt info) or record the log again")
     info = {"log": str(args.log), "channel": tel.channel, "units": tel.units,
-            "rate_hz": tel.rate}
+            "rate_hz": tel.rate, "space": tel.space}
     return EOFScorer(tel.X, space, lag=lag, eval_frames=sp.eval, start=sp.start,
-                     keep_series=keep_series, quiet=args.quiet, info=info)
+                     keep_series=keep_series, quiet=args.quiet, info=info, rms_fn=tel.rms_fn)
 
 
 def resolve_alpha(text: str | None, units: str = "nm") -> tuple[float, ...]:

@@ -165,6 +165,9 @@ class FactoredFilters:
         Absolute (data units²) or relative (``"1e-6rel"``) regularisation.
     overwrite : bool
         Factor ``equations.gram`` and solve into ``equations.cross`` in place (saves ``N²``).
+    rms_fn : callable, optional
+        Per-frame score of residual rows ``(k, m) -> (k,)``; default the RMS over the points with
+        piston removed. DM modal coefficients use their Euclidean norm (the pupil RMS in nm).
 
     Attributes
     ----------
@@ -176,12 +179,13 @@ class FactoredFilters:
     """
 
     def __init__(self, equations: NormalEquations, alpha: float | str = 1.0,
-                 overwrite: bool = False) -> None:
+                 overwrite: bool = False, rms_fn: Any = None) -> None:
         from scipy.linalg import blas
 
         from telemetry_tools.control.linalg import as_fortran, blas_guard, cholesky_inplace
 
         eq = equations
+        self.rms_fn = rms_fn or _rms
         self.m, self.n_max, self.lag, self.target = eq.m, eq.n, eq.lag, eq.target
         self.l = eq.l
         self.alpha_ = resolve_alpha(alpha, eq.alpha_unit)
@@ -258,7 +262,7 @@ class FactoredFilters:
         for n in ns:
             self._check_n(n)
         if self.method_ == "eigh":
-            return {n: EigenFilters(self._eq.leading(n)).residual_rms(
+            return {n: EigenFilters(self._eq.leading(n), rms_fn=self.rms_fn).residual_rms(
                 frames, t0, E, [self.alpha_], chunk)[self.alpha_] for n in ns}
         nmax, m, lag = ns[-1], self.m, self.lag
         x, E = _eval_window(frames, t0, E, self.n_max, lag)
@@ -289,7 +293,7 @@ class FactoredFilters:
                 np.matmul(H[:, b * m:(b + 1) * m], self.G[:, b * m:(b + 1) * m].T, out=tmp)
                 R -= tmp
                 if b + 1 in out:
-                    out[b + 1][c0 - t0:c1 - t0] = _rms(R)
+                    out[b + 1][c0 - t0:c1 - t0] = self.rms_fn(R)
         return out
 
 
@@ -313,7 +317,7 @@ class FactoredFilters:
                 with blas_guard(k):
                     np.matmul(H[:, :k], Fts[n], out=R)  # a strided view: BLAS uses its lda
                 R -= Y  # the sign does not change the RMS
-                out[n][c0 - t0:c1 - t0] = _rms(R)
+                out[n][c0 - t0:c1 - t0] = self.rms_fn(R)
 
 
 class EigenFilters:
@@ -327,9 +331,13 @@ class EigenFilters:
     equations : NormalEquations
     overwrite : bool
         Decompose ``equations.gram`` in place.
+    rms_fn : callable, optional
+        Per-frame score of residual rows, as for :class:`FactoredFilters`.
     """
 
-    def __init__(self, equations: NormalEquations, overwrite: bool = False) -> None:
+    def __init__(self, equations: NormalEquations, overwrite: bool = False,
+                 rms_fn: Any = None) -> None:
+        self.rms_fn = rms_fn or _rms
         from scipy.linalg import eigh
 
         from telemetry_tools.control.linalg import as_fortran, blas_guard
@@ -369,7 +377,7 @@ class EigenFilters:
                 Y -= x[c0:c1]
             for a in alphas:
                 R = Y - (Q * inv[a]) @ self.BV.T
-                out[a][c0 - t0:c1 - t0] = _rms(R)
+                out[a][c0 - t0:c1 - t0] = self.rms_fn(R)
         return out
 
 

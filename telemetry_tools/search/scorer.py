@@ -400,6 +400,10 @@ class EOFScorer:
         No progress bar.
     info : dict, optional
         Provenance to report in :meth:`describe` (log path, channel…).
+    rms_fn : callable, optional
+        Per-frame score of residual rows ``(k, m) -> (k,)`` (default: RMS over the points,
+        piston removed); replay's ``Telemetry.rms_fn`` for DM vectors (nm on the pupil through
+        the influence functions), so cells score as ``tt replay`` does.
 
     Attributes
     ----------
@@ -412,7 +416,7 @@ class EOFScorer:
     def __init__(self, frames: np.ndarray, space: SearchSpace, lag: int = 2,
                  eval_frames: int | None = None, start: int | None = None,
                  keep_series: bool = True, quiet: bool = True,
-                 info: dict[str, Any] | None = None) -> None:
+                 info: dict[str, Any] | None = None, rms_fn: Any = None) -> None:
         x = np.asarray(frames)
         if x.ndim != 2 or x.shape[1] == 0:
             raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
@@ -426,6 +430,7 @@ class EOFScorer:
         self._engine: Any = None
         self.timings_: dict[str, float] = {"accumulate": 0.0, "score": 0.0}
         self.warnings_: list[str] = []
+        self.rms_fn = rms_fn
 
     @property
     def n_max(self) -> int:
@@ -456,7 +461,7 @@ class EOFScorer:
             # The factorisation may overwrite the assembled equations only for the last alpha.
             last = k == len(alphas) - 1
             e = eq.leading(max(ns)) if last else _copy_equations(eq.leading(max(ns)))
-            ff = FactoredFilters(e, a, overwrite=True)
+            ff = FactoredFilters(e, a, overwrite=True, rms_fn=self.rms_fn)
             for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns).items():
                 out[(a, int(n))] = np.asarray(r, dtype=np.float64)
         return out
@@ -549,7 +554,8 @@ class EOFScorer:
         a = self.split.start + int(l)
         E, lag = self.split.eval, self.lag
         x = self.frames
-        return rms(np.asarray(x[a + lag:a + lag + E], np.float64) - x[a:a + E])
+        held = np.asarray(x[a + lag:a + lag + E], np.float64) - x[a:a + E]
+        return rms(held) if self.rms_fn is None else self.rms_fn(held)
 
     def describe(self) -> dict[str, Any]:
         return {"scorer": "eof", "lag": self.lag, "start": self.split.start,
