@@ -22,7 +22,7 @@ One streaming pass accumulates, in float64, the lag covariances over the *target
 
     S_k = Σ_{s = start+lag}^{start+l+lag-1} x_s x_{s-k}ᵀ        k = 0 … K
 
-with one GEMM of each block of frames against its shifted copies (``dsyrk`` for ``k = 0``),
+with one GEMM per lag of each block of frames against its shifted copy (``dsyrk`` for ``k = 0``),
 ``2·m²·(K + ½)`` flops per frame. Then ``cross`` block ``j`` is exactly ``S_{lag+j}``, and
 ``gram`` block ``(i, i+k)`` is ``S_k`` plus ``lag + i`` outer products of the first frames of the
 window minus ``lag + i`` of the last ones (block-Toeplitz up to exact edge terms). A window only
@@ -59,9 +59,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from telemetry_tools.errors import TTError
-
-#: Memory for the side-by-side shifted copies of one block in the streaming pass.
-_GROUP_BYTES = 96 * 2**20
 
 TARGETS = ("state", "increment")
 
@@ -326,34 +323,15 @@ class LagCovariances:
             return
         B = W.shape[0] - K
         Y = W[K:]
-        # S_k += Σ_s y_s x_{s-k}ᵀ. k = 0 is symmetric (dsyrk, one triangle). The other lags go
-        # in groups of g: the shifted copies side by side make one wide GEMM Yᵀ [X_k … X_k+g-1]
-        # (≈ 1.6× the rate of one m × m GEMM per lag at m = 448, where each output is too small
-        # for the BLAS kernels), over row sub-blocks so the copies and the product stay within
-        # _GROUP_BYTES each.
+        # S_k += Σ_s y_s x_{s-k}ᵀ. k = 0 is symmetric (dsyrk, one triangle); every other lag is
+        # one GEMM accumulating straight into S_k (beta = 1). Measured on an idle 2-core machine
+        # this beats one wide GEMM against side-by-side shifted copies by 1.5x at m = 448 and
+        # 1.24x at m = 1804 (91 vs 60 and 138 vs 112 GFLOP/s): the copies and the adds back
+        # into S_k cost more memory traffic than the wider product saves.
         blas.dsyrk(1.0, Y.T, beta=1.0, c=self.S[0].T, trans=0, lower=0, overwrite_c=1)
-        m = self.m
-        g = int(max(1, min(K, _GROUP_BYTES // (8 * m * m))))
-        if g == 1:
-            for k in range(1, K + 1):
-                Xk = W[K - k:K - k + B]
-                blas.dgemm(1.0, Xk.T, Y.T, beta=1.0, c=self.S[k].T, trans_b=1, overwrite_c=1)
-        else:
-            rows = int(min(B, max(512, _GROUP_BYTES // (8 * g * m))))
-            Z = np.empty((rows, g * m))
-            R = np.empty((m, g * m))
-            for k0 in range(1, K + 1, g):
-                ks = range(k0, min(k0 + g, K + 1))
-                w = len(ks) * m
-                for r0 in range(0, B, rows):
-                    r1 = min(r0 + rows, B)
-                    Zg = Z[:r1 - r0, :w]
-                    for j, k in enumerate(ks):
-                        Zg[:, j * m:(j + 1) * m] = W[K - k + r0:K - k + r1]
-                    Rg = R[:, :w]
-                    np.matmul(Y[r0:r1].T, Zg, out=Rg)  # block j = Σ_s y_s x_{s-k}ᵀ
-                    for j, k in enumerate(ks):
-                        self.S[k] += Rg[:, j * m:(j + 1) * m]
+        for k in range(1, K + 1):
+            Xk = W[K - k:K - k + B]
+            blas.dgemm(1.0, Xk.T, Y.T, beta=1.0, c=self.S[k].T, trans_b=1, overwrite_c=1)
         self._carry = W[-K:].copy()
 
     def _snapshot(self, l: int, copy: bool = True) -> LagSums:  # noqa: E741

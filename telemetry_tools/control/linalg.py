@@ -224,12 +224,14 @@ def ridge_df_from_factor(L: np.ndarray, alpha: float, sizes: list[int] | None = 
 
 
 def largest_eigenvalue(apply: Callable[[np.ndarray], np.ndarray], N: int, block: int = 8,
-                       iters: int = 60, tol: float = 1e-6, seed: int = 0) -> float:
+                       iters: int = 60, tol: float = 1e-3, seed: int = 0) -> float:
     """Largest eigenvalue of a symmetric positive semi-definite operator (LOBPCG).
 
     ``apply(V)`` maps an ``(N, k)`` array to ``A V``. A block method, so each step is a few
-    BLAS-3 products; for a matrix it costs about ``2·N²·block`` flops per iteration. The result
-    is a Rayleigh quotient, a lower bound of the true value, typically within 1e-6 relative.
+    BLAS-3 products; for a matrix it costs about ``2·N²·block`` flops per iteration (and reads
+    the whole matrix once). ``tol`` is relative: iterations stop once the residual norms are
+    below ``tol`` times the operator's scale, which puts the eigenvalue within about ``tol²``
+    of the true one. The result is a Rayleigh quotient, a lower bound of the true value.
     """
     from scipy.sparse.linalg import LinearOperator, lobpcg
 
@@ -241,7 +243,12 @@ def largest_eigenvalue(apply: Callable[[np.ndarray], np.ndarray], N: int, block:
     op = LinearOperator((N, N), matvec=lambda v: apply(v.reshape(N, 1)).ravel(),
                         matmat=apply, dtype=np.float64)
     X0 = rng.standard_normal((N, k))
+    # lobpcg's tol is absolute: scale it by the operator (‖A x‖ / ‖x‖ of the start block, a
+    # lower bound of the largest eigenvalue), or a 1e10-scale D Dᵀ never "converges".
+    AX = apply(X0)
+    scale = float(np.max(np.linalg.norm(AX, axis=0) / np.linalg.norm(X0, axis=0)))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "did not converge" only means less than tol
-        w, _ = lobpcg(op, X0, largest=True, tol=tol, maxiter=iters)
+        w, _ = lobpcg(op, X0, largest=True, tol=tol * max(scale, np.finfo(float).tiny),
+                      maxiter=iters)
     return float(np.max(w))
