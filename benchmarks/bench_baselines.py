@@ -20,29 +20,12 @@ import argparse
 import time
 
 import numpy as np
+from _timing import best as _best
+from _timing import timed as _timed
 
 from telemetry_tools.control.baselines import Integrator, gain_scan
 from telemetry_tools.control.rolling import RollingEOF
 from telemetry_tools.metrics import rms
-
-
-def _best(fn, repeat: int = 3) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
-
-
-def _timed(fn, repeat: int):
-    """(best time, last result) of ``repeat`` calls."""
-    best, out = float("inf"), None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
 
 
 def one_at_a_time(X: np.ndarray, gains: np.ndarray, lag: int) -> np.ndarray:

@@ -20,19 +20,11 @@ import argparse
 import time
 
 import numpy as np
+from _timing import timed as _timed
 
 from telemetry_tools.control import pol
 from telemetry_tools.control.closed_loop import split_latency
 from telemetry_tools.sources import bench as B
-
-
-def _timed(fn, repeat: int = 1):
-    best, out = float("inf"), None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
 
 
 def naive_bench(bench: B.Bench, frames: int) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,7 @@ import time
 import warnings
 
 import numpy as np
+from _timing import best
 
 DIAMETER = 10.0
 R0 = 0.10
@@ -41,15 +42,6 @@ def scenario(n_pix: int, frames: int):
 
     return Scenario(layers=(Layer(r0=R0, speed=SPEED),), diameter=DIAMETER, n_pix=n_pix,
                     rate=RATE, frames=frames, seed=1)
-
-
-def best(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def bench_ours(n_pix: int, frames: int, repeat: int) -> list[tuple[str, float, int, float]]:
