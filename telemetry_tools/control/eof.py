@@ -505,8 +505,10 @@ class EOF:
             ev = (float(lam[0]), float(lam[-1]))
         else:
             gram = eq.gram
+            # The range is reported to 3 digits: a dozen block iterations (each reads the whole
+            # matrix) give that; 30 cost 2 s more at N = 9 020 for digits nobody reads.
             with blas_guard(N):
-                ev_max = largest_eigenvalue(lambda V: gram @ V, N, iters=30)
+                ev_max = largest_eigenvalue(lambda V: gram @ V, N, iters=12)
         sol = solve_ridge(eq.gram, eq.cross, alpha, overwrite=True)
         if sol.method == "eigh":
             lam = sol.eigenvalues
@@ -522,7 +524,7 @@ class EOF:
                 return out
 
             with blas_guard(N):
-                mu = largest_eigenvalue(apply_inv, N, iters=20)
+                mu = largest_eigenvalue(apply_inv, N, iters=8)
             ev = (max(1.0 / mu - alpha, 0.0), ev_max)
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
