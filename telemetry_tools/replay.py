@@ -393,7 +393,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                     bar.update(e - s)
             model.finalize(release=True)
         else:
-            _fit_runs(model, tel.X, train_runs, n, lag, target, block, quiet)
+            _fit_runs(model, tel.X, train_runs, n, lag, block, quiet)
     notes.extend(str(w.message) for w in caught)
     timings["train"] = time.perf_counter() - t0
 
@@ -488,36 +488,23 @@ def _true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _fit_runs(model: Any, X: np.ndarray, runs: list[tuple[int, int]], n: int, lag: int,
-              target: str, block: int, quiet: bool) -> None:
+              block: int, quiet: bool) -> None:
     """Train ``model`` on the prediction times of several gap-free runs ``[a, b)`` (positions).
 
-    Each run streams its own frames ``[a - n + 1, b + lag)``; the normal equations of the runs
-    are summed (``D Dᵀ`` and ``P Dᵀ`` are sums over histories), so no history spans a gap.
+    Each run streams its own frames ``[a - n + 1, b + lag)`` after :meth:`EOF.break_run`, so no
+    history spans a gap.
     """
-    from telemetry_tools.control.covariance import LagCovariances, NormalEquations
     from telemetry_tools.progress import Progress
 
     total = sum(b - a + n - 1 + lag for a, b in runs)
-    eq = None
     with Progress(total, "train EOF", quiet=quiet) as bar:
         for a, b in runs:
-            acc = LagCovariances(X.shape[1], n, lag, chunk=model.chunk)
+            model.break_run()
             for s in range(a - n + 1, b + lag, block):
                 e = min(s + block, b + lag)
-                acc.update(X[s:e])
+                model.partial_fit(X[s:e])
                 bar.update(e - s)
-            q = acc.sums(copy=False).equations(target=target)
-            if eq is None:
-                eq = q
-            else:
-                eq = NormalEquations(np.asfortranarray(eq.gram + q.gram), eq.cross + q.cross,
-                                     eq.l + q.l, n, lag, eq.m, target,
-                                     eq.alpha_unit + q.alpha_unit)
-    assert eq is not None
-    # The same solve as EOF.finalize, on the summed equations.
-    model._validate()
-    model._fitted = model._solve(eq)
-    model._released = True
+    model.finalize(release=True)
 
 
 def _dedupe(items: list[str]) -> list[str]:

@@ -106,9 +106,12 @@ def test_latency_scan_skips_dropped_frames():
 
 
 def test_gap_free_stretches_and_valid_windows():
+    from telemetry_tools.replay import contiguous_runs, drop_gap_windows
+
     fr = np.array([0, 1, 2, 3, 5, 6, 7, 8, 9, 20])
-    assert pol.gap_free_stretches(fr) == [(0, 4), (5, 10), (20, 21)]
-    ok = pol.valid_windows(fr, n=2, lag=1)
+    assert [(fr[a], fr[b - 1] + 1) for a, b in contiguous_runs(fr)] == [(0, 4), (5, 10),
+                                                                          (20, 21)]
+    ok = drop_gap_windows(fr, n=2, lag=1)
     # rows whose frames t-1, t, t+1 are consecutive
     np.testing.assert_array_equal(ok, [False, True, True, False, False, True, True, True,
                                        False, False])

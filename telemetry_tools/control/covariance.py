@@ -111,6 +111,18 @@ class NormalEquations:
         """History length in numbers, ``m·n``."""
         return self.m * self.n
 
+    def __add__(self, other: NormalEquations) -> NormalEquations:
+        """The equations of both windows together: ``D Dᵀ``, ``P Dᵀ`` and the history count are
+        sums over histories (windows separated by dropped frames, never spanned by one)."""
+        if (self.m, self.n, self.lag, self.target) != (other.m, other.n, other.lag,
+                                                       other.target):
+            raise TTError("normal equations of different m, n, lag or target cannot be added")
+        gram = np.empty(self.gram.shape, order="F")  # LAPACK's layout, one allocation
+        np.add(self.gram, other.gram, out=gram)
+        return NormalEquations(gram, self.cross + other.cross,
+                               self.l + other.l, self.n, self.lag, self.m, self.target,
+                               self.alpha_unit + other.alpha_unit)
+
     def leading(self, n: int) -> NormalEquations:
         """The equations for a shorter history (views of the leading blocks, no copy)."""
         if not 1 <= n <= self.n:

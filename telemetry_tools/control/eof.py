@@ -428,6 +428,7 @@ class EOF:
         self.target = target
         self.chunk = chunk
         self._acc: LagCovariances | None = None
+        self._earlier: NormalEquations | None = None  # runs closed by break_run()
         self._released = False
         self._fitted: dict[str, Any] | None = None
 
@@ -447,7 +448,7 @@ class EOF:
         if x.shape[0] < need:
             raise TTError(f"EOF needs at least n + lag = {need} frames to train, got "
                           f"{x.shape[0]}")
-        self._acc, self._released, self._fitted = None, False, None
+        self._acc, self._earlier, self._released, self._fitted = None, None, False, None
         for s in range(0, x.shape[0], max(self.chunk, 1)):
             self.partial_fit(x[s:s + self.chunk])
         self.finalize(release=True)
@@ -468,17 +469,37 @@ class EOF:
         self._fitted = None
         return self
 
+    def break_run(self) -> EOF:
+        """The next :meth:`partial_fit` block does not follow the last one (dropped frames).
+
+        No history spans the break: the frames so far form a run of their own, whose normal
+        equations are added to those of the later runs (a run too short for one history adds
+        nothing).
+        """
+        if self._acc is not None:
+            if self._acc.l >= 1:
+                eq = self._acc.sums(copy=False).equations(target=self.target)
+                self._earlier = eq if self._earlier is None else self._earlier + eq
+            self._acc, self._fitted = None, None
+        return self
+
     def finalize(self, release: bool = False) -> EOF:
         """Solve for the filter now (``release`` frees the streaming state)."""
         if self._fitted is None:
-            if self._acc is None:
+            eq = None
+            if self._acc is not None and self._acc.l >= 1:
+                # Without release the accumulator may go on, so its sums are copied.
+                sums = self._acc.sums(copy=not release)
+                eq = sums.equations(target=self.target)
+                del sums  # the lag covariances are not needed for the solve: free them first
+            if self._earlier is not None:
+                eq = self._earlier if eq is None else self._earlier + eq
+            if eq is None:
+                if self._acc is not None:
+                    self._acc.sums()  # raises the "not enough frames" error
                 raise AttributeError("this EOF is not fitted yet: call fit or partial_fit")
-            # Without release the accumulator may go on, so its sums are copied.
-            sums = self._acc.sums(copy=not release)
             if release:
-                self._acc, self._released = None, True
-            eq = sums.equations(target=self.target)
-            del sums  # the lag covariances are not needed for the solve: free them first
+                self._acc, self._earlier, self._released = None, None, True
             self._fitted = self._solve(eq)
         return self
 

@@ -70,34 +70,6 @@ def _check_matrices(control_matrix, interaction_matrix, n_s: int, m: int):
     return R, K
 
 
-def gap_free_stretches(frames: np.ndarray) -> list[tuple[int, int]]:
-    """``[(first, stop), …]`` runs of consecutive frame numbers (``stop`` exclusive)."""
-    f = np.asarray(frames, dtype=np.int64)
-    if f.size == 0:
-        return []
-    cut = np.flatnonzero(np.diff(f) != 1) + 1
-    starts = np.concatenate([[0], cut])
-    stops = np.concatenate([cut, [f.size]])
-    return [(int(f[a]), int(f[b - 1]) + 1) for a, b in zip(starts, stops, strict=True)]
-
-
-def valid_windows(frames: np.ndarray, n: int, lag: int) -> np.ndarray:
-    """Mask of rows ``t`` whose history ``t − n + 1 … t`` and target ``t + lag`` are all recorded.
-
-    ``frames`` are the frame numbers of the rows (increasing). A row is valid when the frames
-    ``frames[t] − n + 1 … frames[t] + lag`` are consecutive in the recording, i.e. the whole
-    window lies inside one gap-free stretch, so no history ever spans a dropped frame.
-    """
-    f = np.asarray(frames, dtype=np.int64)
-    T = f.size
-    out = np.zeros(T, dtype=bool)
-    lo, hi = np.arange(T) - (n - 1), np.arange(T) + lag
-    ok = (lo >= 0) & (hi < T)
-    idx = np.flatnonzero(ok)
-    out[idx] = (f[hi[idx]] - f[lo[idx]]) == (n - 1 + lag)
-    return out
-
-
 class POLReconstructor:
     """Streaming POL reconstruction, block by block (explicit stepping object).
 
