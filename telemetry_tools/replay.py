@@ -187,7 +187,7 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     tt_meta = meta.get("telemetry_tools", {})
     mask = None
     if info.kind == "image":
-        if "pupil_mask.npy" in reader.attachments:
+        if "pupil_mask.npy" in reader.attachment_names:
             mask = reader.array_attachment("pupil_mask.npy").astype(bool)
         else:
             mask = np.ones(info.shape, dtype=bool)
@@ -219,13 +219,13 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     if not np.isfinite(rate) and len(times) > 1:
         rate = 1e9 / float(np.median(np.diff(times)))
     rms_fn, kind, map_fn = None, "pupil", None
-    if mask is None and "influence_functions.npy" in reader.attachments:
+    if mask is None and "influence_functions.npy" in reader.attachment_names:
         IF = reader.array_attachment("influence_functions.npy")  # noqa: N806
         if IF.shape[0] == m:
             from telemetry_tools.control.pol import DMMetric
 
             pm = reader.array_attachment("pupil_mask.npy") \
-                if "pupil_mask.npy" in reader.attachments else None
+                if "pupil_mask.npy" in reader.attachment_names else None
             metric = DMMetric(IF, pm)
             kind = space
             if space == "modal":

@@ -306,17 +306,6 @@ def test_export_of_a_bench_log(tmp_path, capsys):
 # ------------------------------------------------------------------------- aotpy pitfalls
 
 
-def test_frame_numbers_must_be_whole(tmp_path, capsys):
-    s, c = random_streams()
-    frames = np.arange(300, dtype=np.float64)
-    frames[17] += 0.5
-    make_system(s, c, frames=frames).write_to_file(tmp_path / "frac.fits")
-    code, _, err = run_cli(["ingest", str(tmp_path / "frac.fits"), "-o",
-                            str(tmp_path / "x.mcap")], capsys)
-    assert_one_line_error(code, err, "ingest", "fractional frame number", "row 17")
-    assert not (tmp_path / "x.mcap").exists()
-
-
 def test_unreferenced_image_hdu_is_left_out(tmp_path, capsys):
     s, c = random_streams(seed=4)
     path = tmp_path / "extra.fits"
@@ -361,6 +350,13 @@ def _no_commands(s, c):
     return system
 
 
+def _fractional_frame(s, c):
+    """aotpy hands frame numbers back as float64: a non-whole one must be refused."""
+    frames = np.arange(300, dtype=np.float64)
+    frames[17] += 0.5
+    return make_system(s, c, frames=frames)
+
+
 # aotpy's own writer warns when it writes a file without loops (the point of that case)
 @pytest.mark.filterwarnings("ignore:.*contains no data")
 @pytest.mark.parametrize("build, needles", [
@@ -374,7 +370,9 @@ def _no_commands(s, c):
     (lambda s, c: make_system(s, c, im=np.zeros((24, 21), np.float32)),
      ("interaction matrix",)),
     (lambda s, c: make_system(s, c, rate=None, timestamps=False), ("no frame rate",)),
-], ids=["no-loop", "no-commands", "actuators", "frames", "subapertures", "cm", "im", "rate"])
+    (_fractional_frame, ("fractional frame number", "row 17")),
+], ids=["no-loop", "no-commands", "actuators", "frames", "subapertures", "cm", "im", "rate",
+        "fractional-frames"])
 def test_bad_aot_is_one_line_and_exit_1(build, needles, tmp_path, capsys):
     s, c = random_streams()
     path = tmp_path / "bad.fits"

@@ -498,6 +498,11 @@ class LogReader:
             return None
 
     @property
+    def attachment_names(self) -> set[str]:
+        """Names of the attachments, from the summary index (reads none of them)."""
+        return {ai.name for ai in self.attachment_indexes}
+
+    @property
     def attachments(self) -> dict[str, bytes]:
         """Every attachment's bytes by name (each checked against its CRC; read once)."""
         if self._attachments is None:
@@ -522,7 +527,9 @@ class LogReader:
         """An attachment written with ``add_array_attachment`` (``.npy`` bytes) as an array."""
         for ai in self.attachment_indexes:
             if ai.name == name:
-                return np.load(io.BytesIO(self._attachment(ai)), allow_pickle=False)
+                data = self._attachments[name] if self._attachments is not None \
+                    else self._attachment(ai)
+                return np.load(io.BytesIO(data), allow_pickle=False)
         raise LogError(f"{self.path.name} has no attachment {name!r} (it has: "
                        f"{', '.join(a.name for a in self.attachment_indexes) or 'none'})")
 

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import contextlib
 import gzip
-import hashlib
 import json
 import math
 import os
@@ -56,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.sources.arrays import file_sha256
 
 #: The primary-header keyword every AOT file carries (the standard's version).
 AOT_KEYWORD = "AOT-VERS"
@@ -570,14 +570,6 @@ def _atmosphere(system: Any) -> dict[str, str]:
     return out
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 # ---------------------------------------------------------------------------- ingest
 
 
@@ -814,7 +806,7 @@ def system_from_log(reader: Any, quiet: bool = True) -> tuple[Any, dict[str, Any
         raise TTError(f"{name} has no frames on {SLOPES if len(s) == 0 else COMMANDS}")
 
     def attachment(att: str, shape: tuple[int, ...] | None, what: str) -> np.ndarray | None:
-        if att not in reader.attachments:
+        if att not in reader.attachment_names:
             return None
         a = reader.array_attachment(att)
         if shape is not None and a.shape != shape:
@@ -857,7 +849,7 @@ def system_from_log(reader: Any, quiet: bool = True) -> tuple[Any, dict[str, Any
         obs = top.get("obstruction")
         if obs and float(obs) > 0:
             tel.obstruction_diameter = float(obs) * float(diam)
-    if "pupil_mask.npy" in reader.attachments:
+    if "pupil_mask.npy" in reader.attachment_names:
         tel.pupil_mask = aotpy.Image("tt pupil mask",
                                      reader.array_attachment("pupil_mask.npy").astype(np.int16))
     system.main_telescope = tel
@@ -868,9 +860,9 @@ def system_from_log(reader: Any, quiet: bool = True) -> tuple[Any, dict[str, Any
     slope_units = si.units or None
     wfs_kw: dict[str, Any] = {}
     smap = None
-    if "subaperture_index.npy" in reader.attachments:
+    if "subaperture_index.npy" in reader.attachment_names:
         smap = reader.array_attachment("subaperture_index.npy").astype(np.int32)
-    elif "subaperture_mask.npy" in reader.attachments:
+    elif "subaperture_mask.npy" in reader.attachment_names:
         smap = _subaperture_map(reader.array_attachment("subaperture_mask.npy"), sv)
     if smap is not None and int((smap != -1).sum()) == sv:
         wfs_kw["subaperture_mask"] = aotpy.Image("tt subaperture mask", smap)
