@@ -234,9 +234,9 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
             else:
                 rms_fn = metric.rms_nm
                 map_fn = _surface_maps(IF, pm)
-    elif space == "modal":
+    if space == "modal" and kind != "modal":
         raise TTError(f"--space modal needs DM vectors with an influence_functions.npy "
-                      f"attachment; {channel} of {reader.path} is not one")
+                      f"attachment of as many actuators; {channel} of {reader.path} is not one")
     return Telemetry(X=X, frames=frames, times_ns=times, mask=mask, rate=rate,
                      units=tt_meta.get("units", "nm"), channel=channel, path=str(reader.path),
                      metadata=meta, rms_fn=rms_fn, space=kind, map_fn=map_fn)
@@ -246,6 +246,16 @@ def _modal_rms(rows: np.ndarray) -> np.ndarray:
     """Pupil RMS of orthonormal modal coefficients in nm: their Euclidean norm."""
     r = np.asarray(rows, dtype=np.float64)
     return np.sqrt(np.einsum("ij,ij->i", r, r))
+
+
+def log_lag(metadata: dict[str, dict[str, str]], default: int = 2) -> int:
+    """The lag (frames) a log records, or ``default`` when it records none (array imports)."""
+    text = metadata.get("telemetry_tools", {}).get("lag_frames", "")
+    try:
+        return int(round(float(text))) if text.strip() else default
+    except ValueError:
+        raise TTError(f"the log's lag_frames metadata {text!r} is not a number; pass --lag") \
+            from None
 
 
 RAD2_500NM_IN_NM2 = (500.0 / (2 * np.pi)) ** 2  # 1 rad² of phase at 500 nm, in nm² of OPD
@@ -382,18 +392,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     model = EOF(n=n, alpha=alpha, lag=lag, target=target)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        block = 8192
-        from telemetry_tools.progress import Progress
-        if len(train_runs) == 1 and train_runs[0] == sp.train_t:
-            a, b = sp.train_frames
-            with Progress(b - a, "train EOF", quiet=quiet) as bar:
-                for s in range(a, b, block):
-                    e = min(s + block, b)
-                    model.partial_fit(tel.X[s:e])
-                    bar.update(e - s)
-            model.finalize(release=True)
-        else:
-            _fit_runs(model, tel.X, train_runs, n, lag, block, quiet)
+        _fit_runs(model, tel.X, train_runs, n, lag, 8192, quiet)
     notes.extend(str(w.message) for w in caught)
     timings["train"] = time.perf_counter() - t0
 
@@ -421,7 +420,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         t2 = time.perf_counter()
         g = gain
         if gain_scan:
-            gains, med, best = run_gain_scan(tel.X, ea, eb, leak=leak, lag=lag)
+            gains, med, best = run_gain_scan(tel.X, ea, eb, leak=leak, lag=lag,
+                                             rms_fn=tel.rms_fn)
             g = float(best)
             notes.append(f"integrator gain scan: best gain {g:.3f} "
                          f"({min(med):.2f} nm median) over {len(gains)} gains")
@@ -489,7 +489,7 @@ def _true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def _fit_runs(model: Any, X: np.ndarray, runs: list[tuple[int, int]], n: int, lag: int,
               block: int, quiet: bool) -> None:
-    """Train ``model`` on the prediction times of several gap-free runs ``[a, b)`` (positions).
+    """Train ``model`` on the prediction times of one or more gap-free runs ``[a, b)`` (positions).
 
     Each run streams its own frames ``[a - n + 1, b + lag)`` after :meth:`EOF.break_run`, so no
     history spans a gap.

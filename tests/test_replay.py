@@ -215,3 +215,33 @@ def test_dm_vector_log_recording_shows_mirror_surfaces(tmp_path):
     want = np.tensordot(cmds[out["eval_frames"][0]], IF, axes=1)
     np.testing.assert_allclose(first[pupil], want[pupil], rtol=1e-4, atol=1e-3)
     assert np.all(first[~pupil] == 0)
+
+
+def test_gain_scan_on_dm_vectors_scores_in_nm_and_modal_needs_dm_vectors(tmp_path):
+    """The gain scan picks its gain by the same nm metric the table reports: its best median
+    is the integrator's median at that gain. --space modal on a phase log is an error."""
+    from dm_logs import write_dm_vector_log
+
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.replay import load
+
+    path, *_ = write_dm_vector_log(tmp_path / "dm.mcap")
+    with LogReader(path) as reader:
+        tel = load(reader)
+    res = replay(tel, l=1000, n=1, alpha="1e-9rel", gain_scan=True)
+    best = [w for w in res.warnings if w.startswith("integrator gain scan")]
+    assert best, res.warnings
+    scanned = float(best[0].split("(")[1].split(" nm")[0])
+    assert scanned == pytest.approx(res.controllers["integrator"].summary["median_rms_nm"],
+                                    abs=0.006)
+    p = tt("replay", path, "--l", 1000, "--n", 1, "--space", "modal", "--channel",
+           "/pol/commands", "--rrd", "", "--quiet", "--json")
+    assert p.returncode == 0, p.stderr
+    d = tmp_path / "phase"
+    d.mkdir()
+    frames = np.random.default_rng(0).standard_normal((1200, 6, 6)).astype(np.float32)
+    np.save(d / "x.npy", frames)
+    assert tt("ingest", d / "x.npy", "-o", d / "x.mcap", "--rate", 1000, "--quiet").returncode == 0
+    p = tt("replay", d / "x.mcap", "--l", 1000, "--n", 1, "--space", "modal", "--rrd", "",
+           "--quiet")
+    assert p.returncode == 1 and "--space modal needs DM vectors" in p.stderr, p.stderr

@@ -46,7 +46,7 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
     ``ls × ns × alphas`` (``alphas`` None: replay's default for the log's units)."""
     from telemetry_tools.errors import TTError
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.replay import contiguous_runs, default_channel, load
+    from telemetry_tools.replay import contiguous_runs, default_channel, load, log_lag
     from telemetry_tools.search.scorer import EOFScorer, SearchSpace, grid_split
 
     if not Path(args.log).exists():
@@ -55,7 +55,7 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
     meta = reader.metadata.get("telemetry_tools", {})
     lag = args.lag
     if lag is None:
-        lag = int(float(meta.get("lag_frames", 2)))
+        lag = log_lag(reader.metadata)
     space = SearchSpace(ls, ns, alphas or resolve_alpha(None, meta.get("units", "nm")))
     ch = args.channel or default_channel(reader)
     if ch not in reader.channels:

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     from telemetry_tools.errors import TTError
     from telemetry_tools.fileio import check_output
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.replay import default_alpha, format_table, load, replay
+    from telemetry_tools.replay import default_alpha, format_table, load, log_lag, replay
 
     alpha: float | str | None = None
     if args.alpha is not None:
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     reader = LogReader(args.log)
     lag = args.lag
     if lag is None:
-        lag = int(float(reader.metadata.get("telemetry_tools", {}).get("lag_frames", 2)))
+        lag = log_lag(reader.metadata)
     tel = load(reader, args.channel, quiet=args.quiet, space=args.space)
     bench_log = reader.metadata.get("telemetry_tools", {}).get("source") == "bench"
     if args.closed_loop == "on" and not bench_log:

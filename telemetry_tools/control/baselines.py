@@ -33,7 +33,7 @@ times worse than the hold: 2.5× at gain 0.2, lag 2 (the reference runs measured
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -230,7 +230,8 @@ class GainScan(NamedTuple):
 
 def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
               leak: float = 0.0, lag: int = 2, warmup: int | None = None,
-              remove_piston: bool = True, quiet: bool = True) -> GainScan:
+              remove_piston: bool = True, quiet: bool = True,
+              rms_fn: Any = None) -> GainScan:
     """Find the integrator gain with the smallest median residual RMS (like cacao's mscangain).
 
     All gains run in one pass over the frames with a ``(G, m)`` state, so the input is read
@@ -251,6 +252,9 @@ def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
         Remove each frame's mean before the RMS.
     quiet : bool
         No progress bar.
+    rms_fn : callable, optional
+        Per-frame score of residual rows ``(k, m) -> (k,)`` instead of the RMS over the points
+        (DM vectors: nm on the pupil through the influence functions, as replay scores them).
     """
     lag = _check_lag(lag)
     g = np.linspace(0.05, 1.0, 20) if gains is None else np.asarray(gains, dtype=np.float64).ravel()
@@ -270,7 +274,9 @@ def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
 
     def on_block(blk: np.ndarray) -> None:
         nonlocal filled
-        scores[filled:filled + blk.shape[0]] = rms_lastaxis(blk, remove_piston)
+        k = blk.shape[0]
+        scores[filled:filled + k] = rms_lastaxis(blk, remove_piston) if rms_fn is None \
+            else rms_fn(blk.reshape(k * G, m)).reshape(k, G)
         filled += blk.shape[0]
 
     with np.errstate(over="ignore", invalid="ignore"), \
