@@ -86,23 +86,21 @@ class IntegratorController:
         self.leak = leak
 
     def _check(self) -> tuple[float, float]:
-        g, leak = float(self.gain), float(self.leak)
-        if not (math.isfinite(g) and g >= 0.0):
-            raise TTError(f"integrator gain must be a finite number >= 0, got {self.gain!r}")
-        if not 0.0 <= leak <= 1.0:
-            raise TTError(f"integrator leak must be between 0 and 1, got {self.leak!r}")
-        return g, leak
+        from telemetry_tools.control.baselines import _check_gain_leak
+
+        return _check_gain_leak(self.gain, self.leak)
 
     def reset(self, m: int) -> None:
-        self._check()
+        self._gl = self._check()  # checked once per run, not on every frame
         self.c_ = np.zeros(m)
 
     def prime(self, last_command: np.ndarray) -> None:
         """Continue from a loop whose last command was ``last_command``."""
+        self._gl = self._check()
         self.c_ = np.array(last_command, dtype=np.float64)
 
     def update(self, r: np.ndarray, applied: np.ndarray) -> np.ndarray:
-        g, leak = self._check()
+        g, leak = self._gl
         c = self.c_ * (1.0 - leak) if leak else self.c_.copy()
         c += g * r
         self.c_ = c

@@ -55,7 +55,10 @@ def _check_frames(frames: np.ndarray | None, T: int, what: str = "frames") -> np
     return f
 
 
-def _check_matrices(control_matrix, interaction_matrix, n_s: int, m: int):
+def _check_matrices(control_matrix, interaction_matrix, n_s: int, m: int,
+                    product: bool = True):
+    """``R`` as float64 and ``K = R D`` (None without ``D``, or when ``product`` is false),
+    after checking both shapes against the telemetry."""
     R = np.asarray(control_matrix, dtype=np.float64)
     if R.shape != (m, n_s):
         raise TTError(f"control matrix has shape {R.shape} but the telemetry has {n_s} slopes and "
@@ -66,7 +69,7 @@ def _check_matrices(control_matrix, interaction_matrix, n_s: int, m: int):
         if D.shape != (n_s, m):
             raise TTError(f"interaction matrix has shape {D.shape}; it must be ({n_s}, {m}) "
                           "(slopes, actuators)")
-        K = R @ D
+        K = R @ D if product else None
     return R, K
 
 
@@ -244,7 +247,8 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     if s.ndim != 2 or c.ndim != 2 or s.shape[0] != c.shape[0]:
         raise TTError(f"slopes {s.shape} and commands {c.shape} must be (frames, values) arrays "
                       "with the same number of rows")
-    R, _ = _check_matrices(control_matrix, interaction_matrix, s.shape[1], c.shape[1])
+    R, _ = _check_matrices(control_matrix, interaction_matrix, s.shape[1], c.shape[1],
+                           product=False)
     if interaction_matrix is None:
         D = np.linalg.pinv(R)
     else:

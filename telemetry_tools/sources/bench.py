@@ -55,18 +55,10 @@ from telemetry_tools.control.closed_loop import (
     split_latency,
 )
 from telemetry_tools.errors import TTError
-
-#: Wavelength of r0 and of the phase returned by FrozenFlow (nm).
-_WAVELENGTH_NM = 500.0
-
+from telemetry_tools.sources.atmosphere import WAVELENGTH_NM
+from telemetry_tools.sources.pupil import circular_mask
 
 # ---------------------------------------------------------------------------- geometry
-
-
-def _circle(n: int) -> np.ndarray:
-    from telemetry_tools.sources.pupil import circular_mask
-
-    return circular_mask(n)
 
 
 class DeformableMirror:
@@ -110,12 +102,12 @@ class DeformableMirror:
                           f"({actuators}); 2-3 pixels per actuator is usual")
         self.pitch_ = self.diameter / self.actuators
         self.sigma_ = self.pitch_ / math.sqrt(-2.0 * math.log(self.coupling))
-        self.actuator_mask_ = _circle(self.actuators)
+        self.actuator_mask_ = circular_mask(self.actuators)
         c = (np.arange(self.actuators) - (self.actuators - 1) / 2.0) * self.pitch_
         yy, xx = np.meshgrid(c, c, indexing="ij")
         self.positions_ = np.stack([xx[self.actuator_mask_], yy[self.actuator_mask_]], axis=1)
         self.n_actuators = int(self.positions_.shape[0])
-        self.pupil_mask_ = _circle(self.pupil_pixels)
+        self.pupil_mask_ = circular_mask(self.pupil_pixels)
 
     def influence_functions(self) -> np.ndarray:
         """Surfaces of unit pokes on the pupil grid, (m, pupil_pixels, pupil_pixels), nm per nm."""
@@ -517,7 +509,7 @@ class Bench:
         self._ptt = mode_basis(self.dm.actuator_mask_) if sc.remove_ptt else None
         self._act_idx = np.flatnonzero(self.dm.actuator_mask_.ravel())
         # rad at 500 nm -> nm of OPD, then into the DM's linear range.
-        self._scale = _WAVELENGTH_NM / (2.0 * math.pi) * sc.opd_scale
+        self._scale = WAVELENGTH_NM / (2.0 * math.pi) * sc.opd_scale
         self.frame = 0
 
     # -- LoopPlant protocol (used by control.closed_loop.closed_loop_check)
@@ -650,7 +642,7 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
     IF = bench.influence_functions()
     meta = {
         "schema_version": "1", "rate_hz": repr(float(sc.rate_hz)), "units": "nm",
-        "wavelength_nm": repr(_WAVELENGTH_NM), "diameter_m": repr(float(sc.diameter)),
+        "wavelength_nm": repr(WAVELENGTH_NM), "diameter_m": repr(float(sc.diameter)),
         "lag_frames": str(max(1, int(round(sc.latency)))), "n_pix": str(npx),
         "obstruction": "0.0", "source": "bench", "scenario_toml": sc.toml_text,
         "seed": str(sc.seed), "source_file": sc.source_file,
