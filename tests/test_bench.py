@@ -232,3 +232,14 @@ def test_random_drops_come_from_the_seed():
     assert 40 < (~a).sum() < 130                       # 3 + ~2 % of 4 000
     other = B.Bench(sc.replace(seed=6)).step(4000).recorded
     assert not np.array_equal(a, other)
+
+
+def test_unknown_bench_key_names_the_key_and_the_nearest_known_one():
+
+    from telemetry_tools.sources.bench import default_bench_path, load_bench_scenario
+
+    text = default_bench_path().read_text().replace("actuators = 24", "actuator = 24")
+    with pytest.raises(TTError, match=r"unknown key 'actuator' in \[dm\] \(did you mean "
+                                      r"'actuators'\?\)") as e:
+        load_bench_scenario(text)
+    assert "\n" not in str(e.value)

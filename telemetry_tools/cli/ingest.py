@@ -73,14 +73,9 @@ def _source_kind(source: Path) -> str:
 
 
 def _scenario_type(path: Path) -> str:
-    from telemetry_tools.sources import simulate
+    from telemetry_tools.sources.simulate import scenario_type
 
-    fn = getattr(simulate, "scenario_type", None)
-    if fn is not None:
-        return str(fn(path))
-    from telemetry_tools.sources import bench
-
-    return "bench" if bench.is_bench_scenario(path.read_text(encoding="utf-8")) else "simulate"
+    return scenario_type(path)
 
 
 def _ingest_scenario(path: Path, writer: Any, quiet: bool) -> dict[str, str]:

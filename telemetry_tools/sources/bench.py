@@ -293,14 +293,14 @@ def _check_type(section: str, key: str, value: Any, types) -> None:
         raise TTError(f"bench scenario key {where} must be {want}, got {value!r}")
 
 
-def _table(doc: dict, section: str) -> dict:
+def _table(doc: dict, section: str, label: str) -> dict:
+    from telemetry_tools.sources.simulate import unknown_key
+
     allowed = _SECTIONS[section]
     for key, value in doc.items():
         if key not in allowed:
-            where = f"[{section}] " if section else ""
-            known = ", ".join(sorted(allowed))
-            raise TTError(f"unknown key {key!r} in {where}of the bench scenario; known keys: "
-                          f"{known}")
+            where = f"[{section}]" if section else "the top level"
+            raise unknown_key(label, key, where, tuple(sorted(allowed)))
         _check_type(section, key, value, allowed[key][0])
     return {k: doc.get(k, d) for k, (_, d) in allowed.items()}
 
@@ -357,39 +357,24 @@ def load_bench_scenario(source: str | os.PathLike[str]) -> BenchScenario:
 
     Unknown keys, wrong types and out-of-range values raise TTError naming the key.
     """
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # pragma: no cover (python < 3.11)
-        import tomli as tomllib
+    from telemetry_tools.sources.simulate import parse_scenario, read_scenario
 
-    text, path = None, ""
-    if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source
-                                           and "=" not in source):
-        p = Path(source)
-        if not p.is_file():
-            raise TTError(f"bench scenario {p} not found; give a TOML file "
-                          "(see sample_data/bench_seal.toml)")
-        text, path = p.read_text(encoding="utf-8"), str(p)
-    else:
-        text = str(source)
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise TTError(f"bench scenario {path or '(text)'} is not valid TOML: {exc}") from None
+    text, label, path = read_scenario(source)
+    doc = parse_scenario(text, label)
     top = {k: v for k, v in doc.items() if not isinstance(v, dict)}
     for k, v in doc.items():
         if isinstance(v, dict) and (k not in _SECTIONS or k in ("layer", "")):
             raise TTError(f"unknown table [{k}] in the bench scenario; known tables: atmosphere, "
                           "dm, wfs, control, record")
-    head = _table(top, "")
+    head = _table(top, "", label)
     if head["type"] != "bench":
         raise TTError(f"scenario type is {head['type']!r}, not 'bench'; this loader reads "
                       "type = \"bench\" scenarios")
-    atm = _table(doc.get("atmosphere", {}), "atmosphere")
-    dm = _table(doc.get("dm", {}), "dm")
-    wfs = _table(doc.get("wfs", {}), "wfs")
-    ctl = _table(doc.get("control", {}), "control")
-    rec = _table(doc.get("record", {}), "record")
+    atm = _table(doc.get("atmosphere", {}), "atmosphere", label)
+    dm = _table(doc.get("dm", {}), "dm", label)
+    wfs = _table(doc.get("wfs", {}), "wfs", label)
+    ctl = _table(doc.get("control", {}), "control", label)
+    rec = _table(doc.get("record", {}), "record", label)
     from telemetry_tools.sources.atmosphere import Layer
 
     layers_doc = atm["layers"] if atm["layers"] is not None else [{}]
@@ -397,7 +382,7 @@ def load_bench_scenario(source: str | os.PathLike[str]) -> BenchScenario:
     for i, ly in enumerate(layers_doc):
         if not isinstance(ly, dict):
             raise TTError(f"bench scenario atmosphere.layers[{i}] must be a table")
-        vals = _table(ly, "layer")
+        vals = _table(ly, "layer", label)
         layers.append(Layer(**vals))
     sc = BenchScenario(
         name=head["name"], seed=head["seed"], frames=head["frames"],
@@ -412,7 +397,7 @@ def load_bench_scenario(source: str | os.PathLike[str]) -> BenchScenario:
         regularisation=float(ctl["regularisation"]), truth_phase=rec["truth_phase"],
         drop_frames=tuple(tuple(x) if isinstance(x, list) else x for x in rec["drop_frames"]),
         drop_rate=float(rec["drop_rate"]), block=rec["block"], toml_text=text,
-        source_file=path)
+        source_file=path or "")
     _validate(sc)
     return sc
 
@@ -422,18 +407,6 @@ def default_bench_path() -> Path:
     from importlib import resources
 
     return Path(str(resources.files("telemetry_tools.sample_data") / "bench_seal.toml"))
-
-
-def is_bench_scenario(text: str) -> bool:
-    """Whether TOML text declares ``type = "bench"`` (cheap check for ``tt ingest``)."""
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # pragma: no cover
-        import tomli as tomllib
-    try:
-        return tomllib.loads(text).get("type") == "bench"
-    except tomllib.TOMLDecodeError:
-        return False
 
 
 # ---------------------------------------------------------------------------- the bench
@@ -761,6 +734,6 @@ def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], **kwargs: Any
 __all__ = [
     "Bench", "BenchBlock", "BenchScenario", "DeformableMirror", "ShackHartmann",
     "closed_loop_check_for_log", "closed_loop_check_for_scenario", "default_bench_path",
-    "ingest_bench", "is_bench_scenario", "load_bench_scenario", "poke_interaction_matrix",
+    "ingest_bench", "load_bench_scenario", "poke_interaction_matrix",
     "scenario_metadata", "split_latency", "tikhonov_control_matrix",
 ]

@@ -212,23 +212,25 @@ class Scenario:
         return "\n".join(lines) + "\n"
 
 
-def _read(path_or_text: str | os.PathLike[str]) -> tuple[str, str]:
-    """(text, label) from a path or from TOML text (a str with a newline or '=' is text)."""
+def read_scenario(path_or_text: str | os.PathLike[str]) -> tuple[str, str, str | None]:
+    """(text, label, path) from a path or from TOML text (a str with a newline or '=' is text;
+    then path is None). Shared by every scenario type."""
     if isinstance(path_or_text, os.PathLike) or (
             isinstance(path_or_text, str) and "\n" not in path_or_text and "=" not in path_or_text):
         path = Path(path_or_text)
         if not path.is_file():
             raise TTError(f"scenario file {path} not found; give the path of a .toml scenario")
         try:
-            return path.read_text(encoding="utf-8"), path.name
+            return path.read_text(encoding="utf-8"), path.name, str(path)
         except (OSError, UnicodeDecodeError) as exc:
             raise TTError(f"cannot read scenario {path}: {exc}".replace("\n", " ")) from None
     if not isinstance(path_or_text, str):
         raise TTError(f"give a scenario path or TOML text, got {type(path_or_text).__name__}")
-    return path_or_text, "scenario"
+    return path_or_text, "scenario", None
 
 
-def _parse(text: str, label: str) -> dict[str, Any]:
+def parse_scenario(text: str, label: str) -> dict[str, Any]:
+    """The TOML of a scenario of any type; bad TOML or an unknown type is one line."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -239,7 +241,8 @@ def _parse(text: str, label: str) -> dict[str, Any]:
     return data
 
 
-def _unknown(label: str, key: str, where: str, allowed: tuple[str, ...]) -> TTError:
+def unknown_key(label: str, key: str, where: str, allowed: tuple[str, ...]) -> TTError:
+    """The error for an unknown scenario key, with the nearest known key as a hint."""
     near = difflib.get_close_matches(key, allowed, n=1)
     hint = f" (did you mean {near[0]!r}?)" if near else ""
     return TTError(f"{label}: unknown key {key!r} in {where}{hint}; allowed keys: "
@@ -248,8 +251,8 @@ def _unknown(label: str, key: str, where: str, allowed: tuple[str, ...]) -> TTEr
 
 def scenario_type(path_or_text: str | os.PathLike[str]) -> str:
     """The ``type`` of a scenario file or text: ``"simulate"`` (default) or ``"bench"``."""
-    text, label = _read(path_or_text)
-    return str(_parse(text, label).get("type", "simulate"))
+    text, label, _ = read_scenario(path_or_text)
+    return str(parse_scenario(text, label).get("type", "simulate"))
 
 
 def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
@@ -258,14 +261,14 @@ def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
     Every problem (unknown key, wrong type, out-of-range value, bad TOML) raises
     :class:`~telemetry_tools.errors.TTError` with one line naming the key and its table.
     """
-    text, label = _read(path_or_text)
-    data = _parse(text, label)
+    text, label, _ = read_scenario(path_or_text)
+    data = parse_scenario(text, label)
     if data.get("type", "simulate") == "bench":
         raise TTError(f'{label} is a bench scenario (type = "bench"); load it with '
                       f"telemetry_tools.sources.bench, or check scenario_type() first")
     for key in data:
         if key not in _TOP_KEYS:
-            raise _unknown(label, key, "the top level", _TOP_KEYS)
+            raise unknown_key(label, key, "the top level", _TOP_KEYS)
     raw_layers = data.get("layers")
     if raw_layers is None:
         raise TTError(f"{label}: no [[layers]] table; add at least one turbulent layer")
@@ -275,7 +278,7 @@ def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
     for i, table in enumerate(raw_layers, start=1):
         for key in table:
             if key not in _LAYER_KEYS:
-                raise _unknown(label, key, f"[[layers]] #{i}", _LAYER_KEYS)
+                raise unknown_key(label, key, f"[[layers]] #{i}", _LAYER_KEYS)
         try:
             layers.append(Layer(**table))
         except TTError as exc:
