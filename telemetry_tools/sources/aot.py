@@ -543,6 +543,15 @@ def _floats(v: Any) -> list[float]:
     return [float(x) if x is not None else float("nan") for x in (v or [])]
 
 
+#: Metadata key ↔ aotpy AtmosphericParameters attribute, read and exported alike (so the round
+#: trip cannot drift): per-time series (lists) and per-layer arrays (images).
+_ATM_SERIES = (("r0_m", "r0"), ("seeing_arcsec", "seeing"), ("tau0_s", "tau0"),
+               ("theta0_rad", "theta0"))
+_ATM_LAYERS = (("layer_weights", "layers_relative_weight"), ("layer_heights_m", "layers_height"),
+               ("L0_m", "layers_l0"), ("wind_speed_ms", "layers_wind_speed"),
+               ("wind_direction_deg", "layers_wind_direction"))
+
+
 def _atmosphere(system: Any) -> dict[str, str]:
     """The first AtmosphericParameters as strings (JSON lists; SI units as in AOT)."""
     if not system.atmosphere_params:
@@ -553,15 +562,11 @@ def _atmosphere(system: Any) -> dict[str, str]:
         out["others"] = json.dumps([x.uid for x in system.atmosphere_params[1:]])
     if a.wavelength is not None and math.isfinite(float(a.wavelength)):
         out["wavelength_m"] = repr(float(a.wavelength))
-    for key, attr in (("r0_m", "r0"), ("seeing_arcsec", "seeing"), ("tau0_s", "tau0"),
-                      ("theta0_rad", "theta0")):
+    for key, attr in _ATM_SERIES:
         vals = _floats(getattr(a, attr))
         if vals:
             out[key] = json.dumps(vals)
-    for key, attr in (("layer_weights", "layers_relative_weight"),
-                      ("layer_heights_m", "layers_height"), ("L0_m", "layers_l0"),
-                      ("wind_speed_ms", "layers_wind_speed"),
-                      ("wind_direction_deg", "layers_wind_direction")):
+    for key, attr in _ATM_LAYERS:
         d = _image_data(getattr(a, attr))
         if d is not None:
             out[key] = json.dumps(np.asarray(d, np.float64).tolist())
@@ -925,14 +930,10 @@ def _atmosphere_from_meta(meta: dict[str, dict[str, str]]) -> Any:
         atm = aotpy.AtmosphericParameters(a.get("uid") or "tt atmosphere")
         if a.get("wavelength_m"):
             atm.wavelength = float(a["wavelength_m"])
-        for key, attr in (("r0_m", "r0"), ("seeing_arcsec", "seeing"), ("tau0_s", "tau0"),
-                          ("theta0_rad", "theta0")):
+        for key, attr in _ATM_SERIES:
             if a.get(key):
                 setattr(atm, attr, [float(x) for x in json.loads(a[key])])
-        for key, attr in (("layer_weights", "layers_relative_weight"),
-                          ("layer_heights_m", "layers_height"), ("L0_m", "layers_l0"),
-                          ("wind_speed_ms", "layers_wind_speed"),
-                          ("wind_direction_deg", "layers_wind_direction")):
+        for key, attr in _ATM_LAYERS:
             if a.get(key):
                 setattr(atm, attr, aotpy.Image(f"tt {attr}",
                                                np.asarray(json.loads(a[key]), np.float64)))
