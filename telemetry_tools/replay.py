@@ -132,24 +132,6 @@ class Telemetry:
         return out
 
 
-def _surface_maps(IF: np.ndarray, pupil_mask: np.ndarray | None) -> Any:  # noqa: N803
-    """Actuator rows -> the mirror surface they make on the pupil grid (NaN outside the pupil)."""
-    a = IF.shape[0]
-    shape = IF.shape[1:] if IF.ndim == 3 else None
-    if shape is None:
-        return None
-    flat = np.asarray(IF, dtype=np.float32).reshape(a, -1)
-    outside = None if pupil_mask is None else ~np.asarray(pupil_mask, bool).reshape(-1)
-
-    def to_maps(rows: np.ndarray) -> np.ndarray:
-        out = np.asarray(rows, dtype=np.float32) @ flat
-        if outside is not None and outside.size == out.shape[1]:
-            out[:, outside] = np.nan
-        return out.reshape(-1, *shape)
-
-    return to_maps
-
-
 def default_channel(reader: Any) -> str:
     """The stream to replay: the pupil maps if present, else pseudo-open-loop or DM commands."""
     for topic in ("/wfs/phase", "/pol/commands", "/truth/phase"):
@@ -222,7 +204,7 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     if mask is None and "influence_functions.npy" in reader.attachment_names:
         IF = reader.array_attachment("influence_functions.npy")  # noqa: N806
         if IF.shape[0] == m:
-            from telemetry_tools.control.pol import DMMetric
+            from telemetry_tools.control.pol import DMMetric, MirrorSurfaces
 
             pm = reader.array_attachment("pupil_mask.npy") \
                 if "pupil_mask.npy" in reader.attachment_names else None
@@ -233,7 +215,7 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
                 rms_fn = _modal_rms
             else:
                 rms_fn = metric.rms_nm
-                map_fn = _surface_maps(IF, pm)
+                map_fn = MirrorSurfaces(IF, pm) if IF.ndim == 3 else None
     if space == "modal" and kind != "modal":
         raise TTError(f"--space modal needs DM vectors with an influence_functions.npy "
                       f"attachment of as many actuators; {channel} of {reader.path} is not one")

@@ -243,3 +243,23 @@ def test_unknown_bench_key_names_the_key_and_the_nearest_known_one():
                                       r"'actuators'\?\)") as e:
         load_bench_scenario(text)
     assert "\n" not in str(e.value)
+
+
+def test_truth_phase_maps_are_the_dm_projection_through_the_influence_functions(tmp_path):
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.sources.bench import default_bench_path
+
+    text = default_bench_path().read_text()
+    text = text.replace("frames = 70000", "frames = 200").replace("truth_phase = false",
+                                                                 "truth_phase = true")
+    assert "truth_phase = true" in text and "frames = 200" in text
+    (tmp_path / "b.toml").write_text(text)
+    assert main(["ingest", str(tmp_path / "b.toml"), "-o", str(tmp_path / "b.mcap"),
+                 "--quiet"]) == 0
+    with LogReader(tmp_path / "b.mcap") as r:
+        IF = r.array_attachment("influence_functions.npy")
+        pm = r.array_attachment("pupil_mask.npy").ravel()
+        maps, x = r.read("/truth/phase").data, r.read("/truth/dm_projection").data
+    want = (x.astype(np.float64) @ IF.reshape(len(IF), -1).astype(np.float64)) * pm
+    np.testing.assert_allclose(maps, want, atol=1e-6 * np.abs(want).max())
+    assert np.all(maps[:, ~pm] == 0)

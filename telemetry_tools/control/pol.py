@@ -336,6 +336,43 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
                            frames_used=int(ok.size))
 
 
+class MirrorSurfaces:
+    """Actuator vectors → the surfaces they make on the pupil grid, ``(k, ny, nx)`` float32.
+
+    The influence functions over the pupil are gathered and cast once, not per block.
+
+    Parameters
+    ----------
+    influence_functions : array (m, ny, nx)
+        Surface (OPD, nm) per unit command of each actuator.
+    mask : bool array (ny, nx), optional
+        Valid pupil points; default all.
+    outside : float
+        Value off the pupil (NaN for display, 0 for a recorded map).
+    """
+
+    def __init__(self, influence_functions: np.ndarray, mask: np.ndarray | None = None,
+                 outside: float = float("nan")) -> None:
+        IF = np.asarray(influence_functions)  # noqa: N806
+        if IF.ndim != 3:
+            raise TTError(f"influence functions must be (actuators, ny, nx), got {IF.shape}")
+        self.shape = IF.shape[1:]
+        flat = IF.reshape(IF.shape[0], -1)
+        self.mask = np.ones(flat.shape[1], bool) if mask is None else \
+            np.asarray(mask, bool).reshape(-1)
+        if self.mask.size != flat.shape[1]:
+            raise TTError(f"pupil mask has {self.mask.size} points but the influence functions "
+                          f"have {flat.shape[1]}; use the mask of the same grid")
+        self.flat_ = np.ascontiguousarray(flat[:, self.mask], dtype=np.float32)
+        self.outside = outside
+
+    def __call__(self, c: np.ndarray) -> np.ndarray:
+        c = np.atleast_2d(np.asarray(c, dtype=np.float32))
+        out = np.full((c.shape[0], self.mask.size), self.outside, dtype=np.float32)
+        out[:, self.mask] = c @ self.flat_
+        return out.reshape(-1, *self.shape)
+
+
 class DMMetric:
     """Actuator space → nm on the pupil, through the influence functions.
 

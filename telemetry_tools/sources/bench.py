@@ -543,16 +543,6 @@ class Bench:
 
         return DMMetric(self.influence_functions(), self.dm.pupil_mask_)
 
-    def phase_maps(self, c: np.ndarray, IF: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
-        """Surfaces of actuator vectors on the pupil grid, (k, n, n) float32, zero outside."""
-        IF = self.influence_functions() if IF is None else IF
-        n = self.dm.pupil_pixels
-        mk = self.dm.pupil_mask_.ravel()
-        out = np.zeros((c.shape[0], n * n), dtype=np.float32)
-        out[:, mk] = np.asarray(c, dtype=np.float32) @ IF.reshape(IF.shape[0], -1)[:, mk].astype(
-            np.float32)
-        return out.reshape(-1, n, n)
-
 
 # ---------------------------------------------------------------------------- ingest
 
@@ -640,7 +630,10 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
     # The recorded control matrix is float32 on disk: reconstruct POL with exactly that one.
     R32 = bench.control_matrix.astype(np.float32).astype(np.float64)
     D32 = bench.interaction_matrix.astype(np.float32).astype(np.float64)
-    IF32 = IF.astype(np.float32)
+    if sc.truth_phase:
+        from telemetry_tools.control.pol import MirrorSurfaces
+
+        surfaces = MirrorSurfaces(IF, bench.dm.pupil_mask_, outside=0.0)
 
     prog, own = _progress(progress, sc.frames)
     held: list[BenchBlock] = []
@@ -664,7 +657,7 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
                 writer.write("/dm/commands", fr, t_ns, c32)
                 writer.write("/truth/dm_projection", fr, t_ns, b.truth[keep].astype(np.float32))
                 if sc.truth_phase:
-                    writer.write("/truth/phase", fr, t_ns, bench.phase_maps(b.truth[keep], IF32))
+                    writer.write("/truth/phase", fr, t_ns, surfaces(b.truth[keep]))
             blk = BenchBlock(fr, s32, c32, None, None)  # type: ignore[arg-type]
             if rec is None:
                 held.append(blk)
