@@ -1,9 +1,14 @@
 """Message schemas of the log: the ``.proto`` text in ``schemas/`` and the bytes it describes.
 
-The ``.proto`` files shipped as ``telemetry_tools.schemas`` are the source of truth. This module
-parses them (a small parser for the proto3 subset they use) into the ``FileDescriptorSet`` that an
-MCAP schema record carries, and encodes messages by hand: a numpy row becomes a protobuf message
-by concatenating a few constant bytes, because filling protobuf objects costs ~25x more.
+The ``.proto`` files shipped as ``telemetry_tools.schemas`` are the source of truth. Beside them,
+``schemas/descriptors.txtpb`` holds protoc's ``FileDescriptorSet`` of those files (text format, so
+a schema change shows in a diff); ``tests/test_schemas.py`` recompiles the ``.proto`` text with
+protoc and fails if the two differ (``python tests/test_schemas.py --write`` regenerates it). At
+run time protobuf's own ``DescriptorPool`` loads that set (checking that every type resolves) and
+picks the files an MCAP schema record of one message carries; nothing parses ``.proto`` text.
+
+Messages are encoded by hand: a numpy row becomes a protobuf message by concatenating a few
+constant bytes, because filling protobuf objects costs ~25x more.
 
 Wire layout written by :class:`ImageCodec` / :class:`VectorCodec` (any protobuf decoder reads it;
 the field order is ours, protobuf allows any order)::
@@ -17,7 +22,6 @@ The pixel / value bytes always come last, so a reader finds them at ``end - 4*m`
 from __future__ import annotations
 
 import json
-import re
 import struct
 from dataclasses import dataclass
 from functools import cache, lru_cache
@@ -27,23 +31,15 @@ from typing import Any
 IMAGE_SCHEMA = "foxglove.RawImage"
 VECTOR_SCHEMA = "tt.FrameVector"
 IMAGE_ENCODING = "32FC1"
-
-_SCALARS = {
-    # name: FieldDescriptorProto.Type value
-    "double": 1, "float": 2, "int64": 3, "uint64": 4, "int32": 5, "fixed64": 6, "fixed32": 7,
-    "bool": 8, "string": 9, "bytes": 12, "uint32": 13, "sfixed32": 15, "sfixed64": 16,
-    "sint32": 17, "sint64": 18,
-}
-_TYPE_MESSAGE, _TYPE_ENUM = 11, 14
-_LABEL_OPTIONAL, _LABEL_REPEATED = 1, 3
+DESCRIPTOR_SET = "descriptors.txtpb"
 
 
 class SchemaError(ValueError):
-    """A ``.proto`` file outside the subset this parser understands (a bug in ``schemas/``)."""
+    """A message without a shipped schema, or a ``schemas/`` folder that is inconsistent (a bug)."""
 
 
 # ---------------------------------------------------------------------------------------------
-# Loading the shipped text
+# The shipped schemas
 # ---------------------------------------------------------------------------------------------
 
 def _schema_dir():
@@ -61,207 +57,24 @@ def schema_version() -> str:
     return str(manifest()["schema_version"])
 
 
-def proto_text(proto_name: str) -> str:
-    """The ``.proto`` text of an import path such as ``"foxglove/RawImage.proto"``."""
-    files = manifest()["files"]
-    if proto_name not in files:
-        raise SchemaError(f"no schema file for import {proto_name!r} in schemas/manifest.json")
-    return _schema_dir().joinpath(files[proto_name]).read_text(encoding="utf-8")
+@lru_cache(maxsize=1)
+def _descriptors():
+    """The shipped ``FileDescriptorSet`` in a fresh ``DescriptorPool``, and its files by name."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, text_format
 
-
-# ---------------------------------------------------------------------------------------------
-# A parser for the proto3 subset used in schemas/
-# ---------------------------------------------------------------------------------------------
-
-_TOKEN = re.compile(r'\s*(?:(//[^\n]*)|(/\*.*?\*/)|("(?:[^"\\]|\\.)*")|([A-Za-z_.][\w.]*)'
-                    r'|(-?\d+)|([{}=;\[\]<>,()]))', re.S)
-
-
-def _tokens(text: str) -> list[str]:
-    out: list[str] = []
-    pos = 0
-    text = text.rstrip()
-    while pos < len(text):
-        m = _TOKEN.match(text, pos)
-        if m is None or m.end() == pos:
-            raise SchemaError(f"cannot parse .proto text near {text[pos:pos + 30]!r}")
-        pos = m.end()
-        if m.group(1) or m.group(2):
-            continue
-        out.append(next(g for g in m.groups()[2:] if g is not None))
-    return out
-
-
-class _Parser:
-    def __init__(self, text: str) -> None:
-        self.toks = _tokens(text)
-        self.i = 0
-
-    def peek(self) -> str | None:
-        return self.toks[self.i] if self.i < len(self.toks) else None
-
-    def next(self) -> str:
-        if self.i >= len(self.toks):
-            raise SchemaError("unexpected end of .proto text")
-        tok = self.toks[self.i]
-        self.i += 1
-        return tok
-
-    def expect(self, tok: str) -> None:
-        got = self.next()
-        if got != tok:
-            raise SchemaError(f"expected {tok!r} in .proto text, found {got!r}")
-
-    def skip_statement(self) -> None:
-        while self.next() != ";":
-            pass
-
-
-def parse_proto(text: str, name: str):
-    """Parse proto3 text into an (unresolved) ``FileDescriptorProto`` called ``name``.
-
-    Supports ``syntax``, ``package``, ``import``, ``option`` (ignored), messages (nested too) with
-    scalar, message and enum fields, ``repeated`` and ``reserved``, and enums. Type names are left
-    as written; :func:`file_descriptor_set` resolves them.
-    """
-    from google.protobuf import descriptor_pb2
-
-    p = _Parser(text)
-    fd = descriptor_pb2.FileDescriptorProto(name=name)
-    while (tok := p.peek()) is not None:
-        p.next()
-        if tok == "syntax":
-            p.expect("=")
-            syntax = p.next().strip('"')
-            if syntax != "proto3":
-                raise SchemaError(f"{name}: only proto3 schemas are supported, found {syntax}")
-            fd.syntax = "proto3"
-            p.expect(";")
-        elif tok == "package":
-            fd.package = p.next()
-            p.expect(";")
-        elif tok == "import":
-            path = p.next()
-            if path in ("public", "weak"):
-                path = p.next()
-            fd.dependency.append(path.strip('"'))
-            p.expect(";")
-        elif tok == "option":
-            p.skip_statement()
-        elif tok == "message":
-            _parse_message(p, fd.message_type.add())
-        elif tok == "enum":
-            _parse_enum(p, fd.enum_type.add())
-        elif tok == ";":
-            continue
-        else:
-            raise SchemaError(f"{name}: unsupported top-level statement {tok!r}")
-    if fd.syntax != "proto3":
-        raise SchemaError(f"{name}: missing 'syntax = \"proto3\";'")
-    return fd
-
-
-def _parse_enum(p: _Parser, enum) -> None:
-    enum.name = p.next()
-    p.expect("{")
-    while (tok := p.next()) != "}":
-        if tok in ("option", "reserved"):
-            p.skip_statement()
-            continue
-        value = enum.value.add(name=tok)
-        p.expect("=")
-        value.number = int(p.next())
-        if p.peek() == "[":
-            while p.next() != "]":
-                pass
-        p.expect(";")
-
-
-def _parse_message(p: _Parser, msg) -> None:
-    msg.name = p.next()
-    p.expect("{")
-    while (tok := p.next()) != "}":
-        if tok == "message":
-            _parse_message(p, msg.nested_type.add())
-        elif tok == "enum":
-            _parse_enum(p, msg.enum_type.add())
-        elif tok in ("option", "reserved"):
-            p.skip_statement()
-        elif tok in ("oneof", "map", "extensions", "extend", "optional", "group", "required"):
-            raise SchemaError(f"message {msg.name}: {tok!r} is outside the supported subset")
-        elif tok == ";":
-            continue
-        else:
-            field = msg.field.add()
-            field.label = _LABEL_OPTIONAL
-            if tok == "repeated":
-                field.label = _LABEL_REPEATED
-                tok = p.next()
-            if tok in _SCALARS:
-                field.type = _SCALARS[tok]
-            else:
-                field.type_name = tok  # resolved later
-            field.name = p.next()
-            p.expect("=")
-            field.number = int(p.next())
-            field.json_name = _json_name(field.name)
-            if p.peek() == "[":
-                while p.next() != "]":
-                    pass
-            p.expect(";")
-
-
-def _json_name(name: str) -> str:
-    head, *rest = name.split("_")
-    return head + "".join(w[:1].upper() + w[1:] for w in rest)
-
-
-def _collect_types(prefix: str, messages, enums, out: dict[str, int]) -> None:
-    for e in enums:
-        out[f"{prefix}.{e.name}"] = _TYPE_ENUM
-    for m in messages:
-        full = f"{prefix}.{m.name}"
-        out[full] = _TYPE_MESSAGE
-        _collect_types(full, m.nested_type, m.enum_type, out)
-
-
-def _resolve(fd, known: dict[str, int]) -> None:
-    """Turn the type names written in ``fd`` into fully qualified ones (protobuf scoping rules)."""
-    pkg = f".{fd.package}" if fd.package else ""
-
-    def walk(messages, scope: str) -> None:
-        for m in messages:
-            inner = f"{scope}.{m.name}"
-            for f in m.field:
-                if not f.type_name or f.type_name.startswith("."):
-                    if f.type_name and f.type_name not in known:
-                        raise SchemaError(f"unknown type {f.type_name} in {fd.name}")
-                    if f.type_name:
-                        f.type = known[f.type_name]
-                    continue
-                # innermost scope first, then outwards
-                parts = inner.split(".")
-                for k in range(len(parts), 0, -1):
-                    cand = ".".join(parts[:k]) + "." + f.type_name
-                    if cand in known:
-                        f.type_name, f.type = cand, known[cand]
-                        break
-                else:
-                    cand = "." + f.type_name
-                    if cand not in known:
-                        raise SchemaError(f"unknown type {f.type_name!r} in {fd.name} "
-                                          f"(field {m.name}.{f.name})")
-                    f.type_name, f.type = cand, known[cand]
-            walk(m.nested_type, inner)
-
-    walk(fd.message_type, pkg)
+    fds = descriptor_pb2.FileDescriptorSet()
+    pool = descriptor_pool.DescriptorPool()
+    try:
+        text_format.Parse(_schema_dir().joinpath(DESCRIPTOR_SET).read_text(encoding="utf-8"), fds)
+        for fd in fds.file:  # dependencies first; the pool rejects unresolved types and cycles
+            pool.Add(fd)
+    except Exception as exc:  # protobuf raises ParseError, TypeError or KeyError here
+        raise SchemaError(f"schemas/{DESCRIPTOR_SET} is unusable ({exc}); regenerate it with "
+                          "'python tests/test_schemas.py --write'") from None
+    return pool, {fd.name: fd for fd in fds.file}
 
 
 @cache
-def _file_descriptor(proto_name: str):
-    return parse_proto(proto_text(proto_name), proto_name)
-
-
 def file_descriptor_set(message: str) -> bytes:
     """Serialized ``FileDescriptorSet`` for ``message`` (e.g. ``"foxglove.RawImage"``).
 
@@ -273,32 +86,24 @@ def file_descriptor_set(message: str) -> bytes:
     messages = manifest()["messages"]
     if message not in messages:
         raise SchemaError(f"no schema for message {message!r} in schemas/manifest.json")
+    pool, files = _descriptors()
+    try:
+        desc = pool.FindMessageTypeByName(message)
+    except KeyError:
+        desc = None
+    if desc is None or desc.file.name != messages[message]:
+        raise SchemaError(f"{messages[message]} does not define {message} in "
+                          f"schemas/{DESCRIPTOR_SET}")
     order: list[str] = []
 
-    def visit(name: str, stack: tuple[str, ...] = ()) -> None:
-        if name in order:
-            return
-        if name in stack:
-            raise SchemaError(f"import cycle through {name}")
-        for dep in _file_descriptor(name).dependency:
-            visit(dep, (*stack, name))
-        order.append(name)
+    def visit(f) -> None:
+        if f.name not in order:
+            for dep in f.dependencies:
+                visit(dep)
+            order.append(f.name)
 
-    visit(messages[message])
-    fds = descriptor_pb2.FileDescriptorSet()
-    known: dict[str, int] = {}
-    for name in order:
-        fd = descriptor_pb2.FileDescriptorProto()
-        fd.CopyFrom(_file_descriptor(name))
-        pkg = f".{fd.package}" if fd.package else ""
-        _collect_types(pkg, fd.message_type, fd.enum_type, known)
-        _resolve(fd, known)
-        fds.file.append(fd)
-    top = fds.file[-1]
-    short = message.rsplit(".", 1)[-1]
-    if top.package + "." + short != message or short not in [m.name for m in top.message_type]:
-        raise SchemaError(f"{messages[message]} does not define {message}")
-    return fds.SerializeToString()
+    visit(desc.file)
+    return descriptor_pb2.FileDescriptorSet(file=[files[n] for n in order]).SerializeToString()
 
 
 # ---------------------------------------------------------------------------------------------
