@@ -10,6 +10,11 @@ Every figure is the best of 2 runs (the machine is shared; the first run warms c
 - ``read``: ``LogReader.read`` of every frame; ``read+crc``: the same with CRC validation;
 - ``seek 100``: open the log and read frames [T/2, T/2 + 100) through the chunk index (median of
   20), against slicing a memory-mapped .npy;
+- ``mcap package``: zstd and uncompressed logs read with ``mcap.reader.make_reader(f)
+  .iter_messages`` (with and without ``validate_crcs``; and with protobuf decoding through the
+  schema record), rows copied into the same float32 array, against ``LogReader`` in the same run,
+  in CPU seconds (best of 5); the seek uses ``iter_messages(starting_at=, ending_before=)``, which
+  selects by log_time (exact here only because this log has one frame per 1 ms and no gaps);
 - ``tt ingest``: the console command in a fresh process, default scenario (70 000 frames of
   24 x 24), the ``<= 10 s`` target on 2 cores; with its parts (simulate alone, write alone).
 
@@ -127,6 +132,124 @@ def table_for(n_pix: int, count: int, folder: Path) -> None:
     npy.unlink()
 
 
+# ---------------------------------------------------------------------------------------------
+# The mcap package's own reader against ours (same log, same output array)
+# ---------------------------------------------------------------------------------------------
+
+def read_mcap_package(path: Path, validate: bool, shape: tuple[int, ...],
+                      start_ns: int | None = None, end_ns: int | None = None
+                      ) -> tuple[float, np.ndarray]:
+    """``make_reader(...).iter_messages`` of one topic, each message's float32 tail copied into a
+    preallocated array (what a user of the mcap package writes; no layout checks)."""
+    from mcap.reader import make_reader
+
+    m = int(np.prod(shape[1:]))
+    t = time.perf_counter()
+    out = np.empty((shape[0], m), np.float32)
+    n = 0
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=validate)
+        for _, _, msg in reader.iter_messages(topics=["/wfs/phase"], starting_at=start_ns,
+                                              ending_before=end_ns, log_time_order=False):
+            out[n] = np.frombuffer(msg.data, "<f4", count=m, offset=len(msg.data) - 4 * m)
+            n += 1
+    return time.perf_counter() - t, out[:n]
+
+
+def read_mcap_protobuf(path: Path, shape: tuple[int, ...]) -> tuple[float, np.ndarray]:
+    """The fully standard path: mcap reader + protobuf classes built from the schema record."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from mcap.reader import make_reader
+
+    t = time.perf_counter()
+    out = np.empty((shape[0], int(np.prod(shape[1:]))), np.float32)
+    classes: dict[int, type] = {}
+    n = 0
+    with open(path, "rb") as f:
+        for schema, _, msg in make_reader(f).iter_messages(topics=["/wfs/phase"],
+                                                           log_time_order=False):
+            cls = classes.get(schema.id)
+            if cls is None:
+                pool = descriptor_pool.DescriptorPool()
+                for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                    pool.Add(fd)
+                cls = classes[schema.id] = message_factory.GetMessageClass(
+                    pool.FindMessageTypeByName(schema.name))
+            out[n] = np.frombuffer(cls.FromString(msg.data).data, "<f4")
+            n += 1
+    return time.perf_counter() - t, out[:n]
+
+
+def _cpu(fn) -> float:
+    t = time.process_time()
+    fn()
+    return time.process_time() - t
+
+
+def mcap_package_table(n_pix: int, count: int, folder: Path) -> None:
+    """Our reader against the mcap package's on the same log, in CPU seconds (both read in one
+    thread, so CPU time compares them fairly on a shared machine); reads best of 5, interleaved;
+    seeks median of 20."""
+    x = frames_for(n_pix, count)
+    print(f"\n## {count:,} frames of {n_pix} x {n_pix}: LogReader against the mcap package's "
+          "reader (CPU s)")
+    header = (f"{'log':<5} {'reader':<31} {'read s':>7} {'read MB/s':>10} {'x ours':>7} "
+              f"{'read+crc s':>11} {'x ours':>7} {'seek 100 ms':>12} {'x ours':>7}")
+    print(header)
+    print("-" * len(header))
+    for comp in ("zstd", "none"):
+        path = folder / f"frames_pkg_{comp}.mcap"
+        write_mcap(path, x, comp)
+        _package_rows(comp, path, x)
+        path.unlink()
+
+
+def _package_rows(comp: str, path: Path, x: np.ndarray) -> None:
+    """One log's rows: LogReader, mcap's reader, mcap's reader + protobuf decoding."""
+    from telemetry_tools.log.reader import LogReader
+
+    raw_mb = x.nbytes / 1e6
+    want = x.reshape(len(x), -1).view(np.uint32)
+    mid, shape = len(x) // 2, x.shape
+    # the same array from every reader (checked once, outside the timings)
+    assert np.array_equal(read_mcap_package(path, True, shape)[1].view(np.uint32), want)
+    assert np.array_equal(read_mcap_protobuf(path, shape)[1].view(np.uint32), want)
+    part = read_mcap_package(path, False, (100, *shape[1:]), mid * 1_000_000,
+                             (mid + 100) * 1_000_000)[1]
+    assert np.array_equal(part.view(np.uint32), want[mid:mid + 100])
+    del part
+    runs = {
+        "ours": lambda: read_mcap(path, False),
+        "ours crc": lambda: read_mcap(path, True),
+        "pkg": lambda: read_mcap_package(path, False, shape),
+        "pkg crc": lambda: read_mcap_package(path, True, shape),
+        "protobuf": lambda: read_mcap_protobuf(path, shape),
+    }
+    best = dict.fromkeys(runs, float("inf"))
+    for _ in range(5):
+        for key, fn in runs.items():
+            best[key] = min(best[key], _cpu(fn))
+
+    def seek_ours() -> None:
+        with LogReader(path) as r:
+            r.read("/wfs/phase", mid, mid + 100)
+
+    s_ours = statistics.median(_cpu(seek_ours) for _ in range(20))
+    s_pkg = statistics.median(
+        _cpu(lambda: read_mcap_package(path, False, (100, *shape[1:]), mid * 1_000_000,
+                                       (mid + 100) * 1_000_000)) for _ in range(20))
+    rows = [("LogReader.read (ours)", best["ours"], best["ours crc"], s_ours),
+            ("mcap make_reader.iter_messages", best["pkg"], best["pkg crc"], s_pkg),
+            ("mcap iter_messages + protobuf", best["protobuf"], None, None)]
+    for name, r, rc, s in rows:
+        rc_txt = (f"{rc:>11.3f} {rc / best['ours crc']:>7.2f}" if rc is not None
+                  else f"{'-':>11} {'-':>7}")
+        s_txt = (f"{s * 1e3:>12.2f} {s / s_ours:>7.2f}" if s is not None
+                 else f"{'-':>12} {'-':>7}")
+        print(f"{comp:<5} {name:<31} {r:>7.3f} {raw_mb / r:>10,.0f} "
+              f"{r / best['ours']:>7.2f} {rc_txt} {s_txt}")
+
+
 def ingest_table(folder: Path) -> None:
     from telemetry_tools.sources.simulate import default_scenario_path, load_scenario, simulate
 
@@ -173,9 +296,12 @@ def main() -> None:
     try:
         if args.quick:
             table_for(24, 10_000, folder)
+            mcap_package_table(24, 10_000, folder)
         else:
             table_for(24, 70_000, folder)
             table_for(48, 20_000, folder)
+            mcap_package_table(24, 70_000, folder)
+            mcap_package_table(48, 20_000, folder)
             ingest_table(folder)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
