@@ -9,6 +9,27 @@ found through the chunk index and the per-chunk frame ranges the writer stores
 
 Damage is reported as :class:`~telemetry_tools.log.errors.DamagedLog` naming what is broken
 (truncated file, summary CRC, a chunk that does not decompress or fails its CRC, ...).
+
+Why not ``mcap.reader.make_reader(f).iter_messages``: ``benchmarks/bench_log.py`` reads the same
+log into the same float32 array both ways (CPU s, best of 5; mcap 1.6.0, a shared 2-core machine
+under load, so figures are indicative; "x" = mcap's time over ours)::
+
+    log                          LogReader.read   mcap iter_messages   + validate_crcs   seek 100
+    70 000 x 24x24, zstd         0.35 s           0.73 s  (2.1x)       2.1x              1.3x
+    70 000 x 24x24, uncompressed 0.20 s           0.48 s  (2.4x)       2.7x              1.4x
+    20 000 x 48x48, zstd         0.39 s           0.40 s  (1.0x)       1.2x              1.0x
+    20 000 x 48x48, uncompressed 0.19 s           0.24 s  (1.2x)       1.3x              1.0x
+
+(decoding each message with protobuf on top of ``iter_messages`` adds 3-35 %). The mcap package
+builds a Python object per message (~4 us), so the vectorised decode wins 2x on many small
+frames and nothing once the per-frame copy dominates (48x48 and up); a seek (open + 100 frames)
+takes 2-5 ms either way. What keeps this reader is what ``mcap`` does not do: seeks by frame
+counter (``mcap`` selects by log_time, which equals a frame range only at a constant rate),
+the check of every message's layout and payload frame counter against its sequence, numpy
+frames / times arrays, and damage named as above. The ``mcap`` package does the rest: it parses
+every non-message record (:func:`read_record`: header, schemas, channels, indexes, statistics,
+metadata, attachments), the writer builds those records with it, and the tests read our logs
+with its ``make_reader`` / ``NonSeekingReader`` as the reference.
 """
 
 from __future__ import annotations
