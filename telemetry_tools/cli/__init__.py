@@ -7,7 +7,9 @@ Command modules import heavy libraries inside ``run`` so that ``tt --help`` stay
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
 
 from telemetry_tools import __version__
@@ -56,21 +58,61 @@ def add_common(p: argparse.ArgumentParser, json_flag: bool = True, force: bool =
         p.add_argument("--force", action="store_true", help="overwrite existing outputs")
 
 
+# Arguments that name files a command reads: no output may be one of them (links included).
+INPUT_ARGS = ("log", "source", "grid", "mask")
+
+
+def input_paths(args: argparse.Namespace) -> list[str]:
+    """The files ``args`` names as inputs (``FILE:MEMBER`` specs give ``FILE`` too)."""
+    out: list[str] = []
+    for name in INPUT_ARGS:
+        value = getattr(args, name, None)
+        if isinstance(value, str) and value:
+            out.append(value)
+            head, sep, _member = value.rpartition(":")  # FILE.h5:/DATASET, FILE.npz:NAME
+            if sep and head:
+                out.append(head)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``tt``; returns the exit code (0 ok, 1 user error, 2 usage)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "command", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.run(args) or 0)
-    except TTError as exc:
-        print(f"tt {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"tt {args.command}: interrupted", file=sys.stderr)
-        return 130
+    """Entry point of ``tt``; returns the exit code (0 ok, 1 user error, 2 usage, 130 Ctrl-C,
+    143 SIGTERM)."""
+    from telemetry_tools import fileio
+
+    command = "?"
+    # Signals first, before the parser imports the command modules (numpy, ...): Ctrl-C or
+    # SIGTERM at any moment gives one line, and the outputs' clean-up runs.
+    with fileio.signals_as_exceptions():
+        try:
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            command = getattr(args, "command", None) or "?"
+            if not getattr(args, "command", None):
+                parser.print_help()
+                return 2
+            with fileio.protect_inputs(input_paths(args)):
+                return int(args.run(args) or 0)
+        except TTError as exc:
+            print(f"tt {command}: error: {exc}", file=sys.stderr)
+            return 1
+        except fileio.Terminated:
+            print(f"tt {command}: terminated (SIGTERM); no partial output was kept",
+                  file=sys.stderr)
+            return 143
+        except KeyboardInterrupt:
+            print(f"tt {command}: interrupted; no partial output was kept", file=sys.stderr)
+            return 130
+        except BrokenPipeError:  # `tt info LOG | head`: the reader left; say nothing more
+            with contextlib.suppress(OSError, ValueError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 1
+        except OSError as exc:  # the system refused something (I/O error, ...): one line
+            where = f"{exc.filename}: " if exc.filename else ""
+            reason = (os.strerror(exc.errno) if exc.errno
+                      else (str(exc).splitlines() or [type(exc).__name__])[0])
+            print(f"tt {command}: error: {where}{reason}", file=sys.stderr)
+            return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -170,6 +170,15 @@ def _values(scorer: Any, cache: Any, alpha_index: int) -> np.ndarray:
 
 def _write(outs: dict[str, Path], args: argparse.Namespace, multi: Any, cache: Any,
            known: bool, params: dict[str, Any], conv: Any) -> None:
+    """Every output of the run, published together or not at all."""
+    from telemetry_tools.fileio import output_set
+
+    with output_set():
+        _write_all(outs, args, multi, cache, known, params, conv)
+
+
+def _write_all(outs: dict[str, Path], args: argparse.Namespace, multi: Any, cache: Any,
+               known: bool, params: dict[str, Any], conv: Any) -> None:
     from telemetry_tools.sinks.tables import write_csv, write_parquet
 
     first = multi.runs[0]

@@ -191,7 +191,15 @@ def run(args: argparse.Namespace) -> int:
 
 def write_grid_outputs(result: Any, outs: dict[str, Path], force: bool,
                        series: bool = True) -> None:
-    """CSV, Parquet, heat map PNG and rerun recording of a grid result."""
+    """CSV, Parquet, heat map PNG and rerun recording of a grid result, published together
+    (a failure, a full disk or a signal leaves none of them, not half a set)."""
+    from telemetry_tools.fileio import output_set
+
+    with output_set():
+        _write_grid_outputs(result, outs, force, series)
+
+
+def _write_grid_outputs(result: Any, outs: dict[str, Path], force: bool, series: bool) -> None:
     from telemetry_tools.sinks.tables import write_csv, write_parquet
 
     params = result.params

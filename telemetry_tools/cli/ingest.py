@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -139,8 +138,7 @@ def run(args: argparse.Namespace) -> int:
     if kind != "array" and array_opts:
         raise TTError(f"--{array_opts[0]} applies to array files only; a {kind} source records "
                       "its own")
-    if kind == "scenario" and os.path.abspath(source) == os.path.abspath(out):
-        raise TTError("the output would overwrite the scenario file; choose another -o")
+    check_output(out, args.force, inputs=(source,))  # (the default scenario is an input too)
 
     with write_log(out, args.force, compression=args.compression) as writer:
         if kind == "scenario":

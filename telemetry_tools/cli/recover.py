@@ -27,7 +27,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
     from pathlib import Path
 
     from telemetry_tools.errors import TTError
@@ -39,9 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if not src.is_file():
         raise TTError(f"{src} does not exist" if not src.exists() else f"{src} is not a file")
     out = Path(args.output) if args.output else src.with_name(src.stem + ".recovered.mcap")
-    if os.path.abspath(out) == os.path.abspath(src):
-        raise TTError("the output would overwrite the damaged log; choose another -o")
-    check_output(out, args.force)
+    check_output(out, args.force, inputs=(src,))
     with Progress(src.stat().st_size, f"recover {src.name}", quiet=args.quiet,
                   unit="bytes") as bar, atomic_output(out, args.force) as fh:
         report = recover(src, fh, compression=args.compression, progress=bar)

@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from telemetry_tools.fileio import atomic_path
+from telemetry_tools.fileio import atomic_output
 
 
 def recording_id(params: dict[str, Any]) -> str:
@@ -25,21 +25,27 @@ def recording_id(params: dict[str, Any]) -> str:
 @contextlib.contextmanager
 def rrd_recording(path: str | Path, app_id: str, params: dict[str, Any], force: bool = False,
                   blueprint: Any = None) -> Iterator[Any]:
-    """Yield a ``rerun.RecordingStream`` saving to a temporary file renamed onto ``path``.
+    """Yield a ``rerun.RecordingStream``; when the body completes its encoded bytes land in
+    ``path`` through :func:`~telemetry_tools.fileio.atomic_output`.
 
     Nothing appears under ``path`` unless the body completes; an existing file is kept unless
-    ``force``.
+    ``force``. The stream is encoded in memory and written by us rather than by rerun's file
+    sink: that sink writes from a background thread and, on a full disk, only logs the error
+    (a write that fails near the end leaves a truncated recording and no exception).
     """
     import rerun as rr
 
-    with atomic_path(path, force=force, suffix=".rrd") as tmp:
+    with atomic_output(path, force=force) as fh:
         rec = rr.RecordingStream(app_id, recording_id=recording_id(params))
-        rec.save(str(tmp), default_blueprint=blueprint)
+        stream = rec.binary_stream()
         try:
+            if blueprint is not None:  # what ``save(path, default_blueprint=...)`` sends
+                rec.send_blueprint(blueprint, make_active=False, make_default=True)
             yield rec
+            data = stream.read(flush=True)
         finally:
-            rec.flush()
             rec.disconnect()
+        fh.write(data or b"")
 
 
 def params_markdown(title: str, params: dict[str, Any]) -> str:

@@ -970,9 +970,7 @@ def export_aot(log_path: str | os.PathLike[str], out: str | os.PathLike[str],
     src = Path(log_path)
     if not src.is_file():
         raise TTError(f"{src} does not exist" if not src.exists() else f"{src} is not a file")
-    outp = check_output(out, force)
-    if os.path.abspath(outp) == os.path.abspath(src):
-        raise TTError("the output would overwrite the log; choose another -o")
+    outp = check_output(out, force, inputs=(src,))
     with LogReader(src) as reader:
         system, report = system_from_log(reader, quiet=quiet)
     with atomic_path(outp, force, suffix=".fits") as tmp:
