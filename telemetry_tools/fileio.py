@@ -42,6 +42,8 @@ class Terminated(KeyboardInterrupt):
 
 _DEFER = 0
 _PENDING: list[int] = []
+_DONE: list[int] = []  # the exit code once the command has finished: a late signal only exits
+_RECEIVED: list[int] = []  # every signal handled so far (see signal_received)
 
 
 def _raise_for(signum: int) -> None:
@@ -51,6 +53,12 @@ def _raise_for(signum: int) -> None:
 
 
 def _on_signal(signum: int, frame: Any) -> None:
+    if _DONE:  # the work is over and its outputs published: exit now, with the command's code
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(_DONE[0])
+    _RECEIVED.append(signum)
     if _DEFER:
         _PENDING.append(signum)
         return
@@ -78,12 +86,33 @@ def deferred_signals() -> Iterator[None]:
             _raise_for(signum)
 
 
+def signal_received() -> int | None:
+    """The first SIGINT / SIGTERM handled in this :func:`signals_as_exceptions` block, if any.
+
+    An interrupt does not always surface as ``KeyboardInterrupt``: one that lands while a C
+    extension imports a module (numpy importing ``datetime``) comes out as an ImportError, and
+    code that turns ``Exception`` into a TTError rewords it again. Whatever the exception, after
+    a signal the command line reports the signal.
+    """
+    return _RECEIVED[0] if _RECEIVED else None
+
+
+def command_finished(code: int) -> None:
+    """Mark the command as done with exit code ``code``: until :func:`signals_as_exceptions`
+    ends, SIGINT / SIGTERM exit at once with that code instead of raising."""
+    _DONE[:] = [int(code)]
+
+
 @contextlib.contextmanager
-def signals_as_exceptions() -> Iterator[None]:
+def signals_as_exceptions(restore: bool = True) -> Iterator[None]:
     """While the block runs, SIGINT raises ``KeyboardInterrupt`` and SIGTERM :class:`Terminated`.
 
-    Signals the process was started ignoring (``nohup``, background jobs) stay ignored. The
-    previous handlers come back at the end. Outside the main thread this does nothing.
+    Signals the process was started ignoring (``nohup``, background jobs) stay ignored. With
+    ``restore`` the previous handlers come back at the end. Without (the program's entry point,
+    which exits next) both signals are ignored from then on: the interpreter's shutdown (a
+    second or so after a grid, measured under load) would otherwise meet them with the default
+    action and end a finished, published run with "killed by SIGTERM". Outside the main thread
+    this does nothing.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -96,7 +125,9 @@ def signals_as_exceptions() -> Iterator[None]:
         yield
     finally:
         for s, handler in old.items():
-            signal.signal(s, handler)
+            signal.signal(s, handler if restore else signal.SIG_IGN)
+        _DONE.clear()
+        _RECEIVED.clear()
 
 
 # -- inputs ---------------------------------------------------------------------------------------

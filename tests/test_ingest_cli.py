@@ -229,7 +229,7 @@ def test_existing_output_needs_force_and_is_checked_before_any_work(tmp_path, ca
     assert read_frames(out)[0].frames.tolist() == list(range(50))
     # and the scenario itself is never the output
     code, _, err = tt(capsys, "ingest", toml, "-o", toml, "--force", "-q")
-    assert code == 1 and "overwrite the scenario" in one_error_line(err)
+    assert code == 1 and "is the input" in one_error_line(err)
     assert toml.read_text() == small_toml(frames=50)
 
 
@@ -261,7 +261,7 @@ def test_info_and_recover_bad_input(tmp_path, capsys):
         (["recover", tmp_path / "x.mcap", "-o", tmp_path / "y.mcap"], "recover",
          ["nothing to recover"]),
         (["recover", tmp_path / "x.mcap", "-o", tmp_path / "x.mcap", "--force"], "recover",
-         ["overwrite the damaged log"]),
+         ["is the input"]),
     ]:
         code, stdout, err = tt(capsys, *args, "-q")
         assert code == 1 and stdout == "", err

@@ -77,42 +77,67 @@ def input_paths(args: argparse.Namespace) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``tt``; returns the exit code (0 ok, 1 user error, 2 usage, 130 Ctrl-C,
-    143 SIGTERM)."""
+    143 SIGTERM). ``argv`` None: the program itself (``sys.argv``), which exits next."""
     from telemetry_tools import fileio
 
-    command = "?"
     # Signals first, before the parser imports the command modules (numpy, ...): Ctrl-C or
     # SIGTERM at any moment gives one line, and the outputs' clean-up runs.
-    with fileio.signals_as_exceptions():
-        try:
-            parser = build_parser()
-            args = parser.parse_args(argv)
-            command = getattr(args, "command", None) or "?"
-            if not getattr(args, "command", None):
-                parser.print_help()
-                return 2
-            with fileio.protect_inputs(input_paths(args)):
-                return int(args.run(args) or 0)
-        except TTError as exc:
-            print(f"tt {command}: error: {exc}", file=sys.stderr)
-            return 1
-        except fileio.Terminated:
-            print(f"tt {command}: terminated (SIGTERM); no partial output was kept",
-                  file=sys.stderr)
-            return 143
-        except KeyboardInterrupt:
-            print(f"tt {command}: interrupted; no partial output was kept", file=sys.stderr)
-            return 130
-        except BrokenPipeError:  # `tt info LOG | head`: the reader left; say nothing more
-            with contextlib.suppress(OSError, ValueError):
-                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-            return 1
-        except OSError as exc:  # the system refused something (I/O error, ...): one line
-            where = f"{exc.filename}: " if exc.filename else ""
-            reason = (os.strerror(exc.errno) if exc.errno
-                      else (str(exc).splitlines() or [type(exc).__name__])[0])
-            print(f"tt {command}: error: {where}{reason}", file=sys.stderr)
-            return 1
+    with fileio.signals_as_exceptions(restore=argv is not None):
+        code = _main(argv)
+        fileio.command_finished(code)
+    return code
+
+
+def _main(argv: list[str] | None) -> int:
+    from telemetry_tools import fileio
+
+    raw = sys.argv[1:] if argv is None else argv
+    first = next((a for a in raw if not a.startswith("-")), "")
+    command = first if first in COMMANDS else "?"  # for messages before the parser is built
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = getattr(args, "command", None) or "?"
+        if not getattr(args, "command", None):
+            parser.print_help()
+            return 2
+        with fileio.protect_inputs(input_paths(args)):
+            return int(args.run(args) or 0)
+    except SystemExit:  # argparse: usage errors (2), --help, --version
+        raise
+    except BaseException as exc:
+        return _report(command, exc)
+
+
+def _report(command: str, exc: BaseException) -> int:
+    """One line on stderr for ``exc`` and the exit code; re-raise what is a bug."""
+    import signal
+
+    from telemetry_tools import fileio
+
+    # After a signal, report the signal whatever it surfaced as (see fileio.signal_received).
+    sig = fileio.signal_received()
+    if isinstance(exc, fileio.Terminated) or (sig == signal.SIGTERM):
+        print(f"tt {command}: terminated (SIGTERM); no partial output was kept",
+              file=sys.stderr)
+        return 143
+    if isinstance(exc, KeyboardInterrupt) or sig is not None:
+        print(f"tt {command}: interrupted; no partial output was kept", file=sys.stderr)
+        return 130
+    if isinstance(exc, TTError):
+        print(f"tt {command}: error: {exc}", file=sys.stderr)
+        return 1
+    if isinstance(exc, BrokenPipeError):  # `tt info LOG | head`: the reader left; say no more
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    if isinstance(exc, OSError):  # the system refused something (an I/O error, ...): one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        reason = (os.strerror(exc.errno) if exc.errno
+                  else (str(exc).splitlines() or [type(exc).__name__])[0])
+        print(f"tt {command}: error: {where}{reason}", file=sys.stderr)
+        return 1
+    raise exc
 
 
 if __name__ == "__main__":  # pragma: no cover
