@@ -189,7 +189,8 @@ def test_flipped_byte_in_a_chunk_names_the_chunk_and_its_frames(good, tmp_path):
                                                       spans["/wfs/phase"][0] + 1)
 
 
-def test_uncompressed_flip_needs_crc_validation(tmp_path):
+def test_uncompressed_flip_is_caught_without_asking(tmp_path):
+    """Issue 8: a flipped float in a ``--compression none`` log used to be read silently."""
     maps = np.random.default_rng(2).standard_normal((200, 8, 8)).astype(np.float32)
     path = tmp_path / "none.mcap"
     with write_log(path, compression="none", chunk_size=4096) as w:
@@ -200,10 +201,12 @@ def test_uncompressed_flip_needs_crc_validation(tmp_path):
     raw = path.read_bytes()
     # flip a data byte well inside the chunk's payload (not a header byte)
     bad = _write(tmp_path, "none_bad.mcap", _flip(raw, ci.chunk_start_offset + ci.chunk_length - 9))
-    with LogReader(bad) as r:
-        r.read("/wfs/phase")  # silently different without CRC checks, as MCAP specifies
-    with pytest.raises(DamagedLog, match="fails its CRC check"):
-        LogReader(bad, validate_crcs=True).read("/wfs/phase")
+    for reader in (LogReader(bad), LogReader(bad, validate_crcs=True)):
+        with reader, pytest.raises(DamagedLog, match="fails its CRC check") as e:
+            reader.read("/wfs/phase")
+        assert "\n" not in str(e.value) and "tt recover" in str(e.value)
+        with LogReader(bad) as r, pytest.raises(DamagedLog, match="fails its CRC check"):
+            list(r.iter_blocks("/wfs/phase", 30, 60, block=7))
 
 
 def test_cli_reports_damage_in_one_line_and_recovers(good, tmp_path):

@@ -55,11 +55,19 @@ float32_bits = hnp.arrays(np.uint32, st.tuples(st.integers(1, 40), st.integers(1
 @given(raw=float32_bits, comp=st.sampled_from(["zstd", "lz4", "none"]),
        chunk=st.sampled_from([1024, 5000, 1 << 20]))
 def test_image_round_trip_is_bit_exact(tmp_path, raw, comp, chunk):
-    # every float32 bit pattern (NaN payloads, -0.0, inf, subnormals) comes back unchanged
+    # every finite float32 bit pattern (-0.0, subnormals, the largest) comes back unchanged;
+    # a NaN or inf (any payload) is refused on reading, naming its first frame
     maps = raw.view(np.float32)
     vec = raw.reshape(raw.shape[0], -1)[:, ::-1].copy().view(np.float32)
     path = tmp_path / f"rt_{comp}_{chunk}.mcap"
     write_simple(path, {"/wfs/phase": maps, "/pol/commands": vec}, comp, chunk, block=13)
+    finite = np.isfinite(maps.reshape(maps.shape[0], -1)).all(axis=1)
+    if not finite.all():
+        with LogReader(path) as r, pytest.raises(LogError) as e:
+            r.read("/wfs/phase")
+        assert f"frame {int(np.argmin(finite))} of /wfs/phase holds non-finite" in str(e.value)
+        assert "\n" not in str(e.value)
+        return
     with LogReader(path, validate_crcs=True) as r:
         b = r.read("/wfs/phase")
         assert b.data.dtype == np.float32 and b.data.shape == (maps.shape[0], maps[0].size)

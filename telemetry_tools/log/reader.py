@@ -7,8 +7,13 @@ and copies the data rows into a preallocated array with a few strided copies. A 
 found through the chunk index and the per-chunk frame ranges the writer stores
 (``telemetry_tools.frames``); logs without that record are scanned chunk by chunk.
 
-Damage is reported as :class:`~telemetry_tools.log.errors.DamagedLog` naming what is broken
-(truncated file, summary CRC, a chunk that does not decompress or fails its CRC, ...).
+Everything read is verified (never a silent wrong number from a flipped bit): each chunk touched
+against its CRC (or, for zstd / lz4 frames carrying their own checksum, by the decompressor),
+the metadata records against the CRC the writer stores with them, each chunk's frames against
+the frame table, and frame data for NaN / inf. Damage is reported as
+:class:`~telemetry_tools.log.errors.DamagedLog` naming what is broken (truncated file, summary
+CRC, a chunk that does not decompress or fails its CRC, ...), in one line that says how to
+recover the rest.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import numpy as np
 
 from telemetry_tools.log import schemas as sch
 from telemetry_tools.log.errors import DamagedLog, LogError
-from telemetry_tools.log.writer import FRAMES_RECORD, MAGIC
+from telemetry_tools.log.writer import CHECK_RECORD, FRAMES_RECORD, MAGIC
 
 _FOOTER_LEN = 9 + 20
 _OP = {"header": 0x01, "footer": 0x02, "schema": 0x03, "channel": 0x04, "message": 0x05,
@@ -112,8 +117,36 @@ def parse_chunk(buf: bytes | memoryview, pos: int, limit: int | None = None) -> 
     return RawChunk(pos, 9 + length, start_t, end_t, usize, crc, comp, buf[p:end])
 
 
-def expand_chunk(chunk: RawChunk, validate_crc: bool) -> bytes:
-    """Decompressed records of a chunk; ValueError naming the problem if they cannot be had."""
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+_LZ4_MAGIC = b"\x04\x22\x4d\x18"
+
+
+def embedded_checksum(chunk: RawChunk) -> bool:
+    """Whether the compressed frame carries its own content checksum (zstd / lz4 frame flag),
+    which the decompressor checks: then the chunk CRC adds nothing but time."""
+    head = bytes(chunk.data[:5])
+    if len(head) < 5:
+        return False
+    if chunk.compression == "zstd":
+        return head[:4] == _ZSTD_MAGIC and bool(head[4] & 0x04)
+    if chunk.compression == "lz4":
+        return head[:4] == _LZ4_MAGIC and bool(head[4] & 0x04)
+    return False
+
+
+def chunk_checked(chunk: RawChunk) -> bool:
+    """Whether anything checks the chunk's bytes (its CRC, or the compressor's checksum)."""
+    return bool(chunk.crc) or embedded_checksum(chunk)
+
+
+def expand_chunk(chunk: RawChunk, validate_crc: bool = False) -> bytes | memoryview:
+    """Decompressed records of a chunk, verified; ValueError naming the problem if they cannot be
+    had or fail their check.
+
+    The chunk CRC is always checked, except when the compressed frame carries a checksum of its
+    own that the decompressor has just checked (``validate_crc=True`` checks it then too).
+    Uncompressed chunks come back as a view of ``chunk.data`` (no copy).
+    """
     if chunk.compression == "zstd":
         import zstandard
 
@@ -130,10 +163,11 @@ def expand_chunk(chunk: RawChunk, validate_crc: bool) -> bytes:
         except RuntimeError as exc:
             raise ValueError(f"cannot be decompressed (lz4: {exc})") from None
     else:
-        data = bytes(chunk.data)
+        data = memoryview(chunk.data)
     if len(data) != chunk.uncompressed_size:
         raise ValueError(f"decompresses to {len(data)} bytes instead of {chunk.uncompressed_size}")
-    if validate_crc and chunk.crc and zlib.crc32(data) != chunk.crc:
+    if chunk.crc and (validate_crc or not embedded_checksum(chunk)) \
+            and zlib.crc32(data) != chunk.crc:
         raise ValueError("fails its CRC check")
     return data
 
@@ -275,8 +309,10 @@ class LogReader:
     path : path
         The ``.mcap`` file.
     validate_crcs : bool
-        Check every chunk read against its CRC (~10 % slower). Compressed chunks carry their own
-        checksum, so damage inside them is detected either way; :meth:`verify` checks everything.
+        Also check the CRC of compressed chunks whose frame carries its own checksum (which the
+        decompressor checks anyway). Every other chunk read is always checked against its CRC,
+        frame data is always checked to be finite, and each chunk's frames against the frame
+        table; :meth:`verify` checks every byte.
 
     Raises
     ------
@@ -289,6 +325,7 @@ class LogReader:
     def __init__(self, path: str | os.PathLike[str], validate_crcs: bool = False) -> None:
         self.path = Path(path)
         self.validate_crcs = bool(validate_crcs)
+        self.unchecked_chunks: set[int] = set()  # offsets of chunks nothing checks (no CRC)
         self._attachments: dict[str, bytes] | None = None
         try:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
@@ -310,6 +347,7 @@ class LogReader:
         self = cls.__new__(cls)
         self.path = Path(path)
         self.validate_crcs = False
+        self.unchecked_chunks = set()
         try:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError:
@@ -323,7 +361,7 @@ class LogReader:
         try:
             self._load_metadata()
         except DamagedLog:
-            self.metadata, self._frame_table = {}, {}
+            self.metadata, self._frame_table, self.metadata_checked = {}, {}, False
         return self
 
     # ------------------------------------------------------------------ context
@@ -422,6 +460,7 @@ class LogReader:
 
     def _load_metadata(self) -> None:
         self.metadata: dict[str, dict[str, str]] = {}
+        crc, n = 0, 0
         for mi in sorted(self.metadata_indexes, key=lambda m: m.offset):
             raw = self._pread(mi.offset, mi.length)
             try:
@@ -431,10 +470,22 @@ class LogReader:
                 if 9 + length != mi.length:
                     raise ValueError("length differs from its index")
                 rec = read_record(_OP["metadata"], memoryview(raw)[9:])
+                if rec.name != mi.name:  # the index sits in the summary, under its CRC
+                    raise ValueError(f"its name reads {rec.name!r}")
             except Exception as exc:
                 raise self._damaged(f"metadata record {mi.name!r} at byte {mi.offset} is "
                                     f"unreadable ({exc})", mi.offset) from None
+            if rec.name != CHECK_RECORD:
+                crc, n = zlib.crc32(raw, crc), n + 1
             self.metadata.setdefault(rec.name, {}).update(rec.metadata)
+        check = self.metadata.pop(CHECK_RECORD, None)
+        #: whether the metadata records were checked against the writer's CRC (older logs and
+        #: other writers' files have none)
+        self.metadata_checked = check is not None
+        if check is not None and (check.get("metadata_crc32") != f"{crc:08x}"
+                                  or check.get("metadata_records") != str(n)):
+            raise self._damaged("a metadata record (frame rate, units, frame table, ...) fails "
+                                "its CRC check")
         self._frame_table: dict[str, dict[str, Any]] = {}
         table = self.metadata.pop(FRAMES_RECORD, None)
         if table is not None:
@@ -557,12 +608,14 @@ class LogReader:
         validate = self.validate_crcs if validate is None else validate
         raw = self._pread(ci.chunk_start_offset, ci.chunk_length + ci.message_index_length)
         try:
-            chunk = parse_chunk(raw, 0, ci.chunk_length)
+            chunk = parse_chunk(memoryview(raw), 0, ci.chunk_length)
             if chunk.length != ci.chunk_length or chunk.uncompressed_size != ci.uncompressed_size:
                 raise ValueError("does not match its chunk index entry")
             data = expand_chunk(chunk, validate)
         except ValueError as exc:
             raise self._damaged(f"{self._chunk_label(ci)} {exc}", ci.chunk_start_offset) from None
+        if not chunk_checked(chunk):
+            self.unchecked_chunks.add(ci.chunk_start_offset)
         return data, raw[ci.chunk_length:], ci.chunk_start_offset + ci.chunk_length
 
     def _message_offsets(self, ci: Any, cid: int, index_region: bytes, region_offset: int,
@@ -606,11 +659,14 @@ class LogReader:
                 if not ci.message_index_offsets or cid in ci.message_index_offsets]
 
     def _iter_chunk_messages(self, topic: str, start: int | None, stop: int | None
-                             ) -> Iterator[tuple[bytes, np.ndarray, np.ndarray, np.ndarray,
+                             ) -> Iterator[tuple[Any, bytes, np.ndarray, np.ndarray,
                                                  np.ndarray | None, np.ndarray]]:
-        """Per chunk: (records, frames, times, data starts or None, offsets) in [start, stop)."""
+        """Per chunk: (chunk index, records, frames, times, data starts or None, offsets) in
+        [start, stop). The frames of each chunk are checked against the frame table."""
         cid = self._cid[topic]
         codec = self._codecs[topic]
+        entry = self._frame_table.get(topic)
+        spans = {int(c[0]): c[1:] for c in entry["chunks"]} if entry is not None else {}
         for ci in self._chunks_for(topic, start, stop):
             data, region, region_off = self._read_chunk(ci)
             offs = self._message_offsets(ci, cid, region, region_off, data)
@@ -623,25 +679,56 @@ class LogReader:
                 order = np.argsort(seq, kind="stable")
                 seq, logt, offs = seq[order], logt[order], offs[order]
                 dstart = None if dstart is None else dstart[order]
+                if codec is not None and (np.diff(seq) == 0).any():
+                    # a message index entry (outside the chunk CRC) points at the wrong message
+                    raise self._damaged(f"{self._chunk_label(ci)}: {topic} holds frame "
+                                        f"{int(seq[np.flatnonzero(np.diff(seq) == 0)[0]])} twice",
+                                        ci.chunk_start_offset)
+            span = spans.get(ci.chunk_start_offset)
+            if span is not None and seq.size and list(span) != [int(seq[0]), int(seq[-1]),
+                                                                int(seq.size)]:
+                raise self._damaged(f"{self._chunk_label(ci)}: its {topic} frames do not match "
+                                    "the frame table", ci.chunk_start_offset)
             a = 0 if start is None else int(np.searchsorted(seq, start, "left"))
             b = seq.size if stop is None else int(np.searchsorted(seq, stop, "left"))
             if b > a:
-                yield (data, seq[a:b], logt[a:b], None if dstart is None else dstart[a:b],
+                yield (ci, data, seq[a:b], logt[a:b], None if dstart is None else dstart[a:b],
                        offs[a:b])
 
-    def _fill(self, topic: str, codec: sch.Codec, data: bytes, dstart: np.ndarray | None,
-              offs: np.ndarray, out: np.ndarray, seq: np.ndarray) -> None:
+    def _fill(self, topic: str, codec: sch.Codec, ci: Any, data: bytes,
+              dstart: np.ndarray | None, offs: np.ndarray, out: np.ndarray,
+              seq: np.ndarray) -> None:
         if dstart is not None:
             copy_rows(data, dstart, codec.nbytes, out.view(np.uint8).reshape(out.shape[0], -1))
-            return
-        try:
-            rows, frames = _slow_rows(data, offs, codec)
-        except ValueError as exc:
-            raise self._damaged(f"{topic}: {exc}") from None
-        if any(f not in (-1, s) for f, s in zip(frames, seq.tolist(), strict=True)):
-            raise self._damaged(f"{topic}: payload frame counters differ from the message "
-                                "sequence numbers")
-        out[:] = rows
+        else:
+            try:
+                rows, frames = _slow_rows(data, offs, codec)
+            except ValueError as exc:
+                raise self._damaged(f"{topic}: {exc}") from None
+            if any(f not in (-1, s) for f, s in zip(frames, seq.tolist(), strict=True)):
+                raise self._damaged(f"{topic}: payload frame counters differ from the message "
+                                    "sequence numbers")
+            out[:] = rows
+        self._check_finite(topic, ci, out, seq)
+
+    def _check_finite(self, topic: str, ci: Any, out: np.ndarray, seq: np.ndarray) -> None:
+        """Refuse NaN / inf in frame data: no statistic of ours survives one. One vectorised
+        pass (the sum of a row is finite unless the row holds NaN / inf or overflows)."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            if out.size == 0 or np.isfinite(np.add.reduce(out, axis=None)):
+                return
+        bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
+        if bad.size == 0:
+            return  # only the float32 sum overflowed
+        frame = int(seq[bad[0]])
+        what = (f"frame {frame} of {topic} holds non-finite values (NaN or inf)"
+                + (f", {bad.size} frames from there in this chunk" if bad.size > 1 else ""))
+        if ci.chunk_start_offset in self.unchecked_chunks:
+            # no CRC or checksum vouches for these bytes: damage is the likely cause
+            raise self._damaged(f"{self._chunk_label(ci)}: {what} (the chunk has no CRC)",
+                                ci.chunk_start_offset)
+        raise LogError(f"{self.path.name}: {what}; its chunk passes its CRC check, so they were "
+                       "written so: re-ingest the source without them")
 
     def _require_frames(self, topic: str) -> sch.Codec:
         self._info(topic)
@@ -666,13 +753,13 @@ class LogReader:
         fbuf = np.empty(block, np.int64)
         tbuf = np.empty(block, np.int64)
         j = 0
-        for data, seq, logt, dstart, offs in self._iter_chunk_messages(topic, start, stop):
+        for ci, data, seq, logt, dstart, offs in self._iter_chunk_messages(topic, start, stop):
             i = 0
             while i < seq.size:
                 n = min(block - j, seq.size - i)
                 sl = slice(i, i + n)
-                self._fill(topic, codec, data, None if dstart is None else dstart[sl], offs[sl],
-                           buf[j:j + n], seq[sl])
+                self._fill(topic, codec, ci, data, None if dstart is None else dstart[sl],
+                           offs[sl], buf[j:j + n], seq[sl])
                 fbuf[j:j + n] = seq[sl]
                 tbuf[j:j + n] = logt[sl]
                 j += n
@@ -690,21 +777,21 @@ class LogReader:
         """All frames of ``topic`` in ``[start, stop)`` as one :class:`Block`."""
         codec = self._require_frames(topic)
         parts = list(self._iter_chunk_messages(topic, start, stop))
-        total = sum(p[1].size for p in parts)
+        total = sum(p[2].size for p in parts)
         out = np.empty((total, codec.length), np.float32)
         frames = np.empty(total, np.int64)
         times = np.empty(total, np.int64)
         j = 0
-        for data, seq, logt, dstart, offs in parts:
+        for ci, data, seq, logt, dstart, offs in parts:
             n = seq.size
-            self._fill(topic, codec, data, dstart, offs, out[j:j + n], seq)
+            self._fill(topic, codec, ci, data, dstart, offs, out[j:j + n], seq)
             frames[j:j + n] = seq
             times[j:j + n] = logt
             j += n
         return Block(frames, times, out)
 
     def _scan_frames(self, topic: str) -> np.ndarray:
-        parts = [seq for _, seq, _, _, _ in self._iter_chunk_messages(topic, None, None)]
+        parts = [seq for _, _, seq, _, _, _ in self._iter_chunk_messages(topic, None, None)]
         return np.concatenate(parts) if parts else np.empty(0, np.int64)
 
     def gaps(self, topic: str) -> list[tuple[int, int]]:

@@ -29,7 +29,7 @@ from telemetry_tools.log.reader import (
     read_record,
     walk_records,
 )
-from telemetry_tools.log.writer import FRAMES_RECORD, MAGIC, LogWriter
+from telemetry_tools.log.writer import CHECK_RECORD, FRAMES_RECORD, MAGIC, LogWriter
 
 _NAMES = {v: k for k, v in _OP.items()}
 _MAX_RECORD = 1 << 34  # 16 GiB: anything longer is a damaged length field
@@ -369,7 +369,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                 (schemas if op == _OP["schema"] else channels)[rec.id] = rec
             elif op == _OP["metadata"]:
                 rec = read_record(op, body)
-                if rec.name != FRAMES_RECORD:
+                if rec.name not in (FRAMES_RECORD, CHECK_RECORD):  # the new log writes its own
                     _queue(writer, pending, "metadata", rec)
                     report.metadata.append(rec.name)
             elif op == _OP["attachment"]:

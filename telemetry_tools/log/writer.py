@@ -39,6 +39,10 @@ MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "none")
 DEFAULT_CHUNK_SIZE = 1 << 20
 FRAMES_RECORD = "telemetry_tools.frames"
+# The last metadata record: the CRC of every metadata record before it, byte for byte. MCAP gives
+# metadata no CRC of its own (only the data-section CRC, which costs a read of the whole file),
+# and the frame rate, units and frame table live there.
+CHECK_RECORD = "telemetry_tools.check"
 MAX_SEQUENCE = (1 << 32) - 1  # MCAP message sequence is uint32
 
 _OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
@@ -126,6 +130,8 @@ class LogWriter:
         self._queue: deque[Any] = deque()
         self._pos = 0
         self._crc = 0
+        self._meta_crc = 0
+        self._meta_records = 0
         self._finished = False
         self._aborted = False
         self._schemas: dict[str, int] = {}
@@ -225,7 +231,10 @@ class LogWriter:
         def index(offset: int, length: int) -> None:
             self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
-        self._emit_record(record, index)
+        raw = self._emit_record(record, index)
+        if name != CHECK_RECORD:
+            self._meta_crc = zlib.crc32(raw, self._meta_crc)
+            self._meta_records += 1
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
                        log_time: int = 0, create_time: int = 0) -> None:
@@ -413,13 +422,15 @@ class LogWriter:
             self._queue.append(("chunk", None, (number, data, idx, start, end)))
         self._drain()
 
-    def _emit_record(self, record: Any, on_write: Any = None) -> None:
+    def _emit_record(self, record: Any, on_write: Any = None) -> bytes:
         from mcap.data_stream import RecordBuilder
 
         rb = RecordBuilder()
         record.write(rb)
-        self._queue.append(("raw", rb.end(), on_write))
+        raw = rb.end()
+        self._queue.append(("raw", raw, on_write))
         self._drain()
+        return raw
 
     def _drain(self, wait: bool = False) -> None:
         q = self._queue
@@ -502,6 +513,8 @@ class LogWriter:
                 "chunks": [[self._chunk_offsets[n], f0, f1, k] for n, f0, f1, k in c.chunks]},
                 separators=(",", ":"))
         self.add_metadata(FRAMES_RECORD, table)
+        self.add_metadata(CHECK_RECORD, {"metadata_crc32": f"{self._meta_crc:08x}",
+                                         "metadata_records": str(self._meta_records)})
         self._drain(wait=True)
         self._finished = True
         if self._pool is not None:
