@@ -31,7 +31,8 @@ def describe(reader: Any) -> dict[str, Any]:
     rate = reader.rate_hz
     channels = {}
     for topic, info in reader.channels.items():
-        gaps = reader.gaps(topic) if info.kind in ("image", "vector") else []
+        # ends=True: frames missing before the first / after the last frame of the run count too
+        gaps = reader.gaps(topic, ends=True) if info.kind in ("image", "vector") else []
         span = info.last_frame - info.first_frame + 1 if info.count else 0
         channels[topic] = {
             "kind": info.kind, "shape": list(info.shape), "units": info.units,
@@ -40,6 +41,8 @@ def describe(reader: Any) -> dict[str, Any]:
             "duration_s": span / rate if rate and span else None,
             "gaps": [list(g) for g in gaps], "missing_frames": sum(n for _, n in gaps),
             "frames_expected": info.frames_expected,
+            "missing_at_end": (gaps[-1][1] if gaps and gaps[-1][0] == info.last_frame + 1
+                               else 0),
         }
     compression = sorted({ci.compression or "none" for ci in reader.chunk_indexes})
     provenance = {k: tt[k] for k in ("source", "source_file", "source_sha256", "seed",
@@ -58,6 +61,9 @@ def describe(reader: Any) -> dict[str, Any]:
         "attachments": {a.name: {"media_type": a.media_type, "bytes": a.data_size}
                         for a in reader.attachment_indexes},
         "metadata_records": sorted(meta),
+        # what no checksum vouches for (other writers' files): damage there cannot be detected
+        "chunks_without_crc": len(getattr(reader, "unchecked_chunks", ())),
+        "metadata_checked": bool(getattr(reader, "metadata_checked", False)),
     }
 
 

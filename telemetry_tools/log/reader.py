@@ -794,15 +794,46 @@ class LogReader:
         parts = [seq for _, _, seq, _, _, _ in self._iter_chunk_messages(topic, None, None)]
         return np.concatenate(parts) if parts else np.empty(0, np.int64)
 
-    def gaps(self, topic: str) -> list[tuple[int, int]]:
-        """Missing frames of ``topic`` between its first and last frame: (first missing, count)."""
-        self._info(topic)
+    def gaps(self, topic: str, ends: bool = False) -> list[tuple[int, int]]:
+        """Missing frames of ``topic`` between its first and last frame: (first missing, count).
+
+        With ``ends``, also the frames missing after its last frame up to the end of the run
+        (see :meth:`run_range`): the last chunks of one channel lost, or a recording cut short.
+        Frames before its first are not counted: derived channels (POL commands) legitimately
+        start a lag later than the others.
+        """
+        info = self._info(topic)
         entry = self._frame_table.get(topic)
         if entry is not None:
-            return [(int(a), int(n)) for a, n in entry["gaps"]]
-        frames = self._scan_frames(topic)
-        d = np.diff(frames)
-        return [(int(frames[j]) + 1, int(d[j]) - 1) for j in np.flatnonzero(d > 1)]
+            inner = [(int(a), int(n)) for a, n in entry["gaps"]]
+        else:
+            frames = self._scan_frames(topic)
+            d = np.diff(frames)
+            inner = [(int(frames[j]) + 1, int(d[j]) - 1) for j in np.flatnonzero(d > 1)]
+        run = self.run_range() if ends and self._codecs.get(topic) is not None else None
+        if run is None:
+            return inner
+        lo, hi = run
+        if info.count == 0:
+            return [(lo, hi - lo + 1)]
+        tail = [(info.last_frame + 1, hi - info.last_frame)] if info.last_frame < hi else []
+        return inner + tail
+
+    def run_range(self) -> tuple[int, int] | None:
+        """First and last frame of the run: the frame channels share one frame counter, so the
+        run spans from the earliest first frame to the latest last frame of any of them, and at
+        least ``frames_expected`` frames (channel metadata, when the writer recorded it) from
+        its start. None for a log without frame channels."""
+        chans = [c for t, c in self.channels.items() if self._codecs.get(t) is not None]
+        seen = [c for c in chans if c.count]
+        if not seen:
+            return None
+        lo = min(c.first_frame for c in seen)
+        hi = max(c.last_frame for c in seen)
+        for c in chans:
+            if c.frames_expected:
+                hi = max(hi, lo + c.frames_expected - 1)
+        return lo, hi
 
     # ------------------------------------------------------------------ integrity
 
@@ -819,11 +850,15 @@ class LogReader:
                 if ci.message_index_offsets and cid not in ci.message_index_offsets:
                     continue
                 offs = self._message_offsets(ci, cid, region, region_off, data)
+                codec = self._codecs[topic]
                 try:
-                    seq, _, dstart = message_layout(data, offs, cid, self._codecs[topic])
+                    seq, _, dstart = message_layout(data, offs, cid, codec)
                 except ValueError as exc:
                     raise self._damaged(f"{self._chunk_label(ci)}: {exc}",
                                         ci.chunk_start_offset) from None
+                if codec is not None and seq.size:  # the frame data, finite (as a read checks)
+                    rows = np.empty((seq.size, codec.length), np.float32)
+                    self._fill(topic, codec, ci, data, dstart, offs, rows, seq)
                 entry = self._frame_table.get(topic)
                 if entry is not None and seq.size:
                     spans = [c for c in entry["chunks"] if c[0] == ci.chunk_start_offset]

@@ -53,7 +53,8 @@ class TopicRecovery:
     first: int
     last: int
     expected: int | None
-    missing: list[tuple[int, int]]  # (first missing frame, count)
+    missing: list[tuple[int, int]]  # (first missing frame, count); (-1, count) for messages
+    unit: str = "frames"  # "messages" for another tool's channel (sequence is no frame counter)
 
     @property
     def lost(self) -> int:
@@ -100,6 +101,11 @@ class RecoveryReport:
             out.append(f"lost {rec}")
         for t in self.topics.values():
             exp = f" of {t.expected:,}" if t.expected is not None else ""
+            if t.unit == "messages":
+                out.append(f"{t.topic}: recovered {t.recovered:,}{exp} messages (not a frame "
+                           "channel: copied in file order)"
+                           + (f"; {t.lost:,} lost" if t.missing else ""))
+                continue
             line = f"{t.topic}: recovered {t.recovered:,}{exp} frames"
             if t.recovered:
                 line += f" ({t.first}-{t.last})"
@@ -238,6 +244,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     registered: dict[int, str] = {}
     rejected: set[int] = set()
     frames: dict[str, list[int]] = {}
+    frame_topics: set[str] = set()  # our frame channels (the others are copied as they come)
     skipped_unknown = 0
     out_of_order = 0
     data_end_at: int | None = None
@@ -274,6 +281,8 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                           sc.data if sc else b"", ch.message_encoding, dict(ch.metadata))
         registered[cid] = ch.topic
         frames[ch.topic] = []
+        if w._channels[ch.topic].codec is not None:
+            frame_topics.add(ch.topic)
         return ch.topic
 
     pos = 8
@@ -350,7 +359,11 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                         skipped_unknown += 1
                         continue
                     got = frames[topic]
-                    if got and seq <= got[-1]:
+                    # Frame channels number their messages (sequence = frame counter): a
+                    # repeated or earlier number is a duplicate copy. Another tool's channel may
+                    # leave every sequence at 0 (MCAP allows it): its messages are told apart by
+                    # their position in the file, and all of them are kept in file order.
+                    if got and seq <= got[-1] and topic in frame_topics:
                         out_of_order += 1  # a duplicate or out-of-order copy: keep the first
                         continue
                     try:
@@ -412,7 +425,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     if skipped_unknown:
         report.lost_records.append(f"{skipped_unknown} messages of channels whose definition "
                                    "was lost")
-    _summarise(report, hints, channels, fallback_channels, registered, frames)
+    _summarise(report, hints, channels, fallback_channels, registered, frames, frame_topics)
     w.add_metadata("telemetry_tools.recovery", {
         "source": os.path.basename(report.source), "source_size": str(size),
         "chunks_recovered": str(report.chunks_recovered),
@@ -469,11 +482,24 @@ def _copy_record(w: LogWriter, kind: str, rec: Any) -> None:
 
 def _summarise(report: RecoveryReport, hints: LogReader | None, channels: dict,
                fallback_channels: dict, registered: dict[int, str],
-               frames: dict[str, list[int]]) -> None:
+               frames: dict[str, list[int]], frame_topics: set[str]) -> None:
     table = hints._frame_table if hints is not None else {}
     for cid, topic in sorted(registered.items()):
         ch = fallback_channels.get(cid) or channels.get(cid)
         got = np.asarray(frames.get(topic, []), np.int64)
+        if topic not in frame_topics:
+            # another tool's channel: its sequence numbers are no frame counter, so nothing
+            # can be said of missing messages except from the source's own statistics
+            n_src = None
+            if hints is not None and hints.statistics is not None:
+                n_src = hints.statistics.channel_message_counts.get(cid)
+            missing = [(-1, n_src - int(got.size))] if n_src and n_src > got.size else []
+            report.topics[topic] = TopicRecovery(
+                topic=topic, recovered=int(got.size),
+                first=int(got.min()) if got.size else -1,
+                last=int(got.max()) if got.size else -1, expected=n_src, missing=missing,
+                unit="messages")
+            continue
         entry = table.get(topic)
         expected = None
         lo = hi = None

@@ -332,11 +332,18 @@ class LogWriter:
 
     def write_raw(self, topic: str, sequence: int, log_time: int, publish_time: int,
                   payload: bytes) -> None:
-        """Append one message whose payload is already encoded (recovery copies these)."""
+        """Append one message whose payload is already encoded (recovery copies these).
+
+        Frame channels keep the frame-counter rule (sequence increasing, times not decreasing);
+        other channels (another tool's) are copied in the order given: their sequence numbers
+        need not mean anything (MCAP allows them all to be 0) and their log times need not be
+        ordered.
+        """
         ch = self._channel(topic)
         if not 0 <= sequence <= MAX_SEQUENCE or log_time < 0 or publish_time < 0:
             raise ValueError("sequence or times out of range")
-        self._check_order(ch, np.array([sequence]), np.array([log_time]))
+        if ch.codec is not None:
+            self._check_order(ch, np.array([sequence]), np.array([log_time]))
         buf = self._buf
         off = len(buf)
         buf += _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(payload), ch.id, sequence, log_time,
@@ -346,7 +353,7 @@ class LogWriter:
         times.append(log_time)
         offs.append(off)
         rng = self._idx[ch.id][2]
-        rng[1] = sequence
+        rng[0], rng[1] = min(rng[0], sequence), max(rng[1], sequence)
         rng[2] = len(offs)
         self._update_stats(ch, [sequence], [log_time])
         if len(buf) >= self.chunk_size:
@@ -380,6 +387,16 @@ class LogWriter:
 
     def _update_stats(self, ch: _Channel, fl: list[int], tl: list[int]) -> None:
         f0 = fl[0]
+        if ch.codec is None:  # another tool's channel: sequence numbers are no frame counter
+            ch.first = f0 if ch.first < 0 else min(ch.first, min(fl))
+            ch.last = max(ch.last, max(fl))
+            ch.last_time = max(ch.last_time, max(tl))
+            ch.count += len(fl)
+            self._message_count += len(fl)
+            self._msg_start = min(tl) if self._msg_start is None else min(self._msg_start,
+                                                                          min(tl))
+            self._msg_end = max(self._msg_end, max(tl))
+            return
         if ch.last >= 0 and f0 > ch.last + 1:
             ch.gaps.append([ch.last + 1, f0 - ch.last - 1])
         if len(fl) > 1:
