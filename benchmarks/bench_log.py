@@ -7,7 +7,14 @@ MB/s counts raw frame bytes (frames x ny x nx x 4) per second, so the rows compa
 Reads are of the file just written (warm page cache) and return the same float32 array.
 Every figure is the best of 2 runs (the machine is shared; the first run warms caches).
 
-- ``read``: ``LogReader.read`` of every frame; ``read+crc``: the same with CRC validation;
+- ``read``: ``LogReader.read`` of every frame as every command reads them, verified (the CRC of
+  each chunk unless the zstd / lz4 frame checksum was checked by the decompressor, frame data
+  finite); ``unchecked``: the same read with those checks switched off (the naive baseline, what
+  the reader did before issue 8), and ``verify %`` the cost of the checks relative to it;
+  ``checks ms``: those checks timed alone on buffers in memory (CRC of the chunks the reader
+  CRCs, finite test of the data), and ``checks %`` that against ``unchecked`` (steadier than the
+  difference of two read times on a loaded machine; target <= 10 %);
+  ``+all crc``: ``validate_crcs=True`` (chunk CRCs of compressed chunks too);
 - ``seek 100``: open the log and read frames [T/2, T/2 + 100) through the chunk index (median of
   20), against slicing a memory-mapped .npy;
 - ``tt ingest``: the console command in a fresh process, default scenario (70 000 frames of
@@ -53,13 +60,55 @@ def write_mcap(path: Path, x: np.ndarray, compression: str) -> float:
     return time.perf_counter() - t
 
 
-def read_mcap(path: Path, validate: bool) -> tuple[float, np.ndarray]:
+def read_mcap(path: Path, validate: bool, checks: bool = True) -> tuple[float, np.ndarray]:
     from telemetry_tools.log.reader import LogReader
 
     t = time.perf_counter()
     with LogReader(path, validate_crcs=validate) as r:
+        r._checks = checks
         data = r.read("/wfs/phase").data
     return time.perf_counter() - t, data
+
+
+def check_cost(path: Path, data: np.ndarray, reps: int = 9) -> float:
+    """Seconds of the checks alone, on buffers already in memory: the CRC of every chunk the
+    reader CRCs (not those whose zstd / lz4 checksum the decompressor checked) and the finite
+    test of the frame data. Steadier than a difference of two read times on a shared machine."""
+    from telemetry_tools.log.reader import (
+        LogReader,
+        crc32,
+        embedded_checksum,
+        expand_chunk,
+        parse_chunk,
+    )
+
+    with LogReader(path) as r:
+        bodies = []
+        for ci in r.chunk_indexes:
+            chunk = parse_chunk(r._pread(ci.chunk_start_offset, ci.chunk_length), 0)
+            if chunk.crc and not embedded_checksum(chunk):
+                bodies.append(expand_chunk(chunk, _skip_crc=True))
+    # chunk by chunk, as the reader runs them: each check right after its bytes were touched
+    # (the CRC after the read of the chunk, the finite test after the copy of its rows)
+    pieces = np.array_split(data, max(len(r.chunk_indexes), 1))
+    scratch = np.empty_like(pieces[0])
+    best = float("inf")
+    for _ in range(reps):
+        total = 0.0
+        for i, piece in enumerate(pieces):
+            if i < len(bodies):
+                np.frombuffer(bodies[i], np.uint8).max()  # touch it (untimed)
+                t = time.perf_counter()
+                crc32(bodies[i])
+                total += time.perf_counter() - t
+            out = scratch[:len(piece)]
+            np.copyto(out, piece)  # untimed
+            t = time.perf_counter()
+            with np.errstate(invalid="ignore", over="ignore"):
+                np.isfinite(np.add.reduce(out, axis=None))
+            total += time.perf_counter() - t
+        best = min(best, total)
+    return best
 
 
 def seek_mcap(path: Path, start: int, reps: int = 20) -> float:
@@ -90,7 +139,8 @@ def table_for(n_pix: int, count: int, folder: Path) -> None:
     raw_mb = x.nbytes / 1e6
     print(f"\n## {count:,} frames of {n_pix} x {n_pix} float32 ({raw_mb:,.0f} MB raw)")
     header = (f"{'format':<10} {'file MB':>8} {'ratio':>6} {'write s':>8} {'write MB/s':>11} "
-              f"{'read s':>7} {'read MB/s':>10} {'read+crc s':>11} {'seek 100 ms':>12}")
+              f"{'read s':>7} {'read MB/s':>10} {'unchecked s':>12} {'verify %':>9} "
+              f"{'checks ms':>10} {'checks %':>9} {'+all crc s':>11} {'seek 100 ms':>12}")
     print(header)
     print("-" * len(header))
     mid = count // 2
@@ -111,19 +161,25 @@ def table_for(n_pix: int, count: int, folder: Path) -> None:
         path = folder / f"frames_{comp}.mcap"
         w = min(write_mcap(path, x, comp) for _ in range(2))
         r, data = read_mcap(path, False)
-        r = min(r, read_mcap(path, False)[0])
         assert np.array_equal(data.reshape(x.shape).view(np.uint32), x.view(np.uint32))
+        c = check_cost(path, data)
         del data
+        # interleaved pairs, best of 9 each: the machine is shared and the difference is small
+        r, u = float("inf"), float("inf")
+        for _ in range(9):
+            r = min(r, read_mcap(path, False)[0])
+            u = min(u, read_mcap(path, False, checks=False)[0])
         rc = min(read_mcap(path, True)[0] for _ in range(2))
         s = seek_mcap(path, mid)
         mb = path.stat().st_size / 1e6
         print(f"{'mcap ' + comp:<10} {mb:>8,.1f} {mb / raw_mb:>6.2f} {w:>8.3f} "
-              f"{raw_mb / w:>11,.0f} {r:>7.3f} {raw_mb / r:>10,.0f} {rc:>11.3f} "
+              f"{raw_mb / w:>11,.0f} {r:>7.3f} {raw_mb / r:>10,.0f} {u:>12.3f} "
+              f"{100 * (r - u) / u:>8.0f}% {c * 1e3:>10.2f} {100 * c / u:>8.1f}% {rc:>11.3f} "
               f"{s * 1e3:>12.2f}")
         path.unlink()
     print(f"{'np.save':<10} {npy_mb:>8,.1f} {npy_mb / raw_mb:>6.2f} {w_np:>8.3f} "
-          f"{raw_mb / w_np:>11,.0f} {r_np:>7.3f} {raw_mb / r_np:>10,.0f} {'-':>11} "
-          f"{s_np * 1e3:>12.2f}")
+          f"{raw_mb / w_np:>11,.0f} {r_np:>7.3f} {raw_mb / r_np:>10,.0f} {'-':>12} "
+          f"{'-':>9} {'-':>10} {'-':>9} {'-':>11} {s_np * 1e3:>12.2f}")
     npy.unlink()
 
 

@@ -22,7 +22,6 @@ import io
 import json
 import os
 import struct
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,11 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.log import schemas as sch
+
+try:  # ISA-L's CRC32 (folded with carry-less multiplies) is ~10x zlib 1.2's: reads check every chunk
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same value
+    from zlib import crc32
 from telemetry_tools.log.errors import DamagedLog, LogError
 from telemetry_tools.log.writer import CHECK_RECORD, FRAMES_RECORD, MAGIC
 
@@ -139,7 +143,8 @@ def chunk_checked(chunk: RawChunk) -> bool:
     return bool(chunk.crc) or embedded_checksum(chunk)
 
 
-def expand_chunk(chunk: RawChunk, validate_crc: bool = False) -> bytes | memoryview:
+def expand_chunk(chunk: RawChunk, validate_crc: bool = False, _skip_crc: bool = False
+                 ) -> bytes | memoryview:
     """Decompressed records of a chunk, verified; ValueError naming the problem if they cannot be
     had or fail their check.
 
@@ -166,8 +171,8 @@ def expand_chunk(chunk: RawChunk, validate_crc: bool = False) -> bytes | memoryv
         data = memoryview(chunk.data)
     if len(data) != chunk.uncompressed_size:
         raise ValueError(f"decompresses to {len(data)} bytes instead of {chunk.uncompressed_size}")
-    if chunk.crc and (validate_crc or not embedded_checksum(chunk)) \
-            and zlib.crc32(data) != chunk.crc:
+    if chunk.crc and not _skip_crc and (validate_crc or not embedded_checksum(chunk)) \
+            and crc32(data) != chunk.crc:
         raise ValueError("fails its CRC check")
     return data
 
@@ -214,7 +219,7 @@ def read_record(op: int, body: bytes | memoryview) -> Any:
 def attachment_crc_ok(body: bytes | memoryview) -> bool:
     """Whether an attachment record body matches its own CRC (0 = not computed)."""
     (crc,) = struct.unpack_from("<I", body, len(body) - 4)
-    return crc == 0 or zlib.crc32(body[:-4]) == crc
+    return crc == 0 or crc32(body[:-4]) == crc
 
 
 def _gather(arr: np.ndarray, off: np.ndarray, n: int, dtype: str) -> np.ndarray:
@@ -322,6 +327,9 @@ class LogReader:
         The file cannot be opened or is not an MCAP log.
     """
 
+    #: False only in benchmarks/bench_log.py, to time the unchecked read it is compared with
+    _checks = True
+
     def __init__(self, path: str | os.PathLike[str], validate_crcs: bool = False) -> None:
         self.path = Path(path)
         self.validate_crcs = bool(validate_crcs)
@@ -423,7 +431,7 @@ class LogReader:
             raise self._damaged(f"the footer at byte {footer_pos} points outside the file",
                                 footer_pos)
         summary = self._pread(summary_start, footer_pos - summary_start)
-        if summary_crc and zlib.crc32(footer[:25], zlib.crc32(summary)) != summary_crc:
+        if summary_crc and crc32(footer[:25], crc32(summary)) != summary_crc:
             raise self._damaged(f"the summary section (bytes {summary_start}-{footer_pos}) fails "
                                 "its CRC check", summary_start)
         self.summary_start = summary_start
@@ -476,7 +484,7 @@ class LogReader:
                 raise self._damaged(f"metadata record {mi.name!r} at byte {mi.offset} is "
                                     f"unreadable ({exc})", mi.offset) from None
             if rec.name != CHECK_RECORD:
-                crc, n = zlib.crc32(raw, crc), n + 1
+                crc, n = crc32(raw, crc), n + 1
             self.metadata.setdefault(rec.name, {}).update(rec.metadata)
         check = self.metadata.pop(CHECK_RECORD, None)
         #: whether the metadata records were checked against the writer's CRC (older logs and
@@ -611,7 +619,7 @@ class LogReader:
             chunk = parse_chunk(memoryview(raw), 0, ci.chunk_length)
             if chunk.length != ci.chunk_length or chunk.uncompressed_size != ci.uncompressed_size:
                 raise ValueError("does not match its chunk index entry")
-            data = expand_chunk(chunk, validate)
+            data = expand_chunk(chunk, validate, _skip_crc=not self._checks)
         except ValueError as exc:
             raise self._damaged(f"{self._chunk_label(ci)} {exc}", ci.chunk_start_offset) from None
         if not chunk_checked(chunk):
@@ -714,6 +722,8 @@ class LogReader:
     def _check_finite(self, topic: str, ci: Any, out: np.ndarray, seq: np.ndarray) -> None:
         """Refuse NaN / inf in frame data: no statistic of ours survives one. One vectorised
         pass (the sum of a row is finite unless the row holds NaN / inf or overflows)."""
+        if not self._checks:
+            return
         with np.errstate(invalid="ignore", over="ignore"):
             if out.size == 0 or np.isfinite(np.add.reduce(out, axis=None)):
                 return
@@ -884,7 +894,7 @@ class LogReader:
                 piece = self._f.read(min(left, 8 << 20))
                 if not piece:
                     raise self._damaged(f"truncated at byte {self.size}", self.size)
-                crc = zlib.crc32(piece, crc)
+                crc = crc32(piece, crc)
                 left -= len(piece)
             if crc != want:
                 raise self._damaged("a byte outside the chunks (a message index, metadata or "
