@@ -198,14 +198,23 @@ def test_a_flipped_metadata_byte_is_caught(tmp_path):
     pos = raw.index(b"1000.0")
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(raw[:pos] + b"1008.0" + raw[pos + 6:])
-    with pytest.raises(DamagedLog, match="metadata record .* fails its CRC check") as e:
+    with pytest.raises(DamagedLog, match="metadata record 'telemetry_tools' at byte [0-9]+ "
+                       r"\(frame rate, .*\) fails its CRC check") as e:
         LogReader(bad)
     assert "tt recover" in str(e.value)
     fixed = io.BytesIO()
-    recover(bad, fixed)  # recovery copies the record as found and writes a new check
+    rep = recover(bad, fixed)
+    # recovery drops the damaged record (its fresh CRC must not vouch for 1008 Hz) and says so
+    assert any("metadata record 'telemetry_tools'" in x for x in rep.lost_records)
     (tmp_path / "fixed.mcap").write_bytes(fixed.getvalue())
     with LogReader(tmp_path / "fixed.mcap") as r:
-        assert r.metadata_checked and r.read("/wfs/phase").data.shape == (200, 36)
+        assert r.metadata_checked and r.rate_hz is None
+        assert r.read("/wfs/phase").data.shape == (200, 36)
+    fixed = io.BytesIO()
+    recover(path, fixed)  # an intact source keeps every record
+    (tmp_path / "fixed2.mcap").write_bytes(fixed.getvalue())
+    with LogReader(tmp_path / "fixed2.mcap") as r:
+        assert r.rate_hz == 1000.0 and r.metadata["telemetry_tools"]["units"] == "nm"
 
 
 def test_frames_missing_at_the_end_of_a_run_are_reported(tmp_path):

@@ -216,6 +216,17 @@ def read_record(op: int, body: bytes | memoryview) -> Any:
     return rec
 
 
+def metadata_crc_mismatch(check: dict[str, str], crcs: list[str]) -> int | None:
+    """Index of the first metadata record whose CRC32 (hex) differs from the writer's list in
+    the ``telemetry_tools.check`` record, ``len(crcs)`` when the lists differ in length (or
+    the check record is damaged), None when all match."""
+    want = check.get("crc32", "").split()
+    for i, (a, b) in enumerate(zip(want, crcs, strict=False)):
+        if a != b:
+            return i
+    return None if len(want) == len(crcs) else len(crcs)
+
+
 def attachment_crc_ok(body: bytes | memoryview) -> bool:
     """Whether an attachment record body matches its own CRC (0 = not computed)."""
     (crc,) = struct.unpack_from("<I", body, len(body) - 4)
@@ -468,7 +479,7 @@ class LogReader:
 
     def _load_metadata(self) -> None:
         self.metadata: dict[str, dict[str, str]] = {}
-        crc, n = 0, 0
+        crcs: list[tuple[str, int, str]] = []  # (name, offset, CRC32) of each record in file order
         for mi in sorted(self.metadata_indexes, key=lambda m: m.offset):
             raw = self._pread(mi.offset, mi.length)
             try:
@@ -484,16 +495,21 @@ class LogReader:
                 raise self._damaged(f"metadata record {mi.name!r} at byte {mi.offset} is "
                                     f"unreadable ({exc})", mi.offset) from None
             if rec.name != CHECK_RECORD:
-                crc, n = crc32(raw, crc), n + 1
+                crcs.append((rec.name, mi.offset, f"{crc32(raw):08x}"))
             self.metadata.setdefault(rec.name, {}).update(rec.metadata)
         check = self.metadata.pop(CHECK_RECORD, None)
-        #: whether the metadata records were checked against the writer's CRC (older logs and
+        #: whether the metadata records were checked against the writer's CRCs (older logs and
         #: other writers' files have none)
         self.metadata_checked = check is not None
-        if check is not None and (check.get("metadata_crc32") != f"{crc:08x}"
-                                  or check.get("metadata_records") != str(n)):
-            raise self._damaged("a metadata record (frame rate, units, frame table, ...) fails "
-                                "its CRC check")
+        if check is not None:
+            bad = metadata_crc_mismatch(check, [c for _, _, c in crcs])
+            if bad is not None and bad < len(crcs):
+                name, offset, _ = crcs[bad]
+                raise self._damaged(f"metadata record {name!r} at byte {offset} (frame rate, "
+                                    "units, frame table, ...) fails its CRC check", offset)
+            if bad is not None:
+                raise self._damaged(f"the {CHECK_RECORD} metadata record does not match the "
+                                    "metadata records")
         self._frame_table: dict[str, dict[str, Any]] = {}
         table = self.metadata.pop(FRAMES_RECORD, None)
         if table is not None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import mmap
 import os
 import struct
+import zlib
 from dataclasses import asdict, dataclass, field
 from typing import Any, BinaryIO
 
@@ -245,6 +246,8 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     rejected: set[int] = set()
     frames: dict[str, list[int]] = {}
     frame_topics: set[str] = set()  # our frame channels (the others are copied as they come)
+    metas: list[tuple[str, int, Any]] = []  # (CRC32, offset, record) of each metadata record
+    source_check: dict[str, str] | None = None
     skipped_unknown = 0
     out_of_order = 0
     data_end_at: int | None = None
@@ -382,9 +385,11 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                 (schemas if op == _OP["schema"] else channels)[rec.id] = rec
             elif op == _OP["metadata"]:
                 rec = read_record(op, body)
-                if rec.name not in (FRAMES_RECORD, CHECK_RECORD):  # the new log writes its own
-                    _queue(writer, pending, "metadata", rec)
-                    report.metadata.append(rec.name)
+                if rec.name == CHECK_RECORD:
+                    source_check = rec.metadata
+                elif rec.name != FRAMES_RECORD:  # the new log writes its own frame table
+                    # copied at the end, once the source's CRC record has been met
+                    metas.append((f"{zlib.crc32(buf[pos:end]):08x}", pos, rec))
             elif op == _OP["attachment"]:
                 rec = read_record(op, body)
                 if not attachment_crc_ok(body):
@@ -417,6 +422,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     if data_end_at is not None:
         _check_data_crc(buf, data_end_at, size, hints, report)
     w = get_writer("zstd")
+    _copy_metadata(w, metas, source_check, hints, report)
     # channels defined but never seen in an intact chunk still belong in the new log
     for cid in sorted(set(channels) | set(fallback_channels)):
         register(w, cid)
@@ -433,6 +439,26 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
         "truncated_at": "" if report.truncated_at is None else str(report.truncated_at),
         "report": "; ".join(report.lines())})
     w.finish()
+
+
+def _copy_metadata(w: LogWriter, metas: list[tuple[str, int, Any]],
+                   source_check: dict[str, str] | None, hints: LogReader | None,
+                   report: RecoveryReport) -> None:
+    """Copy the source's metadata records that pass the CRCs its writer stored; drop (and
+    report) the others, so the new log's fresh CRCs never vouch for a damaged frame rate."""
+    if source_check is None:
+        if hints is not None and any(m.name == CHECK_RECORD for m in hints.metadata_indexes):
+            report.lost_records.append("the metadata CRC record (metadata copied unchecked)")
+        good = None
+    else:
+        good = set(source_check.get("crc32", "").split())
+    for crc, pos, rec in metas:
+        if good is not None and crc not in good:
+            report.lost_records.append(f"metadata record {rec.name!r} at byte {pos:,} (fails "
+                                       "its CRC check)")
+            continue
+        _copy_record(w, "metadata", rec)
+        report.metadata.append(rec.name)
 
 
 def _check_data_crc(buf: Any, data_end_at: int, size: int, hints: LogReader | None,

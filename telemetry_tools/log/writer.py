@@ -39,9 +39,9 @@ MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "none")
 DEFAULT_CHUNK_SIZE = 1 << 20
 FRAMES_RECORD = "telemetry_tools.frames"
-# The last metadata record: the CRC of every metadata record before it, byte for byte. MCAP gives
-# metadata no CRC of its own (only the data-section CRC, which costs a read of the whole file),
-# and the frame rate, units and frame table live there.
+# The last metadata record: the CRC32 of each metadata record before it (whole record, as in the
+# file), in file order. MCAP gives metadata no CRC of its own (only the data-section CRC, which
+# costs a read of the whole file), and the frame rate, units and frame table live there.
 CHECK_RECORD = "telemetry_tools.check"
 MAX_SEQUENCE = (1 << 32) - 1  # MCAP message sequence is uint32
 
@@ -130,8 +130,7 @@ class LogWriter:
         self._queue: deque[Any] = deque()
         self._pos = 0
         self._crc = 0
-        self._meta_crc = 0
-        self._meta_records = 0
+        self._meta_crcs: list[str] = []
         self._finished = False
         self._aborted = False
         self._schemas: dict[str, int] = {}
@@ -233,8 +232,7 @@ class LogWriter:
 
         raw = self._emit_record(record, index)
         if name != CHECK_RECORD:
-            self._meta_crc = zlib.crc32(raw, self._meta_crc)
-            self._meta_records += 1
+            self._meta_crcs.append(f"{zlib.crc32(raw):08x}")
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
                        log_time: int = 0, create_time: int = 0) -> None:
@@ -530,8 +528,7 @@ class LogWriter:
                 "chunks": [[self._chunk_offsets[n], f0, f1, k] for n, f0, f1, k in c.chunks]},
                 separators=(",", ":"))
         self.add_metadata(FRAMES_RECORD, table)
-        self.add_metadata(CHECK_RECORD, {"metadata_crc32": f"{self._meta_crc:08x}",
-                                         "metadata_records": str(self._meta_records)})
+        self.add_metadata(CHECK_RECORD, {"crc32": " ".join(self._meta_crcs)})
         self._drain(wait=True)
         self._finished = True
         if self._pool is not None:
