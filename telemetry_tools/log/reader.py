@@ -31,7 +31,7 @@ import numpy as np
 
 from telemetry_tools.log import schemas as sch
 
-try:  # ISA-L's CRC32 (folded with carry-less multiplies) is ~10x zlib 1.2's: reads check every chunk
+try:  # ISA-L's CRC32 (carry-less multiply folding), ~25x zlib 1.2.13's: reads CRC every chunk
     from isal.isal_zlib import crc32
 except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same value
     from zlib import crc32
