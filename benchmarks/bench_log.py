@@ -104,8 +104,7 @@ def check_cost(path: Path, data: np.ndarray, reps: int = 9) -> float:
             out = scratch[:len(piece)]
             np.copyto(out, piece)  # untimed
             t = time.perf_counter()
-            with np.errstate(invalid="ignore", over="ignore"):
-                np.isfinite(np.add.reduce(out, axis=None))
+            np.isfinite(out).all()
             total += time.perf_counter() - t
         best = min(best, total)
     return best

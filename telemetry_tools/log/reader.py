@@ -737,23 +737,18 @@ class LogReader:
 
     def _check_finite(self, topic: str, ci: Any, out: np.ndarray, seq: np.ndarray) -> None:
         """Refuse NaN / inf in frame data: no statistic of ours survives one. One vectorised
-        pass (the sum of a row is finite unless the row holds NaN / inf or overflows)."""
-        if not self._checks:
+        pass over rows just copied (still in cache: ~20 us per MiB)."""
+        if not self._checks or out.size == 0 or np.isfinite(out).all():
             return
-        with np.errstate(invalid="ignore", over="ignore"):
-            if out.size == 0 or np.isfinite(np.add.reduce(out, axis=None)):
-                return
         bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
-        if bad.size == 0:
-            return  # only the float32 sum overflowed
         frame = int(seq[bad[0]])
         what = (f"frame {frame} of {topic} holds non-finite values (NaN or inf)"
-                + (f", {bad.size} frames from there in this chunk" if bad.size > 1 else ""))
+                + (f" ({bad.size} such frames in this chunk)" if bad.size > 1 else ""))
         if ci.chunk_start_offset in self.unchecked_chunks:
             # no CRC or checksum vouches for these bytes: damage is the likely cause
             raise self._damaged(f"{self._chunk_label(ci)}: {what} (the chunk has no CRC)",
                                 ci.chunk_start_offset)
-        raise LogError(f"{self.path.name}: {what}; its chunk passes its CRC check, so they were "
+        raise LogError(f"{self.path.name}: {what}; its chunk passes its checksum, so they were "
                        "written so: re-ingest the source without them")
 
     def _require_frames(self, topic: str) -> sch.Codec:
