@@ -10,7 +10,8 @@ Every figure is the best of 2 runs (the machine is shared; the first run warms c
 - ``read``: ``LogReader.read`` of every frame as every command reads them, verified (the CRC of
   each chunk unless the zstd / lz4 frame checksum was checked by the decompressor, frame data
   finite); ``unchecked``: the same read with those checks switched off (the naive baseline, what
-  the reader did before issue 8), and ``verify %`` the cost of the checks relative to it;
+  the reader did before issue 8), and ``verify %`` the cost of the checks relative to it (ratio
+  of the medians of 9 interleaved pairs; best times shown);
   ``checks ms``: those checks timed alone on buffers in memory (CRC of the chunks the reader
   CRCs, finite test of the data), and ``checks %`` that against ``unchecked`` (steadier than the
   difference of two read times on a loaded machine; target <= 10 %);
@@ -163,17 +164,20 @@ def table_for(n_pix: int, count: int, folder: Path) -> None:
         assert np.array_equal(data.reshape(x.shape).view(np.uint32), x.view(np.uint32))
         c = check_cost(path, data)
         del data
-        # interleaved pairs, best of 9 each: the machine is shared and the difference is small
-        r, u = float("inf"), float("inf")
-        for _ in range(9):
-            r = min(r, read_mcap(path, False)[0])
-            u = min(u, read_mcap(path, False, checks=False)[0])
+        # 9 interleaved pairs in alternating order: the machine is shared and the difference is
+        # small, so the overhead is taken from the medians (the best times are shown)
+        runs: dict[bool, list[float]] = {True: [], False: []}
+        for i in range(9):
+            for checks in ((True, False) if i % 2 else (False, True)):
+                runs[checks].append(read_mcap(path, False, checks=checks)[0])
+        r, u = min(runs[True]), min(runs[False])
+        over = statistics.median(runs[True]) / statistics.median(runs[False]) - 1
         rc = min(read_mcap(path, True)[0] for _ in range(2))
         s = seek_mcap(path, mid)
         mb = path.stat().st_size / 1e6
         print(f"{'mcap ' + comp:<10} {mb:>8,.1f} {mb / raw_mb:>6.2f} {w:>8.3f} "
               f"{raw_mb / w:>11,.0f} {r:>7.3f} {raw_mb / r:>10,.0f} {u:>12.3f} "
-              f"{100 * (r - u) / u:>8.0f}% {c * 1e3:>10.2f} {100 * c / u:>8.1f}% {rc:>11.3f} "
+              f"{100 * over:>8.0f}% {c * 1e3:>10.2f} {100 * c / u:>8.1f}% {rc:>11.3f} "
               f"{s * 1e3:>12.2f}")
         path.unlink()
     print(f"{'np.save':<10} {npy_mb:>8,.1f} {npy_mb / raw_mb:>6.2f} {w_np:>8.3f} "
