@@ -7,8 +7,13 @@ and copies the data rows into a preallocated array with a few strided copies. A 
 found through the chunk index and the per-chunk frame ranges the writer stores
 (``telemetry_tools.frames``); logs without that record are scanned chunk by chunk.
 
-Damage is reported as :class:`~telemetry_tools.log.errors.DamagedLog` naming what is broken
-(truncated file, summary CRC, a chunk that does not decompress or fails its CRC, ...).
+Everything read is verified (never a silent wrong number from a flipped bit): each chunk touched
+against its CRC (or, for zstd / lz4 frames carrying their own checksum, by the decompressor),
+the metadata records against the CRC the writer stores with them, each chunk's frames against
+the frame table, and frame data for NaN / inf. Damage is reported as
+:class:`~telemetry_tools.log.errors.DamagedLog` naming what is broken (truncated file, summary
+CRC, a chunk that does not decompress or fails its CRC, ...), in one line that says how to
+recover the rest.
 
 Why not ``mcap.reader.make_reader(f).iter_messages``: ``benchmarks/bench_log.py`` reads the same
 log into the same float32 array both ways (CPU s, best of 5; mcap 1.6.0, a shared 2-core machine
@@ -38,7 +43,6 @@ import io
 import json
 import os
 import struct
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,8 +51,13 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.log import schemas as sch
+
+try:  # ISA-L's CRC32 (carry-less multiply folding), ~25x zlib 1.2.13's: reads CRC every chunk
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same value
+    from zlib import crc32
 from telemetry_tools.log.errors import DamagedLog, LogError
-from telemetry_tools.log.writer import FRAMES_RECORD, MAGIC
+from telemetry_tools.log.writer import CHECK_RECORD, FRAMES_RECORD, MAGIC
 
 _FOOTER_LEN = 9 + 20
 _OP = {"header": 0x01, "footer": 0x02, "schema": 0x03, "channel": 0x04, "message": 0x05,
@@ -133,8 +142,37 @@ def parse_chunk(buf: bytes | memoryview, pos: int, limit: int | None = None) -> 
     return RawChunk(pos, 9 + length, start_t, end_t, usize, crc, comp, buf[p:end])
 
 
-def expand_chunk(chunk: RawChunk, validate_crc: bool) -> bytes:
-    """Decompressed records of a chunk; ValueError naming the problem if they cannot be had."""
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+_LZ4_MAGIC = b"\x04\x22\x4d\x18"
+
+
+def embedded_checksum(chunk: RawChunk) -> bool:
+    """Whether the compressed frame carries its own content checksum (zstd / lz4 frame flag),
+    which the decompressor checks: then the chunk CRC adds nothing but time."""
+    head = bytes(chunk.data[:5])
+    if len(head) < 5:
+        return False
+    if chunk.compression == "zstd":
+        return head[:4] == _ZSTD_MAGIC and bool(head[4] & 0x04)
+    if chunk.compression == "lz4":
+        return head[:4] == _LZ4_MAGIC and bool(head[4] & 0x04)
+    return False
+
+
+def chunk_checked(chunk: RawChunk) -> bool:
+    """Whether anything checks the chunk's bytes (its CRC, or the compressor's checksum)."""
+    return bool(chunk.crc) or embedded_checksum(chunk)
+
+
+def expand_chunk(chunk: RawChunk, validate_crc: bool = False, _skip_crc: bool = False
+                 ) -> bytes | memoryview:
+    """Decompressed records of a chunk, verified; ValueError naming the problem if they cannot be
+    had or fail their check.
+
+    The chunk CRC is always checked, except when the compressed frame carries a checksum of its
+    own that the decompressor has just checked (``validate_crc=True`` checks it then too).
+    Uncompressed chunks come back as a view of ``chunk.data`` (no copy).
+    """
     if chunk.compression == "zstd":
         import zstandard
 
@@ -151,10 +189,11 @@ def expand_chunk(chunk: RawChunk, validate_crc: bool) -> bytes:
         except RuntimeError as exc:
             raise ValueError(f"cannot be decompressed (lz4: {exc})") from None
     else:
-        data = bytes(chunk.data)
+        data = memoryview(chunk.data)
     if len(data) != chunk.uncompressed_size:
         raise ValueError(f"decompresses to {len(data)} bytes instead of {chunk.uncompressed_size}")
-    if validate_crc and chunk.crc and zlib.crc32(data) != chunk.crc:
+    if chunk.crc and not _skip_crc and (validate_crc or not embedded_checksum(chunk)) \
+            and crc32(data) != chunk.crc:
         raise ValueError("fails its CRC check")
     return data
 
@@ -198,10 +237,21 @@ def read_record(op: int, body: bytes | memoryview) -> Any:
     return rec
 
 
+def metadata_crc_mismatch(check: dict[str, str], crcs: list[str]) -> int | None:
+    """Index of the first metadata record whose CRC32 (hex) differs from the writer's list in
+    the ``telemetry_tools.check`` record, ``len(crcs)`` when the lists differ in length (or
+    the check record is damaged), None when all match."""
+    want = check.get("crc32", "").split()
+    for i, (a, b) in enumerate(zip(want, crcs, strict=False)):
+        if a != b:
+            return i
+    return None if len(want) == len(crcs) else len(crcs)
+
+
 def attachment_crc_ok(body: bytes | memoryview) -> bool:
     """Whether an attachment record body matches its own CRC (0 = not computed)."""
     (crc,) = struct.unpack_from("<I", body, len(body) - 4)
-    return crc == 0 or zlib.crc32(body[:-4]) == crc
+    return crc == 0 or crc32(body[:-4]) == crc
 
 
 def _gather(arr: np.ndarray, off: np.ndarray, n: int, dtype: str) -> np.ndarray:
@@ -296,8 +346,10 @@ class LogReader:
     path : path
         The ``.mcap`` file.
     validate_crcs : bool
-        Check every chunk read against its CRC (~10 % slower). Compressed chunks carry their own
-        checksum, so damage inside them is detected either way; :meth:`verify` checks everything.
+        Also check the CRC of compressed chunks whose frame carries its own checksum (which the
+        decompressor checks anyway). Every other chunk read is always checked against its CRC,
+        frame data is always checked to be finite, and each chunk's frames against the frame
+        table; :meth:`verify` checks every byte.
 
     Raises
     ------
@@ -307,9 +359,13 @@ class LogReader:
         The file cannot be opened or is not an MCAP log.
     """
 
+    #: False only in benchmarks/bench_log.py, to time the unchecked read it is compared with
+    _checks = True
+
     def __init__(self, path: str | os.PathLike[str], validate_crcs: bool = False) -> None:
         self.path = Path(path)
         self.validate_crcs = bool(validate_crcs)
+        self.unchecked_chunks: set[int] = set()  # offsets of chunks nothing checks (no CRC)
         self._attachments: dict[str, bytes] | None = None
         try:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
@@ -331,6 +387,7 @@ class LogReader:
         self = cls.__new__(cls)
         self.path = Path(path)
         self.validate_crcs = False
+        self.unchecked_chunks = set()
         try:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError:
@@ -344,7 +401,7 @@ class LogReader:
         try:
             self._load_metadata()
         except DamagedLog:
-            self.metadata, self._frame_table = {}, {}
+            self.metadata, self._frame_table, self.metadata_checked = {}, {}, False
         return self
 
     # ------------------------------------------------------------------ context
@@ -406,7 +463,7 @@ class LogReader:
             raise self._damaged(f"the footer at byte {footer_pos} points outside the file",
                                 footer_pos)
         summary = self._pread(summary_start, footer_pos - summary_start)
-        if summary_crc and zlib.crc32(footer[:25], zlib.crc32(summary)) != summary_crc:
+        if summary_crc and crc32(footer[:25], crc32(summary)) != summary_crc:
             raise self._damaged(f"the summary section (bytes {summary_start}-{footer_pos}) fails "
                                 "its CRC check", summary_start)
         self.summary_start = summary_start
@@ -443,6 +500,7 @@ class LogReader:
 
     def _load_metadata(self) -> None:
         self.metadata: dict[str, dict[str, str]] = {}
+        crcs: list[tuple[str, int, str]] = []  # (name, offset, CRC32) of each record in file order
         for mi in sorted(self.metadata_indexes, key=lambda m: m.offset):
             raw = self._pread(mi.offset, mi.length)
             try:
@@ -452,10 +510,27 @@ class LogReader:
                 if 9 + length != mi.length:
                     raise ValueError("length differs from its index")
                 rec = read_record(_OP["metadata"], memoryview(raw)[9:])
+                if rec.name != mi.name:  # the index sits in the summary, under its CRC
+                    raise ValueError(f"its name reads {rec.name!r}")
             except Exception as exc:
                 raise self._damaged(f"metadata record {mi.name!r} at byte {mi.offset} is "
                                     f"unreadable ({exc})", mi.offset) from None
+            if rec.name != CHECK_RECORD:
+                crcs.append((rec.name, mi.offset, f"{crc32(raw):08x}"))
             self.metadata.setdefault(rec.name, {}).update(rec.metadata)
+        check = self.metadata.pop(CHECK_RECORD, None)
+        #: whether the metadata records were checked against the writer's CRCs (older logs and
+        #: other writers' files have none)
+        self.metadata_checked = check is not None
+        if check is not None:
+            bad = metadata_crc_mismatch(check, [c for _, _, c in crcs])
+            if bad is not None and bad < len(crcs):
+                name, offset, _ = crcs[bad]
+                raise self._damaged(f"metadata record {name!r} at byte {offset} (frame rate, "
+                                    "units, frame table, ...) fails its CRC check", offset)
+            if bad is not None:
+                raise self._damaged(f"the {CHECK_RECORD} metadata record does not match the "
+                                    "metadata records")
         self._frame_table: dict[str, dict[str, Any]] = {}
         table = self.metadata.pop(FRAMES_RECORD, None)
         if table is not None:
@@ -578,12 +653,14 @@ class LogReader:
         validate = self.validate_crcs if validate is None else validate
         raw = self._pread(ci.chunk_start_offset, ci.chunk_length + ci.message_index_length)
         try:
-            chunk = parse_chunk(raw, 0, ci.chunk_length)
+            chunk = parse_chunk(memoryview(raw), 0, ci.chunk_length)
             if chunk.length != ci.chunk_length or chunk.uncompressed_size != ci.uncompressed_size:
                 raise ValueError("does not match its chunk index entry")
-            data = expand_chunk(chunk, validate)
+            data = expand_chunk(chunk, validate, _skip_crc=not self._checks)
         except ValueError as exc:
             raise self._damaged(f"{self._chunk_label(ci)} {exc}", ci.chunk_start_offset) from None
+        if not chunk_checked(chunk):
+            self.unchecked_chunks.add(ci.chunk_start_offset)
         return data, raw[ci.chunk_length:], ci.chunk_start_offset + ci.chunk_length
 
     def _message_offsets(self, ci: Any, cid: int, index_region: bytes, region_offset: int,
@@ -627,11 +704,14 @@ class LogReader:
                 if not ci.message_index_offsets or cid in ci.message_index_offsets]
 
     def _iter_chunk_messages(self, topic: str, start: int | None, stop: int | None
-                             ) -> Iterator[tuple[bytes, np.ndarray, np.ndarray, np.ndarray,
+                             ) -> Iterator[tuple[Any, bytes, np.ndarray, np.ndarray,
                                                  np.ndarray | None, np.ndarray]]:
-        """Per chunk: (records, frames, times, data starts or None, offsets) in [start, stop)."""
+        """Per chunk: (chunk index, records, frames, times, data starts or None, offsets) in
+        [start, stop). The frames of each chunk are checked against the frame table."""
         cid = self._cid[topic]
         codec = self._codecs[topic]
+        entry = self._frame_table.get(topic)
+        spans = {int(c[0]): c[1:] for c in entry["chunks"]} if entry is not None else {}
         for ci in self._chunks_for(topic, start, stop):
             data, region, region_off = self._read_chunk(ci)
             offs = self._message_offsets(ci, cid, region, region_off, data)
@@ -644,25 +724,53 @@ class LogReader:
                 order = np.argsort(seq, kind="stable")
                 seq, logt, offs = seq[order], logt[order], offs[order]
                 dstart = None if dstart is None else dstart[order]
+                if codec is not None and (np.diff(seq) == 0).any():
+                    # a message index entry (outside the chunk CRC) points at the wrong message
+                    raise self._damaged(f"{self._chunk_label(ci)}: {topic} holds frame "
+                                        f"{int(seq[np.flatnonzero(np.diff(seq) == 0)[0]])} twice",
+                                        ci.chunk_start_offset)
+            span = spans.get(ci.chunk_start_offset)
+            if span is not None and seq.size and list(span) != [int(seq[0]), int(seq[-1]),
+                                                                int(seq.size)]:
+                raise self._damaged(f"{self._chunk_label(ci)}: its {topic} frames do not match "
+                                    "the frame table", ci.chunk_start_offset)
             a = 0 if start is None else int(np.searchsorted(seq, start, "left"))
             b = seq.size if stop is None else int(np.searchsorted(seq, stop, "left"))
             if b > a:
-                yield (data, seq[a:b], logt[a:b], None if dstart is None else dstart[a:b],
+                yield (ci, data, seq[a:b], logt[a:b], None if dstart is None else dstart[a:b],
                        offs[a:b])
 
-    def _fill(self, topic: str, codec: sch.Codec, data: bytes, dstart: np.ndarray | None,
-              offs: np.ndarray, out: np.ndarray, seq: np.ndarray) -> None:
+    def _fill(self, topic: str, codec: sch.Codec, ci: Any, data: bytes,
+              dstart: np.ndarray | None, offs: np.ndarray, out: np.ndarray,
+              seq: np.ndarray) -> None:
         if dstart is not None:
             copy_rows(data, dstart, codec.nbytes, out.view(np.uint8).reshape(out.shape[0], -1))
+        else:
+            try:
+                rows, frames = _slow_rows(data, offs, codec)
+            except ValueError as exc:
+                raise self._damaged(f"{topic}: {exc}") from None
+            if any(f not in (-1, s) for f, s in zip(frames, seq.tolist(), strict=True)):
+                raise self._damaged(f"{topic}: payload frame counters differ from the message "
+                                    "sequence numbers")
+            out[:] = rows
+        self._check_finite(topic, ci, out, seq)
+
+    def _check_finite(self, topic: str, ci: Any, out: np.ndarray, seq: np.ndarray) -> None:
+        """Refuse NaN / inf in frame data: no statistic of ours survives one. One vectorised
+        pass over rows just copied (still in cache: ~20 us per MiB)."""
+        if not self._checks or out.size == 0 or np.isfinite(out).all():
             return
-        try:
-            rows, frames = _slow_rows(data, offs, codec)
-        except ValueError as exc:
-            raise self._damaged(f"{topic}: {exc}") from None
-        if any(f not in (-1, s) for f, s in zip(frames, seq.tolist(), strict=True)):
-            raise self._damaged(f"{topic}: payload frame counters differ from the message "
-                                "sequence numbers")
-        out[:] = rows
+        bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
+        frame = int(seq[bad[0]])
+        what = (f"frame {frame} of {topic} holds non-finite values (NaN or inf)"
+                + (f" ({bad.size} such frames in this chunk)" if bad.size > 1 else ""))
+        if ci.chunk_start_offset in self.unchecked_chunks:
+            # no CRC or checksum vouches for these bytes: damage is the likely cause
+            raise self._damaged(f"{self._chunk_label(ci)}: {what} (the chunk has no CRC)",
+                                ci.chunk_start_offset)
+        raise LogError(f"{self.path.name}: {what}; its chunk passes its checksum, so they were "
+                       "written so: re-ingest the source without them")
 
     def _require_frames(self, topic: str) -> sch.Codec:
         self._info(topic)
@@ -687,13 +795,13 @@ class LogReader:
         fbuf = np.empty(block, np.int64)
         tbuf = np.empty(block, np.int64)
         j = 0
-        for data, seq, logt, dstart, offs in self._iter_chunk_messages(topic, start, stop):
+        for ci, data, seq, logt, dstart, offs in self._iter_chunk_messages(topic, start, stop):
             i = 0
             while i < seq.size:
                 n = min(block - j, seq.size - i)
                 sl = slice(i, i + n)
-                self._fill(topic, codec, data, None if dstart is None else dstart[sl], offs[sl],
-                           buf[j:j + n], seq[sl])
+                self._fill(topic, codec, ci, data, None if dstart is None else dstart[sl],
+                           offs[sl], buf[j:j + n], seq[sl])
                 fbuf[j:j + n] = seq[sl]
                 tbuf[j:j + n] = logt[sl]
                 j += n
@@ -711,32 +819,63 @@ class LogReader:
         """All frames of ``topic`` in ``[start, stop)`` as one :class:`Block`."""
         codec = self._require_frames(topic)
         parts = list(self._iter_chunk_messages(topic, start, stop))
-        total = sum(p[1].size for p in parts)
+        total = sum(p[2].size for p in parts)
         out = np.empty((total, codec.length), np.float32)
         frames = np.empty(total, np.int64)
         times = np.empty(total, np.int64)
         j = 0
-        for data, seq, logt, dstart, offs in parts:
+        for ci, data, seq, logt, dstart, offs in parts:
             n = seq.size
-            self._fill(topic, codec, data, dstart, offs, out[j:j + n], seq)
+            self._fill(topic, codec, ci, data, dstart, offs, out[j:j + n], seq)
             frames[j:j + n] = seq
             times[j:j + n] = logt
             j += n
         return Block(frames, times, out)
 
     def _scan_frames(self, topic: str) -> np.ndarray:
-        parts = [seq for _, seq, _, _, _ in self._iter_chunk_messages(topic, None, None)]
+        parts = [seq for _, _, seq, _, _, _ in self._iter_chunk_messages(topic, None, None)]
         return np.concatenate(parts) if parts else np.empty(0, np.int64)
 
-    def gaps(self, topic: str) -> list[tuple[int, int]]:
-        """Missing frames of ``topic`` between its first and last frame: (first missing, count)."""
-        self._info(topic)
+    def gaps(self, topic: str, ends: bool = False) -> list[tuple[int, int]]:
+        """Missing frames of ``topic`` between its first and last frame: (first missing, count).
+
+        With ``ends``, also the frames missing after its last frame up to the end of the run
+        (see :meth:`run_range`): the last chunks of one channel lost, or a recording cut short.
+        Frames before its first are not counted: derived channels (POL commands) legitimately
+        start a lag later than the others.
+        """
+        info = self._info(topic)
         entry = self._frame_table.get(topic)
         if entry is not None:
-            return [(int(a), int(n)) for a, n in entry["gaps"]]
-        frames = self._scan_frames(topic)
-        d = np.diff(frames)
-        return [(int(frames[j]) + 1, int(d[j]) - 1) for j in np.flatnonzero(d > 1)]
+            inner = [(int(a), int(n)) for a, n in entry["gaps"]]
+        else:
+            frames = self._scan_frames(topic)
+            d = np.diff(frames)
+            inner = [(int(frames[j]) + 1, int(d[j]) - 1) for j in np.flatnonzero(d > 1)]
+        run = self.run_range() if ends and self._codecs.get(topic) is not None else None
+        if run is None:
+            return inner
+        lo, hi = run
+        if info.count == 0:
+            return [(lo, hi - lo + 1)]
+        tail = [(info.last_frame + 1, hi - info.last_frame)] if info.last_frame < hi else []
+        return inner + tail
+
+    def run_range(self) -> tuple[int, int] | None:
+        """First and last frame of the run: the frame channels share one frame counter, so the
+        run spans from the earliest first frame to the latest last frame of any of them, and at
+        least ``frames_expected`` frames (channel metadata, when the writer recorded it) from
+        its start. None for a log without frame channels."""
+        chans = [c for t, c in self.channels.items() if self._codecs.get(t) is not None]
+        seen = [c for c in chans if c.count]
+        if not seen:
+            return None
+        lo = min(c.first_frame for c in seen)
+        hi = max(c.last_frame for c in seen)
+        for c in chans:
+            if c.frames_expected:
+                hi = max(hi, lo + c.frames_expected - 1)
+        return lo, hi
 
     # ------------------------------------------------------------------ integrity
 
@@ -753,11 +892,15 @@ class LogReader:
                 if ci.message_index_offsets and cid not in ci.message_index_offsets:
                     continue
                 offs = self._message_offsets(ci, cid, region, region_off, data)
+                codec = self._codecs[topic]
                 try:
-                    seq, _, dstart = message_layout(data, offs, cid, self._codecs[topic])
+                    seq, _, dstart = message_layout(data, offs, cid, codec)
                 except ValueError as exc:
                     raise self._damaged(f"{self._chunk_label(ci)}: {exc}",
                                         ci.chunk_start_offset) from None
+                if codec is not None and seq.size:  # the frame data, finite (as a read checks)
+                    rows = np.empty((seq.size, codec.length), np.float32)
+                    self._fill(topic, codec, ci, data, dstart, offs, rows, seq)
                 entry = self._frame_table.get(topic)
                 if entry is not None and seq.size:
                     spans = [c for c in entry["chunks"] if c[0] == ci.chunk_start_offset]
@@ -783,7 +926,7 @@ class LogReader:
                 piece = self._f.read(min(left, 8 << 20))
                 if not piece:
                     raise self._damaged(f"truncated at byte {self.size}", self.size)
-                crc = zlib.crc32(piece, crc)
+                crc = crc32(piece, crc)
                 left -= len(piece)
             if crc != want:
                 raise self._damaged("a byte outside the chunks (a message index, metadata or "

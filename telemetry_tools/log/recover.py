@@ -14,6 +14,7 @@ from __future__ import annotations
 import mmap
 import os
 import struct
+import zlib
 from dataclasses import asdict, dataclass, field
 from typing import Any, BinaryIO
 
@@ -29,7 +30,7 @@ from telemetry_tools.log.reader import (
     read_record,
     walk_records,
 )
-from telemetry_tools.log.writer import FRAMES_RECORD, MAGIC, LogWriter
+from telemetry_tools.log.writer import CHECK_RECORD, FRAMES_RECORD, MAGIC, LogWriter
 
 _NAMES = {v: k for k, v in _OP.items()}
 _MAX_RECORD = 1 << 34  # 16 GiB: anything longer is a damaged length field
@@ -53,7 +54,8 @@ class TopicRecovery:
     first: int
     last: int
     expected: int | None
-    missing: list[tuple[int, int]]  # (first missing frame, count)
+    missing: list[tuple[int, int]]  # (first missing frame, count); (-1, count) for messages
+    unit: str = "frames"  # "messages" for another tool's channel (sequence is no frame counter)
 
     @property
     def lost(self) -> int:
@@ -100,6 +102,11 @@ class RecoveryReport:
             out.append(f"lost {rec}")
         for t in self.topics.values():
             exp = f" of {t.expected:,}" if t.expected is not None else ""
+            if t.unit == "messages":
+                out.append(f"{t.topic}: recovered {t.recovered:,}{exp} messages (not a frame "
+                           "channel: copied in file order)"
+                           + (f"; {t.lost:,} lost" if t.missing else ""))
+                continue
             line = f"{t.topic}: recovered {t.recovered:,}{exp} frames"
             if t.recovered:
                 line += f" ({t.first}-{t.last})"
@@ -238,6 +245,9 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     registered: dict[int, str] = {}
     rejected: set[int] = set()
     frames: dict[str, list[int]] = {}
+    frame_topics: set[str] = set()  # our frame channels (the others are copied as they come)
+    metas: list[tuple[str, int, Any]] = []  # (CRC32, offset, record) of each metadata record
+    source_check: dict[str, str] | None = None
     skipped_unknown = 0
     out_of_order = 0
     data_end_at: int | None = None
@@ -274,6 +284,8 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                           sc.data if sc else b"", ch.message_encoding, dict(ch.metadata))
         registered[cid] = ch.topic
         frames[ch.topic] = []
+        if w._channels[ch.topic].codec is not None:
+            frame_topics.add(ch.topic)
         return ch.topic
 
     pos = 8
@@ -350,7 +362,11 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                         skipped_unknown += 1
                         continue
                     got = frames[topic]
-                    if got and seq <= got[-1]:
+                    # Frame channels number their messages (sequence = frame counter): a
+                    # repeated or earlier number is a duplicate copy. Another tool's channel may
+                    # leave every sequence at 0 (MCAP allows it): its messages are told apart by
+                    # their position in the file, and all of them are kept in file order.
+                    if got and seq <= got[-1] and topic in frame_topics:
                         out_of_order += 1  # a duplicate or out-of-order copy: keep the first
                         continue
                     try:
@@ -369,9 +385,11 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                 (schemas if op == _OP["schema"] else channels)[rec.id] = rec
             elif op == _OP["metadata"]:
                 rec = read_record(op, body)
-                if rec.name != FRAMES_RECORD:
-                    _queue(writer, pending, "metadata", rec)
-                    report.metadata.append(rec.name)
+                if rec.name == CHECK_RECORD:
+                    source_check = rec.metadata
+                elif rec.name != FRAMES_RECORD:  # the new log writes its own frame table
+                    # copied at the end, once the source's CRC record has been met
+                    metas.append((f"{zlib.crc32(buf[pos:end]):08x}", pos, rec))
             elif op == _OP["attachment"]:
                 rec = read_record(op, body)
                 if not attachment_crc_ok(body):
@@ -404,6 +422,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     if data_end_at is not None:
         _check_data_crc(buf, data_end_at, size, hints, report)
     w = get_writer("zstd")
+    _copy_metadata(w, metas, source_check, hints, report)
     # channels defined but never seen in an intact chunk still belong in the new log
     for cid in sorted(set(channels) | set(fallback_channels)):
         register(w, cid)
@@ -412,7 +431,7 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
     if skipped_unknown:
         report.lost_records.append(f"{skipped_unknown} messages of channels whose definition "
                                    "was lost")
-    _summarise(report, hints, channels, fallback_channels, registered, frames)
+    _summarise(report, hints, channels, fallback_channels, registered, frames, frame_topics)
     w.add_metadata("telemetry_tools.recovery", {
         "source": os.path.basename(report.source), "source_size": str(size),
         "chunks_recovered": str(report.chunks_recovered),
@@ -420,6 +439,26 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
         "truncated_at": "" if report.truncated_at is None else str(report.truncated_at),
         "report": "; ".join(report.lines())})
     w.finish()
+
+
+def _copy_metadata(w: LogWriter, metas: list[tuple[str, int, Any]],
+                   source_check: dict[str, str] | None, hints: LogReader | None,
+                   report: RecoveryReport) -> None:
+    """Copy the source's metadata records that pass the CRCs its writer stored; drop (and
+    report) the others, so the new log's fresh CRCs never vouch for a damaged frame rate."""
+    if source_check is None:
+        if hints is not None and any(m.name == CHECK_RECORD for m in hints.metadata_indexes):
+            report.lost_records.append("the metadata CRC record (metadata copied unchecked)")
+        good = None
+    else:
+        good = set(source_check.get("crc32", "").split())
+    for crc, pos, rec in metas:
+        if good is not None and crc not in good:
+            report.lost_records.append(f"metadata record {rec.name!r} at byte {pos:,} (fails "
+                                       "its CRC check)")
+            continue
+        _copy_record(w, "metadata", rec)
+        report.metadata.append(rec.name)
 
 
 def _check_data_crc(buf: Any, data_end_at: int, size: int, hints: LogReader | None,
@@ -469,11 +508,24 @@ def _copy_record(w: LogWriter, kind: str, rec: Any) -> None:
 
 def _summarise(report: RecoveryReport, hints: LogReader | None, channels: dict,
                fallback_channels: dict, registered: dict[int, str],
-               frames: dict[str, list[int]]) -> None:
+               frames: dict[str, list[int]], frame_topics: set[str]) -> None:
     table = hints._frame_table if hints is not None else {}
     for cid, topic in sorted(registered.items()):
         ch = fallback_channels.get(cid) or channels.get(cid)
         got = np.asarray(frames.get(topic, []), np.int64)
+        if topic not in frame_topics:
+            # another tool's channel: its sequence numbers are no frame counter, so nothing
+            # can be said of missing messages except from the source's own statistics
+            n_src = None
+            if hints is not None and hints.statistics is not None:
+                n_src = hints.statistics.channel_message_counts.get(cid)
+            missing = [(-1, n_src - int(got.size))] if n_src and n_src > got.size else []
+            report.topics[topic] = TopicRecovery(
+                topic=topic, recovered=int(got.size),
+                first=int(got.min()) if got.size else -1,
+                last=int(got.max()) if got.size else -1, expected=n_src, missing=missing,
+                unit="messages")
+            continue
         entry = table.get(topic)
         expected = None
         lo = hi = None

@@ -39,6 +39,10 @@ MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "none")
 DEFAULT_CHUNK_SIZE = 1 << 20
 FRAMES_RECORD = "telemetry_tools.frames"
+# The last metadata record: the CRC32 of each metadata record before it (whole record, as in the
+# file), in file order. MCAP gives metadata no CRC of its own (only the data-section CRC, which
+# costs a read of the whole file), and the frame rate, units and frame table live there.
+CHECK_RECORD = "telemetry_tools.check"
 MAX_SEQUENCE = (1 << 32) - 1  # MCAP message sequence is uint32
 
 _OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
@@ -126,6 +130,7 @@ class LogWriter:
         self._queue: deque[Any] = deque()
         self._pos = 0
         self._crc = 0
+        self._meta_crcs: list[str] = []
         self._finished = False
         self._aborted = False
         self._schemas: dict[str, int] = {}
@@ -225,7 +230,9 @@ class LogWriter:
         def index(offset: int, length: int) -> None:
             self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
-        self._emit_record(record, index)
+        raw = self._emit_record(record, index)
+        if name != CHECK_RECORD:
+            self._meta_crcs.append(f"{zlib.crc32(raw):08x}")
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
                        log_time: int = 0, create_time: int = 0) -> None:
@@ -323,11 +330,18 @@ class LogWriter:
 
     def write_raw(self, topic: str, sequence: int, log_time: int, publish_time: int,
                   payload: bytes) -> None:
-        """Append one message whose payload is already encoded (recovery copies these)."""
+        """Append one message whose payload is already encoded (recovery copies these).
+
+        Frame channels keep the frame-counter rule (sequence increasing, times not decreasing);
+        other channels (another tool's) are copied in the order given: their sequence numbers
+        need not mean anything (MCAP allows them all to be 0) and their log times need not be
+        ordered.
+        """
         ch = self._channel(topic)
         if not 0 <= sequence <= MAX_SEQUENCE or log_time < 0 or publish_time < 0:
             raise ValueError("sequence or times out of range")
-        self._check_order(ch, np.array([sequence]), np.array([log_time]))
+        if ch.codec is not None:
+            self._check_order(ch, np.array([sequence]), np.array([log_time]))
         buf = self._buf
         off = len(buf)
         buf += _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(payload), ch.id, sequence, log_time,
@@ -337,7 +351,7 @@ class LogWriter:
         times.append(log_time)
         offs.append(off)
         rng = self._idx[ch.id][2]
-        rng[1] = sequence
+        rng[0], rng[1] = min(rng[0], sequence), max(rng[1], sequence)
         rng[2] = len(offs)
         self._update_stats(ch, [sequence], [log_time])
         if len(buf) >= self.chunk_size:
@@ -371,6 +385,16 @@ class LogWriter:
 
     def _update_stats(self, ch: _Channel, fl: list[int], tl: list[int]) -> None:
         f0 = fl[0]
+        if ch.codec is None:  # another tool's channel: sequence numbers are no frame counter
+            ch.first = f0 if ch.first < 0 else min(ch.first, min(fl))
+            ch.last = max(ch.last, max(fl))
+            ch.last_time = max(ch.last_time, max(tl))
+            ch.count += len(fl)
+            self._message_count += len(fl)
+            self._msg_start = min(tl) if self._msg_start is None else min(self._msg_start,
+                                                                          min(tl))
+            self._msg_end = max(self._msg_end, max(tl))
+            return
         if ch.last >= 0 and f0 > ch.last + 1:
             ch.gaps.append([ch.last + 1, f0 - ch.last - 1])
         if len(fl) > 1:
@@ -413,13 +437,15 @@ class LogWriter:
             self._queue.append(("chunk", None, (number, data, idx, start, end)))
         self._drain()
 
-    def _emit_record(self, record: Any, on_write: Any = None) -> None:
+    def _emit_record(self, record: Any, on_write: Any = None) -> bytes:
         from mcap.data_stream import RecordBuilder
 
         rb = RecordBuilder()
         record.write(rb)
-        self._queue.append(("raw", rb.end(), on_write))
+        raw = rb.end()
+        self._queue.append(("raw", raw, on_write))
         self._drain()
+        return raw
 
     def _drain(self, wait: bool = False) -> None:
         q = self._queue
@@ -502,6 +528,7 @@ class LogWriter:
                 "chunks": [[self._chunk_offsets[n], f0, f1, k] for n, f0, f1, k in c.chunks]},
                 separators=(",", ":"))
         self.add_metadata(FRAMES_RECORD, table)
+        self.add_metadata(CHECK_RECORD, {"crc32": " ".join(self._meta_crcs)})
         self._drain(wait=True)
         self._finished = True
         if self._pool is not None:
