@@ -98,7 +98,8 @@ def split(total: int, l: int, n: int, lag: int, start: int | None = None,  # noq
 
 @dataclass
 class Telemetry:
-    """A stream loaded for replay: valid points only, in the log's units (nm)."""
+    """A stream loaded for replay: valid points only, in the log's units (nm unless the log
+    says otherwise, e.g. V or counts; every score is then in those units)."""
 
     X: np.ndarray  # (T, m) float32
     frames: np.ndarray  # (T,) int64 frame numbers
@@ -220,7 +221,9 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
         raise TTError(f"--space modal needs DM vectors with an influence_functions.npy "
                       f"attachment of as many actuators; {channel} of {reader.path} is not one")
     return Telemetry(X=X, frames=frames, times_ns=times, mask=mask, rate=rate,
-                     units=tt_meta.get("units", "nm"), channel=channel, path=str(reader.path),
+                     # the channel's own unit first (an AOT log's slopes and commands differ)
+                     units=info.units or tt_meta.get("units") or "nm", channel=channel,
+                     path=str(reader.path),
                      metadata=meta, rms_fn=rms_fn, space=kind, map_fn=map_fn)
 
 
@@ -448,6 +451,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     spectrum = getattr(model, "spectrum_", None)
     params = {
         "log": tel.path, "channel": tel.channel, "units": tel.units, "rate_hz": tel.rate,
+        "rms_units": tel.units,  # the unit of every *_rms_nm value (named for the usual case)
         "l": l, "n": n, "alpha": alpha if isinstance(alpha, str) else float(alpha), "lag": lag,
         "target": target, "start": sp.start, "eval": sp.eval, "gain": gain, "leak": leak,
         "_frames": tel.frames, "space": tel.space,
@@ -512,7 +516,8 @@ def format_table(res: ReplayResult) -> str:
     ]
     if p.get("space") in ("actuator", "modal"):
         lat = p.get("pol_latency_frames")
-        lines.append(f"DM vectors in {p['space']} space, scored in nm on the pupil through the "
+        lines.append(f"DM vectors in {p['space']} space, scored in {p['units']} on the pupil "
+                     "through the "
                      "influence functions"
                      + (f"; POL latency {lat:.3f} frames (estimated from the slopes and commands)"
                         if lat is not None else ""))
@@ -521,7 +526,8 @@ def format_table(res: ReplayResult) -> str:
                      f" {p['units']}², effective rank {info['rank']} of m·n = {info['mn']}")
     names = list(res.controllers)
     base = [b for b in ("no_prediction", "integrator") if b in res.controllers]
-    head = f"{'controller':<30}{'median nm':>11}{'mean nm':>10}{'p90 nm':>10}"
+    u = p["units"]
+    head = f"{'controller':<30}{'median ' + u:>11}{'mean ' + u:>10}{'p90 ' + u:>10}"
     head += "".join(f"{'gain vs ' + ('hold' if b == 'no_prediction' else 'integ.'):>16}"
                     for b in base)
     lines += ["", head, "-" * len(head)]

@@ -283,6 +283,7 @@ def test_unknown_optimum_uses_best_sampled():
     ({"steps": 0}, "--steps"), ({"steps": -3}, "--steps"), ({"temp": 0.0}, "--temp"),
     ({"temp": -1.0}, "--temp"), ({"temp": float("nan")}, "--temp"),
     ({"step_size": 0}, "--step-size"), ({"runs": 0}, "--runs"),
+    ({"seed": -1}, "--seed"),  # numpy's default_rng raised a ValueError (a traceback)
 ])
 def test_bad_parameters_are_one_line_errors(kw, msg):
     with pytest.raises(TTError) as e:

@@ -111,6 +111,13 @@ def _write_arrays(d: Path) -> None:
         f["b"] = np.zeros((4, 3))
     np.savez(d / "two.npz", a=np.zeros((4, 3)), b=np.zeros((4, 3)))
     (d / "folder.npy").mkdir()
+    (d / "folder.toml").mkdir()
+    with h5py.File(d / "rate_word.h5", "w") as f:
+        f["x"] = np.ones((20, 8, 8), np.float32)
+        f["x"].attrs["rate_hz"] = "fast"
+    hdr = fits.Header()
+    hdr["RATE_HZ"] = "unknown"
+    fits.writeto(d / "rate_word.fits", np.ones((20, 8, 8), np.float32), hdr)
     (d / "text.txt").write_text("hello")
     np.save(d / "ok.npy", rng.standard_normal((20, 8, 8)).astype(np.float32))
     np.save(d / "mask_bad_shape.npy", np.ones((7, 7), bool))
@@ -128,6 +135,15 @@ def _write_arrays(d: Path) -> None:
         "bad_toml.toml": "n_pix = = 3\n",
         "no_layers.toml": 'name = "x"\nframes = 10\n',
         "bad_type.toml": small_toml(extra='diameter = "ten"'),
+        "tiny_r0.toml": small_toml(layer="r0 = 1e-300\nspeed = 10.0\n"),
+        "tiny_total_r0.toml": small_toml(extra="r0 = 1e-300", layer="weight = 1.0\n"),
+        "fast.toml": small_toml(layer="r0 = 0.1\nspeed = 1e30\n"),
+        "slow_rate.toml": small_toml(extra="rate = 1e-300"),
+        "fast_rate.toml": small_toml(extra="rate = 1e308"),
+        # 200 000² pixels: ~60 TB of working memory (was a MemoryError)
+        "huge_pixels.toml": small_toml(n_pix=200_000, frames=10),
+        # 1e12 frames of 256² float32 maps: ~260 PB on disk (was a run until the disk filled)
+        "huge_frames.toml": small_toml(n_pix=256, frames=10**12),
     }
     for name, text in scen.items():
         (d / name).write_text(text)
@@ -176,6 +192,27 @@ BAD_INPUT = [
     (["folder.npy", "--rate", "1000"], ["folder"]),
     (["missing.npy", "--rate", "1000"], ["missing.npy", "does not exist"]),
     (["text.txt"], ["cannot tell what", "text.txt"]),
+    # issue 8: these were tracebacks (or ran on with a wrong result)
+    (["folder.toml"], ["folder.toml", "is a directory"]),
+    (["tiny_r0.toml"], ["[[layers]] #1", "layer r0", "between 0.0001 and 1000 m", "1e-300"]),
+    (["tiny_total_r0.toml"], ["r0", "between 0.0001 and 1000 m", "1e-300"]),
+    (["fast.toml"], ["[[layers]] #1", "layer speed", "<= 1000 m/s", "1e+30"]),
+    (["slow_rate.toml"], ["rate", "between 1e-06 and 1e+09", "1e-300"]),
+    (["fast_rate.toml"], ["rate", "between 1e-06 and 1e+09", "1e+308"]),
+    (["huge_pixels.toml"], ["n_pix = 200000", "TB of memory", "available", "lower n_pix"]),
+    (["huge_frames.toml"], ["needs at least", "1,000,000,000,000 frames × 256² pixels × 4 bytes",
+                            "free on", "-o"]),
+    (["ok.npy", "--rate", "1e-300"], ["--rate", "between 1e-06 and 1e+09", "1e-300"]),
+    (["ok.npy", "--rate", "1e308"], ["--rate", "between 1e-06 and 1e+09", "1e+308"]),
+    (["rate_word.h5"], ["rate_hz of", "rate_word.h5", "'fast'", "not a number", "--rate"]),
+    (["rate_word.fits"], ["RATE_HZ of", "rate_word.fits", "'unknown'", "--rate"]),
+    (["ok.npy", "--rate", "1000", "--units", "furlongs"],
+     ["unknown units 'furlongs'", "accepted: nm, um", "rad@", "counts", "adu", "V"]),
+    (["ok.npy", "--rate", "1000", "--units", "rad"], ["rad need a wavelength", "rad@1650nm"]),
+    (["ok.npy", "--rate", "1000", "--units", "rad@-3nm"], ["wavelength", "positive"]),
+    (["ok.npy", "--rate", "1000", "--units", "V", "--wavelength", "1650"],
+     ["--wavelength", "rad only"]),
+    (["unknown_top.toml", "--units", "um"], ["--units", "array files only"]),
 ]
 
 
@@ -436,8 +473,11 @@ def test_fits_cube_round_trip_with_rate_and_units_from_the_header(tmp_path, caps
     code, _, err = tt(capsys, "ingest", src, "-o", log, "-q")
     assert code == 0, err
     block, meta, ch = read_frames(log)
-    _assert_bit_exact(block, a)
-    assert float(meta["telemetry_tools"]["rate_hz"]) == 1500.0 and ch.units == "um"
+    # BUNIT um is a length: converted to nm at ingest, and the log says from what
+    _assert_bit_exact(block, (a * np.float64(1000.0)).astype(np.float32))
+    assert float(meta["telemetry_tools"]["rate_hz"]) == 1500.0 and ch.units == "nm"
+    assert meta["telemetry_tools"]["units_converted_from"].startswith("um (")
+    assert float(meta["telemetry_tools"]["units_scale_to_nm"]) == 1000.0
     # a named HDU, with the rate given on the command line
     code, _, err = tt(capsys, "ingest", f"{src}:SECOND", "--rate", "10", "-o",
                       tmp_path / "second.mcap", "-q")
@@ -462,16 +502,123 @@ def test_hdf5_dataset_with_rate_units_and_mask(tmp_path, capsys):
         f["/pupil"] = own_mask.astype(np.uint8)
     log = tmp_path / "h5.mcap"
     code, _, err = tt(capsys, "ingest", f"{src}:/wfs/opd", "--rate", "1000", "--units", "rad",
-                      "--mask", f"{tmp_path / 'pupil.h5'}:/pupil", "-o", log, "-q")
+                      "--wavelength", "1650", "--mask", f"{tmp_path / 'pupil.h5'}:/pupil", "-o",
+                      log, "-q")
     assert code == 0, err
     block, meta, ch = read_frames(log)
-    _assert_bit_exact(block, a.astype(np.float32))
-    assert ch.units == "rad" and meta["telemetry_tools"]["units"] == "rad"
+    # phase in rad at 1650 nm becomes OPD in nm: x λ / 2π
+    _assert_bit_exact(block, (a.astype(np.float32) * np.float64(1650 / (2 * np.pi))).astype(
+        np.float32))
+    assert ch.units == "nm" and meta["telemetry_tools"]["units"] == "nm"
+    assert "rad of phase at 1650 nm" in meta["telemetry_tools"]["units_converted_from"]
+    assert float(meta["telemetry_tools"]["wavelength_nm"]) == 1650.0
     assert meta["telemetry_tools"]["source_file"] == "run.h5:/wfs/opd"
     with LogReader(log) as r:
         got = r.array_attachment("pupil_mask.npy")
     assert got.dtype == bool
     np.testing.assert_array_equal(got, own_mask)
+
+
+def test_scaled_uint16_fits_cube_is_read_with_its_bscale_bzero(tmp_path, capsys):
+    """Standard unsigned 16-bit FITS (int16 on disk, BZERO = 32768) and a BSCALE cube were
+    refused with astropy's "Set memmap=False"; they are read as the values they stand for."""
+    from astropy.io import fits
+
+    rng = np.random.default_rng(8)
+    counts = rng.integers(0, 65536, size=(300, 6, 6), dtype=np.uint16)  # both halves of int16
+    src = tmp_path / "camera.fits"
+    fits.writeto(src, counts)
+    hdr = fits.getheader(src)
+    assert hdr["BITPIX"] == 16 and hdr["BZERO"] == 32768  # astropy stores uint16 this way
+    log = tmp_path / "camera.mcap"
+    code, _, err = tt(capsys, "ingest", src, "--rate", "500", "--units", "counts", "-o", log,
+                      "-q")
+    assert code == 0, err
+    block, meta, ch = read_frames(log)
+    _assert_bit_exact(block, counts.astype(np.float32))
+    assert meta["telemetry_tools"]["source_dtype"] == "uint16" and ch.units == "counts"
+    # BSCALE / BZERO on int16 data: physical = BZERO + BSCALE × stored
+    raw = rng.integers(-1000, 1000, size=(40, 5, 5), dtype=np.int16)
+    hdu = fits.PrimaryHDU(raw)
+    hdu.header["BSCALE"], hdu.header["BZERO"] = 0.25, 10.0
+    hdu.writeto(tmp_path / "scaled.fits", output_verify="silentfix")
+    code, _, err = tt(capsys, "ingest", tmp_path / "scaled.fits", "--rate", "500", "-o",
+                      tmp_path / "scaled.mcap", "-q")
+    assert code == 0, err
+    block, _, _ = read_frames(tmp_path / "scaled.mcap")
+    _assert_bit_exact(block, (raw * 0.25 + 10.0).astype(np.float32))
+
+
+@pytest.mark.parametrize("stored", ["1000", b"1000", "1000 Hz", np.bytes_(b"1000")])
+def test_a_frame_rate_stored_as_text_is_parsed(tmp_path, capsys, stored):
+    import h5py
+
+    src = tmp_path / "r.h5"
+    with h5py.File(src, "w") as f:
+        f["x"] = np.ones((30, 4), np.float32)
+        f["x"].attrs["rate_hz"] = stored
+    code, _, err = tt(capsys, "ingest", src, "-o", tmp_path / "r.mcap", "-q")
+    assert code == 0, err
+    block, meta, _ = read_frames(tmp_path / "r.mcap", "/pol/commands")
+    assert float(meta["telemetry_tools"]["rate_hz"]) == 1000.0
+    np.testing.assert_array_equal(block.times_ns, np.arange(30) * 1_000_000)
+
+
+def test_units_convert_to_nm_or_label_every_output(tmp_path, capsys):
+    """Lengths and phase become nm (the same replay numbers as the nm file); V stays V and the
+    replay table, JSON, grid table and info say V instead of nm."""
+    a, _ = _maps(k=900, ny=6, nx=6, seed=9)
+    a = (a / 1000.0).astype(np.float32)                    # the same OPD in um
+    np.save(tmp_path / "um.npy", a)
+    np.save(tmp_path / "nm.npy", (a * np.float64(1000.0)).astype(np.float32))
+    for name, units in (("um", "um"), ("nm", "nm"), ("v", "V")):
+        src = tmp_path / ("nm.npy" if name == "nm" else "um.npy")
+        code, _, err = tt(capsys, "ingest", src, "--rate", "1000", "--units", units, "-o",
+                          tmp_path / f"{name}.mcap", "-q")
+        assert code == 0, err
+    b_um, m_um, _ = read_frames(tmp_path / "um.mcap")
+    b_nm, _, _ = read_frames(tmp_path / "nm.mcap")
+    np.testing.assert_array_equal(b_um.data, b_nm.data)   # converted at ingest, recorded
+    assert m_um["telemetry_tools"]["units"] == "nm"
+    assert m_um["telemetry_tools"]["units_converted_from"] == "um (um of optical path)"
+    code, out, _ = tt(capsys, "info", tmp_path / "um.mcap")
+    assert "units nm (converted from um" in out
+    code, out, _ = tt(capsys, "info", tmp_path / "v.mcap")
+    assert "units V" in out
+    replay = ["--l", "300", "--n", "1", "--eval", "200", "--alpha", "1e-6rel", "--rrd", "", "-q"]
+    code, out, err = tt(capsys, "replay", tmp_path / "v.mcap", *replay)
+    assert code == 0, err
+    head = next(ln for ln in out.splitlines() if ln.startswith("controller"))
+    assert "median V" in head and "mean V" in head and "p90 V" in head and " nm" not in head
+    code, out, err = tt(capsys, "replay", tmp_path / "v.mcap", *replay, "--json")
+    assert code == 0, err
+    j = json.loads(out)
+    assert j["units"] == "V" and j["rms_units"] == "V"
+    code, out, err = tt(capsys, "grid", tmp_path / "v.mcap", "--l", "200,300", "--n", "1",
+                        "--eval", "200", "--alpha", "1", "-o", tmp_path / "g", "--png", "",
+                        "--rrd", "", "-q")
+    assert code == 0, err
+    assert "median residual RMS (V)" in out and "alpha = 1 V²" in out
+    assert " nm" not in out.split("optimum:")[1].splitlines()[0]
+
+
+def test_a_log_that_records_its_own_units_is_labelled_with_them(tmp_path, capsys):
+    """A file (or an AOT log) whose values are in V: no --units, the label follows the file."""
+    import h5py
+
+    a, _ = _maps(k=700, ny=6, nx=6, seed=2)
+    with h5py.File(tmp_path / "volts.h5", "w") as f:
+        f["x"] = a
+        f["x"].attrs["units"] = "V"
+        f["x"].attrs["rate_hz"] = 1000.0
+    code, _, err = tt(capsys, "ingest", tmp_path / "volts.h5", "-o", tmp_path / "v.mcap", "-q")
+    assert code == 0, err
+    _, meta, ch = read_frames(tmp_path / "v.mcap")
+    assert ch.units == "V" and meta["telemetry_tools"]["units"] == "V"
+    code, out, err = tt(capsys, "replay", tmp_path / "v.mcap", "--l", "300", "--n", "1",
+                        "--eval", "200", "--rrd", "", "-q")
+    assert code == 0, err
+    assert "median V" in out and "median nm" not in out
 
 
 @settings(max_examples=12, deadline=None,

@@ -172,6 +172,7 @@ def test_anneal_on_the_log_builds_each_cell_once(log_path, tmp_path, capsys):
     (["anneal", "{log}", "--temp", "0"], "--temp"),
     (["anneal", "{log}", "--temp", "-5"], "--temp"),
     (["anneal", "{log}", "--step-size", "0"], "--step-size"),
+    (["anneal", "{log}", "--l", "600:1800:3", "--n", "1:3", "--seed", "-1"], "--seed must be"),
     (["anneal", "{log}", "--l", "600:1800:3", "--n", "1:3", "--start-cell", "700,2"],
      "not on the grid"),
     (["anneal", "--grid", "{missing}"], "does not exist"),

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from telemetry_tools.search.anneal import check_anneal_params
 
     check_anneal_params(steps=args.steps, temp=args.temp, step_size=args.step_size,
-                        runs=args.runs)
+                        runs=args.runs, seed=args.seed)
     if not (np.isfinite(args.tol) and args.tol >= 0):
         raise TTError(f"--tol must be >= 0 nm (got {args.tol})")
     names = {"walk_csv": "_walk.csv", "walk_parquet": "_walk.parquet", "png": "_walk.png",

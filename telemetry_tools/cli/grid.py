@@ -141,7 +141,8 @@ def format_grid(result: Any) -> str:
     p = result.params
     lines = [f"EOF grid on {p.get('log', '?')} {p.get('channel', '')}: m = {p.get('points', '?')} "
              f"points, lag {p.get('lag')}, start {p.get('start')}, {p.get('eval')} evaluation "
-             "frames per cell", "median residual RMS (nm), piston removed"]
+             "frames per cell",
+             f"median residual RMS ({p.get('units') or 'nm'}), piston removed"]
     for k, a in enumerate(space.alpha):
         lines.append("")
         lines.append(f"alpha = {a:g} {p.get('units', 'nm')}²" if p.get("units") else
@@ -156,7 +157,7 @@ def format_grid(result: Any) -> str:
                          + f"  | {hold[i, 0, k]:>8.3f}")
     o = result.optimum
     lines += ["", f"optimum: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: median "
-              f"{o['median_nm']:.4g} nm (mean {o['mean_nm']:.4g}, p90 {o['p90_nm']:.4g})",
+              f"{o['median_nm']:.4g} {p.get('units') or 'nm'} (mean {o['mean_nm']:.4g}, p90 {o['p90_nm']:.4g})",
               f"{space.size} cells in {result.seconds:.1f} s (hold = no prediction on the same "
              "evaluation frames)"]
     lines += [f"warning: {w}" for w in p.get("warnings", [])]
@@ -202,7 +203,7 @@ def write_grid_outputs(result: Any, outs: dict[str, Path], force: bool,
     if "png" in outs:
         from telemetry_tools.sinks.figures import grid_heatmap_png
 
-        title = f"EOF median residual RMS (nm): {Path(str(params.get('log', ''))).name}"
+        title = f"EOF median residual RMS ({params.get('units') or 'nm'}): {Path(str(params.get('log', ''))).name}"
         grid_heatmap_png(result, outs["png"], force, title=title)
     if "rrd" in outs:
         from telemetry_tools.sinks.rerun import rrd_recording

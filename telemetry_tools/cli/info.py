@@ -44,8 +44,8 @@ def describe(reader: Any) -> dict[str, Any]:
     compression = sorted({ci.compression or "none" for ci in reader.chunk_indexes})
     provenance = {k: tt[k] for k in ("source", "source_file", "source_sha256", "seed",
                                      "created_by", "schema_version") if tt.get(k)}
-    params = {k: tt[k] for k in ("rate_hz", "units", "wavelength_nm", "diameter_m", "lag_frames",
-                                 "n_pix", "obstruction") if tt.get(k)}
+    params = {k: tt[k] for k in ("rate_hz", "units", "units_converted_from", "wavelength_nm",
+                                 "diameter_m", "lag_frames", "n_pix", "obstruction") if tt.get(k)}
     frames = max((c["frames"] for c in channels.values()), default=0)
     durations = [c["duration_s"] for c in channels.values() if c["duration_s"]]
     return {
@@ -79,9 +79,10 @@ def format_info(d: dict[str, Any], verified: bool | None) -> str:
                  f"({'/'.join(d['compression']) or 'empty'}); {check}")
     rate = f"{d['rate_hz']:g} Hz" if d["rate_hz"] else "unknown"
     dur = f"{d['duration_s']:.3f} s" if d["duration_s"] else "-"
-    lines.append(f"  frames {d['frames']:,}   rate {rate}   duration {dur}   units "
-                 f"{d['units'] or '-'}")
     p = d["parameters"]
+    conv = f" (converted from {p['units_converted_from']})" if p.get("units_converted_from") else ""
+    lines.append(f"  frames {d['frames']:,}   rate {rate}   duration {dur}   units "
+                 f"{d['units'] or '-'}{conv}")
     extra = [f"{label} {p[k]}{unit}" for k, label, unit in (
         ("lag_frames", "lag", " frames"), ("diameter_m", "D", " m"), ("n_pix", "pupil", " px"),
         ("obstruction", "obstruction", ""), ("wavelength_nm", "wavelength", " nm")) if k in p]

@@ -30,7 +30,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", type=float, default=None,
                    help="array files: frame rate in Hz (frames per second)")
     p.add_argument("--units", default=None,
-                   help="array files: units of the values (default nm of OPD)")
+                   help="array files: units of the values (default: the file's, else nm of "
+                   "OPD). nm, um (µm), mm, m and rad@WAVELENGTH (e.g. rad@1650nm) are converted "
+                   "to nm; counts, adu and V are kept and label every output")
+    p.add_argument("--wavelength", type=float, default=None, metavar="NM",
+                   help="array files: wavelength in nm of values given in rad (--units rad)")
     p.add_argument("--mask", default=None,
                    help="array files: pupil mask (ny, nx) as .npy/.npz/.fits/.h5:PATH (default: "
                    "the pixels that are non-zero in some frame)")
@@ -50,6 +54,8 @@ def _source_kind(source: Path) -> str:
     path, _member = split_spec(source)
     name = path.name.lower()
     if name.endswith(".toml"):
+        if path.is_dir():
+            raise TTError(f"{path} is a directory, not a scenario file; give a scenario .toml")
         if not path.exists():
             raise TTError(f"scenario {path} does not exist")
         return "scenario"
@@ -78,7 +84,8 @@ def _scenario_type(path: Path) -> str:
     return scenario_type(path)
 
 
-def _ingest_scenario(path: Path, writer: Any, quiet: bool) -> dict[str, str]:
+def _ingest_scenario(path: Path, writer: Any, quiet: bool, out: Path,
+                     compression: str) -> dict[str, str]:
     """Simulate a frozen-flow scenario into ``writer``; returns the metadata written."""
     import hashlib
 
@@ -90,7 +97,8 @@ def _ingest_scenario(path: Path, writer: Any, quiet: bool) -> dict[str, str]:
     from telemetry_tools.sources import pupil, simulate
 
     text = path.read_text(encoding="utf-8")
-    sc = simulate.load_scenario(path)
+    sc = simulate.load_scenario(path)  # (refuses a scenario that cannot fit in memory)
+    simulate.check_disk(sc, out.parent if str(out.parent) else ".", compression)
     meta = {str(k): str(v) for k, v in simulate.scenario_metadata(sc).items()}
     n_pix, rate, frames = int(sc.n_pix), float(sc.rate), int(sc.frames)
     meta.setdefault("schema_version", schema_version())
@@ -108,7 +116,7 @@ def _ingest_scenario(path: Path, writer: Any, quiet: bool) -> dict[str, str]:
     dt = 1e9 / rate
     done = 0
     with Progress(frames, f"simulate {path.name}", quiet=quiet) as bar:
-        for block in simulate.simulate(sc):
+        for block in simulate.simulate(sc, block=simulate.block_frames(n_pix)):
             k = block.shape[0]
             fr = np.arange(done, done + k, dtype=np.int64)
             writer.write("/wfs/phase", fr, np.round(fr * dt).astype(np.int64), block)
@@ -122,10 +130,13 @@ def run(args: argparse.Namespace) -> int:
     from telemetry_tools.fileio import check_output
     from telemetry_tools.log.writer import write_log
     from telemetry_tools.progress import Progress
+    from telemetry_tools.quantities import check_rate_hz, parse_units
 
     t0 = time.perf_counter()
-    if args.rate is not None and not args.rate > 0:
-        raise TTError(f"--rate must be a positive number of frames per second (got {args.rate:g})")
+    if args.rate is not None:
+        check_rate_hz(args.rate, "--rate")
+    if args.units is not None or args.wavelength is not None:  # before any work
+        parse_units(args.units if args.units is not None else "nm", args.wavelength)
     out = check_output(args.output, args.force)  # fail before the work, not after it
     if args.source is None:
         from telemetry_tools.sources import simulate
@@ -135,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         source = Path(args.source)
         kind = _source_kind(source)
-    array_opts = [o for o in ("rate", "units", "mask", "topic") if getattr(args, o) is not None]
+    array_opts = [o for o in ("rate", "units", "wavelength", "mask", "topic")
+                  if getattr(args, o) is not None]
     if kind != "array" and array_opts:
         raise TTError(f"--{array_opts[0]} applies to array files only; a {kind} source records "
                       "its own")
@@ -151,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
                 # a bool asks the source for its own bar (quiet when True)
                 meta = bench.ingest_bench(source, writer, bool(args.quiet))
             else:
-                meta = _ingest_scenario(source, writer, args.quiet)
+                meta = _ingest_scenario(source, writer, args.quiet, out, args.compression)
         elif kind == "aot":
             from telemetry_tools.sources import aot
 
@@ -163,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
                 total = src.n_frames
             with Progress(total, f"import {source.name}", quiet=args.quiet) as bar:
                 meta = ingest_array(source, writer, rate_hz=args.rate, units=args.units,
-                                    mask=args.mask, topic=args.topic, progress=bar)
+                                    mask=args.mask, topic=args.topic, progress=bar,
+                                    wavelength_nm=args.wavelength)
         counts = writer.frames_written
     size = out.stat().st_size
     seconds = time.perf_counter() - t0

@@ -39,8 +39,12 @@ CONVERGENCE_STEPS = (1, 2, 5, 10, 20, 50, 100, 200, 400)
 
 
 def check_anneal_params(steps: int | None = None, temp: float | None = None,
-                        step_size: int | None = None, runs: int | None = None) -> None:
+                        step_size: int | None = None, runs: int | None = None,
+                        seed: int | None = None) -> None:
     """TTError (one line) for parameters the algorithm cannot use."""
+    # numpy's default_rng takes seeds >= 0 only (and raises a ValueError otherwise)
+    if seed is not None and (isinstance(seed, bool) or int(seed) != seed or seed < 0):
+        raise TTError(f"--seed must be a whole number >= 0 (got {seed})")
     if steps is not None and (int(steps) != steps or steps < 1):
         raise TTError(f"--steps must be a positive integer (got {steps}); e.g. --steps 400")
     if temp is not None and not (math.isfinite(temp) and temp > 0):
@@ -108,7 +112,7 @@ class Annealer:
 
     def __init__(self, scorer: Scorer, temp: float = 119.0, step_size: int = 5, seed: int = 0,
                  start: Cell | None = None) -> None:
-        check_anneal_params(temp=temp, step_size=step_size)
+        check_anneal_params(temp=temp, step_size=step_size, seed=seed)
         self.scorer = scorer if isinstance(scorer, CachingScorer) else CachingScorer(scorer)
         self.space: SearchSpace = self.scorer.space
         if self.space.size < 2:

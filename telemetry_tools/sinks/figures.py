@@ -59,8 +59,8 @@ def _fmt(v: float) -> str:
 
 def _draw_heatmap(ax: Any, values: np.ndarray, l_values: Sequence[int],
                   n_values: Sequence[int], optimum: tuple[int, int] | None,
-                  annotate: bool = True, colorbar: bool = True) -> Any:
-    """Draw the heat map (rows = l, columns = n) on ``ax``; return the image."""
+                  annotate: bool = True, colorbar: bool = True, units: str = "nm") -> Any:
+    """Draw the heat map (rows = l, columns = n, values in ``units``) on ``ax``; return it."""
     from matplotlib.colors import LogNorm, Normalize
     from matplotlib.patches import Rectangle
 
@@ -91,15 +91,15 @@ def _draw_heatmap(ax: Any, values: np.ndarray, l_values: Sequence[int],
                                linewidth=2.5))
     if colorbar:
         cb = ax.figure.colorbar(im, ax=ax)
-        cb.set_label("median residual RMS (nm)")
+        cb.set_label(f"median residual RMS ({units})")
     return im
 
 
 def heatmap_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int],
                 path: str | Path, force: bool = False, title: str | None = None,
                 optimum: tuple[int, int] | None = None, size: tuple[float, float] = (8.0, 6.0),
-                dpi: int = DPI) -> Path:
-    """Heat map of ``values`` (``len(l_values)`` × ``len(n_values)``, nm) to a PNG.
+                dpi: int = DPI, units: str = "nm") -> Path:
+    """Heat map of ``values`` (``len(l_values)`` × ``len(n_values)``, in ``units``) to a PNG.
 
     ``optimum`` is the ``(i_l, i_n)`` to box; default the lowest finite value.
     """
@@ -108,10 +108,10 @@ def heatmap_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[
     if optimum is None and np.isfinite(v).any():
         optimum = tuple(int(x) for x in np.unravel_index(np.nanargmin(v), v.shape))
     fig, ax = plt.subplots(figsize=size, layout="constrained")
-    _draw_heatmap(ax, v, l_values, n_values, optimum)
+    _draw_heatmap(ax, v, l_values, n_values, optimum, units=units)
     if optimum is not None:
         i, j = optimum
-        best = f"best: l = {int(l_values[i]):,}, n = {n_values[j]}, {_fmt(v[i, j])} nm"
+        best = f"best: l = {int(l_values[i]):,}, n = {n_values[j]}, {_fmt(v[i, j])} {units}"
         ax.set_title(f"{title}\n{best}" if title else best, fontsize=11)
     elif title:
         ax.set_title(title)
@@ -126,8 +126,10 @@ def grid_heatmap_png(result: Any, path: str | Path, force: bool = False,
     a = opt["alpha"] if alpha is None else float(alpha)
     k = min(range(len(space.alpha)), key=lambda q: abs(space.alpha[q] - a))
     v = result.array("median_nm")[:, :, k]
+    units = result.params.get("units") or "nm"  # the log's (V, counts, ...) when not OPD
+    kw.setdefault("units", units)
     if title is None:
-        title = "EOF median residual RMS (nm)"
+        title = f"EOF median residual RMS ({units})"
         if len(space.alpha) > 1 or alpha is not None:
             title += f", alpha = {space.alpha[k]:g}"
     return heatmap_png(v, space.l, space.n, path, force, title, **kw)

@@ -18,7 +18,8 @@ def replay_blueprint(res: Any) -> Any:
                   for k in res.maps if k != "input"]
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.TimeSeriesView(origin="/rms", name="residual RMS (nm) per frame"),
+            rrb.TimeSeriesView(origin="/rms",
+                               name=f"residual RMS ({res.params.get('units', 'nm')}) per frame"),
             rrb.Horizontal(*map_views),
             rrb.Horizontal(
                 rrb.BarChartView(origin="/eof/spectrum", name="eigenvalues of D Dᵀ (lag-0 block)"),
@@ -64,7 +65,8 @@ def log_replay(rec: Any, res: Any) -> None:
                 static=True)
     params = dict(res.params)
     params.update({k: v for k, v in res.eof_info.items()})
-    params.update({f"{k} median nm": f"{c.summary['median_rms_nm']:.3f}"
+    params.update({f"{k} median {res.params.get('units', 'nm')}":
+                   f"{c.summary['median_rms_nm']:.3f}"
                    for k, c in res.controllers.items()})
     rec.log("/params", rr.TextDocument(params_markdown("tt replay", params),
                                        media_type=rr.MediaType.MARKDOWN), static=True)

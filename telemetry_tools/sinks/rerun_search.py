@@ -54,8 +54,8 @@ def log_params(rec: Any, title: str, params: dict[str, Any]) -> None:
 
 
 def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
-                optimum: tuple[int, int] | None = None) -> None:
-    """The ``l × n`` median-RMS map as a Tensor and as a colour-mapped labelled image."""
+                optimum: tuple[int, int] | None = None, units: str = "nm") -> None:
+    """The ``l × n`` median-RMS map (in ``units``) as a Tensor and a colour-mapped image."""
     import rerun as rr
 
     v = np.asarray(values, dtype=np.float64)
@@ -69,7 +69,7 @@ def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
             static=True)
     ii, jj = np.meshgrid(np.arange(v.shape[0]), np.arange(v.shape[1]), indexing="ij")
     pos = np.stack([jj.ravel() + 0.5, ii.ravel() + 0.5], axis=1)
-    labels = [f"l={int(l_values[i])} n={int(n_values[j])}: {v[i, j]:.3g} nm"
+    labels = [f"l={int(l_values[i])} n={int(n_values[j])}: {v[i, j]:.3g} {units}"
               for i, j in zip(ii.ravel(), jj.ravel(), strict=True)]
     rec.log("/grid/heatmap/cells", rr.Points2D(pos, radii=0.08, labels=labels,
                                                colors=[200, 200, 200]), static=True)
@@ -78,7 +78,7 @@ def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
         rec.log("/grid/heatmap/optimum",
                 rr.Boxes2D(mins=[[j, i]], sizes=[[1, 1]], colors=[255, 0, 0],
                            labels=[f"best: l={int(l_values[i])} n={int(n_values[j])} "
-                                   f"{v[i, j]:.3g} nm"]), static=True)
+                                   f"{v[i, j]:.3g} {units}"]), static=True)
 
 
 def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
@@ -92,11 +92,12 @@ def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
     opt = result.optimum
     k_opt = space.alpha.index(opt["alpha"]) if opt["alpha"] in space.alpha else 0
     med = result.array("median_nm")
+    units = result.params.get("units") or "nm"
     log_params(rec, "tt grid", {**(params or result.params),
                                 "optimum": f"l={opt['l']} n={opt['n']} alpha={opt['alpha']:g} "
-                                           f"median {opt['median_nm']:.4g} nm"})
+                                           f"median {opt['median_nm']:.4g} {units}"})
     oi = space.index_of(Cell(opt["l"], opt["n"], opt["alpha"]))
-    log_heatmap(rec, med[:, :, k_opt], space.l, space.n, (oi[0], oi[1]))
+    log_heatmap(rec, med[:, :, k_opt], space.l, space.n, (oi[0], oi[1]), units=units)
     l_seq = np.asarray(space.l, dtype=np.int64)
     for k, a in enumerate(space.alpha):
         for j, n in enumerate(space.n):

@@ -80,6 +80,9 @@ class ArraySource:
     dtype: np.dtype
     attrs: dict[str, Any] = field(default_factory=dict)
     _closer: Any = None
+    scale: tuple[float, float, int | None] | None = None
+    """FITS ``(BSCALE, BZERO, BLANK)`` for integer cubes stored scaled (e.g. uint16 as int16 +
+    32768): ``array`` holds the raw integers and :meth:`physical` applies the scaling."""
 
     @property
     def kind(self) -> str:
@@ -97,11 +100,26 @@ class ArraySource:
     def label(self) -> str:
         return f"{self.path}:{self.member}" if self.member else str(self.path)
 
+    def physical(self, raw: np.ndarray) -> np.ndarray:
+        """Raw values read from ``array`` as the values they stand for (FITS scaling applied;
+        BLANK becomes NaN)."""
+        if self.scale is None:
+            return raw
+        bscale, bzero, blank = self.scale
+        out = raw.astype(np.float64)
+        if blank is not None:
+            out[raw == blank] = np.nan
+        if bscale != 1.0:
+            out *= bscale
+        if bzero != 0.0:
+            out += bzero
+        return out
+
     def blocks(self, block: int = 4096) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(first frame, float32 block)``; TTError at the first frame holding NaN/inf."""
         for a in range(0, self.n_frames, block):
             try:
-                raw = np.asarray(self.array[a:a + block])
+                raw = self.physical(np.asarray(self.array[a:a + block]))
             except (OSError, ValueError) as exc:
                 raise TTError(f"cannot read frames {a}-{a + block - 1} of {self.label}: "
                               f"{exc}") from None
@@ -224,7 +242,9 @@ def _open_fits(path: Path, member: str | None) -> ArraySource:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            hdul = fits.open(path, memmap=True)
+            # raw integers through the memory map (astropy will not map scaled data): the
+            # BSCALE / BZERO / BLANK scaling is applied per block by ArraySource.physical
+            hdul = fits.open(path, memmap=True, do_not_scale_image_data=True)
         except (OSError, ValueError, TypeError) as exc:
             raise TTError(f"cannot read {path} as FITS: {exc}") from None
         try:
@@ -259,8 +279,17 @@ def _fits_source(path: Path, member: str | None, hdul: Any) -> ArraySource:
         hdul.close()
         raise
     attrs = {k: header[k] for k in ("RATE_HZ", "BUNIT") if k in header}
-    return ArraySource(path, member, data, tuple(data.shape), data.dtype.newbyteorder("="),
-                       attrs, hdul.close)
+    dtype = data.dtype.newbyteorder("=")
+    scale = None
+    bscale, bzero = float(header.get("BSCALE", 1.0)), float(header.get("BZERO", 0.0))
+    blank = header.get("BLANK") if dtype.kind in "iu" else None
+    if (bscale, bzero) != (1.0, 0.0) or blank is not None:
+        scale = (bscale, bzero, None if blank is None else int(blank))
+        # the unsigned-integer convention (BZERO = 2^(bits-1), BSCALE = 1) is an exact integer
+        unsigned = (dtype.kind == "i" and bscale == 1.0 and blank is None
+                    and bzero == 2.0 ** (8 * dtype.itemsize - 1))
+        dtype = np.dtype(f"u{dtype.itemsize}") if unsigned else np.dtype(np.float64)
+    return ArraySource(path, member, data, tuple(data.shape), dtype, attrs, hdul.close, scale)
 
 
 def _open_hdf5(path: Path, member: str | None) -> ArraySource:
@@ -292,7 +321,7 @@ def _open_hdf5(path: Path, member: str | None) -> ArraySource:
 def load_mask(spec: str | os.PathLike[str]) -> np.ndarray:
     """A pupil mask from an array file: 2-D, boolean or 0/1 values."""
     with open_mask_source(spec) as src:
-        arr = np.asarray(src.array[...])
+        arr = src.physical(np.asarray(src.array[...]))
     if arr.ndim != 2:
         raise TTError(f"mask {spec} has shape {arr.shape}; give a 2-D (ny, nx) array")
     if arr.dtype != bool:
@@ -319,31 +348,56 @@ def open_mask_source(spec: str | os.PathLike[str]) -> ArraySource:
     return opener(path, member)
 
 
+def _to_nm(data: np.ndarray, scale: float, first: int, label: str, given: str) -> np.ndarray:
+    """float32 frames times ``scale`` (in float64, one rounding); TTError if one overflows."""
+    out = (data * np.float64(scale)).astype(np.float32)
+    bad = ~np.isfinite(out.reshape(out.shape[0], -1)).all(axis=1)
+    if bad.any():
+        raise TTError(f"{label}: frame {first + int(np.flatnonzero(bad)[0])} in {given} is too "
+                      "large for float32 once converted to nm; check --units")
+    return out
+
+
 def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | None,
                  units: str | None = None, mask: str | os.PathLike[str] | np.ndarray | None = None,
-                 topic: str | None = None, progress: Any = None, block: int = 4096
-                 ) -> dict[str, str]:
+                 topic: str | None = None, progress: Any = None, block: int = 4096,
+                 wavelength_nm: float | None = None) -> dict[str, str]:
     """Stream an array file into an open ``LogWriter``.
 
     Maps go to ``/wfs/phase`` (``foxglove.RawImage``), vectors to ``/pol/commands`` unless
     ``topic`` says otherwise. Frames are numbered from 0 with ``log_time = frame / rate``.
     The pupil mask (given, or the pixels that are non-zero in any frame) is attached as
     ``pupil_mask.npy``. Returns the ``telemetry_tools`` metadata record written.
+
+    ``units`` (else the file's ``units`` / ``BUNIT``, else nm): a length or ``rad@λ`` (or rad with
+    ``wavelength_nm``) is converted to nm here and the metadata records what it was
+    (``units_converted_from``, ``units_scale_to_nm``); other units (counts, adu, V, or a unit
+    the file names that tt does not know) are kept and label every output.
     """
     from telemetry_tools import __version__
     from telemetry_tools.log.schemas import schema_version
+    from telemetry_tools.quantities import check_rate_hz, parse_rate_hz, parse_units
 
     src = open_array(spec)
     with src:
         if rate_hz is None:
-            rate_hz = src.attrs.get("rate_hz", src.attrs.get("RATE_HZ"))
-            if rate_hz is None:
+            key = "rate_hz" if "rate_hz" in src.attrs else "RATE_HZ"
+            if key not in src.attrs:
                 raise TTError(f"{src.label} does not record its frame rate; give --rate HZ")
-        rate_hz = float(rate_hz)
-        if not np.isfinite(rate_hz) or rate_hz <= 0:
-            raise TTError(f"--rate must be a positive number of frames per second (got "
-                          f"{rate_hz:g})")
-        units = units or str(src.attrs.get("units", src.attrs.get("BUNIT", "nm")))
+            # h5py and FITS headers may hold it as text ("1000"): parse, refuse anything else
+            rate_hz = check_rate_hz(parse_rate_hz(src.attrs[key], f"{key} of {src.label}"),
+                                    f"{key} of {src.label}", src.n_frames)
+        else:
+            rate_hz = check_rate_hz(rate_hz, "--rate", src.n_frames)
+        if units is not None or wavelength_nm is not None:
+            unit = parse_units(units if units is not None else "nm", wavelength_nm)
+        else:
+            found = src.attrs.get("units", src.attrs.get("BUNIT"))
+            if isinstance(found, bytes):
+                found = found.decode("utf-8", "replace")
+            unit = parse_units(str(found).strip() or "nm", strict=False) if found is not None \
+                else parse_units("nm")
+        units = unit.label
         mask_arr = None
         if mask is not None:
             mask_arr = mask if isinstance(mask, np.ndarray) else load_mask(mask)
@@ -355,7 +409,8 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
         fs = src.frame_shape
         meta = {
             "schema_version": schema_version(), "rate_hz": repr(rate_hz), "units": units,
-            "wavelength_nm": "500.0", "diameter_m": "", "lag_frames": "",
+            "wavelength_nm": "500.0" if unit.wavelength_nm is None else repr(unit.wavelength_nm),
+            "diameter_m": "", "lag_frames": "",
             "n_pix": str(fs[0]) if src.kind == "image" and fs[0] == fs[1] else "",
             "obstruction": "", "source": "array", "scenario_toml": "", "seed": "",
             "source_file": src.path.name + (f":{src.member}" if src.member else ""),
@@ -363,6 +418,9 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
             "created_by": f"telemetry_tools {__version__}", "frames": str(src.n_frames),
             "source_dtype": str(src.dtype), "source_shape": ",".join(map(str, src.shape)),
         }
+        if unit.converted:
+            meta["units_converted_from"] = f"{unit.given} ({unit.description})"
+            meta["units_scale_to_nm"] = repr(unit.to_nm)
         writer.add_metadata("telemetry_tools", meta)
         if src.kind == "image":
             writer.add_image_channel(topic, fs[0], fs[1], units=units,
@@ -373,7 +431,10 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
             writer.add_array_attachment("pupil_mask.npy", mask_arr.astype(bool))
         nonzero = np.zeros(fs, bool) if src.kind == "image" and mask_arr is None else None
         dt = 1e9 / rate_hz
+        scale = unit.to_nm if unit.converted else None
         for a, data in src.blocks(block):
+            if scale is not None:
+                data = _to_nm(data, scale, a, src.label, unit.given)
             frames = np.arange(a, a + data.shape[0], dtype=np.int64)
             writer.write(topic, frames, np.round(frames * dt).astype(np.int64), data)
             if nonzero is not None:

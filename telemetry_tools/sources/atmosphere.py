@@ -86,6 +86,21 @@ def _positive(name: str, value: object, unit: str, allow_inf: bool = False) -> f
     return v
 
 
+#: Physical ranges (outside them the screen statistics overflow or the extrusion cannot keep up):
+#: r0 from 0.1 mm (far below any telescope's, ~2 cm at a poor site) to 1 km (no turbulence), and
+#: winds up to 1 km/s (jet streams reach ~100 m/s).
+R0_RANGE_M = (1e-4, 1e3)
+SPEED_MAX_MS = 1e3
+
+
+def _r0(name: str, value: object) -> float:
+    v = _positive(name, value, "m at 500 nm")
+    lo, hi = R0_RANGE_M
+    if not lo <= v <= hi:
+        raise TTError(f"{name} must be between {lo:g} and {hi:g} m (at 500 nm), got {value!r}")
+    return v
+
+
 def _finite(name: str, value: object, unit: str, minimum: float | None = None) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TTError(f"{name} must be a number ({unit}), got {value!r}")
@@ -130,12 +145,15 @@ class Layer:
             raise TTError(f"a layer takes r0 or weight, not both (got r0={self.r0!r}, "
                           f"weight={self.weight!r})")
         if self.r0 is not None:
-            object.__setattr__(self, "r0", _positive("layer r0", self.r0, "m at 500 nm"))
+            object.__setattr__(self, "r0", _r0("layer r0", self.r0))
         if self.weight is not None:
             object.__setattr__(self, "weight", _positive("layer weight", self.weight,
                                                          "fraction of the total Cn^2"))
         object.__setattr__(self, "L0", _positive("layer L0", self.L0, "m", allow_inf=True))
         object.__setattr__(self, "speed", _finite("layer speed", self.speed, "m/s", minimum=0.0))
+        if self.speed > SPEED_MAX_MS:
+            raise TTError(f"layer speed must be <= {SPEED_MAX_MS:g} m/s (winds aloft reach ~100 "
+                          f"m/s), got {self.speed!r}")
         object.__setattr__(self, "direction", _finite("layer direction", self.direction, "deg"))
         object.__setattr__(self, "altitude", _finite("layer altitude", self.altitude, "m",
                                                      minimum=0.0))
@@ -156,7 +174,7 @@ def resolve_r0(layers: Iterable[Layer], r0: float | None) -> list[float]:
                       "and a total r0")
     if r0 is None:
         raise TTError("layers without r0 need a total r0 (m at 500 nm) to share by weight")
-    total = _positive("r0", r0, "m at 500 nm")
+    total = _r0("r0", r0)
     weights = [ly.weight for ly in layers]
     if any(w is None for w in weights):
         if len(layers) > 1:

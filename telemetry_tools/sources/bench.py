@@ -317,6 +317,9 @@ def _validate(sc: BenchScenario) -> None:
     if sc.seed < 0:
         raise TTError(f"bench scenario key seed must be >= 0, got {sc.seed}")
     pos("rate_hz", sc.rate_hz)
+    from telemetry_tools.quantities import check_rate_hz
+
+    check_rate_hz(sc.rate_hz, "bench scenario key rate_hz", sc.frames)
     pos("atmosphere.r0", sc.r0)
     pos("atmosphere.diameter", sc.diameter)
     pos("atmosphere.opd_scale", sc.opd_scale)

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.quantities import check_rate_hz
 from telemetry_tools.sources import pupil
 from telemetry_tools.sources.atmosphere import WAVELENGTH_NM, FrozenFlow, Layer, resolve_r0
 
@@ -139,6 +140,7 @@ class Scenario:
                                           "fraction of the diameter", minimum=0.0, below=1.0))
         set_(self, "rate", _number("rate", self.rate, "Hz", positive=True))
         set_(self, "frames", _integer("frames", self.frames, "frames", 1))
+        check_rate_hz(self.rate, "rate", self.frames)
         set_(self, "lag", _integer("lag", self.lag, "frames", 1))
         set_(self, "seed", _integer("seed", self.seed, "integer", 0))
         if self.r0 is not None:
@@ -159,6 +161,7 @@ class Scenario:
                 raise TTError(f"layers must be Layer objects, got {type(ly).__name__}")
         set_(self, "layers", layers)
         resolve_r0(layers, self.r0)
+        check_memory(self)  # before the mask below, which alone is n_pix² bytes
         mask = pupil.circular_mask(self.n_pix, self.obstruction)
         if mask.sum() < len(self.remove_modes) + 1:
             raise TTError(f"n_pix = {self.n_pix} with obstruction = {self.obstruction:g} leaves "
@@ -218,6 +221,9 @@ def read_scenario(path_or_text: str | os.PathLike[str]) -> tuple[str, str, str |
     if isinstance(path_or_text, os.PathLike) or (
             isinstance(path_or_text, str) and "\n" not in path_or_text and "=" not in path_or_text):
         path = Path(path_or_text)
+        if path.is_dir():
+            raise TTError(f"{path} is a directory, not a scenario file; give the path of a "
+                          ".toml scenario")
         if not path.is_file():
             raise TTError(f"scenario file {path} not found; give the path of a .toml scenario")
         try:
@@ -381,6 +387,82 @@ def simulate(scenario: Scenario, block: int = 1000) -> Iterator[np.ndarray]:
                 done += take
         remaining -= k
         yield out.reshape(k, n, n)
+
+
+# Working memory of :func:`simulate`, measured with tracemalloc (n_pix 32-192, winds along and
+# across the grid): the yielded float32 block (4 bytes per pixel and frame) plus, per layer, the
+# extruded screen and its kriging matrices (<= 1 430 bytes per pupil pixel at 30°; 1 500 here).
+_SCREEN_BYTES_PER_PIXEL = 1500
+_BASE_BYTES = 16 << 20
+#: Frames per simulated block: at most 1 000, and at most ~64 MB of float32 frames.
+_BLOCK_BYTES = 64 << 20
+
+
+def block_frames(n_pix: int) -> int:
+    """Frames per :func:`simulate` block for ``tt ingest`` (the frames do not depend on it)."""
+    return int(max(1, min(1000, _BLOCK_BYTES // (4 * n_pix * n_pix))))
+
+
+def memory_estimate(scenario: Scenario, block: int | None = None) -> int:
+    """Bytes :func:`simulate` holds at once (block of frames + screens), from measured costs."""
+    P = int(scenario.n_pix) ** 2
+    block = block_frames(scenario.n_pix) if block is None else int(block)
+    return int(P * (4 * block + _SCREEN_BYTES_PER_PIXEL * len(scenario.layers)) + _BASE_BYTES)
+
+
+def available_memory() -> int | None:
+    """Bytes of RAM available to a new allocation (Linux ``MemAvailable``), None if unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _gb(n: float) -> str:
+    return f"{n / 1e12:.3g} TB" if n >= 1e12 else f"{n / 1e9:.3g} GB"
+
+
+def check_memory(scenario: Scenario) -> None:
+    """One line instead of a MemoryError when the simulator cannot fit in available RAM."""
+    need = memory_estimate(scenario)
+    have = available_memory()
+    if have is not None and need > have:
+        raise TTError(f"n_pix = {scenario.n_pix} with {len(scenario.layers)} layer(s) needs about "
+                      f"{_gb(need)} of memory to simulate but {_gb(have)} is available; lower "
+                      "n_pix")
+
+
+def log_bytes(scenario: Scenario) -> int:
+    """Bytes of the frames of a simulated log before compression: frames × n_pix² × 4."""
+    return int(scenario.frames) * int(scenario.n_pix) ** 2 * 4
+
+
+def check_disk(scenario: Scenario, folder: str | os.PathLike[str], compression: str) -> None:
+    """One line when the log cannot fit on the disk of ``folder`` (checked before any work).
+
+    Maps compress poorly (zstd kept 70 % of 48×48 frames); allow a factor 2 for compressed logs so
+    that only a log that cannot fit is refused.
+    """
+    import shutil
+
+    raw = log_bytes(scenario)
+    need = raw if compression == "none" else raw // 2
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    if need > free:
+        raise TTError(f"the log needs at least {_gb(need)} ({scenario.frames:,} frames × "
+                      f"{scenario.n_pix}² pixels × 4 bytes = {_gb(raw)} before compression) but "
+                      f"{_gb(free)} is free on {folder}; lower frames or n_pix, or write elsewhere "
+                      "with -o")
 
 
 def scenario_metadata(scenario: Scenario) -> dict[str, str]:
