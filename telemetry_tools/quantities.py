@@ -21,10 +21,12 @@ _LENGTH_ALIASES = {"nm": "nm", "nanometer": "nm", "nanometers": "nm", "nanometre
                    "microns": "um", "mm": "mm", "m": "m", "meter": "m", "meters": "m",
                    "metre": "m", "metres": "m"}
 #: Units without a known scale to nm (kept as the label of the values).
-ARBITRARY = {"counts": "counts", "count": "counts", "adu": "adu", "v": "V", "volt": "V",
-             "volts": "V"}
+#: (Slopes in arcsec or pixels are angles, not phase: labelled, never turned into nm.)
+ARBITRARY = {"counts": "counts", "count": "counts", "adu": "adu", "dn": "DN", "v": "V",
+             "volt": "V", "volts": "V", "arcsec": "arcsec", "pix": "pix", "px": "pix",
+             "pixel": "pix", "pixels": "pix"}
 ACCEPTED = "nm, um (µm), mm, m, rad@WAVELENGTH (e.g. rad@1650nm, or rad with --wavelength NM), " \
-           "counts, adu, V"
+           "counts, adu, DN, V, arcsec, pix"
 
 #: Frame rates whose period is representable as int64 nanoseconds with >= 1 ns resolution and
 #: leaves room for a long log (1e-6 Hz: one frame every 11.6 days; 1e9 Hz: 1 ns per frame).

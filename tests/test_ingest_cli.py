@@ -600,6 +600,12 @@ def test_units_convert_to_nm_or_label_every_output(tmp_path, capsys):
     assert code == 0, err
     assert "median residual RMS (V)" in out and "alpha = 1 V²" in out
     assert " nm" not in out.split("optimum:")[1].splitlines()[0]
+    code, out, err = tt(capsys, "anneal", tmp_path / "v.mcap", "--l", "200,300", "--n", "1:2",
+                        "--eval", "200", "--alpha", "1", "--steps", "3", "-o", tmp_path / "a",
+                        "--png", "", "--rrd", "", "-q")
+    assert code == 0, err
+    best = next(ln for ln in out.splitlines() if ln.startswith("run seed"))
+    assert " V," in best and " nm" not in best
 
 
 def test_a_log_that_records_its_own_units_is_labelled_with_them(tmp_path, capsys):

@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         json.dump(jsonable(out), sys.stdout, indent=1)
         sys.stdout.write("\n")
     else:
-        print(_format(args, multi, summary, conv, space))
+        print(_format(args, multi, summary, conv, space, _units(params)))
         for k, v in outs.items():
             print(f"{k}: {v}")
     return 0
@@ -185,20 +185,21 @@ def _write(outs: dict[str, Path], args: argparse.Namespace, multi: Any, cache: A
                   args.force)
     k = space.index_of(first.best)[2]
     values = _values(cache.inner, cache, k)
+    u = _units(params)
     title = (f"T = {args.temp:g}, step size {args.step_size}, seed {args.seed}: best l = "
-             f"{first.best.l:,}, n = {first.best.n}, {first.best_score:.3g} nm")
+             f"{first.best.l:,}, n = {first.best.n}, {first.best_score:.3g} {u}")
     if "png" in outs:
         from telemetry_tools.sinks.figures import best_so_far_png, walk_png
 
-        walk_png(values, space.l, space.n, first, outs["png"], args.force, title=title)
+        walk_png(values, space.l, space.n, first, outs["png"], args.force, title=title, units=u)
         bsf = multi.best_so_far if args.runs > 1 else first.best_so_far
         best_so_far_png(bsf, outs["best_png"], args.force, optimum=multi.optimum_score,
-                        tol=args.tol, title="best median RMS so far")
+                        tol=args.tol, title="best median RMS so far", units=u)
         if "convergence_png" in outs:
             from telemetry_tools.sinks.figures import convergence_png
 
             convergence_png(multi.best_so_far, multi.optimum_score, outs["convergence_png"],
-                            args.force, tol=args.tol,
+                            args.force, tol=args.tol, units=u,
                             title=f"{args.runs} runs, T = {args.temp:g}, step {args.step_size}")
     if "rrd" in outs:
         from telemetry_tools.sinks.rerun import rrd_recording
@@ -216,33 +217,39 @@ def _write(outs: dict[str, Path], args: argparse.Namespace, multi: Any, cache: A
                                                       anneal=True)) as rec:
             log_params(rec, "tt anneal", jsonable(params))
             bi = space.index_of(first.best)
-            log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]))
+            log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]), units=u)
             log_anneal(rec, first)
             if args.runs > 1:
                 log_convergence(rec, multi.best_so_far, multi.optimum_score, args.tol)
 
 
+def _units(params: dict[str, Any]) -> str:
+    """Units of the scores: the log's (nm of OPD unless it says V, counts, …)."""
+    return str(params.get("units") or params.get("grid_params", {}).get("units") or "nm")
+
+
 def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv: Any,
-            space: Any) -> str:
+            space: Any, units: str = "nm") -> str:
     first = multi.runs[0]
     b = summary["best"]
     lines = [f"simulated annealing: {args.steps} steps, T = {args.temp:g}, step size "
              f"{args.step_size}, over {space.size} cells ({len(space.l)} l × {len(space.n)} n"
              f" × {len(space.alpha)} alpha)",
              f"run seed {first.seed}: best l = {b['l']}, n = {b['n']}, alpha = {b['alpha']:g}: "
-             f"median {b['median_nm']:.4g} nm, {first.builds} distinct filter builds"]
+             f"median {b['median_nm']:.4g} {units}, {first.builds} distinct filter builds"]
     o = summary["optimum"]
     what = "grid optimum" if o["known"] else "best cell any run sampled"
     lines.append(f"{what}: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: "
-                 f"{o['median_nm']:.4g} nm")
+                 f"{o['median_nm']:.4g} {units}")
     if args.runs > 1:
         fw = multi.first_within(args.tol)
         got = fw[fw >= 0]
         lines.append(f"{args.runs} runs (seeds {args.seed}…{args.seed + args.runs - 1}): "
                      f"{summary['distinct_builds_all_runs']} distinct cells built in all; "
-                     + (f"median first step within {args.tol:g} nm: {int(np.median(got))}"
-                        if got.size else f"no run came within {args.tol:g} nm"))
-        lines += ["", f"{'step':>6}{'within ' + format(args.tol, 'g') + ' nm':>16}"
+                     + (f"median first step within {args.tol:g} {units}: "
+                        f"{int(np.median(got))}"
+                        if got.size else f"no run came within {args.tol:g} {units}"))
+        lines += ["", f"{'step':>6}{'within ' + format(args.tol, 'g') + ' ' + units:>16}"
                   f"{'exact':>10}{'mean builds':>13}"]
         for r in conv.itertuples(index=False):
             lines.append(f"{r.step:>6d}{r.within_tol:>16.3f}{r.exact:>10.3f}"

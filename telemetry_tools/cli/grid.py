@@ -56,11 +56,13 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
     lag = args.lag
     if lag is None:
         lag = log_lag(reader.metadata)
-    space = SearchSpace(ls, ns, alphas or resolve_alpha(None, meta.get("units", "nm")))
     ch = args.channel or default_channel(reader)
     if ch not in reader.channels:
         raise TTError(f"channel {ch} is not in {args.log} "
                       f"(channels: {', '.join(sorted(reader.channels))})")
+    # the channel's unit first, as replay.load does
+    units = reader.channels[ch].units or meta.get("units") or "nm"
+    space = SearchSpace(ls, ns, alphas or resolve_alpha(None, units))
     # Check the fit on the frame count before reading any frame.
     sp = grid_split(int(reader.channels[ch].count), space, lag, args.eval, args.start)
     tel = load(reader, ch, stop=sp.last_frame(max(space.l)), quiet=args.quiet,

@@ -137,7 +137,7 @@ def grid_heatmap_png(result: Any, path: str | Path, force: bool = False,
 
 def walk_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int],
              walk: Any, path: str | Path, force: bool = False, title: str | None = None,
-             size: tuple[float, float] = (14.0, 6.0), dpi: int = DPI) -> Path:
+             size: tuple[float, float] = (14.0, 6.0), dpi: int = DPI, units: str = "nm") -> Path:
     """Annealing walk over the heat map: accepted path (left), every sampled point (right).
 
     ``walk`` is an :class:`~telemetry_tools.search.anneal.AnnealRun` (only the ``l`` and ``n``
@@ -152,7 +152,7 @@ def walk_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int
     fig, axes = plt.subplots(1, 2, figsize=size, layout="constrained")
     for ax in axes:
         _draw_heatmap(ax, v, l_values, n_values, (best[0], best[1]), annotate=v.size <= 150,
-                      colorbar=ax is axes[1])
+                      colorbar=ax is axes[1], units=units)
     # The path of the current cell, with a little jitter so repeated visits stay visible.
     rng = np.random.default_rng(0)
     jit = rng.uniform(-0.12, 0.12, size=(len(cur), 2))
@@ -176,8 +176,9 @@ def walk_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int
 
 def best_so_far_png(best_so_far: np.ndarray, path: str | Path, force: bool = False,
                     optimum: float | None = None, tol: float = 0.1, title: str | None = None,
-                    size: tuple[float, float] = (10.0, 4.5), dpi: int = DPI) -> Path:
-    """Best median RMS against step for one run ``(steps + 1,)`` or many ``(R, steps + 1)``.
+                    size: tuple[float, float] = (10.0, 4.5), dpi: int = DPI,
+                    units: str = "nm") -> Path:
+    """Best median RMS (in ``units``) against step for one run ``(steps + 1,)`` or many ``(R, steps + 1)``.
 
     With several runs the median over runs and the 10–90 % band are drawn. A dashed line marks
     the first step within ``tol`` nm of ``optimum`` (of the median curve).
@@ -204,9 +205,9 @@ def best_so_far_png(best_so_far: np.ndarray, path: str | Path, force: bool = Fal
             hit = np.flatnonzero(curve <= optimum + tol + 1e-12)
             if hit.size:
                 ax.axvline(hit[0], ls="--", color="k",
-                           label=f"within {tol:g} nm at step {hit[0]}")
+                           label=f"within {tol:g} {units} at step {hit[0]}")
         ax.set_xlabel("step")
-        ax.set_ylabel("best median RMS (nm)")
+        ax.set_ylabel(f"best median RMS ({units})")
         ax.set_xlim(0, max(last, 1))
         lo, hi = float(np.nanmin(b)), float(np.nanmax(b))
         if lo > 0 and hi / lo > 20:  # EOF scores span decades (hundreds of nm to < 1 nm)
@@ -221,8 +222,9 @@ def best_so_far_png(best_so_far: np.ndarray, path: str | Path, force: bool = Fal
 
 def convergence_png(best_so_far: np.ndarray, optimum: float, path: str | Path,
                     force: bool = False, tol: float = 0.1, title: str | None = None,
-                    size: tuple[float, float] = (8.0, 5.0), dpi: int = DPI) -> Path:
-    """Fraction of runs within ``tol`` nm of the optimum, and exactly at it, against step."""
+                    size: tuple[float, float] = (8.0, 5.0), dpi: int = DPI,
+                    units: str = "nm") -> Path:
+    """Fraction of runs within ``tol`` (in ``units``) of the optimum, and exactly at it, against step."""
     plt = _pyplot()
     b = np.atleast_2d(np.asarray(best_so_far, dtype=np.float64))
     eps = 1e-9 * max(abs(optimum), 1e-300)
@@ -230,7 +232,7 @@ def convergence_png(best_so_far: np.ndarray, optimum: float, path: str | Path,
     within = np.mean(b <= optimum + tol + eps, axis=0)
     exact = np.mean(b <= optimum + eps, axis=0)
     fig, ax = plt.subplots(figsize=size, layout="constrained")
-    ax.step(steps, within, where="post", label=f"within {tol:g} nm of the best cell")
+    ax.step(steps, within, where="post", label=f"within {tol:g} {units} of the best cell")
     ax.step(steps, exact, where="post", label="at the best cell")
     ax.set_xscale("symlog", linthresh=1)
     ax.set_ylim(-0.02, 1.02)
