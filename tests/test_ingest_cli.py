@@ -142,8 +142,6 @@ def _write_arrays(d: Path) -> None:
         "fast_rate.toml": small_toml(extra="rate = 1e308"),
         # 200 000² pixels: ~60 TB of working memory (was a MemoryError)
         "huge_pixels.toml": small_toml(n_pix=200_000, frames=10),
-        # 1e12 frames of 256² float32 maps: ~260 PB on disk (was a run until the disk filled)
-        "huge_frames.toml": small_toml(n_pix=256, frames=10**12),
     }
     for name, text in scen.items():
         (d / name).write_text(text)
@@ -200,8 +198,6 @@ BAD_INPUT = [
     (["slow_rate.toml"], ["rate", "between 1e-06 and 1e+09", "1e-300"]),
     (["fast_rate.toml"], ["rate", "between 1e-06 and 1e+09", "1e+308"]),
     (["huge_pixels.toml"], ["n_pix = 200000", "TB of memory", "available", "lower n_pix"]),
-    (["huge_frames.toml"], ["needs at least", "1,000,000,000,000 frames × 256² pixels × 4 bytes",
-                            "free on", "-o"]),
     (["ok.npy", "--rate", "1e-300"], ["--rate", "between 1e-06 and 1e+09", "1e-300"]),
     (["ok.npy", "--rate", "1e308"], ["--rate", "between 1e-06 and 1e+09", "1e+308"]),
     (["rate_word.h5"], ["rate_hz of", "rate_word.h5", "'fast'", "not a number", "--rate"]),
@@ -517,6 +513,37 @@ def test_hdf5_dataset_with_rate_units_and_mask(tmp_path, capsys):
         got = r.array_attachment("pupil_mask.npy")
     assert got.dtype == bool
     np.testing.assert_array_equal(got, own_mask)
+
+
+@pytest.mark.parametrize("compression, free, refused", [
+    ("none", 300_000, True), ("none", 400_000, False), ("zstd", 150_000, True),
+    ("zstd", 160_000, False)])
+def test_a_log_that_cannot_fit_on_the_disk_is_refused_before_any_work(tmp_path, capsys,
+                                                                    monkeypatch, compression,
+                                                                    free, refused):
+    """300 frames of 16² float32 maps are 307 200 bytes (half that compressed, at best): refused
+    in one line with the figures when the disk has less free space; written when it has more.
+    (A small log and a reported free space stand in for a huge scenario on a full disk, which
+    the code before ran until the disk filled up.)"""
+    import shutil
+
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage",
+                        lambda p: real(p)._replace(free=free))
+    (tmp_path / "s.toml").write_text(small_toml(frames=300, n_pix=16))
+    out = tmp_path / "s.mcap"
+    out.write_bytes(SENTINEL)
+    code, _, err = tt(capsys, "ingest", tmp_path / "s.toml", "-o", out, "--force", "-q",
+                      "--compression", compression)
+    if refused:
+        assert code == 1
+        line = one_error_line(err)
+        assert "300 frames × 16² pixels × 4 bytes = 307,200 bytes" in line
+        assert f"{free:,} bytes is free" in line
+        assert out.read_bytes() == SENTINEL and leftovers(tmp_path) == []
+    else:
+        assert code == 0, err
+        assert read_frames(out)[0].data.shape == (300, 256)
 
 
 def test_scaled_uint16_fits_cube_is_read_with_its_bscale_bzero(tmp_path, capsys):
