@@ -556,3 +556,26 @@ def test_truncated_aot_file_is_one_line(keep_bytes, tmp_path, capsys):
                             str(tmp_path / "cut.mcap")], capsys)
     assert_one_line_error(code, err, "ingest", "cut.fits")
     assert not (tmp_path / "cut.mcap").exists()
+
+
+def test_replay_labels_follow_the_units_of_an_aot_log(tmp_path, capsys):
+    """Commands in V and slopes in pixels (the file's units): every replay table and JSON says
+    V or pix, the unit of the channel replayed, never nm."""
+    s, c = random_streams(T=900)
+    system = make_system(s, c)
+    system.loops[0].commands.unit = "V"
+    system.wavefront_sensors[0].measurements.unit = "pix"
+    system.write_to_file(tmp_path / "volts.fits")
+    assert main(["ingest", str(tmp_path / "volts.fits"), "-o", str(tmp_path / "v.mcap"),
+                 "-q"]) == 0
+    args = ["--l", "300", "--n", "1", "--eval", "200", "--alpha", "1e-6rel", "--rrd", "", "-q"]
+    for channel, unit in (("/dm/commands", "V"), ("/wfs/slopes", "pix")):
+        code, out, err = run_cli(["replay", str(tmp_path / "v.mcap"), "--channel", channel,
+                                  *args], capsys)
+        assert code == 0, err
+        head = next(ln for ln in out.splitlines() if ln.startswith("controller"))
+        assert f"median {unit}" in head and "nm" not in head
+        code, out, err = run_cli(["replay", str(tmp_path / "v.mcap"), "--channel", channel,
+                                  *args, "--json"], capsys)
+        assert code == 0, err
+        assert json.loads(out)["rms_units"] == unit
