@@ -75,19 +75,17 @@ def parse_units(text: str, wavelength_nm: float | None = None, *, strict: bool =
     """
     given = str(text).strip()
     key = given.lower()
-    if key.startswith("rad"):
-        rest = given[3:].strip()
-        if rest.startswith("@"):
+    rad = re.fullmatch(r"rad(?:ians?)?\s*(?:@(.*))?", given, flags=re.IGNORECASE)
+    if rad:
+        if rad.group(1) is not None:
             if wavelength_nm is not None:
                 raise TTError(f"units {given!r} state a wavelength; drop --wavelength")
-            wl = _wavelength_nm(rest[1:])
-        elif rest == "" and wavelength_nm is not None:
+            wl = _wavelength_nm(rad.group(1))
+        elif wavelength_nm is not None:
             wl = _wavelength_nm(f"{wavelength_nm!r}nm")
-        elif rest == "":
-            raise TTError("units rad need a wavelength: give rad@1650nm, or --units rad "
-                          "--wavelength 1650 (nm)")
         else:
-            raise TTError(f"unknown units {given!r}; accepted: {ACCEPTED}")
+            raise TTError(f"units {given!r} need a wavelength: give --units rad@1650nm, or "
+                          "--units rad --wavelength 1650 (nm)")
         return Units(given, "nm", wl / (2.0 * math.pi), f"rad of phase at {wl:g} nm", wl)
     if wavelength_nm is not None:
         raise TTError(f"--wavelength applies to units in rad only (units {given!r})")

@@ -115,6 +115,9 @@ def _write_arrays(d: Path) -> None:
     with h5py.File(d / "rate_word.h5", "w") as f:
         f["x"] = np.ones((20, 8, 8), np.float32)
         f["x"].attrs["rate_hz"] = "fast"
+    with h5py.File(d / "rad_units.h5", "w") as f:
+        f["x"] = np.ones((20, 8, 8), np.float32)
+        f["x"].attrs["rate_hz"], f["x"].attrs["units"] = 1000.0, "rad"
     hdr = fits.Header()
     hdr["RATE_HZ"] = "unknown"
     fits.writeto(d / "rate_word.fits", np.ones((20, 8, 8), np.float32), hdr)
@@ -204,7 +207,8 @@ BAD_INPUT = [
     (["rate_word.fits"], ["RATE_HZ of", "rate_word.fits", "'unknown'", "--rate"]),
     (["ok.npy", "--rate", "1000", "--units", "furlongs"],
      ["unknown units 'furlongs'", "accepted: nm, um", "rad@", "counts", "adu", "V"]),
-    (["ok.npy", "--rate", "1000", "--units", "rad"], ["rad need a wavelength", "rad@1650nm"]),
+    (["ok.npy", "--rate", "1000", "--units", "rad"], ["'rad' need a wavelength", "rad@1650nm"]),
+    (["rad_units.h5"], ["'rad' need a wavelength", "--wavelength"]),  # the file's unit
     (["ok.npy", "--rate", "1000", "--units", "rad@-3nm"], ["wavelength", "positive"]),
     (["ok.npy", "--rate", "1000", "--units", "V", "--wavelength", "1650"],
      ["--wavelength", "rad only"]),
@@ -652,6 +656,17 @@ def test_a_log_that_records_its_own_units_is_labelled_with_them(tmp_path, capsys
                         "--eval", "200", "--rrd", "", "-q")
     assert code == 0, err
     assert "median V" in out and "median nm" not in out
+    # a file in rad: --wavelength alone states the wavelength of the file's unit
+    with h5py.File(tmp_path / "phase.h5", "w") as f:
+        f["x"] = a
+        f["x"].attrs["units"] = "rad"
+        f["x"].attrs["rate_hz"] = 1000.0
+    code, _, err = tt(capsys, "ingest", tmp_path / "phase.h5", "--wavelength", "2200", "-o",
+                      tmp_path / "p.mcap", "-q")
+    assert code == 0, err
+    block, meta, ch = read_frames(tmp_path / "p.mcap")
+    _assert_bit_exact(block, (a * np.float64(2200 / (2 * np.pi))).astype(np.float32))
+    assert ch.units == "nm" and "at 2200 nm" in meta["telemetry_tools"]["units_converted_from"]
 
 
 @settings(max_examples=12, deadline=None,

@@ -135,8 +135,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if args.rate is not None:
         check_rate_hz(args.rate, "--rate")
-    if args.units is not None or args.wavelength is not None:  # before any work
-        parse_units(args.units if args.units is not None else "nm", args.wavelength)
+    if args.units is not None:  # before any work (--wavelength alone: the file's unit is rad)
+        parse_units(args.units, args.wavelength)
     out = check_output(args.output, args.force)  # fail before the work, not after it
     if args.source is None:
         from telemetry_tools.sources import simulate

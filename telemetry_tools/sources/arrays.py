@@ -389,14 +389,14 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
                                     f"{key} of {src.label}", src.n_frames)
         else:
             rate_hz = check_rate_hz(rate_hz, "--rate", src.n_frames)
-        if units is not None or wavelength_nm is not None:
-            unit = parse_units(units if units is not None else "nm", wavelength_nm)
-        else:
+        if units is None:  # the file's own unit (a unit tt does not know stays a label)
             found = src.attrs.get("units", src.attrs.get("BUNIT"))
             if isinstance(found, bytes):
                 found = found.decode("utf-8", "replace")
-            unit = parse_units(str(found).strip() or "nm", strict=False) if found is not None \
-                else parse_units("nm")
+            unit = parse_units(str(found).strip() if found is not None and str(found).strip()
+                               else "nm", wavelength_nm, strict=False)
+        else:
+            unit = parse_units(units, wavelength_nm)
         units = unit.label
         mask_arr = None
         if mask is not None:
