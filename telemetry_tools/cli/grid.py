@@ -56,11 +56,13 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
     lag = args.lag
     if lag is None:
         lag = log_lag(reader.metadata)
-    space = SearchSpace(ls, ns, alphas or resolve_alpha(None, meta.get("units", "nm")))
     ch = args.channel or default_channel(reader)
     if ch not in reader.channels:
         raise TTError(f"channel {ch} is not in {args.log} "
                       f"(channels: {', '.join(sorted(reader.channels))})")
+    # the channel's unit first, as replay.load does
+    units = reader.channels[ch].units or meta.get("units") or "nm"
+    space = SearchSpace(ls, ns, alphas or resolve_alpha(None, units))
     # Check the fit on the frame count before reading any frame.
     sp = grid_split(int(reader.channels[ch].count), space, lag, args.eval, args.start)
     tel = load(reader, ch, stop=sp.last_frame(max(space.l)), quiet=args.quiet,
@@ -141,7 +143,8 @@ def format_grid(result: Any) -> str:
     p = result.params
     lines = [f"EOF grid on {p.get('log', '?')} {p.get('channel', '')}: m = {p.get('points', '?')} "
              f"points, lag {p.get('lag')}, start {p.get('start')}, {p.get('eval')} evaluation "
-             "frames per cell", "median residual RMS (nm), piston removed"]
+             "frames per cell",
+             f"median residual RMS ({p.get('units') or 'nm'}), piston removed"]
     for k, a in enumerate(space.alpha):
         lines.append("")
         lines.append(f"alpha = {a:g} {p.get('units', 'nm')}²" if p.get("units") else
@@ -156,7 +159,7 @@ def format_grid(result: Any) -> str:
                          + f"  | {hold[i, 0, k]:>8.3f}")
     o = result.optimum
     lines += ["", f"optimum: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: median "
-              f"{o['median_nm']:.4g} nm (mean {o['mean_nm']:.4g}, p90 {o['p90_nm']:.4g})",
+              f"{o['median_nm']:.4g} {p.get('units') or 'nm'} (mean {o['mean_nm']:.4g}, p90 {o['p90_nm']:.4g})",
               f"{space.size} cells in {result.seconds:.1f} s (hold = no prediction on the same "
              "evaluation frames)"]
     lines += [f"warning: {w}" for w in p.get("warnings", [])]
@@ -210,7 +213,7 @@ def _write_grid_outputs(result: Any, outs: dict[str, Path], force: bool, series:
     if "png" in outs:
         from telemetry_tools.sinks.figures import grid_heatmap_png
 
-        title = f"EOF median residual RMS (nm): {Path(str(params.get('log', ''))).name}"
+        title = f"EOF median residual RMS ({params.get('units') or 'nm'}): {Path(str(params.get('log', ''))).name}"
         grid_heatmap_png(result, outs["png"], force, title=title)
     if "rrd" in outs:
         from telemetry_tools.sinks.rerun import rrd_recording
