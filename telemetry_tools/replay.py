@@ -116,6 +116,9 @@ class Telemetry:
     map_fn: Any = None
     """Rows ``(k, m) -> (k, ny, nx)`` pupil maps for vectors (DM commands through the influence
     functions); None: vectors stay vectors."""
+    pupil: dict[str, Any] = field(default_factory=dict)
+    """How the scored points were chosen: ``source``, ``points``, ``grid_points`` (empty for
+    vectors scored as they are)."""
 
     def rms(self, rows: np.ndarray) -> np.ndarray:
         """Per-frame residual RMS in nm (through the influence functions for DM vectors)."""
@@ -201,13 +204,17 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     if not np.isfinite(rate) and len(times) > 1:
         rate = 1e9 / float(np.median(np.diff(times)))
     rms_fn, kind, map_fn = None, "pupil", None
+    pupil: dict[str, Any] = {}
+    if mask is not None:
+        pupil = {"source": "pupil_mask.npy" if "pupil_mask.npy" in reader.attachment_names
+                 else "all points (the log has no pupil_mask.npy)",
+                 "points": m, "grid_points": int(mask.size)}
     if mask is None and "influence_functions.npy" in reader.attachment_names:
         IF = reader.array_attachment("influence_functions.npy")  # noqa: N806
         if IF.shape[0] == m:
             from telemetry_tools.control.pol import DMMetric, MirrorSurfaces
 
-            pm = reader.array_attachment("pupil_mask.npy") \
-                if "pupil_mask.npy" in reader.attachment_names else None
+            pm, pupil = dm_pupil(reader, IF)
             metric = DMMetric(IF, pm)
             kind = space
             if space == "modal":
@@ -219,9 +226,43 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     if space == "modal" and kind != "modal":
         raise TTError(f"--space modal needs DM vectors with an influence_functions.npy "
                       f"attachment of as many actuators; {channel} of {reader.path} is not one")
+    if rms_fn is None:
+        # The score removes each frame's mean over the points (piston), so the data does too:
+        # a piston (even a constant offset) must not steer the EOF fit through the
+        # regularisation when it cannot change the score (a constant offset moved EOF by
+        # several % before). Modal coefficients are piston-free already; actuator space is
+        # scored through the influence functions and is left as recorded.
+        remove_piston_rows(X)
     return Telemetry(X=X, frames=frames, times_ns=times, mask=mask, rate=rate,
                      units=tt_meta.get("units", "nm"), channel=channel, path=str(reader.path),
-                     metadata=meta, rms_fn=rms_fn, space=kind, map_fn=map_fn)
+                     metadata=meta, rms_fn=rms_fn, space=kind, map_fn=map_fn, pupil=pupil)
+
+
+def remove_piston_rows(X: np.ndarray, block: int = 8192) -> np.ndarray:
+    """Subtract each row's mean (piston) in place, the mean taken in float64; returns ``X``."""
+    for a in range(0, X.shape[0], block):
+        rows = X[a:a + block]
+        rows -= rows.mean(axis=1, dtype=np.float64, keepdims=True)
+    return X
+
+
+def dm_pupil(reader: Any, influence_functions: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """The pupil DM vectors are scored on, and how it was chosen.
+
+    The log's ``pupil_mask.npy`` when it has one; otherwise the support of the influence
+    functions (:func:`telemetry_tools.control.pol.influence_support`), never the whole grid,
+    whose points no actuator reaches would lower every RMS by ``sqrt(support / grid)``.
+    """
+    from telemetry_tools.control.pol import SUPPORT_REL, influence_support
+
+    grid = int(np.prod(np.asarray(influence_functions).shape[1:]))
+    if "pupil_mask.npy" in reader.attachment_names:
+        pm = reader.array_attachment("pupil_mask.npy").astype(bool)
+        return pm, {"source": "pupil_mask.npy", "points": int(pm.sum()), "grid_points": grid}
+    pm = influence_support(influence_functions)
+    return pm, {"source": f"support of the influence functions (|IF| >= {SUPPORT_REL:g} of its "
+                          "peak; the log has no pupil_mask.npy)",
+                "points": int(pm.sum()), "grid_points": grid}
 
 
 def _modal_rms(rows: np.ndarray) -> np.ndarray:
@@ -275,6 +316,9 @@ class ControllerResult:
     label: str
     rms_nm: np.ndarray
     summary: dict[str, float]
+    frames: np.ndarray | None = None
+    """Target frames of ``rms_nm`` when they are not the result's ``target_frames`` (the
+    integrator, scored only where it has settled)."""
 
 
 @dataclass
@@ -317,8 +361,8 @@ class ReplayResult:
         """Median RMS of each baseline over that of each other controller (> 1: it does better)."""
         out: dict[str, dict[str, float]] = {}
         for name, c in self.controllers.items():
-            out[name] = {f"vs_{b}": float(self.controllers[b].summary["median_rms_nm"]
-                                          / c.summary["median_rms_nm"])
+            out[name] = {f"vs_{b}": _ratio(self.controllers[b].summary["median_rms_nm"],
+                                           c.summary["median_rms_nm"])
                          for b in self.controllers if b != name}
         return out
 
@@ -369,6 +413,12 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
             notes.append(f"{int((~valid[a:b]).sum())} training and {int((~keep_e).sum())} "
                          f"evaluation windows span one of the log's {len(runs) - 1} gap(s) of "
                          "dropped frames and were left out")
+    ea, eb = sp.eval_t
+    if not np.any(tel.X[ea + lag: eb + lag]):
+        # Nothing to correct: every score would be 0 and every gain 0 / 0.
+        raise TTError(f"every evaluated frame ({eb - ea}) of {tel.channel} in {tel.path} is zero"
+                      f"{' once piston is removed' if tel.rms_fn is None else ''}: there is no "
+                      "wavefront to correct; check the channel (tt info) and the recording")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     model = EOF(n=n, alpha=alpha, lag=lag, target=target)
@@ -379,7 +429,6 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     timings["train"] = time.perf_counter() - t0
 
     # Evaluation: histories may reach back into the training frames (they are past measurements).
-    ea, eb = sp.eval_t
     t1 = time.perf_counter()
     Xe = tel.X[ea - n + 1: eb + lag]
     pred = model.predict(Xe)[: eb - ea]  # predictions made at t = ea … eb-1 for t + lag
@@ -398,29 +447,58 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         controllers["no_prediction"] = ControllerResult(
             "no_prediction", "no prediction (hold)", rr_, metrics.summary(rr_))
         resid["no_prediction"] = r
+    settled = None
     if "integrator" in baselines:
         t2 = time.perf_counter()
         g = gain
         if gain_scan:
             gains, med, best = run_gain_scan(tel.X, ea, eb, leak=leak, lag=lag,
-                                             rms_fn=tel.rms_fn)
+                                             rms_fn=tel.rms_fn, frames=tel.frames)
             g = float(best)
             notes.append(f"integrator gain scan: best gain {g:.3f} "
                          f"({min(med):.2f} nm median) over {len(gains)} gains")
-        r = Integrator(gain=g, leak=leak, lag=lag).residuals(tel.X, ea, eb)
+        integ = Integrator(gain=g, leak=leak, lag=lag)
+        # The loop cannot run through dropped frames: it is closed again (flat mirror) at each
+        # gap-free stretch and scored only once settled (baselines.settle_frames).
+        r = integ.residuals(tel.X, ea, eb, frames=tel.frames)
+        settle = integ.settle_frames()
+        if settle is None:
+            notes.append(f"the integrator (gain {g:g}, lag {lag}) is unstable or marginal and "
+                         f"never settles; it is scored from {lag} frames after the loop closes")
+        settled = integ.settled(len(tel.X), ea, eb, frames=tel.frames,
+                                settle=lag if settle is None else settle)
+        if keep_e is not None:
+            settled &= keep_e
+        if not settled.any():
+            raise TTError(f"no evaluation frame is {settle} frames after a gap, the time the "
+                          f"integrator (gain {g:g}) needs to settle after restarting; choose "
+                          "--eval / --start inside a longer gap-free stretch or drop "
+                          "--baseline integrator")
+        left = int((~settled).sum()) - (0 if keep_e is None else int((~keep_e).sum()))
+        if left:
+            notes.append(f"integrator: restarted at each of the log's {len(runs) - 1} gap(s) "
+                         f"and scored from {settle} frames after each restart (settle rule: "
+                         f"lag + time for the start-up transient to decay to 0.1 %); {left} "
+                         "more evaluation frames left out of its score")
         rr_ = tel.rms(r)
         controllers["integrator"] = ControllerResult(
             "integrator", f"integrator (g={g:.3g}{', leak=' + format(leak, 'g') if leak else ''})",
-            rr_, metrics.summary(rr_))
+            rr_, metrics.summary(rr_[settled]))
         resid["integrator"] = r
         timings["integrator"] = time.perf_counter() - t2
 
     target_frames = tel.frames[ea + lag: eb + lag]
+    if settled is not None:
+        c = controllers["integrator"]
+        if not settled.all():
+            c.frames = target_frames[settled]
+        c.rms_nm = c.rms_nm[settled]
     if keep_e is not None:
         # Only the windows inside a gap-free stretch are scored.
-        for c in controllers.values():
-            c.rms_nm = c.rms_nm[keep_e]
-            c.summary = metrics.summary(c.rms_nm)
+        for name, c in controllers.items():
+            if name != "integrator":
+                c.rms_nm = c.rms_nm[keep_e]
+                c.summary = metrics.summary(c.rms_nm)
         resid = {k: r[keep_e] for k, r in resid.items()}
         truth, pred, target_frames = truth[keep_e], pred[keep_e], target_frames[keep_e]
     # Maps of every k-th evaluation frame for the recording.
@@ -439,8 +517,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         "eigenvalue_min": float(model.eigenvalues_[0]) if hasattr(model, "eigenvalues_") else None,
         "eigenvalue_max": float(model.eigenvalues_[1]) if hasattr(model, "eigenvalues_") else None,
     }
-    ratio = controllers["eof"].summary["median_rms_nm"] / controllers.get(
-        "no_prediction", controllers["eof"]).summary["median_rms_nm"]
+    ratio = _ratio(controllers["eof"].summary["median_rms_nm"], controllers.get(
+        "no_prediction", controllers["eof"]).summary["median_rms_nm"])
     if "no_prediction" in controllers and ratio > 1:
         notes.append(f"EOF is worse than no prediction here ({ratio:.2f}× its median RMS): "
                      f"l = {l} is too short for m·n = {eof_info['mn']} (EOF needs l of tens of "
@@ -452,6 +530,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         "target": target, "start": sp.start, "eval": sp.eval, "gain": gain, "leak": leak,
         "_frames": tel.frames, "space": tel.space,
     }
+    if tel.pupil:
+        params["pupil"] = dict(tel.pupil)
     pol_meta = tel.metadata.get("pol", {})
     if pol_meta.get("latency_frames"):
         params["pol_latency_frames"] = float(pol_meta["latency_frames"])
@@ -460,6 +540,13 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                         controllers=controllers, eof_info=eof_info, maps=maps,
                         map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
                         warnings=_dedupe(notes))
+
+
+def _ratio(a: float, b: float) -> float:
+    """``a / b`` for medians: 1 when both are 0, inf when only ``b`` is."""
+    if b == 0:
+        return 1.0 if a == 0 else float("inf")
+    return float(a / b)
 
 
 def _true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -516,6 +603,9 @@ def format_table(res: ReplayResult) -> str:
                      "influence functions"
                      + (f"; POL latency {lat:.3f} frames (estimated from the slopes and commands)"
                         if lat is not None else ""))
+    if p.get("pupil"):
+        pu = p["pupil"]
+        lines.append(f"pupil: {pu['points']} of {pu['grid_points']} points, {pu['source']}")
     if info.get("eigenvalue_max") is not None:
         lines.append(f"D Dᵀ: eigenvalues {info['eigenvalue_min']:.3g} … {info['eigenvalue_max']:.3g}"
                      f" {p['units']}², effective rank {info['rank']} of m·n = {info['mn']}")
@@ -532,7 +622,7 @@ def format_table(res: ReplayResult) -> str:
                f"{s['p90_rms_nm']:>10.2f}")
         for b in base:
             row += (f"{'—':>16}" if b == name else
-                    f"{res.controllers[b].summary['median_rms_nm'] / s['median_rms_nm']:>15.2f}×")
+                    f"{_ratio(res.controllers[b].summary['median_rms_nm'], s['median_rms_nm']):>15.2f}×")
         lines.append(row)
     lines.append(f"\n(train {res.timings['train']:.2f} s, total {res.timings['total']:.2f} s)")
     for w in res.warnings:

@@ -49,6 +49,7 @@ def describe(reader: Any) -> dict[str, Any]:
     frames = max((c["frames"] for c in channels.values()), default=0)
     durations = [c["duration_s"] for c in channels.values() if c["duration_s"]]
     return {
+        "pupil": pupil_info(reader),
         "path": str(reader.path), "bytes": reader.size, "chunks": len(reader.chunk_indexes),
         "compression": compression, "rate_hz": rate, "frames": frames,
         "duration_s": max(durations) if durations else None,
@@ -59,6 +60,20 @@ def describe(reader: Any) -> dict[str, Any]:
                         for a in reader.attachment_indexes},
         "metadata_records": sorted(meta),
     }
+
+
+def pupil_info(reader: Any) -> dict[str, Any] | None:
+    """The points replay scores on and how they were chosen (None when the log has neither a
+    pupil mask nor influence functions: maps are then scored on every point)."""
+    from telemetry_tools.replay import dm_pupil
+
+    names = reader.attachment_names
+    if "influence_functions.npy" in names:
+        return dm_pupil(reader, reader.array_attachment("influence_functions.npy"))[1]
+    if "pupil_mask.npy" in names:
+        pm = reader.array_attachment("pupil_mask.npy").astype(bool)
+        return {"source": "pupil_mask.npy", "points": int(pm.sum()), "grid_points": int(pm.size)}
+    return None
 
 
 def _gaps_text(gaps: list[list[int]]) -> str:
@@ -87,6 +102,9 @@ def format_info(d: dict[str, Any], verified: bool | None) -> str:
         ("obstruction", "obstruction", ""), ("wavelength_nm", "wavelength", " nm")) if k in p]
     if extra:
         lines.append("  " + "   ".join(extra))
+    pu = d.get("pupil")
+    if pu:
+        lines.append(f"  pupil: {pu['points']:,} of {pu['grid_points']:,} points, {pu['source']}")
     prov = d["provenance"]
     if prov:
         src = prov.get("source", "?")

@@ -25,6 +25,13 @@ leak that is ``z² − z + gain``: stable for ``0 < gain < 1``; at ``gain = 1`` 
 ``e^{±iπ/3}`` on the unit circle (marginally unstable, a period-6 oscillation that never decays).
 That is why "no prediction" is the open-loop :class:`Hold`, not an integrator setting.
 
+Dropped frames (``frames`` given with gaps): the loop cannot run through a gap, so it is closed
+again, with a flat mirror, at the first frame of every gap-free stretch (as a real loop that
+lost its input would be), and a residual is *settled* only from :func:`settle_frames` frames
+after that closing: ``lag + ceil(ln(1e-3) / ln ρ)``, ``ρ`` the largest modulus of the roots of the
+characteristic polynomial, i.e. once the start-up transient has decayed to 0.1 % (24 frames at
+gain 0.2, lag 2). :meth:`Integrator.settled` says which target frames are.
+
 At low temporal frequency the integrator leaves ``|E| ≈ ω/gain · |X|`` while the hold leaves
 ``|1 − z^{−lag}| ≈ lag·ω · |X|``, so on smooth frozen flow the integrator is ≈ ``1/(lag·gain)``
 times worse than the hold: 2.5× at gain 0.2, lag 2 (the reference runs measured 57 nm vs 24 nm).
@@ -165,6 +172,79 @@ def _loop_start(t0: int, warmup: int | None) -> int:
     return max(0, t0 - int(warmup))
 
 
+SETTLE_TOL = 1e-3
+"""The start-up transient must have decayed to this fraction before a residual is scored."""
+
+
+def settle_frames(gain: float, leak: float = 0.0, lag: int = 2,
+                  tol: float = SETTLE_TOL) -> int | None:
+    """Frames after the loop is closed (flat mirror) before its residuals are scored.
+
+    ``lag + ceil(ln(tol) / ln ρ)`` with ``ρ`` the largest root modulus of
+    ``z^lag − (1 − leak) z^(lag−1) + gain``; ``0`` for gain 0 (the mirror stays flat, nothing
+    to settle); ``None`` when ``ρ >= 1`` (an unstable or marginal loop never settles).
+    """
+    lag = _check_lag(lag)
+    gain, leak = _check_gain_leak(gain, leak)
+    if gain == 0.0:
+        return 0
+    poly = np.zeros(lag + 1)
+    poly[0] = 1.0
+    poly[1] -= 1.0 - leak
+    poly[lag] += gain
+    rho = float(np.max(np.abs(np.roots(poly))))
+    if rho >= 1.0 - 1e-12:
+        return None
+    if rho <= 0.0:
+        return lag
+    return lag + int(np.ceil(np.log(tol) / np.log(rho)))
+
+
+def loop_runs(frames: np.ndarray | None, T: int) -> list[tuple[int, int]]:
+    """Positions ``[a, b)`` of the gap-free stretches the loop runs through (one if no frames)."""
+    if frames is None:
+        return [(0, T)]
+    f = np.asarray(frames)
+    if f.shape != (T,):
+        raise TTError(f"frames must be one frame number per row ({T}), got shape {f.shape}")
+    breaks = np.flatnonzero(np.diff(f) != 1) + 1
+    edges = np.concatenate([[0], breaks, [T]])
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def _run_loop(X: np.ndarray, runs: list[tuple[int, int]], start: int, t0: int, t1: int,
+              gains: np.ndarray, leak: float, lag: int, block: np.ndarray,
+              on_block: Callable[[np.ndarray], None] | None = None,
+              progress: Progress | None = None) -> None:
+    """:func:`_closed_loop` over target frames ``[t0 + lag, t1 + lag)``, closed again (flat
+    mirror) at the first frame of each run; residual rows land in order in ``block`` (with
+    ``on_block``) or, without it, at their own rows of ``block``."""
+    lo, hi = t0 + lag, t1 + lag
+    for a, b in runs:
+        keep, stop = max(a, lo), min(b, hi)
+        if stop <= keep:
+            continue
+        out = block if on_block is not None else block[keep - lo:stop - lo]
+        _closed_loop(X, max(a, start), keep, stop, gains, leak, lag, out, on_block, progress)
+
+
+def _settled(runs: list[tuple[int, int]], start: int, t0: int, t1: int, lag: int,
+             settle: int | None) -> np.ndarray:
+    """Bool ``(t1 − t0,)``: target frame ``t + lag`` is ``settle`` or more frames after the loop
+    was closed (``settle = None``: never)."""
+    lo, hi = t0 + lag, t1 + lag
+    ok = np.zeros(hi - lo, dtype=bool)
+    if settle is None:
+        return ok
+    for a, b in runs:
+        keep, stop = max(a, lo), min(b, hi)
+        if stop > keep:
+            first = max(keep, max(a, start) + settle)
+            if first < stop:
+                ok[first - lo:stop - lo] = True
+    return ok
+
+
 class Integrator:
     """A leaky integrator in closed loop with a ``lag``-frame delay, on open-loop input.
 
@@ -192,8 +272,13 @@ class Integrator:
         self.lag = lag
         self.warmup = warmup
 
-    def residuals(self, X: np.ndarray, t0: int, t1: int) -> np.ndarray:
+    def residuals(self, X: np.ndarray, t0: int, t1: int,
+                  frames: np.ndarray | None = None) -> np.ndarray:
         """Closed-loop residuals at target frames ``τ = t + lag``, ``t in [t0, t1)``.
+
+        ``frames`` (one frame number per row of ``X``): with gaps, the loop is closed again
+        with a flat mirror at the first frame of each gap-free stretch (see the module
+        docstring); :meth:`settled` tells which residuals have left the start-up transient.
 
         Returns
         -------
@@ -207,8 +292,22 @@ class Integrator:
         start = _loop_start(t0, self.warmup)
         out = np.empty((t1 - t0, 1, X.shape[1]), dtype=np.float64)
         with np.errstate(over="ignore", invalid="ignore"):
-            _closed_loop(X, start, t0 + lag, t1 + lag, np.array([gain]), leak, lag, out)
+            _run_loop(X, loop_runs(frames, X.shape[0]), start, t0, t1, np.array([gain]),
+                      leak, lag, out)
         return out[:, 0, :]
+
+    def settle_frames(self) -> int | None:
+        """:func:`settle_frames` of this loop."""
+        return settle_frames(self.gain, self.leak, self.lag)
+
+    def settled(self, T: int, t0: int, t1: int, frames: np.ndarray | None = None,
+                settle: int | None = None) -> np.ndarray:
+        """Bool ``(t1 − t0,)``: which residuals of :meth:`residuals` are settled, i.e. at least
+        ``settle`` (default :meth:`settle_frames`) frames after the loop was (re)closed."""
+        lag = _check_lag(self.lag)
+        start = _loop_start(int(t0), self.warmup)
+        s = self.settle_frames() if settle is None else int(settle)
+        return _settled(loop_runs(frames, int(T)), start, int(t0), int(t1), lag, s)
 
     def commands(self, X: np.ndarray, t0: int, t1: int) -> np.ndarray:
         """DM shapes ``c_τ`` on the mirror at the same target frames (``x_τ − e_τ``)."""
@@ -231,7 +330,7 @@ class GainScan(NamedTuple):
 def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
               leak: float = 0.0, lag: int = 2, warmup: int | None = None,
               remove_piston: bool = True, quiet: bool = True,
-              rms_fn: Any = None) -> GainScan:
+              rms_fn: Any = None, frames: np.ndarray | None = None) -> GainScan:
     """Find the integrator gain with the smallest median residual RMS (like cacao's mscangain).
 
     All gains run in one pass over the frames with a ``(G, m)`` state, so the input is read
@@ -255,6 +354,10 @@ def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
     rms_fn : callable, optional
         Per-frame score of residual rows ``(k, m) -> (k,)`` instead of the RMS over the points
         (DM vectors: nm on the pupil through the influence functions, as replay scores them).
+    frames : array (T,), optional
+        Frame numbers of the rows: the loop restarts at each gap-free stretch, and each gain's
+        median is over its settled residuals only (:meth:`Integrator.settled`); a gain that
+        never settles (unstable or marginal) gets ``inf``.
     """
     lag = _check_lag(lag)
     g = np.linspace(0.05, 1.0, 20) if gains is None else np.asarray(gains, dtype=np.float64).ravel()
@@ -279,9 +382,17 @@ def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
             else rms_fn(blk.reshape(k * G, m)).reshape(k, G)
         filled += blk.shape[0]
 
+    runs = loop_runs(frames, X.shape[0])
     with np.errstate(over="ignore", invalid="ignore"), \
             Progress(n, "gain scan", quiet=quiet) as prog:
-        _closed_loop(X, start, t0 + lag, t1 + lag, g, leak, lag, block, on_block, prog)
+        _run_loop(X, runs, start, t0, t1, g, leak, lag, block, on_block, prog)
     scores[~np.isfinite(scores)] = np.inf
-    med = np.median(scores, axis=0)
+    if frames is None:
+        med = np.median(scores, axis=0)
+    else:
+        med = np.full(G, np.inf)
+        for i, gi in enumerate(g):
+            ok = _settled(runs, start, t0, t1, lag, settle_frames(gi, leak, lag))
+            if ok.any():
+                med[i] = np.median(scores[ok, i])
     return GainScan(gains=g, median_rms_nm=med, best_gain=float(g[int(np.argmin(med))]))

@@ -336,6 +336,29 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
                            frames_used=int(ok.size))
 
 
+SUPPORT_REL = 1e-2
+"""A point is on the mirror's support when some actuator moves it by at least this fraction of
+the largest influence-function value (zonal influence functions: exactly their non-zero points)."""
+
+
+def influence_support(influence_functions: np.ndarray, rel: float = SUPPORT_REL) -> np.ndarray:
+    """Points some actuator reaches: ``max_j |IF_j| >= rel · max |IF|``, bool of one map's shape.
+
+    Used as the pupil of DM vectors when the log has no pupil mask, so that points no actuator
+    reaches do not dilute the RMS (they would lower it by ``sqrt(support / grid)``).
+    """
+    IF = np.asarray(influence_functions)  # noqa: N806
+    if IF.ndim < 2 or IF.shape[0] == 0:
+        raise TTError(f"influence functions must be (actuators, ny, nx) or (actuators, points), "
+                      f"got shape {IF.shape}")
+    peak = np.max(np.abs(IF), axis=0)
+    top = float(peak.max())
+    if not np.isfinite(top) or top <= 0:
+        raise TTError("the influence functions are all zero or not finite; the log's "
+                      "influence_functions.npy cannot define a pupil")
+    return peak >= rel * top
+
+
 class MirrorSurfaces:
     """Actuator vectors → the surfaces they make on the pupil grid, ``(k, ny, nx)`` float32.
 

@@ -38,7 +38,8 @@ def log_replay(rec: Any, res: Any) -> None:
     frames = np.asarray(res.target_frames, dtype=np.int64)
     for name, c in res.controllers.items():
         rec.log(f"/rms/{name}", rr.SeriesLines(names=c.label), static=True)
-        rec.send_columns(f"/rms/{name}", indexes=[rr.TimeColumn("frame", sequence=frames)],
+        fr = frames if getattr(c, "frames", None) is None else np.asarray(c.frames, np.int64)
+        rec.send_columns(f"/rms/{name}", indexes=[rr.TimeColumn("frame", sequence=fr)],
                          columns=rr.Scalars.columns(scalars=np.asarray(c.rms_nm, np.float64)))
     # One symmetric colour range per kind keeps maps comparable across frames.
     ranges: dict[str, float] = {}

@@ -345,6 +345,11 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
                           f"{rate_hz:g})")
         units = units or str(src.attrs.get("units", src.attrs.get("BUNIT", "nm")))
         mask_arr = None
+        if mask is not None and src.kind != "image":
+            # vectors have no pupil grid to mask (a DM's pupil comes with its influence
+            # functions); accepting the mask would leave it unused
+            raise TTError(f"--mask applies to pupil maps; {src.label} holds (frames, "
+                          f"{src.frame_shape[0]}) vectors, which have no pupil grid: drop --mask")
         if mask is not None:
             mask_arr = mask if isinstance(mask, np.ndarray) else load_mask(mask)
             if src.kind == "image" and mask_arr.shape != src.frame_shape:

@@ -645,13 +645,16 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
         done = 0
         while done < sc.frames:
             k = min(sc.block, sc.frames - done)
-            b = bench.step(k)
-            done += k
-            keep = b.recorded
-            fr = b.frames[keep]
-            t_ns = np.round(fr * dt_ns).astype(np.int64)
-            s32 = b.slopes[keep].astype(np.float32)
-            c32 = b.commands[keep].astype(np.float32)
+            with np.errstate(over="ignore", invalid="ignore"):
+                # an unstable loop overflows: refused just below, with the frame it starts at
+                b = bench.step(k)
+                done += k
+                keep = b.recorded
+                fr = b.frames[keep]
+                t_ns = np.round(fr * dt_ns).astype(np.int64)
+                s32 = b.slopes[keep].astype(np.float32)
+                c32 = b.commands[keep].astype(np.float32)
+            _refuse_non_finite(sc, fr, s32, c32)
             if fr.size:
                 writer.write("/wfs/slopes", fr, t_ns, s32)
                 writer.write("/dm/commands", fr, t_ns, c32)
@@ -695,6 +698,19 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
         "true_latency_frames": repr(sc.latency),
     })
     return meta
+
+
+def _refuse_non_finite(sc: BenchScenario, frames: np.ndarray, slopes: np.ndarray,
+                       commands: np.ndarray) -> None:
+    """TTError naming the first frame whose slopes or commands (as written, float32) are not
+    finite: the loop diverged, and a log of inf/NaN must not be written."""
+    bad = ~(np.isfinite(slopes).all(axis=1) & np.isfinite(commands).all(axis=1))
+    if bad.any():
+        first = int(frames[int(np.argmax(bad))])
+        raise TTError(f"the bench loop diverged: slopes or commands are not finite (float32) "
+                      f"from frame {first} on (control gain {sc.gain:g}, leak {sc.leak:g}, "
+                      f"latency {sc.latency:g} frames is unstable); lower [control] gain "
+                      "(0.2 is usual) or raise leak; nothing was written")
 
 
 def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[str], *,
