@@ -213,6 +213,24 @@ def test_info_lists_the_gaps(short_log, capsys):
     assert "6 missing in 2 (1000-1004, 2000)" in text
 
 
+def test_bench_dm_vectors_are_scored_on_the_recorded_pupil(short_log, capsys):
+    """With a pupil mask (the bench records its 48 px circle) the mask is the pupil, not the
+    wider support of the Gaussian influence functions; tt info and the replay say so."""
+    import json
+
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.replay import load
+
+    _, out = short_log
+    with LogReader(out) as reader:
+        tel = load(reader, "/pol/commands", stop=100)
+        pm = reader.array_attachment("pupil_mask.npy")
+    assert tel.pupil == {"source": "pupil_mask.npy", "points": int(pm.sum()), "grid_points": 2304}
+    assert int(pm.sum()) == 1804
+    assert main(["info", str(out), "-q", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["pupil"]["points"] == 1804
+
+
 def test_ingest_refuses_to_overwrite(short_log, capsys):
     toml, out = short_log
     before = out.stat().st_mtime_ns

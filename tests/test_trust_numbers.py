@@ -234,9 +234,14 @@ def map_log(path, maps: np.ndarray):
 
 
 def test_constant_piston_offset_leaves_the_eof_score_unchanged(tmp_path):
-    X = smooth_field(3000, m=36).reshape(3000, 6, 6)
+    from test_replay import frozen_field
+
+    X = frozen_field(3000, side=6, seed=1)
+    X = 100 * (X - X.mean()) / X.std()                             # 100 nm RMS
+    X = (X + np.random.default_rng(1).normal(0, 2.0, X.shape)).astype(np.float32)  # + noise
+    X = X.reshape(3000, 6, 6)
     map_log(tmp_path / "a.mcap", X)
-    map_log(tmp_path / "b.mcap", X + np.float32(3 * X.std()))   # piston: +3 σ on every point
+    map_log(tmp_path / "b.mcap", X + np.float32(300.0))          # piston: +300 nm everywhere
     med = []
     for name in ("a.mcap", "b.mcap"):
         with LogReader(tmp_path / name) as reader:
@@ -244,7 +249,7 @@ def test_constant_piston_offset_leaves_the_eof_score_unchanged(tmp_path):
         r = replay(tel, l=2000, n=3, alpha=1.0, lag=2)
         med.append({k: c.summary["median_rms_nm"] for k, c in r.controllers.items()})
     # piston is removed from the data before fitting, as from the score: only float32 rounding
-    # of the offset frames remains (before: EOF moved by several %)
+    # of the offset frames remains (before: EOF moved by ≈ 8 % here)
     for k in med[0]:
         assert med[1][k] == pytest.approx(med[0][k], rel=1e-4), k
 
