@@ -116,7 +116,9 @@ def test_replay_across_dropped_frames_equals_removing_the_windows_by_hand(tmp_pa
     assert main(["replay", str(path), "--l", str(l), "--n", str(n), "--alpha", str(alpha),
                  "--rrd", "", "--json", "-q"]) == 0
     out = json.loads(capsys.readouterr().out)
+    # the score removes piston, and so does loading before the fit (docs/internals.md)
     X = maps[:, mask]
+    X = (X - X.mean(axis=1, dtype=np.float64, keepdims=True)).astype(np.float32)
     eof, hold, n_train, n_eval = _hand_replay(X, frames, n, 2, l, alpha, n - 1, metrics.rms)
     assert n_train < l and n_eval < len(frames) - l - n - 1
     assert out["controllers"]["eof"]["frames"] == n_eval
