@@ -1,0 +1,1 @@
+"""Optics of the residuals: focal-plane images (PSF, Strehl, coronagraph) and temporal spectra."""

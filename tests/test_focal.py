@@ -1,0 +1,144 @@
+"""Focal-plane metrics against HCIPy (an independent Fraunhofer propagator and perfect coronagraph),
+and the Strehl ratio against the extended Maréchal approximation exp(−σ²)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from telemetry_tools.errors import TTError
+from telemetry_tools.optics.focal import FocalPlane, contrast_curve, parse_dark_zone
+from telemetry_tools.sources.pupil import circular_mask
+
+hcipy = pytest.importorskip("hcipy")
+
+
+def smooth_screens(mask: np.ndarray, k: int, rms_rad: float, seed: int) -> np.ndarray:
+    """``k`` random low-order phase screens (rad) at the valid points, each of RMS ``rms_rad``."""
+    rng = np.random.default_rng(seed)
+    n = mask.shape[0]
+    f = np.fft.fftfreq(n)
+    filt = 1.0 / (1e-2 + np.hypot(f[:, None], f[None, :])) ** (11 / 6)
+    out = []
+    for _ in range(k):
+        s = np.fft.ifft2(np.fft.fft2(rng.standard_normal((n, n))) * filt).real[mask]
+        s -= s.mean()
+        out.append(s * rms_rad / s.std())
+    return np.array(out)
+
+
+def hcipy_images(mask: np.ndarray, phase: np.ndarray, fp: FocalPlane):
+    """HCIPy's PSF and perfect-coronagraph image of each phase row, on our focal grid."""
+    n = mask.shape[0]
+    pupil_grid = hcipy.make_pupil_grid(n, 1.0)  # diameter 1 → focal coordinates in λ/D
+    aperture = hcipy.Field(mask.ravel().astype(float), pupil_grid)
+    N, q = fp.n, fp.q
+    focal_grid = hcipy.CartesianGrid(hcipy.RegularCoords(1 / q, [N, N], [-(N // 2) / q] * 2))
+    prop = hcipy.FraunhoferPropagator(pupil_grid, focal_grid, focal_length=1)
+    coro = hcipy.PerfectCoronagraph(aperture, order=2)
+    ref = prop(hcipy.Wavefront(aperture, 1.0)).power
+    psfs, coros = [], []
+    for ph in phase:
+        full = np.zeros(n * n)
+        full[mask.ravel()] = ph
+        wf = hcipy.Wavefront(aperture * np.exp(1j * hcipy.Field(full, pupil_grid)), 1.0)
+        psfs.append(np.asarray(prop(wf).power).reshape(N, N) / ref.max())
+        coros.append(np.asarray(prop(coro(wf)).power).reshape(N, N) / ref.max())
+    return np.array(psfs), np.array(coros), focal_grid, np.asarray(ref).reshape(N, N) / ref.max()
+
+
+@pytest.mark.parametrize("n_pix, pad", [(24, 4), (20, 3)])
+def test_psf_strehl_and_contrast_agree_with_hcipy(n_pix, pad):
+    mask = circular_mask(n_pix)
+    lam = 1650.0
+    phase = smooth_screens(mask, 3, 0.4, seed=n_pix)
+    fp = FocalPlane(mask, wavelength_nm=lam, pad=pad, workers=1)
+    opd = phase * lam / (2 * np.pi)
+    psf_h, coro_h, focal_grid, ref_h = hcipy_images(mask, phase, fp)
+    np.testing.assert_allclose(fp.perfect_psf(), ref_h, rtol=1e-6, atol=1e-12)
+    # Short exposures and the long exposure (their mean), PSF and coronagraph.
+    np.testing.assert_allclose(fp.images(opd), psf_h, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(fp.images(opd, coronagraph=True), coro_h, rtol=1e-6, atol=1e-13)
+    res = fp.analyse(opd, dark_zone=(3, 8))
+    np.testing.assert_allclose(res.psf, psf_h.mean(0), rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(res.coronagraph, coro_h.mean(0), rtol=1e-6, atol=1e-13)
+    # Strehl: HCIPy's image at the perfect PSF's peak over that peak.
+    s_h = [hcipy.get_strehl_from_focal(hcipy.Field(p.ravel(), focal_grid),
+                                       hcipy.Field(ref_h.ravel(), focal_grid)) for p in psf_h]
+    np.testing.assert_allclose(res.strehl, s_h, rtol=1e-6)
+    np.testing.assert_allclose(fp.strehl_frames(opd), s_h, rtol=1e-6)
+    # Azimuthal contrast curve: HCIPy's radial profile of its coronagraphic image.
+    centres_h, prof_h, _, _ = hcipy.radial_profile(hcipy.Field(coro_h.mean(0).ravel(), focal_grid),
+                                                   0.5)
+    r = np.asarray(focal_grid.as_("polar").r).reshape(fp.n, fp.n)
+    np.testing.assert_allclose(fp.radius, r, rtol=0, atol=1e-12)
+    centres, prof = contrast_curve(res.coronagraph, fp.radius, 0.5)
+    np.testing.assert_allclose(centres, centres_h, rtol=1e-12)
+    np.testing.assert_allclose(prof, prof_h, rtol=1e-6)
+    # The dark-zone mean is the mean of the long-exposure image over the annulus.
+    dz = fp.dark_zone_mask((3, 8))
+    assert res.dark_zone.mean() == pytest.approx(coro_h.mean(0)[dz].mean(), rel=1e-6)
+
+
+def test_flat_wavefront_is_perfect_and_fully_suppressed():
+    mask = circular_mask(24)
+    fp = FocalPlane(mask, 1650.0, pad=4)
+    res = fp.analyse(np.zeros((2, int(mask.sum()))), dark_zone=(3, 10))
+    assert res.strehl == pytest.approx([1.0, 1.0], rel=1e-12)
+    assert res.psf[fp.n // 2, fp.n // 2] == pytest.approx(1.0, rel=1e-12)
+    assert res.coronagraph.max() < 1e-25  # the perfect coronagraph removes a flat field exactly
+    # a pure piston is a global phase: same images
+    res_p = fp.analyse(np.full((1, int(mask.sum())), 123.0), dark_zone=(3, 10))
+    assert res_p.strehl[0] == pytest.approx(1.0, rel=1e-12)
+    assert res_p.coronagraph.max() < 1e-25
+    # q = pad samples per λ/D: the first dark ring of an Airy pattern sits at 1.22 λ/D
+    x = fp.coordinates()
+    cut = fp.perfect_psf()[fp.n // 2]
+    right = cut[fp.n // 2:]
+    first_min = x[fp.n // 2:][np.argmax(np.diff(right) > 0)]
+    assert first_min == pytest.approx(1.22, abs=0.25)
+
+
+@pytest.mark.parametrize("sigma", [0.05, 0.15, 0.3])
+def test_strehl_follows_marechal(sigma):
+    mask = circular_mask(32)
+    lam = 1000.0
+    phase = smooth_screens(mask, 200, sigma, seed=int(sigma * 100))
+    fp = FocalPlane(mask, lam, pad=2)
+    s = fp.analyse(phase * lam / (2 * np.pi)).strehl.mean()
+    assert s == pytest.approx(np.exp(-sigma ** 2), rel=0.10)
+    assert s < 1.0
+
+
+def test_halo_grows_with_the_residual_and_sits_where_the_phase_has_power():
+    """A sine ripple of k cycles across the pupil puts speckles at ±k λ/D."""
+    n = 32
+    mask = circular_mask(n)
+    x = (np.arange(n) - (n - 1) / 2)[None, :].repeat(n, 0)[mask]
+    fp = FocalPlane(mask, 1000.0, pad=4)
+    k = 6
+    opd = 20.0 * np.sin(2 * np.pi * k * x / n)[None, :]
+    img = fp.analyse(opd).coronagraph
+    iy, ix = np.unravel_index(np.argmax(img), img.shape)
+    assert iy == fp.n // 2
+    assert abs(abs(ix - fp.n // 2) / fp.q - k) < 0.3
+    small = fp.analyse(opd / 2, dark_zone=(4, 8)).dark_zone.mean()
+    big = fp.analyse(opd, dark_zone=(4, 8)).dark_zone.mean()
+    assert big == pytest.approx(4 * small, rel=0.05)  # speckle intensity ∝ amplitude²
+
+
+def test_bad_input_is_one_line():
+    mask = circular_mask(16)
+    with pytest.raises(TTError, match="dark zone"):
+        FocalPlane(mask, 1650.0, pad=4).dark_zone_mask((3, 10))  # field is ±8 λ/D
+    with pytest.raises(TTError, match="pad"):
+        FocalPlane(mask, 1650.0, pad=1)
+    with pytest.raises(TTError, match="wavelength"):
+        FocalPlane(mask, -1.0)
+    with pytest.raises(TTError, match="INNER:OUTER"):
+        parse_dark_zone("3-10")
+    with pytest.raises(TTError, match="inner < outer"):
+        parse_dark_zone("10:3")
+    assert parse_dark_zone("3:10") == (3.0, 10.0)
+    with pytest.raises(TTError, match="valid pupil"):
+        FocalPlane(mask, 1650.0).analyse(np.zeros((2, 5)))
