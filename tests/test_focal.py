@@ -86,11 +86,11 @@ def test_flat_wavefront_is_perfect_and_fully_suppressed():
     res = fp.analyse(np.zeros((2, int(mask.sum()))), dark_zone=(3, 10))
     assert res.strehl == pytest.approx([1.0, 1.0], rel=1e-12)
     assert res.psf[fp.n // 2, fp.n // 2] == pytest.approx(1.0, rel=1e-12)
-    assert res.coronagraph.max() < 1e-25  # the perfect coronagraph removes a flat field exactly
+    assert res.coronagraph.max() < 1e-14  # the perfect coronagraph removes a flat field
     # a pure piston is a global phase: same images
     res_p = fp.analyse(np.full((1, int(mask.sum())), 123.0), dark_zone=(3, 10))
     assert res_p.strehl[0] == pytest.approx(1.0, rel=1e-12)
-    assert res_p.coronagraph.max() < 1e-25
+    assert res_p.coronagraph.max() < 1e-14
     # q = pad samples per λ/D: the first dark ring of an Airy pattern sits at 1.22 λ/D
     x = fp.coordinates()
     cut = fp.perfect_psf()[fp.n // 2]

@@ -143,15 +143,27 @@ class FocalPlane:
         return (np.arange(self.n) - self.n // 2) / self.q
 
     # -- propagation ----------------------------------------------------------------------
-    def _fft(self, fields: np.ndarray) -> np.ndarray:
-        """Valid-point fields ``(k, m)`` -> unshifted focal fields ``(k, N, N)`` (pruned FFT)."""
+    def _fft(self, fields: np.ndarray, buf: np.ndarray | None = None) -> np.ndarray:
+        """Valid-point fields ``(k, m)`` -> unshifted focal fields ``(k, N, N)`` (pruned FFT).
+
+        ``buf`` (at least ``(k, N, N)`` complex128) is reused in place: allocating and zero
+        padding a fresh array per batch cost four times the FFTs themselves.
+        """
         import scipy.fft as sfft
 
         k = fields.shape[0]
-        grid = np.zeros((k, self._ny, self._sub.shape[1]), dtype=np.complex128)
-        grid[:, self._sub] = fields
-        out = sfft.fft(grid, n=self.n, axis=2, workers=self.workers)
-        return sfft.fft(out, n=self.n, axis=1, workers=self.workers, overwrite_x=True)
+        if buf is None:
+            buf = np.empty((k, self.n, self.n), dtype=np.complex128)
+        out = buf[:k]
+        out.fill(0)
+        rows = out[:, :self._ny, :self._sub.shape[1]]
+        rows[:, self._sub] = fields
+        # In place: along x on the pupil's rows only, then along y on the whole grid.
+        r = sfft.fft(out[:, :self._ny, :], axis=2, workers=self.workers, overwrite_x=True)
+        if not np.shares_memory(r, out):  # scipy versions that do not transform in place
+            out[:, :self._ny, :] = r
+        r = sfft.fft(out, axis=1, workers=self.workers, overwrite_x=True)
+        return r
 
     def pupil_fields(self, opd_nm: np.ndarray) -> np.ndarray:
         """Complex pupil fields ``a e^{iφ}`` at the valid points, ``(k, m)``."""
@@ -215,30 +227,48 @@ class FocalPlane:
         k = x.shape[0]
         if k == 0:
             raise TTError("no frames to propagate to the focal plane")
-        psf = np.zeros((self.n, self.n))
-        coro = np.zeros((self.n, self.n))
+        P = self.n * self.n
+        fa = self._fa.ravel()
+        fa2 = np.abs(fa) ** 2
+        psf = np.zeros(P)
+        cross = np.zeros(P, dtype=np.complex128)  # Σ_k conj(c_k) F_k
+        c2 = 0.0  # Σ_k |c_k|²
         strehl = np.empty(k)
         dz = None
         if dark_zone is not None:
             sel = self.dark_zone_mask(dark_zone, shifted=False).ravel()
             dz = np.empty(k)
-        step = self.batch_rows()
+            w_dz = sel / (sel.sum() * self.peak)
+            v_dz = w_dz * fa.conj()
+            a_dz = float(fa2 @ w_dz)
+        step = min(self.batch_rows(), k)
+        buf = np.empty((step, self.n, self.n), dtype=np.complex128)
+        inten = np.empty((step, P))
+        ones = np.ones(step)
+        # The coronagraphic field is F − c F_A (c: the field's projection on the aperture), so
+        # |F − c F_A|² = |F|² − 2 Re(conj(c) F conj(F_A)) + |c|² |F_A|²: its long exposure and
+        # dark-zone means come from |F|² and matrix-vector products, without a second image pass.
         for s in range(0, k, step):
             e = self.pupil_fields(x[s:s + step])
-            f = self._fft(e)
-            i_psf = f.real ** 2 + f.imag ** 2
-            psf += i_psf.sum(axis=0)
-            strehl[s:s + step] = i_psf[:, 0, 0] / self.peak
-            f -= ((e @ self.a) / self._aa)[:, None, None] * self._fa
-            i_c = f.real ** 2 + f.imag ** 2
-            coro += i_c.sum(axis=0)
+            b = e.shape[0]
+            f = self._fft(e, buf).reshape(b, P)
+            c = (e @ self.a) / self._aa
+            i_psf = _abs2(f, inten[:b])
+            psf += ones[:b] @ i_psf
+            strehl[s:s + step] = i_psf[:, 0] / self.peak
+            cross += c.conj() @ f
+            cc = np.abs(c) ** 2
+            c2 += float(cc.sum())
             if dz is not None:
-                dz[s:s + step] = i_c.reshape(i_c.shape[0], -1)[:, sel].mean(axis=1) / self.peak
+                dz[s:s + step] = (i_psf @ w_dz - 2 * (c.conj() * (f @ v_dz)).real + cc * a_dz)
             if progress is not None:
-                progress.update(min(step, k - s))
+                progress.update(b)
+        coro = psf - 2 * (cross * fa.conj()).real + c2 * fa2
+        np.maximum(coro, 0.0, out=coro)  # rounding of the difference may dip below 0
         scale = 1.0 / (k * self.peak)
-        return FocalFrames(np.fft.fftshift(psf) * scale, np.fft.fftshift(coro) * scale,
-                           strehl, dz, k)
+        shape = (self.n, self.n)
+        return FocalFrames(np.fft.fftshift(psf.reshape(shape)) * scale,
+                           np.fft.fftshift(coro.reshape(shape)) * scale, strehl, dz, k)
 
     def dark_zone_frames(self, opd_nm: np.ndarray, dark_zone: tuple[float, float]) -> np.ndarray:
         """(k,) mean raw contrast in the annulus of each frame (its mean: the long exposure's)."""
@@ -261,6 +291,13 @@ class FocalPlane:
             raise TTError(f"the dark zone {r_in:g}:{r_out:g} λ/D holds no focal-plane pixel; "
                           "widen it or raise --pad")
         return np.fft.fftshift(sel) if shifted else sel
+
+
+def _abs2(f: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``|f|²`` into ``out`` without complex temporaries."""
+    out = out.reshape(f.shape)
+    np.abs(f, out=out)  # one pass, no complex temporaries (faster than re² + im² here)
+    return np.square(out, out=out)
 
 
 def contrast_curve(image: np.ndarray, radius: np.ndarray, bin_size: float = 0.5,
