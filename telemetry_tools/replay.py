@@ -291,6 +291,8 @@ class ReplayResult:
     spectrum: np.ndarray | None
     timings: dict[str, float]
     warnings: list[str]
+    focal: Any = None
+    """:class:`~telemetry_tools.focal_replay.FocalResult` when focal metrics were asked for."""
 
     def to_json(self) -> dict[str, Any]:
         """The machine-readable summary (``tt replay --json``)."""
@@ -306,6 +308,8 @@ class ReplayResult:
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "warnings": self.warnings,
         })
+        if self.focal is not None:
+            out["focal"] = self.focal.to_json()
         return out
 
     def frame_range(self, pos: tuple[int, int]) -> tuple[int, int]:
@@ -327,7 +331,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
            start: int | None = None, eval: int | None = None, target: str = "state",
            baselines: tuple[str, ...] = ("no_prediction", "integrator"), gain: float = 0.2,
            leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
-           max_maps: int = 200, quiet: bool = True) -> ReplayResult:
+           max_maps: int = 200, quiet: bool = True, focal: Any = None) -> ReplayResult:
     """Train EOF on the training window of ``tel`` and score it and the baselines after it.
 
     Parameters
@@ -342,6 +346,9 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         Any of ``"no_prediction"``, ``"integrator"``.
     map_every : int
         Keep input / prediction / residual maps of every ``map_every``-th evaluation frame.
+    focal : FocalConfig, optional
+        Also compute the focal-plane and temporal metrics
+        (:func:`telemetry_tools.focal_replay.focal_metrics`) of every controller.
     """
     from telemetry_tools import metrics
     from telemetry_tools.control.baselines import Hold, Integrator
@@ -429,6 +436,15 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     maps["prediction/eof"] = tel.to_map(pred[idx].astype(np.float32))
     for name, r in resid.items():
         maps[f"residual/{name}"] = tel.to_map(r[idx].astype(np.float32))
+    focal_res = None
+    if focal is not None:
+        from telemetry_tools.focal_replay import focal_metrics
+
+        focal_res = focal_metrics(tel, resid, truth, focal, short_index=idx, quiet=quiet)
+        notes.extend(focal_res.notes)
+        if keep_e is not None:
+            notes.append("residual PSDs join the gap-free evaluation windows end to end")
+        timings["focal"] = focal_res.seconds
 
     eof_info = {
         "m": int(tel.X.shape[1]),
@@ -459,7 +475,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     return ReplayResult(params=params, split=sp, target_frames=target_frames,
                         controllers=controllers, eof_info=eof_info, maps=maps,
                         map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
-                        warnings=_dedupe(notes))
+                        warnings=_dedupe(notes), focal=focal_res)
 
 
 def _true_runs(mask: np.ndarray) -> list[tuple[int, int]]:

@@ -51,6 +51,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rrd", default="replay.rrd", help="rerun recording to write ('' for none)")
     p.add_argument("--map-every", type=int, default=100,
                    help="log input / prediction / residual maps of every k-th evaluation frame")
+    from telemetry_tools.cli._focal import add_focal_options
+
+    add_focal_options(p, replay=True)
     add_common(p, json_flag=True, force=True)
     p.set_defaults(run=run)
 
@@ -70,6 +73,11 @@ def run(args: argparse.Namespace) -> int:
         raise TTError(f"--map-every must be at least 1 (got {args.map_every})")
     if args.rrd:
         check_output(args.rrd, args.force)  # fail before the work, not after it
+    from telemetry_tools.cli._focal import focal_config
+
+    focal = None if args.no_focal else focal_config(args)
+    if focal is None and args.metric != "rms":
+        raise TTError(f"--metric {args.metric} needs the focal-plane metrics; drop --no-focal")
     reader = LogReader(args.log)
     lag = args.lag
     if lag is None:
@@ -87,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
                  lag=lag, start=args.start, eval=args.eval, target=args.target,
                  baselines=tuple(args.baseline or ("no_prediction", "integrator")),
                  gain=args.gain, leak=args.leak, gain_scan=args.gain_scan,
-                 map_every=args.map_every, quiet=args.quiet)
+                 map_every=args.map_every, quiet=args.quiet, focal=focal)
     if args.rrd:
         from telemetry_tools.sinks.rerun import rrd_recording
         from telemetry_tools.sinks.rerun_replay import log_replay, replay_blueprint
@@ -103,8 +111,16 @@ def run(args: argparse.Namespace) -> int:
         check = closed_loop_check_for_log(
             reader.metadata, l=args.l, n=args.n, alpha=float(res.eof_info["alpha_abs"]),
             lag=lag, eval_frames=args.closed_loop_eval, quiet=args.quiet)
+    from telemetry_tools.focal_replay import format_focal, scores
+
     out = res.to_json()
     out.pop("_frames", None)
+    out["metric"] = args.metric
+    out["scores"] = scores(res, args.metric)
+    if args.figures:
+        from telemetry_tools.sinks.figures_focal import replay_figures
+
+        out["figures"] = [str(p) for p in replay_figures(res, args.figures, force=args.force)]
     out["rrd"] = args.rrd or None
     if check is not None:
         out["closed_loop"] = check.as_dict()
@@ -113,6 +129,15 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         print(format_table(res))
+        if res.focal is not None:
+            print()
+            print(format_focal(res))
+        if args.metric != "rms":
+            sc = out["scores"]
+            best = (max if args.metric == "strehl" else min)(sc, key=sc.get)
+            print(f"scored by {args.metric}: best {res.controllers[best].label}")
+        for p in out.get("figures", []):
+            print(f"figure: {p}")
         if check is not None:
             from telemetry_tools.control.closed_loop import format_check
 

@@ -1,0 +1,280 @@
+"""Focal-plane and temporal metrics of a replay's residuals (the glue between replay and optics).
+
+Turns a :class:`~telemetry_tools.replay.Telemetry`'s residual rows into OPD at the pupil points
+(directly for pupil maps; through the influence functions for DM vectors), then asks
+:mod:`telemetry_tools.optics` for the long-exposure PSF, Strehl, perfect-coronagraph image,
+contrast curve, residual PSDs and rejection. No files here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+from telemetry_tools.optics.focal import DEFAULT_WAVELENGTH_NM
+
+DEFAULT_DARK_ZONE = (3.0, 10.0)
+METRICS = ("rms", "strehl", "contrast")
+
+
+@dataclass(frozen=True)
+class FocalConfig:
+    """What the focal-plane metrics use: science wavelength (nm), samples per λ/D, dark zone.
+
+    ``dark_zone=None`` takes :data:`DEFAULT_DARK_ZONE`, shrunk to the control radius if the data
+    cannot support it (and says so); a dark zone given explicitly beyond it is an error.
+    """
+
+    wavelength_nm: float = DEFAULT_WAVELENGTH_NM
+    pad: float = 4.0
+    dark_zone: tuple[float, float] | None = None
+    short_exposures: int = 50
+    """Short-exposure images kept per controller for the recording (at the map frames)."""
+
+
+@dataclass
+class PupilGeometry:
+    """The pupil a stream's rows live on and how to turn them into OPD there."""
+
+    amplitude: np.ndarray  # (ny, nx) bool
+    to_opd: Callable[[np.ndarray], np.ndarray]  # rows (k, m) -> OPD (k, m_pupil) nm
+    control_radius: float  # λ/D
+    control_note: str
+    to_modes: Callable[[np.ndarray], np.ndarray] | None = None  # DM vectors -> modes (nm)
+
+
+def pupil_geometry(tel: Any) -> PupilGeometry:
+    """Pupil amplitude and OPD conversion for a telemetry stream (TTError if it has no pupil)."""
+    from telemetry_tools.control.pol import MirrorSurfaces
+    from telemetry_tools.optics.focal import (
+        actuators_across,
+        control_radius_from_actuators,
+        pupil_diameter_pixels,
+    )
+
+    if tel.mask is not None:
+        d = pupil_diameter_pixels(tel.mask)
+        return PupilGeometry(np.asarray(tel.mask, bool), lambda r: r, d / 2.0,
+                             f"pupil maps of {d} samples across: a corrector that fits them "
+                             f"controls up to {d / 2:g} λ/D")
+    if isinstance(tel.map_fn, MirrorSurfaces):
+        ms = tel.map_fn
+        amp = ms.mask.reshape(ms.shape)
+        flat = ms.flat_.astype(np.float64)
+        n_act = actuators_across(flat.shape[0])
+        metric = getattr(tel.rms_fn, "__self__", None)
+        to_modes = metric.to_modes if metric is not None and hasattr(metric, "to_modes") else None
+        return PupilGeometry(amp, lambda r: np.asarray(r, np.float64) @ flat,
+                             control_radius_from_actuators(n_act),
+                             f"{flat.shape[0]} actuators ≈ {n_act} across (estimated from their "
+                             f"number): control radius {n_act / 2:g} λ/D", to_modes)
+    raise TTError(f"focal-plane metrics need pupil maps or DM vectors with influence functions; "
+                  f"{tel.channel} is in {tel.space} space (use --space actuator, or --metric rms)")
+
+
+def resolve_dark_zone(config: FocalConfig, geometry: PupilGeometry, extent: float
+                      ) -> tuple[tuple[float, float], str | None]:
+    """The dark zone to use and a note when the default had to shrink."""
+    limit = min(geometry.control_radius, extent)
+    if config.dark_zone is not None:
+        r_in, r_out = config.dark_zone
+        if r_out > limit:
+            raise TTError(f"--dark-zone {r_in:g}:{r_out:g} reaches beyond the {limit:g} λ/D the "
+                          f"data can control ({geometry.control_note}); use --dark-zone "
+                          f"{min(r_in, limit / 2):g}:{limit:g} or less")
+        return (r_in, r_out), None
+    r_in, r_out = DEFAULT_DARK_ZONE
+    if r_out <= limit:
+        return (r_in, r_out), None
+    dz = (min(r_in, 0.3 * limit), limit)
+    return dz, (f"dark zone {dz[0]:g}:{dz[1]:g} λ/D instead of the default "
+                f"{r_in:g}:{r_out:g}: {geometry.control_note}")
+
+
+@dataclass
+class ControllerFocal:
+    """Focal-plane and temporal results of one controller."""
+
+    strehl: float
+    contrast: float
+    strehl_frames: np.ndarray
+    contrast_frames: np.ndarray
+    psf: np.ndarray
+    coronagraph: np.ndarray
+    curve: np.ndarray
+    psd: np.ndarray
+    rejection: np.ndarray
+    mode_variance: np.ndarray | None = None
+    short_psf: np.ndarray | None = None
+    short_coronagraph: np.ndarray | None = None
+
+
+@dataclass
+class FocalResult:
+    """Focal-plane metrics of every controller of a replay."""
+
+    wavelength_nm: float
+    pad: float
+    samples_per_lambda_d: float
+    focal_pixels: int
+    dark_zone: tuple[float, float]
+    control_radius: float
+    control_note: str
+    coordinates: np.ndarray  # (N,) λ/D
+    curve_radius: np.ndarray  # (b,) λ/D
+    freqs: np.ndarray  # (f,) Hz
+    input_psd: np.ndarray  # (f,) nm²/Hz
+    perfect_psf: np.ndarray
+    controllers: dict[str, ControllerFocal]
+    short_index: np.ndarray
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        """What ``tt replay --json`` reports under ``focal``."""
+        return {
+            "wavelength_nm": self.wavelength_nm, "pad": self.pad,
+            "samples_per_lambda_d": self.samples_per_lambda_d, "focal_pixels": self.focal_pixels,
+            "dark_zone_lambda_d": list(self.dark_zone),
+            "control_radius_lambda_d": self.control_radius, "control_radius_note": self.control_note,
+            "coronagraph": "perfect (coherent part of the field removed)",
+            "strehl": "on-axis, long exposure (mean over the evaluation frames)",
+            "contrast": "mean raw contrast in the dark zone of the long-exposure image, "
+                        "normalised to the perfect PSF's peak",
+            "controllers": {k: {"strehl": c.strehl, "dark_zone_contrast": c.contrast}
+                            for k, c in self.controllers.items()},
+            "seconds": round(self.seconds, 3),
+        }
+
+
+def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
+                  config: FocalConfig, short_index: np.ndarray | None = None,
+                  quiet: bool = True) -> FocalResult:
+    """PSF, Strehl, coronagraphic contrast, PSDs and rejection of each controller's residuals.
+
+    Parameters
+    ----------
+    tel : Telemetry
+    resid : dict of name -> (E, m) residual rows (as the replay scored them)
+    truth : (E, m) the open-loop input at the same frames (for the PSD / rejection)
+    config : FocalConfig
+    short_index : array of int, optional
+        Evaluation frames (positions) whose short-exposure images to keep.
+    """
+    import time
+
+    from telemetry_tools.optics.focal import FocalPlane, contrast_curve
+    from telemetry_tools.optics.temporal import mean_psd, mode_variance, rejection
+    from telemetry_tools.progress import Progress
+
+    t0 = time.perf_counter()
+    geo = pupil_geometry(tel)
+    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad)
+    dz, note = resolve_dark_zone(config, geo, fp.extent)
+    notes = [note] if note else []
+    idx = np.asarray(short_index if short_index is not None else [], dtype=np.int64)
+    idx = idx[: config.short_exposures]
+    radius = fp.radius
+
+    def modal(rows: np.ndarray) -> tuple[np.ndarray, float]:
+        # DM vectors: PSD of the orthonormal modes (nm), summed over modes = pupil variance.
+        if geo.to_modes is not None:
+            return geo.to_modes(rows), 1.0
+        return rows, 1.0 / rows.shape[1]
+
+    rate = tel.rate if np.isfinite(tel.rate) and tel.rate > 0 else 1.0
+    if not (np.isfinite(tel.rate) and tel.rate > 0):
+        notes.append("the log records no frame rate: PSD frequencies are in cycles per frame")
+    seg = min(len(truth), 1024)
+    tin, w_in = modal(np.asarray(truth))
+    freqs, p_in = mean_psd(tin, rate, nperseg=seg)
+    p_in = p_in * tin.shape[1] * w_in
+    out: dict[str, ControllerFocal] = {}
+    total = sum(len(r) for r in resid.values())
+    with Progress(total, "focal plane", quiet=quiet) as bar:
+        for name, r in resid.items():
+            opd = geo.to_opd(r)
+            res = fp.analyse(opd, dz, progress=bar)
+            _, curve = contrast_curve(res.coronagraph, radius, 0.5, r_max=fp.extent)
+            rm, w = modal(np.asarray(r))
+            _, p = mean_psd(rm, rate, nperseg=seg)
+            p = p * rm.shape[1] * w
+            c = ControllerFocal(
+                strehl=float(res.strehl.mean()), contrast=float(res.dark_zone.mean()),
+                strehl_frames=res.strehl, contrast_frames=res.dark_zone,
+                psf=res.psf, coronagraph=res.coronagraph, curve=curve, psd=p,
+                rejection=rejection(p, p_in),
+                mode_variance=mode_variance(rm) if geo.to_modes is not None else None)
+            if idx.size:
+                c.short_psf = fp.images(opd[idx]).astype(np.float32)
+                c.short_coronagraph = fp.images(opd[idx], coronagraph=True).astype(np.float32)
+            out[name] = c
+    centres, _ = contrast_curve(fp.perfect_psf(), radius, 0.5, r_max=fp.extent)
+    return FocalResult(config.wavelength_nm, config.pad, fp.q, fp.n, dz, geo.control_radius,
+                       geo.control_note, fp.coordinates(), centres, freqs, p_in,
+                       fp.perfect_psf(), out, idx, notes, time.perf_counter() - t0)
+
+
+def format_focal(res: Any) -> str:
+    """The focal-plane block of ``tt replay``'s table."""
+    f: FocalResult = res.focal
+    names = list(f.controllers)
+    base = [b for b in ("no_prediction", "integrator") if b in f.controllers]
+    lines = [f"focal plane at {f.wavelength_nm:g} nm: {f.samples_per_lambda_d:g} samples per λ/D "
+             f"({f.focal_pixels}² px), perfect coronagraph, dark zone {f.dark_zone[0]:g}–"
+             f"{f.dark_zone[1]:g} λ/D (control radius {f.control_radius:g} λ/D)"]
+    head = f"{'controller':<30}{'Strehl':>9}{'contrast':>11}"
+    head += "".join(f"{'contrast vs ' + ('hold' if b == 'no_prediction' else 'integ.'):>20}"
+                    for b in base)
+    lines += [head, "-" * len(head)]
+    for name in names:
+        c = f.controllers[name]
+        row = f"{res.controllers[name].label:<30}{c.strehl:>9.4f}{c.contrast:>11.3g}"
+        for b in base:
+            row += (f"{'—':>20}" if b == name else
+                    f"{f.controllers[b].contrast / c.contrast:>19.2f}×")
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def scores(res: Any, metric: str) -> dict[str, float]:
+    """Each controller's score by ``metric`` (median RMS nm, long-exposure Strehl, contrast)."""
+    if metric == "rms":
+        return {k: float(c.summary["median_rms_nm"]) for k, c in res.controllers.items()}
+    if res.focal is None:
+        raise TTError(f"--metric {metric} needs the focal-plane metrics (drop --no-focal)")
+    key = "strehl" if metric == "strehl" else "contrast"
+    return {k: float(getattr(c, key)) for k, c in res.focal.controllers.items()}
+
+
+def frame_metric(tel: Any, metric: str, config: FocalConfig
+                 ) -> tuple[Callable[[np.ndarray], np.ndarray], dict[str, Any]]:
+    """A per-frame score of residual rows for searches, lower is better, and what it used.
+
+    ``contrast``: the frame's mean raw contrast in the dark zone (the mean over frames is the
+    long-exposure contrast ``tt replay`` reports); ``strehl``: ``1 − S`` of the frame (its mean
+    is one minus the long-exposure Strehl).
+    """
+    from telemetry_tools.optics.focal import FocalPlane
+
+    if metric not in ("strehl", "contrast"):
+        raise TTError(f"--metric must be one of {', '.join(METRICS)}, got {metric!r}")
+    geo = pupil_geometry(tel)
+    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad)
+    dz, note = resolve_dark_zone(config, geo, fp.extent)
+    info = {"metric": metric, "wavelength_nm": config.wavelength_nm, "pad": config.pad,
+            "samples_per_lambda_d": fp.q, "dark_zone_lambda_d": list(dz),
+            "control_radius_lambda_d": geo.control_radius}
+    if note:
+        info["note"] = note
+    if metric == "strehl":
+        def fn(rows: np.ndarray) -> np.ndarray:
+            return 1.0 - fp.strehl_frames(geo.to_opd(rows))
+    else:
+        def fn(rows: np.ndarray) -> np.ndarray:
+            return fp.analyse(geo.to_opd(rows), dz).dark_zone
+    return fn, info

@@ -1,0 +1,138 @@
+"""Focal-plane and temporal metrics inside tt replay: physics on simulated turbulence, the DM-log
+path, the CLI's table / JSON / figures, and the rejection transfer function against its model."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from telemetry_tools.focal_replay import FocalConfig
+from telemetry_tools.replay import RAD2_500NM_IN_NM2, Telemetry, replay
+
+
+def simulated(name: str, frames: int) -> Telemetry:
+    from importlib.resources import files
+
+    from telemetry_tools.sources.pupil import circular_mask
+    from telemetry_tools.sources.simulate import load_scenario, simulate
+
+    sc = load_scenario(files("telemetry_tools.sample_data") / name)
+    sc = dataclasses.replace(sc, frames=frames)
+    mask = circular_mask(sc.n_pix, sc.obstruction)
+    X = np.concatenate([blk[:, mask] for blk in simulate(sc)])
+    fr = np.arange(len(X), dtype=np.int64)
+    return Telemetry(X=X, frames=fr, times_ns=fr * 10**6, mask=mask, rate=sc.rate, units="nm",
+                     channel="/wfs/phase", path=name)
+
+
+@pytest.fixture(scope="module")
+def short_default() -> Telemetry:
+    # The default scenario (24 px, D/r0 = 100, 10 m/s, 1 kHz) cut to 25 000 frames for speed.
+    return simulated("default.toml", 25_000)
+
+
+def test_eof_darkens_the_dark_zone_of_the_default_scenario(short_default):
+    res = replay(short_default, l=20_000, n=2, alpha=RAD2_500NM_IN_NM2, lag=2, eval=3_000,
+                 focal=FocalConfig())
+    f = res.focal
+    c = {k: v.contrast for k, v in f.controllers.items()}
+    s = {k: v.strehl for k, v in f.controllers.items()}
+    med = {k: v.summary["median_rms_nm"] for k, v in res.controllers.items()}
+    assert med["eof"] < med["no_prediction"] < med["integrator"], med
+    assert c["eof"] < c["no_prediction"] < c["integrator"], c
+    assert c["eof"] * 3 < c["no_prediction"], c
+    assert s["eof"] > s["no_prediction"] > s["integrator"], s
+    # Strehl ≈ exp(−σ²) at 1650 nm from the RMS (median vs mean of the frames: 15 %)
+    for k in s:
+        sigma = 2 * np.pi * res.controllers[k].summary["mean_rms_nm"] / 1650.0
+        assert s[k] == pytest.approx(np.exp(-sigma ** 2), rel=0.15), (k, s[k], sigma)
+    assert f.dark_zone == (3.0, 10.0) and f.control_radius == 12.0
+    # The wind-driven halo: the integrator's residual lags the flow, so its coronagraphic image
+    # holds more light along the wind (x, the scenario's wind direction) than across it.
+    img = f.controllers["integrator"].coronagraph
+    x = f.coordinates
+    r = np.hypot(*np.meshgrid(x, x))
+    ang = np.arctan2(*np.meshgrid(x, x)[::-1])
+    ring = (r > 3) & (r < 10)
+    along = ring & (np.abs(np.cos(ang)) > np.cos(np.pi / 8))
+    across = ring & (np.abs(np.sin(ang)) > np.cos(np.pi / 8))
+    assert img[along].mean() > 2 * img[across].mean()
+    # JSON records what it used
+    js = res.to_json()["focal"]
+    assert js["wavelength_nm"] == 1650.0 and js["pad"] == 4.0
+    assert js["dark_zone_lambda_d"] == [3.0, 10.0]
+    assert js["controllers"]["eof"]["dark_zone_contrast"] == pytest.approx(c["eof"])
+
+
+def test_integrator_rejection_matches_its_transfer_function():
+    from telemetry_tools.control.baselines import Hold, Integrator
+    from telemetry_tools.optics.temporal import (
+        hold_rejection,
+        integrator_rejection,
+        mean_psd,
+        rejection,
+    )
+
+    rng = np.random.default_rng(3)
+    X = np.cumsum(rng.standard_normal((40_000, 8)), axis=0) * 0.1  # random walk: red input
+    X += rng.standard_normal(X.shape)  # plus white: power at every frequency
+    rate, g, lag = 1000.0, 0.3, 2
+    t0, t1 = 2_000, 40_000 - lag
+    f, p_in = mean_psd(X[t0 + lag:t1 + lag], rate, nperseg=512)
+    for r, model in ((Integrator(gain=g, lag=lag).residuals(X, t0, t1),
+                      integrator_rejection(f, rate, g, lag)),
+                     (Hold(lag=lag).residuals(X, t0, t1), hold_rejection(f, rate, lag))):
+        _, p = mean_psd(r, rate, nperseg=512)
+        h = rejection(p, p_in)
+        band = (f > 20) & (f < 480)
+        np.testing.assert_allclose(h[band], model[band], rtol=0.2)
+    # the model's overshoot: an integrator at g = 0.3 amplifies near its bandwidth
+    assert integrator_rejection(np.array([150.0]), rate, g, lag)[0] > 1.0
+
+
+def tt(argv: list[str], capsys) -> tuple[int, str, str]:
+    from telemetry_tools.cli import main
+
+    code = main(argv)
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def test_replay_cli_prints_focal_metrics_writes_figures_and_refuses_a_dark_zone_too_wide(
+        tmp_path, capsys):
+    from dm_logs import write_dm_vector_log
+
+    log, *_ = write_dm_vector_log(tmp_path / "dm.mcap", T=1500)
+    run = ["replay", str(log), "--l", "800", "--n", "2", "--quiet", "--rrd", ""]
+    code, stdout, err = tt([*run, "--json", "--figures", str(tmp_path / "fig"), "--metric",
+                            "contrast", "--wavelength", "1000"], capsys)
+    assert code == 0, err
+    out = json.loads(stdout)
+    f = out["focal"]
+    assert f["wavelength_nm"] == 1000.0
+    # 16 actuators ≈ 5 across: control radius 2.5 λ/D, so the default 3:10 shrinks, with a note
+    assert f["control_radius_lambda_d"] == 2.5
+    assert f["dark_zone_lambda_d"] == [0.75, 2.5]
+    assert any("instead of the default" in w for w in out["warnings"])
+    assert out["metric"] == "contrast"
+    assert out["scores"]["eof"] == f["controllers"]["eof"]["dark_zone_contrast"]
+    assert out["scores"]["eof"] < out["scores"]["no_prediction"]
+    names = {p.rsplit("/", 1)[-1] for p in out["figures"]}
+    assert names == {"rms_series.png", "psf_coronagraph.png", "contrast.png",
+                     "psd_rejection.png", "mode_variance.png"}
+    for name in names:
+        assert (tmp_path / "fig" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # table form: one focal block with every controller
+    code, stdout, err = tt(run, capsys)
+    assert code == 0, err
+    assert "focal plane at 1650 nm" in stdout and "Strehl" in stdout
+    # an explicit dark zone beyond the control radius: one line, exit 1
+    code, _, err = tt([*run, "--dark-zone", "3:10"], capsys)
+    assert code == 1
+    assert err.count("\n") == 1 and "control" in err and "Traceback" not in err
+    # existing figures are not overwritten without --force
+    code, _, err = tt([*run, "--figures", str(tmp_path / "fig")], capsys)
+    assert code == 1 and "exists" in err
