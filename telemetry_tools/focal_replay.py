@@ -278,3 +278,93 @@ def frame_metric(tel: Any, metric: str, config: FocalConfig
         def fn(rows: np.ndarray) -> np.ndarray:
             return fp.analyse(geo.to_opd(rows), dz).dark_zone
     return fn, info
+
+
+@dataclass
+class MetricGrid:
+    """A grid scored by a focal-plane metric: one row per cell, the optimum, what it used."""
+
+    frame: Any
+    space: Any
+    metric: str
+    params: dict[str, Any]
+
+    @property
+    def label(self) -> str:
+        """The metric with its unit, for axes and colour bars."""
+        return ("dark-zone raw contrast (long exposure)" if self.metric == "contrast"
+                else f"Strehl ratio at {self.params.get('wavelength_nm', 0):g} nm")
+
+    def array(self, column: str | None = None) -> np.ndarray:
+        """A column as an array of ``space.shape`` (default the metric)."""
+        col = self.metric if column is None else column
+        return self.frame[col].to_numpy(dtype=np.float64).reshape(self.space.shape)
+
+    @property
+    def optimum_index(self) -> tuple[int, int, int]:
+        v = self.array()
+        flat = int(np.nanargmax(v) if self.metric == "strehl" else np.nanargmin(v))
+        return tuple(int(i) for i in np.unravel_index(flat, v.shape))  # type: ignore[return-value]
+
+    @property
+    def alpha_index(self) -> int:
+        return self.optimum_index[2]
+
+    @property
+    def optimum(self) -> dict[str, Any]:
+        i, j, k = self.optimum_index
+        return {"l": int(self.space.l[i]), "n": int(self.space.n[j]),
+                "alpha": float(self.space.alpha[k]), self.metric: float(self.array()[i, j, k])}
+
+    def format(self) -> str:
+        """l rows × n columns of the metric, one block per alpha, then the optimum."""
+        p, sp, v = self.params, self.space, self.array()
+        hold = self.array(f"hold_{self.metric}")
+        lines = [f"EOF grid on {p.get('log', '?')} {p.get('channel', '')}: {p.get('eval')} "
+                 f"evaluation frames per cell, scored by {self.label}",
+                 f"{p.get('wavelength_nm'):g} nm, {p.get('samples_per_lambda_d'):g} samples per "
+                 f"λ/D, dark zone {p['dark_zone_lambda_d'][0]:g}–{p['dark_zone_lambda_d'][1]:g} "
+                 "λ/D, perfect coronagraph"]
+        if p.get("note"):
+            lines.append(f"note: {p['note']}")
+        fmt = "{:>11.3e}" if self.metric == "contrast" else "{:>11.5f}"
+        corner = "l \\ n"
+        for k, a in enumerate(sp.alpha):
+            lines += ["", f"alpha = {a:g} {p.get('units', '')}²",
+                      f"{corner:>8}" + "".join(f"{n:>11d}" for n in sp.n) + f"  | {'hold':>11}"]
+            for i, l in enumerate(sp.l):  # noqa: E741
+                cells = "".join(fmt.format(v[i, j, k]) for j in range(len(sp.n)))
+                lines.append(f"{l:>8d}{cells}  | " + fmt.format(hold[i, 0, k]).strip().rjust(11))
+        o = self.optimum
+        lines += ["", f"optimum: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: "
+                  f"{self.metric} {o[self.metric]:.4g}"]
+        lines += [f"warning: {w}" for w in p.get("warnings", [])]
+        return "\n".join(lines)
+
+
+def metric_grid(result: Any, scorer: Any, metric: str) -> MetricGrid:
+    """Turn a grid scored with :func:`frame_metric` into the metric's long-exposure values.
+
+    The scorer's per-frame values average to the long-exposure contrast (or ``1 − Strehl``), so
+    each cell's metric is the mean over its evaluation frames, the number ``tt replay`` prints.
+    """
+    import pandas as pd
+
+    df = result.frame
+    mean = df["mean_nm"].to_numpy(dtype=np.float64)
+    hold = {int(v): float(np.mean(scorer.hold_rms(v))) for v in result.space.l}
+    h = np.array([hold[int(v)] for v in df["l"]])
+    if metric == "strehl":
+        value, h = 1.0 - mean, 1.0 - h
+        med, p90 = 1.0 - df["median_nm"].to_numpy(), 1.0 - df["p90_nm"].to_numpy()
+        names = ("frame_median_strehl", "frame_p10_strehl")
+    else:
+        value, med, p90 = mean, df["median_nm"].to_numpy(), df["p90_nm"].to_numpy()
+        names = ("frame_median_contrast", "frame_p90_contrast")
+    out = pd.DataFrame({"l": df["l"], "n": df["n"], "alpha": df["alpha"], "lag": df["lag"],
+                        "start": df["start"], "eval": df["eval"], metric: value,
+                        f"hold_{metric}": h, names[0]: med, names[1]: p90,
+                        "seconds": df["seconds"]})
+    params = {k: v for k, v in result.params.items()}
+    params["metric"] = metric
+    return MetricGrid(out, result.space, metric, params)

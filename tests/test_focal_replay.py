@@ -136,3 +136,56 @@ def test_replay_cli_prints_focal_metrics_writes_figures_and_refuses_a_dark_zone_
     # existing figures are not overwritten without --force
     code, _, err = tt([*run, "--figures", str(tmp_path / "fig")], capsys)
     assert code == 1 and "exists" in err
+
+
+@pytest.fixture(scope="module")
+def ff_log(tmp_path_factory):
+    from test_search_cli import frozen_flow
+
+    from telemetry_tools.log.writer import write_log
+
+    T, side = 2400, 16
+    path = tmp_path_factory.mktemp("focal") / "ff16.mcap"
+    maps = frozen_flow(T, side, speed=0.37, seed=2)
+    yy, xx = np.mgrid[:side, :side] + 0.5 - side / 2
+    mask = np.hypot(yy, xx) <= side / 2
+    maps[:, ~mask] = 0.0
+    frames = np.arange(T, dtype=np.int64)
+    with write_log(path) as w:
+        w.add_metadata("telemetry_tools", {"schema_version": "1", "rate_hz": "1000",
+                                           "units": "nm", "lag_frames": "2",
+                                           "n_pix": str(side), "source": "test"})
+        w.add_array_attachment("pupil_mask.npy", mask)
+        w.add_image_channel("/wfs/phase", side, side)
+        w.write("/wfs/phase", frames, frames * 1_000_000, maps)
+    return path, T
+
+
+@pytest.mark.parametrize("metric", ["contrast", "strehl"])
+def test_grid_metric_equals_replay_cell_by_cell(ff_log, tmp_path, capsys, metric):
+    path, T = ff_log
+    prefix = tmp_path / "g"
+    opts = ["--dark-zone", "2:6", "--wavelength", "800"]
+    code, out, err = tt(["grid", str(path), "--l", "600:1800:3", "--n", "1:2", "-o", str(prefix),
+                         "--metric", metric, "--json", "--quiet", *opts], capsys)
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["params"]["dark_zone_lambda_d"] == [2.0, 6.0]
+    assert res["params"]["wavelength_nm"] == 800.0
+    cells = res["cells"]
+    start, ev = 1, T - 1 - 1800 - 2
+    for c in cells[::2]:  # three of the six cells (each replay retrains)
+        code, rout, rerr = tt(["replay", str(path), "--l", str(c["l"]), "--n", str(c["n"]),
+                               "--start", str(start), "--eval", str(ev), "--rrd", "", "--json",
+                               "--quiet", "--metric", metric, *opts], capsys)
+        assert code == 0, rerr
+        r = json.loads(rout)
+        assert c[metric] == pytest.approx(r["scores"]["eof"], rel=1e-6)  # as the RMS cells
+        assert c[f"hold_{metric}"] == pytest.approx(r["scores"]["no_prediction"], rel=1e-9)
+    best = (max if metric == "strehl" else min)(cells, key=lambda c: c[metric])
+    assert (res["optimum"]["l"], res["optimum"]["n"]) == (best["l"], best["n"])
+    for ext in (".csv", ".parquet", ".png", ".rrd"):
+        assert (tmp_path / f"g{ext}").stat().st_size > 0
+    code, out, err = tt(["grid", str(path), "--l", "600:1800:3", "--n", "1:2", "-o",
+                         str(tmp_path / "t"), "--metric", metric, "--quiet", *opts], capsys)
+    assert code == 0 and ("dark-zone raw contrast" in out or "Strehl ratio at 800 nm" in out)

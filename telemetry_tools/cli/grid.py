@@ -41,7 +41,8 @@ def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
 
 
 def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ...],
-                alphas: tuple[float, ...] | None, keep_series: bool = True) -> Any:
+                alphas: tuple[float, ...] | None, keep_series: bool = True,
+                metric: str = "rms") -> Any:
     """Read the log and build the :class:`~telemetry_tools.search.scorer.EOFScorer` over
     ``ls × ns × alphas`` (``alphas`` None: replay's default for the log's units)."""
     from telemetry_tools.errors import TTError
@@ -72,8 +73,17 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
                       "gap-free stretch (see tt info) or record the log again")
     info = {"log": str(args.log), "channel": tel.channel, "units": tel.units,
             "rate_hz": tel.rate, "space": tel.space}
+    rms_fn = tel.rms_fn
+    if metric != "rms":
+        # Each frame scored by its focal-plane metric (lower is better); the mean over the
+        # evaluation frames is the long-exposure value tt replay reports.
+        from telemetry_tools.cli._focal import focal_config
+        from telemetry_tools.focal_replay import frame_metric
+
+        rms_fn, minfo = frame_metric(tel, metric, focal_config(args))
+        info.update(minfo)
     return EOFScorer(tel.X, space, lag=lag, eval_frames=sp.eval, start=sp.start,
-                     keep_series=keep_series, quiet=args.quiet, info=info, rms_fn=tel.rms_fn)
+                     keep_series=keep_series, quiet=args.quiet, info=info, rms_fn=rms_fn)
 
 
 def resolve_alpha(text: str | None, units: str = "nm") -> tuple[float, ...]:
@@ -130,6 +140,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="rerun recording (default PREFIX.rrd; '' for none)")
     p.add_argument("--no-series", action="store_true",
                    help="leave the per-frame RMS series of every cell out of the recording")
+    from telemetry_tools.cli._focal import add_focal_options
+
+    add_focal_options(p)
     add_common(p, json_flag=True, force=True)
     p.set_defaults(run=run)
 
@@ -171,6 +184,8 @@ def run(args: argparse.Namespace) -> int:
     alphas = resolve_alpha(args.alpha_range) if args.alpha_range is not None else None
     outs = output_paths(args.output, args, {"csv": ".csv", "parquet": ".parquet",
                                             "png": ".png", "rrd": ".rrd"})
+    if args.metric != "rms":
+        return run_metric(args, ls, ns, alphas, outs)
     scorer = load_scorer(args, ls, ns, alphas, keep_series=not args.no_series and "rrd" in outs)
     result = run_grid(scorer, quiet=args.quiet)
     write_grid_outputs(result, outs, args.force, series=not args.no_series)
@@ -212,3 +227,48 @@ def write_grid_outputs(result: Any, outs: dict[str, Path], force: bool,
         with rrd_recording(outs["rrd"], "tt_grid", jsonable(params), force=force,
                            blueprint=search_blueprint(cells=series)) as rec:
             log_grid(rec, result, series=series)
+
+
+def run_metric(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ...],
+               alphas: tuple[float, ...] | None, outs: dict[str, Path]) -> int:
+    """``tt grid --metric strehl|contrast``: the same grid scored in the focal plane."""
+    from telemetry_tools.focal_replay import metric_grid
+    from telemetry_tools.search.grid import run_grid
+    from telemetry_tools.sinks.tables import jsonable
+
+    scorer = load_scorer(args, ls, ns, alphas, keep_series=False, metric=args.metric)
+    mg = metric_grid(run_grid(scorer, quiet=args.quiet), scorer, args.metric)
+    if "csv" in outs:
+        from telemetry_tools.sinks.tables import write_csv
+
+        write_csv(mg.frame, outs["csv"], mg.params, args.force)
+    if "parquet" in outs:
+        from telemetry_tools.sinks.tables import write_parquet
+
+        write_parquet(mg.frame, outs["parquet"], mg.params, args.force)
+    if "png" in outs:
+        from telemetry_tools.sinks.figures import heatmap_png
+
+        v = mg.array()
+        k = mg.alpha_index
+        title = f"EOF {mg.label}: {Path(str(mg.params.get('log', ''))).name}"
+        heatmap_png(v[:, :, k], mg.space.l, mg.space.n, outs["png"], args.force, title=title,
+                    optimum=mg.optimum_index[:2], label=mg.label, log=args.metric == "contrast")
+    if "rrd" in outs:
+        from telemetry_tools.sinks.rerun import rrd_recording
+        from telemetry_tools.sinks.rerun_search import log_metric_grid, search_blueprint
+
+        with rrd_recording(outs["rrd"], "tt_grid", jsonable(mg.params), force=args.force,
+                           blueprint=search_blueprint(cells=False, label=mg.label)) as rec:
+            log_metric_grid(rec, mg)
+    if args.json:
+        out = {"params": mg.params, "metric": args.metric, "optimum": mg.optimum,
+               "cells": mg.frame.to_dict(orient="records"),
+               "outputs": {k: str(v) for k, v in outs.items()}}
+        json.dump(jsonable(out), sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    else:
+        print(mg.format())
+        for k, v in outs.items():
+            print(f"{k}: {v}")
+    return 0

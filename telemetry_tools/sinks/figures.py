@@ -59,7 +59,8 @@ def _fmt(v: float) -> str:
 
 def _draw_heatmap(ax: Any, values: np.ndarray, l_values: Sequence[int],
                   n_values: Sequence[int], optimum: tuple[int, int] | None,
-                  annotate: bool = True, colorbar: bool = True) -> Any:
+                  annotate: bool = True, colorbar: bool = True,
+                  label: str = "median residual RMS (nm)", log: bool | None = None) -> Any:
     """Draw the heat map (rows = l, columns = n) on ``ax``; return the image."""
     from matplotlib.colors import LogNorm, Normalize
     from matplotlib.patches import Rectangle
@@ -69,7 +70,10 @@ def _draw_heatmap(ax: Any, values: np.ndarray, l_values: Sequence[int],
     lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (1.0, 2.0)
     # EOF grids span orders of magnitude (340 nm for l < m·n, 0.5 nm at the optimum): a log
     # colour scale keeps the good corner readable.
-    norm = LogNorm(lo, hi) if hi / max(lo, 1e-300) > 20 else Normalize(lo, hi)
+    if log is None:
+        log = hi / max(lo, 1e-300) > 20
+    norm = LogNorm(lo, hi) if log and lo < hi else Normalize(lo, hi)
+    text = _fmt if "nm" in label else (lambda x: f"{x:.3g}" if np.isfinite(x) else "—")
     im = ax.imshow(v, origin="lower", aspect="auto", cmap="viridis", norm=norm,
                    interpolation="nearest")
     ax.set_xticks(range(len(n_values)), [str(n) for n in n_values])
@@ -83,7 +87,7 @@ def _draw_heatmap(ax: Any, values: np.ndarray, l_values: Sequence[int],
             for j in range(v.shape[1]):
                 rgba = cmap(norm(v[i, j])) if np.isfinite(v[i, j]) else (1, 1, 1, 1)
                 lum = 0.299 * rgba[0] + 0.587 * rgba[1] + 0.114 * rgba[2]
-                ax.text(j, i, _fmt(v[i, j]), ha="center", va="center", fontsize=fs,
+                ax.text(j, i, text(v[i, j]), ha="center", va="center", fontsize=fs,
                         color="black" if lum > 0.5 else "white")
     if optimum is not None:
         i, j = optimum
@@ -91,27 +95,31 @@ def _draw_heatmap(ax: Any, values: np.ndarray, l_values: Sequence[int],
                                linewidth=2.5))
     if colorbar:
         cb = ax.figure.colorbar(im, ax=ax)
-        cb.set_label("median residual RMS (nm)")
+        cb.set_label(label)
     return im
 
 
 def heatmap_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int],
                 path: str | Path, force: bool = False, title: str | None = None,
                 optimum: tuple[int, int] | None = None, size: tuple[float, float] = (8.0, 6.0),
-                dpi: int = DPI) -> Path:
+                dpi: int = DPI, label: str = "median residual RMS (nm)",
+                log: bool | None = None) -> Path:
     """Heat map of ``values`` (``len(l_values)`` × ``len(n_values)``, nm) to a PNG.
 
-    ``optimum`` is the ``(i_l, i_n)`` to box; default the lowest finite value.
+    ``optimum`` is the ``(i_l, i_n)`` to box; default the lowest finite value. ``label`` names
+    the values and their unit (colour bar); ``log`` forces a log colour scale (default: when the
+    values span more than a factor 20).
     """
     plt = _pyplot()
     v = np.asarray(values, dtype=np.float64)
     if optimum is None and np.isfinite(v).any():
         optimum = tuple(int(x) for x in np.unravel_index(np.nanargmin(v), v.shape))
     fig, ax = plt.subplots(figsize=size, layout="constrained")
-    _draw_heatmap(ax, v, l_values, n_values, optimum)
+    _draw_heatmap(ax, v, l_values, n_values, optimum, label=label, log=log)
     if optimum is not None:
         i, j = optimum
-        best = f"best: l = {int(l_values[i]):,}, n = {n_values[j]}, {_fmt(v[i, j])} nm"
+        value = f"{_fmt(v[i, j])} nm" if "nm" in label else f"{v[i, j]:.4g}"
+        best = f"best: l = {int(l_values[i]):,}, n = {n_values[j]}, {value}"
         ax.set_title(f"{title}\n{best}" if title else best, fontsize=11)
     elif title:
         ax.set_title(title)

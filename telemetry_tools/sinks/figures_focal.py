@@ -132,6 +132,12 @@ def psd_png(res: Any, path: str | Path, force: bool = False, dpi: int = DPI) -> 
         a2.semilogx(fr[keep], 10 * np.log10(hold_rejection(fr[keep], rate, lag)),
                     color="tab:gray", ls="--", lw=0.9, label="hold model |1 − z^−lag|²")
     a2.axhline(0, color="k", lw=0.6)
+    # Model zeros (the hold's at multiples of rate / lag) would stretch the axis to −300 dB.
+    measured = np.concatenate([10 * np.log10(f.controllers[k].rejection[keep])
+                               for k in res.controllers])
+    measured = measured[np.isfinite(measured)]
+    a2.set_ylim(max(float(measured.min()) - 5, -120) if measured.size else -60,
+                max(float(measured.max()) + 5, 10) if measured.size else 10)
     a2.set_xlabel("frequency (Hz)")
     a2.set_ylabel("rejection: residual PSD / input PSD (dB)")
     a2.grid(True, which="both", alpha=0.3)

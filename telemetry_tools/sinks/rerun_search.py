@@ -29,15 +29,16 @@ def _alpha_part(a: float) -> str:
     return "alpha_" + format(a, "g").replace(".", "p").replace("+", "").replace("-", "m")
 
 
-def search_blueprint(grid: bool = True, cells: bool = True, anneal: bool = False) -> Any:
+def search_blueprint(grid: bool = True, cells: bool = True, anneal: bool = False,
+                     label: str = "median RMS (nm)") -> Any:
     """A layout: heat map and parameters on top, series below."""
     import rerun.blueprint as rrb
 
-    top = [rrb.Spatial2DView(origin="/grid/heatmap", name="median RMS (nm): l rows × n columns"),
+    top = [rrb.Spatial2DView(origin="/grid/heatmap", name=f"{label}: l rows × n columns"),
            rrb.TextDocumentView(origin="/params", name="parameters")]
     below = []
     if grid:
-        below.append(rrb.TimeSeriesView(origin="/grid/by_n", name="median RMS (nm) against l"))
+        below.append(rrb.TimeSeriesView(origin="/grid/by_n", name=f"{label} against l"))
     if cells:
         below.append(rrb.TimeSeriesView(origin="/cells", name="per-frame RMS (nm) per cell"))
     if anneal:
@@ -54,12 +55,13 @@ def log_params(rec: Any, title: str, params: dict[str, Any]) -> None:
 
 
 def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
-                optimum: tuple[int, int] | None = None) -> None:
+                optimum: tuple[int, int] | None = None, unit: str = "nm",
+                tensor: str = "/grid/median_nm") -> None:
     """The ``l × n`` median-RMS map as a Tensor and as a colour-mapped labelled image."""
     import rerun as rr
 
     v = np.asarray(values, dtype=np.float64)
-    rec.log("/grid/median_nm", rr.Tensor(v, dim_names=["l", "n"]), static=True)
+    rec.log(tensor, rr.Tensor(v, dim_names=["l", "n"]), static=True)
     finite = v[np.isfinite(v) & (v > 0)]
     lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (1.0, 2.0)
     # Colour by log10 of the RMS: EOF grids span orders of magnitude.
@@ -69,7 +71,8 @@ def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
             static=True)
     ii, jj = np.meshgrid(np.arange(v.shape[0]), np.arange(v.shape[1]), indexing="ij")
     pos = np.stack([jj.ravel() + 0.5, ii.ravel() + 0.5], axis=1)
-    labels = [f"l={int(l_values[i])} n={int(n_values[j])}: {v[i, j]:.3g} nm"
+    sfx = f" {unit}" if unit else ""
+    labels = [f"l={int(l_values[i])} n={int(n_values[j])}: {v[i, j]:.3g}{sfx}"
               for i, j in zip(ii.ravel(), jj.ravel(), strict=True)]
     rec.log("/grid/heatmap/cells", rr.Points2D(pos, radii=0.08, labels=labels,
                                                colors=[200, 200, 200]), static=True)
@@ -78,7 +81,7 @@ def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
         rec.log("/grid/heatmap/optimum",
                 rr.Boxes2D(mins=[[j, i]], sizes=[[1, 1]], colors=[255, 0, 0],
                            labels=[f"best: l={int(l_values[i])} n={int(n_values[j])} "
-                                   f"{v[i, j]:.3g} nm"]), static=True)
+                                   f"{v[i, j]:.3g}{sfx}"]), static=True)
 
 
 def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
@@ -115,6 +118,29 @@ def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
             rec.send_columns(ent, indexes=[rr.TimeColumn("eval_frame",
                                                          sequence=np.arange(r.size))],
                              columns=rr.Scalars.columns(scalars=r))
+
+
+def log_metric_grid(rec: Any, mg: Any) -> None:
+    """Log a :class:`~telemetry_tools.focal_replay.MetricGrid`: the map and the curves against l."""
+    import rerun as rr
+
+    space = mg.space
+    v = mg.array()
+    i, j, k = mg.optimum_index
+    o = mg.optimum
+    log_params(rec, "tt grid", {**mg.params, "optimum": f"l={o['l']} n={o['n']} "
+                                f"alpha={o['alpha']:g} {mg.metric} {o[mg.metric]:.4g}"})
+    # Strehl maps span little: colour by the Strehl loss (1 − S) on the same log scale.
+    shown = 1.0 - v[:, :, k] if mg.metric == "strehl" else v[:, :, k]
+    log_heatmap(rec, shown, space.l, space.n, (i, j), unit="",
+                tensor=f"/grid/{mg.metric}" if mg.metric != "strehl" else "/grid/strehl_loss")
+    l_seq = np.asarray(space.l, dtype=np.int64)
+    for kk, a in enumerate(space.alpha):
+        for jj, n in enumerate(space.n):
+            ent = f"/grid/by_n/n{n}" + (f"/{_alpha_part(a)}" if len(space.alpha) > 1 else "")
+            rec.log(ent, rr.SeriesLines(names=f"n = {n}"), static=True)
+            rec.send_columns(ent, indexes=[rr.TimeColumn("l", sequence=l_seq)],
+                             columns=rr.Scalars.columns(scalars=v[:, jj, kk]))
 
 
 def log_anneal(rec: Any, run: Any, prefix: str = "/anneal", on_map: bool = True) -> None:
