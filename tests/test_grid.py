@@ -236,7 +236,8 @@ def test_grid_recording_verifies_and_holds_the_cells(tmp_path):
     assert rows["/cells/l8000/n3"] == 50
     assert sum(1 for k in rows if k.startswith("/cells/")) == 20
     assert rows["/grid/by_n/n5"] >= 4
-    assert rows["/anneal/best_nm"] >= 21
+    assert rows["/anneal/scores/best_nm"] >= 21  # nm, apart from the counts and fractions
+    assert rows["/anneal/builds"] >= 21 and rows["/anneal/accepted"] >= 21
     # the tensor holds the l × n medians, with its dimension names
     from rerun.chunk import RrdReader
 

@@ -144,7 +144,7 @@ def test_cli_replay_json_and_recording(small_log, tmp_path):
             rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
     assert rows == {"/rms/eof": 997, "/rms/no_prediction": 997, "/rms/integrator": 997}
     paths = {c.entity_path for c in chunks}
-    assert {"/maps/input", "/maps/residual/eof", "/params"} <= paths
+    assert {"/maps/input/image", "/maps/residual/eof/values", "/params"} <= paths
     # the file is not overwritten without --force
     before = rrd.read_bytes()
     p = tt("replay", small_log, "--l", 3000, "--n", 2, "--quiet", "--rrd", rrd)
@@ -205,7 +205,7 @@ def test_dm_vector_log_recording_shows_mirror_surfaces(tmp_path):
     assert hold == pytest.approx(float(np.median(ref)), rel=1e-5)
     buffers = []
     for c in RrdReader(rrd).stream().to_chunks():
-        if c.entity_path == "/maps/input":
+        if c.entity_path == "/maps/input/values":
             rb = c.to_record_batch()
             fmt = rb.column("DepthImage:format").to_pylist()[0][0]
             assert (fmt["height"], fmt["width"]) == (ny, ny)
@@ -214,7 +214,7 @@ def test_dm_vector_log_recording_shows_mirror_surfaces(tmp_path):
     first = np.frombuffer(bytes(buffers[0]), "<f4").reshape(ny, ny)
     want = np.tensordot(cmds[out["eval_frames"][0]], IF, axes=1)
     np.testing.assert_allclose(first[pupil], want[pupil], rtol=1e-4, atol=1e-3)
-    assert np.all(first[~pupil] == 0)
+    assert np.all(np.isnan(first[~pupil]))  # off the pupil is no data, not a zero residual
 
 
 def test_gain_scan_on_dm_vectors_scores_in_nm_and_modal_needs_dm_vectors(tmp_path):

@@ -91,6 +91,14 @@ def run(args: argparse.Namespace) -> int:
         raise TTError(f"--closed-loop-eval must be at least 1 (got {args.closed_loop_eval})")
     if args.alpha is None:
         alpha = default_alpha(tel.units)
+    focal_skipped = None
+    if focal is not None and args.metric == "rms":
+        from telemetry_tools.focal_replay import pupil_geometry
+
+        try:
+            pupil_geometry(tel)
+        except TTError as exc:  # RMS still works; say why the focal plane is missing
+            focal, focal_skipped = None, f"no focal-plane metrics: {exc}"
     res = replay(tel, l=args.l, n=args.n, alpha=alpha,
                  lag=lag, start=args.start, eval=args.eval, target=args.target,
                  baselines=tuple(args.baseline or ("no_prediction", "integrator")),
@@ -115,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
 
     out = res.to_json()
     out.pop("_frames", None)
+    if focal_skipped:
+        res.warnings.append(focal_skipped)
+        out["warnings"] = res.warnings
     out["metric"] = args.metric
     out["scores"] = scores(res, args.metric)
     if args.figures:

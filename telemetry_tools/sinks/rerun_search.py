@@ -42,9 +42,20 @@ def search_blueprint(grid: bool = True, cells: bool = True, anneal: bool = False
     if cells:
         below.append(rrb.TimeSeriesView(origin="/cells", name="per-frame RMS (nm) per cell"))
     if anneal:
-        below.append(rrb.TimeSeriesView(origin="/anneal", name="annealing: scores per step"))
+        # One unit per plot: scores (nm), filter builds (count), acceptance (0/1).
+        below.append(rrb.TimeSeriesView(origin="/anneal/scores", name="annealing: scores (nm)"))
+        below.append(rrb.TimeSeriesView(origin="/anneal/builds",
+                                        name="annealing: distinct filters built"))
+        below.append(rrb.TimeSeriesView(origin="/anneal/accepted",
+                                        name="annealing: accepted (1) / rejected (0)"))
+        below.append(rrb.TimeSeriesView(origin="/anneal/convergence",
+                                        name="runs: fraction converged"))
+    # The time panel opens on the timeline the curves are drawn against (l for a grid, step for
+    # annealing); the per-cell series live on eval_frame, a click away in the time panel.
+    timeline = "step" if anneal else ("l" if grid else "eval_frame")
     return rrb.Blueprint(rrb.Vertical(rrb.Horizontal(*top, column_shares=[3, 2]),
-                                      rrb.Horizontal(*below)), collapse_panels=True)
+                                      rrb.Horizontal(*below)),
+                         rrb.TimePanel(timeline=timeline), collapse_panels=True)
 
 
 def log_params(rec: Any, title: str, params: dict[str, Any]) -> None:
@@ -75,7 +86,17 @@ def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
     labels = [f"l={int(l_values[i])} n={int(n_values[j])}: {v[i, j]:.3g}{sfx}"
               for i, j in zip(ii.ravel(), jj.ravel(), strict=True)]
     rec.log("/grid/heatmap/cells", rr.Points2D(pos, radii=0.08, labels=labels,
-                                               colors=[200, 200, 200]), static=True)
+                                               colors=[200, 200, 200], show_labels=True),
+            static=True)
+    # Axis ticks: l down the left edge, n along the bottom (a 2-D view has no axes of its own).
+    rows = np.stack([np.full(v.shape[0], -0.6), np.arange(v.shape[0]) + 0.5], axis=1)
+    rec.log("/grid/heatmap/ticks_l", rr.Points2D(
+        rows, radii=0.05, labels=[f"l={int(x)}" for x in l_values], colors=[255, 255, 255],
+        show_labels=True), static=True)
+    cols = np.stack([np.arange(v.shape[1]) + 0.5, np.full(v.shape[1], v.shape[0] + 0.4)], axis=1)
+    rec.log("/grid/heatmap/ticks_n", rr.Points2D(
+        cols, radii=0.05, labels=[f"n={int(x)}" for x in n_values], colors=[255, 255, 255],
+        show_labels=True), static=True)
     if optimum is not None:
         i, j = optimum
         rec.log("/grid/heatmap/optimum",
@@ -149,13 +170,13 @@ def log_anneal(rec: Any, run: Any, prefix: str = "/anneal", on_map: bool = True)
 
     w = run.walk
     steps = np.array([x.step for x in w], dtype=np.int64)
-    for name, vals in (("candidate_nm", [x.score for x in w]),
-                       ("current_nm", [x.current_score for x in w]),
-                       ("best_nm", [x.best_score for x in w]),
+    for name, vals in (("scores/candidate_nm", [x.score for x in w]),
+                       ("scores/current_nm", [x.current_score for x in w]),
+                       ("scores/best_nm", [x.best_score for x in w]),
                        ("builds", [x.builds for x in w]),
                        ("accepted", [float(x.accepted) for x in w])):
         ent = f"{prefix}/{name}"
-        rec.log(ent, rr.SeriesLines(names=name), static=True)
+        rec.log(ent, rr.SeriesLines(names=name.rsplit("/", 1)[-1]), static=True)
         rec.send_columns(ent, indexes=[rr.TimeColumn("step", sequence=steps)],
                          columns=rr.Scalars.columns(scalars=np.asarray(vals, np.float64)))
     if on_map:
@@ -181,10 +202,12 @@ def log_convergence(rec: Any, best_so_far: np.ndarray, optimum: float, tol: floa
     b = np.atleast_2d(np.asarray(best_so_far, dtype=np.float64))
     eps = 1e-9 * max(abs(optimum), 1e-300)
     steps = np.arange(b.shape[1], dtype=np.int64)
-    for name, vals in ((f"within_{tol:g}nm", np.mean(b <= optimum + tol + eps, axis=0)),
-                       ("exact", np.mean(b <= optimum + eps, axis=0)),
-                       ("median_best_nm", np.median(b, axis=0))):
-        ent = f"/anneal/convergence/{name}"
+    # Fractions and nm on separate entities (separate plots), never one axis.
+    for name, vals in ((f"convergence/within_{tol:g}nm", np.mean(b <= optimum + tol + eps,
+                                                                 axis=0)),
+                       ("convergence/exact", np.mean(b <= optimum + eps, axis=0)),
+                       ("scores/median_best_nm", np.median(b, axis=0))):
+        ent = f"/anneal/{name}"
         rec.log(ent, rr.SeriesLines(names=name), static=True)
         rec.send_columns(ent, indexes=[rr.TimeColumn("step", sequence=steps)],
                          columns=rr.Scalars.columns(scalars=vals))
