@@ -233,7 +233,7 @@ def format_focal(res: Any) -> str:
     lines += [head, "-" * len(head)]
     for name in names:
         c = f.controllers[name]
-        row = f"{res.controllers[name].label:<30}{c.strehl:>9.4f}{c.contrast:>11.3g}"
+        row = f"{res.controllers[name].label:<30}{c.strehl:>9.5f}{c.contrast:>11.3g}"
         for b in base:
             row += (f"{'—':>20}" if b == name else
                     f"{f.controllers[b].contrast / c.contrast:>19.2f}×")

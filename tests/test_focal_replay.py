@@ -126,9 +126,19 @@ def test_replay_cli_prints_focal_metrics_writes_figures_and_refuses_a_dark_zone_
     for name in names:
         assert (tmp_path / "fig" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # table form: one focal block with every controller
-    code, stdout, err = tt(run, capsys)
+    rrd = tmp_path / "dm.rrd"
+    code, stdout, err = tt([*run[:-2], "--rrd", str(rrd)], capsys)
     assert code == 0, err
     assert "focal plane at 1650 nm" in stdout and "Strehl" in stdout
+    # the recording holds the focal images beside the maps, and the maps' own colour bars
+    from rerun.chunk import RrdReader
+
+    paths = {c.entity_path for c in RrdReader(rrd).stream().to_chunks()}
+    for k in ("eof", "integrator", "no_prediction"):
+        assert {f"/focal/coronagraph/{k}/image", f"/focal/psf/{k}/image",
+                f"/focal/short_coronagraph/{k}/image", f"/focal/contrast_curve/{k}",
+                f"/maps/residual/{k}/colorbar/image"} <= paths, sorted(paths)
+    assert "/focal/summary" in paths
     # an explicit dark zone beyond the control radius: one line, exit 1
     code, _, err = tt([*run, "--dark-zone", "3:10"], capsys)
     assert code == 1

@@ -212,8 +212,8 @@ def _write(outs: dict[str, Path], args: argparse.Namespace, multi: Any, cache: A
         from telemetry_tools.sinks.tables import jsonable
 
         with rrd_recording(outs["rrd"], "tt_anneal", jsonable(params), force=args.force,
-                           blueprint=search_blueprint(grid=False, cells=False,
-                                                      anneal=True)) as rec:
+                           blueprint=search_blueprint(grid=False, cells=False, anneal=True,
+                                                      ranges={"step": (0, args.steps)})) as rec:
             log_params(rec, "tt anneal", jsonable(params))
             bi = space.index_of(first.best)
             log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]))

@@ -225,7 +225,9 @@ def write_grid_outputs(result: Any, outs: dict[str, Path], force: bool,
         from telemetry_tools.sinks.tables import jsonable
 
         with rrd_recording(outs["rrd"], "tt_grid", jsonable(params), force=force,
-                           blueprint=search_blueprint(cells=series)) as rec:
+                           blueprint=search_blueprint(cells=series, ranges={
+                               "l": (min(result.space.l), max(result.space.l)),
+                               "eval_frame": (0, int(params.get("eval", 1)) - 1)})) as rec:
             log_grid(rec, result, series=series)
 
 
@@ -259,7 +261,8 @@ def run_metric(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ...
         from telemetry_tools.sinks.rerun_search import log_metric_grid, search_blueprint
 
         with rrd_recording(outs["rrd"], "tt_grid", jsonable(mg.params), force=args.force,
-                           blueprint=search_blueprint(cells=False, label=mg.label)) as rec:
+                           blueprint=search_blueprint(cells=False, label=mg.label, ranges={
+                               "l": (min(mg.space.l), max(mg.space.l))})) as rec:
             log_metric_grid(rec, mg)
     if args.json:
         out = {"params": mg.params, "metric": args.metric, "optimum": mg.optimum,

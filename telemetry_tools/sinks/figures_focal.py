@@ -56,7 +56,7 @@ def images_png(res: Any, path: str | Path, force: bool = False, dpi: int = DPI) 
             im = ax.imshow(np.clip(img, lo, None), origin="lower", extent=extent, norm=norm,
                            cmap="inferno", interpolation="nearest")
             fc = f.controllers[k]
-            sub = (f"Strehl {fc.strehl:.4f}" if key == "psf"
+            sub = (f"Strehl {fc.strehl:.5f}" if key == "psf"
                    else f"dark zone {fc.contrast:.3g}")
             ax.set_title(f"{_label(res, k)}\n{sub}", fontsize=10)
             ax.set_xlabel("x (λ/D)")
@@ -173,7 +173,7 @@ def mode_variance_png(res: Any, path: str | Path, force: bool = False, dpi: int 
         v = res.focal.controllers[k].mode_variance
         ax.semilogy(np.arange(1, v.size + 1), v, color=COLOURS.get(k), lw=1,
                     label=_label(res, k))
-    ax.set_xlabel("DM mode index (orthonormal modes over the pupil)")
+    ax.set_xlabel("DM mode index (orthonormal modes over the pupil, pol.DMMetric order)")
     ax.set_ylabel("residual variance (nm²)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=9)

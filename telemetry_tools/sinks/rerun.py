@@ -46,3 +46,22 @@ def params_markdown(title: str, params: dict[str, Any]) -> str:
     """The run's inputs and hyper-parameters as a Markdown table for a ``TextDocument``."""
     rows = "\n".join(f"| {k} | {v} |" for k, v in params.items() if not k.startswith("_"))
     return f"# {title}\n\n| parameter | value |\n|---|---|\n{rows}\n"
+
+
+def whole_axis(timeline: str, first: int | None = None, last: int | None = None
+               ) -> dict[str, Any]:
+    """``TimeSeriesView`` keywords that show a whole sequence axis, not ±1 000 around the cursor.
+
+    ``time_ranges`` makes the view query every sample; ``axis_x`` (where this rerun has it) zooms
+    the x axis to ``[first, last]``.
+    """
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    inf = rrb.TimeRangeBoundary.infinite()
+    out: dict[str, Any] = {"time_ranges": rrb.VisibleTimeRange(timeline, start=inf, end=inf)}
+    if first is not None and last is not None and hasattr(rrb, "TimeAxis"):
+        out["axis_x"] = rrb.TimeAxis(view_range=rr.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seq=int(first)),
+            end=rrb.TimeRangeBoundary.absolute(seq=int(last))))
+    return out

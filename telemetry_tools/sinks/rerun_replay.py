@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.sinks.rerun import params_markdown
+from telemetry_tools.sinks.rerun import params_markdown, whole_axis
 
 ORDER = ("eof", "integrator", "no_prediction")
 
@@ -88,10 +88,10 @@ def replay_blueprint(res: Any) -> Any:
                                  contents=["+ $origin/**", "- $origin/values"])
 
     map_views = [view("input")] + [view(k) for k in res.maps if k != "input"]
-    whole = rrb.VisibleTimeRange("frame", start=rrb.TimeRangeBoundary.infinite(),
-                                 end=rrb.TimeRangeBoundary.infinite())
+    fr = np.asarray(res.target_frames)
+    whole = whole_axis("frame", int(fr[0]), int(fr[-1])) if fr.size else whole_axis("frame")
     rows = [rrb.TimeSeriesView(origin="/rms", name="residual RMS (nm) per frame, whole evaluation",
-                               time_ranges=whole),
+                               **whole),
             rrb.Horizontal(*map_views)]
     shares = [2, 3]
     focal = getattr(res, "focal", None)
@@ -117,7 +117,7 @@ def replay_blueprint(res: Any) -> Any:
         rrb.TextLogView(origin="/notes", name="notes")))
     shares.append(2)
     return rrb.Blueprint(rrb.Vertical(*rows, row_shares=shares),
-                         rrb.TimePanel(timeline="frame"), collapse_panels=True)
+                         rrb.TimePanel(timeline="frame", state="collapsed"), collapse_panels=True)
 
 
 def log_replay(rec: Any, res: Any) -> None:
@@ -174,7 +174,7 @@ def log_focal(rec: Any, res: Any) -> None:
         [k for k in f.controllers if k not in ORDER]
     # One log scale for every controller's coronagraphic image, so they compare at a glance.
     hi = max(float(c.coronagraph.max()) for c in f.controllers.values())
-    lo_log, hi_log = np.log10(hi) - 4.0, np.log10(hi)
+    lo_log, hi_log = np.log10(hi) - 5.0, np.log10(hi)
     hi_psf = 0.0
     n = f.focal_pixels
     for k in names:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.sinks.rerun import params_markdown
+from telemetry_tools.sinks.rerun import params_markdown, whole_axis
 
 
 def _alpha_part(a: float) -> str:
@@ -30,32 +30,39 @@ def _alpha_part(a: float) -> str:
 
 
 def search_blueprint(grid: bool = True, cells: bool = True, anneal: bool = False,
-                     label: str = "median RMS (nm)") -> Any:
+                     label: str = "median RMS (nm)",
+                     ranges: dict[str, tuple[int, int]] | None = None) -> Any:
     """A layout: heat map and parameters on top, series below."""
     import rerun.blueprint as rrb
 
     top = [rrb.Spatial2DView(origin="/grid/heatmap", name=f"{label}: l rows × n columns"),
            rrb.TextDocumentView(origin="/params", name="parameters")]
+    def whole(timeline: str) -> dict[str, Any]:
+        # Plots show the whole axis, not the viewer's default window around the time cursor;
+        # ``ranges`` (timeline -> first, last) also zooms the x axis onto it.
+        return whole_axis(timeline, *(ranges or {}).get(timeline, (None, None)))
+
     below = []
     if grid:
-        below.append(rrb.TimeSeriesView(origin="/grid/by_n", name=f"{label} against l"))
+        below.append(rrb.TimeSeriesView(origin="/grid/by_n", name=f"{label} against l",
+                                        **whole("l")))
     if cells:
-        below.append(rrb.TimeSeriesView(origin="/cells", name="per-frame RMS (nm) per cell"))
+        below.append(rrb.TimeSeriesView(origin="/cells", name="per-frame RMS (nm) per cell",
+                                        **whole("eval_frame")))
     if anneal:
         # One unit per plot: scores (nm), filter builds (count), acceptance (0/1).
-        below.append(rrb.TimeSeriesView(origin="/anneal/scores", name="annealing: scores (nm)"))
-        below.append(rrb.TimeSeriesView(origin="/anneal/builds",
-                                        name="annealing: distinct filters built"))
-        below.append(rrb.TimeSeriesView(origin="/anneal/accepted",
-                                        name="annealing: accepted (1) / rejected (0)"))
-        below.append(rrb.TimeSeriesView(origin="/anneal/convergence",
-                                        name="runs: fraction converged"))
+        for origin, name in (("/anneal/scores", "annealing: scores (nm)"),
+                             ("/anneal/builds", "annealing: distinct filters built"),
+                             ("/anneal/accepted", "annealing: accepted (1) / rejected (0)"),
+                             ("/anneal/convergence", "runs: fraction converged")):
+            below.append(rrb.TimeSeriesView(origin=origin, name=name,
+                                            **whole("step")))
     # The time panel opens on the timeline the curves are drawn against (l for a grid, step for
     # annealing); the per-cell series live on eval_frame, a click away in the time panel.
     timeline = "step" if anneal else ("l" if grid else "eval_frame")
     return rrb.Blueprint(rrb.Vertical(rrb.Horizontal(*top, column_shares=[3, 2]),
                                       rrb.Horizontal(*below)),
-                         rrb.TimePanel(timeline=timeline), collapse_panels=True)
+                         rrb.TimePanel(timeline=timeline, state="collapsed"), collapse_panels=True)
 
 
 def log_params(rec: Any, title: str, params: dict[str, Any]) -> None:
