@@ -139,6 +139,14 @@ def test_replay_cli_prints_focal_metrics_writes_figures_and_refuses_a_dark_zone_
                 f"/focal/short_coronagraph/{k}/image", f"/focal/contrast_curve/{k}",
                 f"/maps/residual/{k}/colorbar/image"} <= paths, sorted(paths)
     assert "/focal/summary" in paths
+    # each residual has its own colour scale (EOF's is not a blank square on the integrator's)
+    tops = {}
+    for c in RrdReader(rrd).stream().to_chunks():
+        if c.entity_path.endswith("/colorbar/ticks") and c.entity_path.startswith("/maps/resid"):
+            labels = c.to_record_batch().column("Points2D:labels").to_pylist()[0]
+            tops[c.entity_path.split("/")[3]] = float(labels[-1].split()[0])
+    assert set(tops) == {"eof", "integrator", "no_prediction"}
+    assert tops["eof"] < 0.2 * tops["integrator"], tops
     # an explicit dark zone beyond the control radius: one line, exit 1
     code, _, err = tt([*run, "--dark-zone", "3:10"], capsys)
     assert code == 1
@@ -199,3 +207,37 @@ def test_grid_metric_equals_replay_cell_by_cell(ff_log, tmp_path, capsys, metric
     code, out, err = tt(["grid", str(path), "--l", "600:1800:3", "--n", "1:2", "-o",
                          str(tmp_path / "t"), "--metric", metric, "--quiet", *opts], capsys)
     assert code == 0 and ("dark-zone raw contrast" in out or "Strehl ratio at 800 nm" in out)
+
+
+BENCH = """
+type = "bench"
+name = "small"
+seed = 3
+frames = 16000
+[[atmosphere.layers]]
+speed = 10.0
+[dm]
+actuators = 12
+pupil_pixels = 24
+[wfs]
+subapertures = 10
+"""
+
+
+def test_eof_darkens_the_dark_zone_of_a_bench_log(tmp_path, capsys):
+    """A closed-loop bench log (slopes + DM commands, POL rebuilt, scored through the influence
+    functions): EOF's dark zone is darker than the integrator's and the hold's."""
+    toml = tmp_path / "small.toml"
+    toml.write_text(BENCH)
+    log = tmp_path / "bench.mcap"
+    code, _, err = tt(["ingest", str(toml), "-o", str(log), "-q"], capsys)
+    assert code == 0, err
+    code, out, err = tt(["replay", str(log), "--l", "12000", "--n", "2", "--quiet", "--rrd", "",
+                         "--closed-loop", "off", "--json", "--dark-zone", "2:6"], capsys)
+    assert code == 0, err
+    f = json.loads(out)["focal"]
+    c = {k: v["dark_zone_contrast"] for k, v in f["controllers"].items()}
+    s = {k: v["strehl"] for k, v in f["controllers"].items()}
+    assert f["control_radius_lambda_d"] == 6.0  # 12 actuators across
+    assert c["eof"] < c["no_prediction"] < c["integrator"], c
+    assert s["eof"] > s["no_prediction"] > s["integrator"], s
