@@ -31,8 +31,9 @@ from telemetry_tools.errors import TTError
 #: Default science wavelength (nm): H band, where high-contrast imagers observe.
 DEFAULT_WAVELENGTH_NM = 1650.0
 
-# Complex focal-plane samples per batch (16 bytes each): bounds the temporary (~64 MB).
-_BATCH_BYTES = 64 * 2**20
+# Complex focal-plane samples per batch (16 bytes each): ~4 MB keeps a batch in cache (measured
+# fastest at 24 and 48 px among 1, 4, 16 and 64 MB).
+_BATCH_BYTES = 4 * 2**20
 
 
 def parse_dark_zone(text: str) -> tuple[float, float]:
@@ -223,6 +224,15 @@ class FocalPlane:
             Annulus in λ/D for the per-frame mean raw contrast.
         progress : object with ``update(k)``, optional
         """
+        from threadpoolctl import threadpool_limits
+
+        # The matrix-vector products below are memory-bound: on a busy machine, waking BLAS
+        # threads for each of them cost more than the products (20 ms per batch measured).
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._analyse(opd_nm, dark_zone, progress)
+
+    def _analyse(self, opd_nm: np.ndarray, dark_zone: tuple[float, float] | None,
+                 progress: object | None) -> FocalFrames:
         x = self._check(opd_nm)
         k = x.shape[0]
         if k == 0:
