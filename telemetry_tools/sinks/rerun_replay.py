@@ -18,6 +18,7 @@ import numpy as np
 from telemetry_tools.sinks.rerun import params_markdown, whole_axis
 
 ORDER = ("eof", "integrator", "no_prediction")
+COLOURS = {"eof": [31, 119, 180], "integrator": [214, 39, 40], "no_prediction": [150, 150, 150]}
 
 
 def _lut(name: str) -> np.ndarray:
@@ -187,24 +188,27 @@ def log_focal(rec: Any, res: Any) -> None:
         psf = np.log10(np.maximum(c.psf, 1e-6))
         rec.log(f"/focal/psf/{k}/image", rr.Image(colour_map(psf, -6.0, hi_psf, lut)),
                 static=True)
+        colour = COLOURS.get(k, [200, 200, 200])
         rec.log("/focal/contrast_curve/" + k, rr.BarChart(np.log10(np.where(
-            np.isfinite(c.curve) & (c.curve > 0), c.curve, 10 ** lo_log))), static=True)
+            np.isfinite(c.curve) & (c.curve > 0), c.curve, 10 ** lo_log)), color=colour),
+            static=True)
         with np.errstate(divide="ignore", invalid="ignore"):
             rej = 10 * np.log10(c.rejection[1:])
         rec.log("/focal/rejection_db/" + k, rr.BarChart(np.nan_to_num(rej, nan=0.0,
-                                                                      neginf=-100.0)),
-                static=True)
+                                                                      neginf=-100.0),
+                                                        color=colour), static=True)
         if c.short_coronagraph is not None:
-            log_colorbar(rec, f"/focal/short_coronagraph/{k}/colorbar", lo_log + 1, hi_log + 1,
+            # Speckles outshine the mean: a decade more on top, the same floor.
+            log_colorbar(rec, f"/focal/short_coronagraph/{k}/colorbar", lo_log, hi_log + 1,
                          lut, n, n + 2, "", log=True)
             for i, pos in enumerate(f.short_index[: len(c.short_coronagraph)]):
                 if pos >= len(res.target_frames):
                     break
                 rec.set_time("frame", sequence=int(res.target_frames[pos]))
-                im = np.log10(np.maximum(c.short_coronagraph[i], 10 ** (lo_log + 1)))
+                im = np.log10(np.maximum(c.short_coronagraph[i], 10 ** lo_log))
                 rec.log(f"/focal/short_coronagraph/{k}/image",
-                        rr.Image(colour_map(im, lo_log + 1, hi_log + 1, lut)))
-    rows = "\n".join(f"| {res.controllers[k].label} | {f.controllers[k].strehl:.4f} | "
+                        rr.Image(colour_map(im, lo_log, hi_log + 1, lut)))
+    rows = "\n".join(f"| {res.controllers[k].label} | {f.controllers[k].strehl:.5f} | "
                      f"{f.controllers[k].contrast:.3g} |" for k in names)
     text = (f"**{f.wavelength_nm:g} nm**, {f.samples_per_lambda_d:g} samples per λ/D, perfect "
             f"coronagraph, dark zone {f.dark_zone[0]:g}–{f.dark_zone[1]:g} λ/D (control radius "
