@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.sinks.rerun import params_markdown
+from telemetry_tools.sinks.rerun import params_markdown, whole_axis
 
 
 def _alpha_part(a: float) -> str:
@@ -29,21 +29,40 @@ def _alpha_part(a: float) -> str:
     return "alpha_" + format(a, "g").replace(".", "p").replace("+", "").replace("-", "m")
 
 
-def search_blueprint(grid: bool = True, cells: bool = True, anneal: bool = False) -> Any:
+def search_blueprint(grid: bool = True, cells: bool = True, anneal: bool = False,
+                     label: str = "median RMS (nm)",
+                     ranges: dict[str, tuple[int, int]] | None = None) -> Any:
     """A layout: heat map and parameters on top, series below."""
     import rerun.blueprint as rrb
 
-    top = [rrb.Spatial2DView(origin="/grid/heatmap", name="median RMS (nm): l rows × n columns"),
+    top = [rrb.Spatial2DView(origin="/grid/heatmap", name=f"{label}: l rows × n columns"),
            rrb.TextDocumentView(origin="/params", name="parameters")]
+    def whole(timeline: str) -> dict[str, Any]:
+        # Plots show the whole axis, not the viewer's default window around the time cursor;
+        # ``ranges`` (timeline -> first, last) also zooms the x axis onto it.
+        return whole_axis(timeline, *(ranges or {}).get(timeline, (None, None)))
+
     below = []
     if grid:
-        below.append(rrb.TimeSeriesView(origin="/grid/by_n", name="median RMS (nm) against l"))
+        below.append(rrb.TimeSeriesView(origin="/grid/by_n", name=f"{label} against l",
+                                        **whole("l")))
     if cells:
-        below.append(rrb.TimeSeriesView(origin="/cells", name="per-frame RMS (nm) per cell"))
+        below.append(rrb.TimeSeriesView(origin="/cells", name="per-frame RMS (nm) per cell",
+                                        **whole("eval_frame")))
     if anneal:
-        below.append(rrb.TimeSeriesView(origin="/anneal", name="annealing: scores per step"))
+        # One unit per plot: scores (nm), filter builds (count), acceptance (0/1).
+        for origin, name in (("/anneal/scores", "annealing: scores (nm)"),
+                             ("/anneal/builds", "annealing: distinct filters built"),
+                             ("/anneal/accepted", "annealing: accepted (1) / rejected (0)"),
+                             ("/anneal/convergence", "runs: fraction converged")):
+            below.append(rrb.TimeSeriesView(origin=origin, name=name,
+                                            **whole("step")))
+    # The time panel opens on the timeline the curves are drawn against (l for a grid, step for
+    # annealing); the per-cell series live on eval_frame, a click away in the time panel.
+    timeline = "step" if anneal else ("l" if grid else "eval_frame")
     return rrb.Blueprint(rrb.Vertical(rrb.Horizontal(*top, column_shares=[3, 2]),
-                                      rrb.Horizontal(*below)), collapse_panels=True)
+                                      rrb.Horizontal(*below)),
+                         rrb.TimePanel(timeline=timeline, state="collapsed"), collapse_panels=True)
 
 
 def log_params(rec: Any, title: str, params: dict[str, Any]) -> None:
@@ -54,12 +73,13 @@ def log_params(rec: Any, title: str, params: dict[str, Any]) -> None:
 
 
 def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
-                optimum: tuple[int, int] | None = None, units: str = "nm") -> None:
-    """The ``l × n`` median-RMS map (in ``units``) as a Tensor and a colour-mapped image."""
+                optimum: tuple[int, int] | None = None, units: str = "nm",
+                tensor: str = "/grid/median_nm") -> None:
+    """The ``l × n`` median-RMS map as a Tensor and as a colour-mapped labelled image."""
     import rerun as rr
 
     v = np.asarray(values, dtype=np.float64)
-    rec.log("/grid/median_nm", rr.Tensor(v, dim_names=["l", "n"]), static=True)
+    rec.log(tensor, rr.Tensor(v, dim_names=["l", "n"]), static=True)
     finite = v[np.isfinite(v) & (v > 0)]
     lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (1.0, 2.0)
     # Colour by log10 of the RMS: EOF grids span orders of magnitude.
@@ -69,16 +89,27 @@ def log_heatmap(rec: Any, values: np.ndarray, l_values: Any, n_values: Any,
             static=True)
     ii, jj = np.meshgrid(np.arange(v.shape[0]), np.arange(v.shape[1]), indexing="ij")
     pos = np.stack([jj.ravel() + 0.5, ii.ravel() + 0.5], axis=1)
-    labels = [f"l={int(l_values[i])} n={int(n_values[j])}: {v[i, j]:.3g} {units}"
+    sfx = f" {units}" if units else ""
+    labels = [f"l={int(l_values[i])} n={int(n_values[j])}: {v[i, j]:.3g}{sfx}"
               for i, j in zip(ii.ravel(), jj.ravel(), strict=True)]
     rec.log("/grid/heatmap/cells", rr.Points2D(pos, radii=0.08, labels=labels,
-                                               colors=[200, 200, 200]), static=True)
+                                               colors=[200, 200, 200], show_labels=True),
+            static=True)
+    # Axis ticks: l down the left edge, n along the bottom (a 2-D view has no axes of its own).
+    rows = np.stack([np.full(v.shape[0], -0.6), np.arange(v.shape[0]) + 0.5], axis=1)
+    rec.log("/grid/heatmap/ticks_l", rr.Points2D(
+        rows, radii=0.05, labels=[f"l={int(x)}" for x in l_values], colors=[255, 255, 255],
+        show_labels=True), static=True)
+    cols = np.stack([np.arange(v.shape[1]) + 0.5, np.full(v.shape[1], v.shape[0] + 0.4)], axis=1)
+    rec.log("/grid/heatmap/ticks_n", rr.Points2D(
+        cols, radii=0.05, labels=[f"n={int(x)}" for x in n_values], colors=[255, 255, 255],
+        show_labels=True), static=True)
     if optimum is not None:
         i, j = optimum
         rec.log("/grid/heatmap/optimum",
                 rr.Boxes2D(mins=[[j, i]], sizes=[[1, 1]], colors=[255, 0, 0],
                            labels=[f"best: l={int(l_values[i])} n={int(n_values[j])} "
-                                   f"{v[i, j]:.3g} {units}"]), static=True)
+                                   f"{v[i, j]:.3g}{sfx}"]), static=True)
 
 
 def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
@@ -118,19 +149,42 @@ def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
                              columns=rr.Scalars.columns(scalars=r))
 
 
+def log_metric_grid(rec: Any, mg: Any) -> None:
+    """Log a :class:`~telemetry_tools.focal_replay.MetricGrid`: the map and the curves against l."""
+    import rerun as rr
+
+    space = mg.space
+    v = mg.array()
+    i, j, k = mg.optimum_index
+    o = mg.optimum
+    log_params(rec, "tt grid", {**mg.params, "optimum": f"l={o['l']} n={o['n']} "
+                                f"alpha={o['alpha']:g} {mg.metric} {o[mg.metric]:.4g}"})
+    # Strehl maps span little: colour by the Strehl loss (1 − S) on the same log scale.
+    shown = 1.0 - v[:, :, k] if mg.metric == "strehl" else v[:, :, k]
+    log_heatmap(rec, shown, space.l, space.n, (i, j), units="",
+                tensor=f"/grid/{mg.metric}" if mg.metric != "strehl" else "/grid/strehl_loss")
+    l_seq = np.asarray(space.l, dtype=np.int64)
+    for kk, a in enumerate(space.alpha):
+        for jj, n in enumerate(space.n):
+            ent = f"/grid/by_n/n{n}" + (f"/{_alpha_part(a)}" if len(space.alpha) > 1 else "")
+            rec.log(ent, rr.SeriesLines(names=f"n = {n}"), static=True)
+            rec.send_columns(ent, indexes=[rr.TimeColumn("l", sequence=l_seq)],
+                             columns=rr.Scalars.columns(scalars=v[:, jj, kk]))
+
+
 def log_anneal(rec: Any, run: Any, prefix: str = "/anneal", on_map: bool = True) -> None:
     """Log one :class:`~telemetry_tools.search.anneal.AnnealRun` on the timeline ``step``."""
     import rerun as rr
 
     w = run.walk
     steps = np.array([x.step for x in w], dtype=np.int64)
-    for name, vals in (("candidate_nm", [x.score for x in w]),
-                       ("current_nm", [x.current_score for x in w]),
-                       ("best_nm", [x.best_score for x in w]),
+    for name, vals in (("scores/candidate_nm", [x.score for x in w]),
+                       ("scores/current_nm", [x.current_score for x in w]),
+                       ("scores/best_nm", [x.best_score for x in w]),
                        ("builds", [x.builds for x in w]),
                        ("accepted", [float(x.accepted) for x in w])):
         ent = f"{prefix}/{name}"
-        rec.log(ent, rr.SeriesLines(names=name), static=True)
+        rec.log(ent, rr.SeriesLines(names=name.rsplit("/", 1)[-1]), static=True)
         rec.send_columns(ent, indexes=[rr.TimeColumn("step", sequence=steps)],
                          columns=rr.Scalars.columns(scalars=np.asarray(vals, np.float64)))
     if on_map:
@@ -156,10 +210,12 @@ def log_convergence(rec: Any, best_so_far: np.ndarray, optimum: float, tol: floa
     b = np.atleast_2d(np.asarray(best_so_far, dtype=np.float64))
     eps = 1e-9 * max(abs(optimum), 1e-300)
     steps = np.arange(b.shape[1], dtype=np.int64)
-    for name, vals in ((f"within_{tol:g}nm", np.mean(b <= optimum + tol + eps, axis=0)),
-                       ("exact", np.mean(b <= optimum + eps, axis=0)),
-                       ("median_best_nm", np.median(b, axis=0))):
-        ent = f"/anneal/convergence/{name}"
+    # Fractions and nm on separate entities (separate plots), never one axis.
+    for name, vals in ((f"convergence/within_{tol:g}nm", np.mean(b <= optimum + tol + eps,
+                                                                 axis=0)),
+                       ("convergence/exact", np.mean(b <= optimum + eps, axis=0)),
+                       ("scores/median_best_nm", np.median(b, axis=0))):
+        ent = f"/anneal/{name}"
         rec.log(ent, rr.SeriesLines(names=name), static=True)
         rec.send_columns(ent, indexes=[rr.TimeColumn("step", sequence=steps)],
                          columns=rr.Scalars.columns(scalars=vals))
