@@ -54,7 +54,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from telemetry_tools.search.anneal import anneal, anneal_runs, convergence
-    from telemetry_tools.search.scorer import CachingScorer, FunctionScorer, TableScorer
+    from telemetry_tools.search.scorers import CachingScorer, FunctionScorer, TableScorer
     from telemetry_tools.sinks.tables import read_table
 
     tmp = tempfile.TemporaryDirectory(prefix="bench_anneal_")
@@ -133,8 +133,8 @@ def main() -> None:
           f"{20 * args.steps / t_cached:,.0f} steps/s")
     if log is not None:
         from telemetry_tools.log.reader import LogReader
-        from telemetry_tools.replay import default_alpha, load
-        from telemetry_tools.search.scorer import EOFScorer
+        from telemetry_tools.playback.telemetry import default_alpha, load
+        from telemetry_tools.search.scorers import EOFScorer
 
         tel = load(LogReader(log), quiet=True)
         sc = EOFScorer(tel.X, space, lag=int(params.get("lag", 2)),

@@ -24,8 +24,8 @@ from _timing import best as _best
 from _timing import timed as _timed
 
 from telemetry_tools.control.baselines import Integrator, gain_scan
+from telemetry_tools.control.metrics import rms
 from telemetry_tools.control.rolling import RollingEOF
-from telemetry_tools.metrics import rms
 
 
 def one_at_a_time(X: np.ndarray, gains: np.ndarray, lag: int) -> np.ndarray:

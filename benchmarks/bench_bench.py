@@ -8,9 +8,9 @@ Prints three tables (the SEAL-like default: 24 actuators across, m = 448, 632 sl
    with ``lfilter``) against a naive per-frame loop (one WFS measurement, reconstruction and
    command per frame, the same physics), checked equal on the same frames. Target ≥ 5 000
    frames/s on 2 cores.
-2. POL reconstruction frames/s: ``pol.reconstruct`` (blocked GEMMs, exact command gather)
+2. POL reconstruction frames/s: ``reconstruct`` (blocked GEMMs, exact command gather)
    against a per-frame loop, checked equal.
-3. Latency scan: ``pol.estimate_latency`` time (closed-form minimum over 1 … 6 frames) and the
+3. Latency scan: ``estimate_latency`` time (closed-form minimum over 1 … 6 frames) and the
    latency it finds, for a whole and a fractional simulated latency.
 """
 
@@ -22,12 +22,13 @@ import time
 import numpy as np
 from _timing import timed as _timed
 
-from telemetry_tools.control import pol
-from telemetry_tools.control.closed_loop import split_latency
-from telemetry_tools.sources import bench as B
+from telemetry_tools.control.latency import estimate_latency, split_latency
+from telemetry_tools.control.pol import reconstruct
+from telemetry_tools.scenarios.bench import default_bench_path, load_bench_scenario
+from telemetry_tools.sim.bench import Bench
 
 
-def naive_bench(bench: B.Bench, frames: int) -> tuple[np.ndarray, np.ndarray]:
+def naive_bench(bench: Bench, frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Frame by frame: turbulence, slopes = D (x − c_a) + n, r = R s, c = c + g r."""
     D, R = bench.interaction_matrix, bench.control_matrix
     d, f = split_latency(bench.scenario.latency)
@@ -60,18 +61,18 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--naive-frames", type=int, default=2000)
     args = ap.parse_args()
-    sc = B.load_bench_scenario(B.default_bench_path())
+    sc = load_bench_scenario(default_bench_path())
     F, Fn = args.frames, args.naive_frames
 
     print(f"1. emulator, m = 448 actuators, 632 slopes, integrator g = {sc.gain}, latency "
           f"{sc.latency:g}")
     print(f"{'implementation':<34}{'frames':>8}{'seconds':>10}{'frames/s':>11}{'ratio':>8}")
     t0 = time.perf_counter()
-    B.Bench(sc)
+    Bench(sc)
     setup = time.perf_counter() - t0
 
     def ours(k):
-        b = B.Bench(sc)
+        b = Bench(sc)
         b.step(sc.block)                              # start-up of the turbulence, not timed
         t = time.perf_counter()
         done = 0
@@ -82,7 +83,7 @@ def main() -> None:
 
     t_ours = min(ours(F) for _ in range(2))
     # Both from a flat mirror at frame 0 (the naive loop keeps no other state).
-    b1, b2 = B.Bench(sc), B.Bench(sc)
+    b1, b2 = Bench(sc), Bench(sc)
     t_naive, (s_n, c_n) = _timed(lambda: naive_bench(b2, Fn))
     blk = b1.step(Fn)
     err = float(np.abs(blk.slopes - s_n).max())
@@ -95,15 +96,15 @@ def main() -> None:
 
     print(f"\n2. POL reconstruction (commands method), {F} frames")
     print(f"{'implementation':<34}{'frames':>8}{'seconds':>10}{'frames/s':>11}{'ratio':>8}")
-    b = B.Bench(sc)
+    b = Bench(sc)
     run = b.step(F)
     R = b.control_matrix
     for lat in (2.0, 2.3):
-        t_pol, (pf, P) = _timed(lambda lat=lat: pol.reconstruct(run.slopes, run.commands, R,
+        t_pol, (pf, P) = _timed(lambda lat=lat: reconstruct(run.slopes, run.commands, R,
                                                                   lat, dtype=np.float64), 3)
         t_nv, Pn = _timed(lambda lat=lat: naive_pol(run.slopes[:Fn], run.commands[:Fn], R, lat))
         err = float(np.abs(P[:len(Pn)] - Pn).max())
-        print(f"{'pol.reconstruct, latency ' + format(lat, 'g'):<34}{F:>8}{t_pol:>10.3f}"
+        print(f"{'reconstruct, latency ' + format(lat, 'g'):<34}{F:>8}{t_pol:>10.3f}"
               f"{F / t_pol:>11.0f}{1.0:>8.1f}")
         print(f"{'naive per-frame, latency ' + format(lat, 'g'):<34}{Fn:>8}{t_nv:>10.3f}"
               f"{Fn / t_nv:>11.0f}{(Fn / t_nv) / (F / t_pol):>8.3f}   (max diff {err:.1e} nm)")
@@ -111,9 +112,9 @@ def main() -> None:
     print("\n3. latency scan (1 … 6 frames, slope-space criterion, closed-form minimum)")
     print(f"{'simulated':>10}{'frames':>8}{'seconds':>10}{'estimated':>11}{'contrast':>10}")
     for lat in (2.0, 2.3):
-        b = B.Bench(sc.replace(latency=lat))
+        b = Bench(sc.replace(latency=lat))
         run = b.step(F)
-        t_est, est = _timed(lambda run=run, b=b: pol.estimate_latency(
+        t_est, est = _timed(lambda run=run, b=b: estimate_latency(
             run.slopes, run.commands, b.control_matrix, interaction_matrix=b.interaction_matrix))
         print(f"{lat:>10g}{F:>8}{t_est:>10.3f}{est.latency:>11.4f}{est.contrast():>10.1f}")
 

@@ -158,9 +158,10 @@ def child_physics(frames: int, eval_frames: int) -> dict:
     from importlib.resources import files
 
     from telemetry_tools.control.covariance import GridCovariance
-    from telemetry_tools.metrics import rms
-    from telemetry_tools.sources.pupil import circular_mask
-    from telemetry_tools.sources.simulate import load_scenario, simulate
+    from telemetry_tools.control.metrics import rms
+    from telemetry_tools.optics.pupil import circular_mask
+    from telemetry_tools.scenarios.frozen_flow import load_scenario
+    from telemetry_tools.sim.frozen_flow import simulate
 
     sc = load_scenario(files("telemetry_tools.sample_data") / "paper_r0-15cm_v11.toml")
     l = frames - 2 - 2 - eval_frames  # noqa: E741

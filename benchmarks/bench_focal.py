@@ -19,7 +19,7 @@ import numpy as np
 from _timing import timed
 
 from telemetry_tools.optics.focal import FocalPlane
-from telemetry_tools.sources.pupil import circular_mask
+from telemetry_tools.optics.pupil import circular_mask
 
 
 def naive(mask: np.ndarray, opd: np.ndarray, lam: float, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -11,7 +11,7 @@ three ways:
 1. the grid: one streaming pass of lag covariances with a checkpoint at every l, one Cholesky
    factor per l serving every n, the evaluation frames scored for all n in one pass over them
    (running sums over ``z = L⁻¹ h`` or explicit filters, whichever needs fewer flops:
-   :func:`telemetry_tools.control.eof.score_costs`) (:class:`telemetry_tools.search.scorer.EOFScorer`);
+   :func:`telemetry_tools.control.filters.score_costs`) (:class:`telemetry_tools.search.scorers.EOFScorer`);
 2. its single largest cell (l = 60 000, n = 10) through the same numerics on its own
    (:func:`telemetry_tools.control.eof.residual_rms`) — the grid's time over this is how many
    "largest cells" the whole grid costs;
@@ -54,7 +54,7 @@ def naive_cell(X: np.ndarray, l: int, n: int, alpha: float, lag: int, start: int
     from scipy.linalg import cho_factor, cho_solve
 
     from telemetry_tools.control.covariance import history_matrix
-    from telemetry_tools.metrics import rms
+    from telemetry_tools.control.metrics import rms
 
     t: dict[str, float] = {}
     c = time.perf_counter
@@ -95,7 +95,7 @@ def naive_counts(m: int, l: int, n: int, E: int) -> dict[str, float]:  # noqa: E
 
 def score_counts(m: int, ns: tuple[int, ...], E: int, nl: int = 1) -> dict[str, float]:
     """Flops of scoring E frames for every n in ns, ``nl`` times, in the scheme the code picks."""
-    from telemetry_tools.control.eof import score_costs
+    from telemetry_tools.control.filters import score_costs
 
     c = score_costs(m, ns, E)
     top = m * max(ns)
@@ -136,9 +136,10 @@ def main() -> None:
 
     from telemetry_tools.control.eof import residual_rms
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.replay import default_alpha, load
+    from telemetry_tools.playback.telemetry import default_alpha, load
     from telemetry_tools.search.grid import parse_range, run_grid
-    from telemetry_tools.search.scorer import EOFScorer, SearchSpace
+    from telemetry_tools.search.scorers import EOFScorer
+    from telemetry_tools.search.space import SearchSpace
 
     global L_VALUES, N_VALUES
     L_VALUES = parse_range(args.l, True, "l")

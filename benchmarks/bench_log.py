@@ -46,8 +46,9 @@ import numpy as np
 
 
 def frames_for(n_pix: int, count: int) -> np.ndarray:
-    from telemetry_tools.sources.atmosphere import Layer
-    from telemetry_tools.sources.simulate import Scenario, simulate
+    from telemetry_tools.optics.atmosphere import Layer
+    from telemetry_tools.scenarios.frozen_flow import Scenario
+    from telemetry_tools.sim.frozen_flow import simulate
 
     sc = Scenario(layers=(Layer(r0=0.1, speed=10.0),), n_pix=n_pix, frames=count, seed=2)
     return np.concatenate(list(simulate(sc, block=5000)))
@@ -80,13 +81,8 @@ def check_cost(path: Path, data: np.ndarray, reps: int = 9) -> float:
     """Seconds of the checks alone, on buffers already in memory: the CRC of every chunk the
     reader CRCs (not those whose zstd / lz4 checksum the decompressor checked) and the finite
     test of the frame data. Steadier than a difference of two read times on a shared machine."""
-    from telemetry_tools.log.reader import (
-        LogReader,
-        crc32,
-        embedded_checksum,
-        expand_chunk,
-        parse_chunk,
-    )
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.log.records import crc32, embedded_checksum, expand_chunk, parse_chunk
 
     with LogReader(path) as r:
         bodies = []
@@ -310,7 +306,8 @@ def _package_rows(comp: str, path: Path, x: np.ndarray) -> None:
 
 
 def ingest_table(folder: Path) -> None:
-    from telemetry_tools.sources.simulate import default_scenario_path, load_scenario, simulate
+    from telemetry_tools.scenarios.frozen_flow import default_scenario_path, load_scenario
+    from telemetry_tools.sim.frozen_flow import simulate
 
     sc = load_scenario(default_scenario_path())
     t = time.perf_counter()

@@ -65,7 +65,7 @@ def main() -> None:
     args = ap.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "off")
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.replay import RAD2_500NM_IN_NM2, load
+    from telemetry_tools.playback.telemetry import RAD2_500NM_IN_NM2, load
 
     cases = [("default.toml (24 px, m = 448)", "default.toml", 60000, 5)]
     if not args.quick:

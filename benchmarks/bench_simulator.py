@@ -3,7 +3,7 @@
 Same geometry for every row: 10 m pupil, r0 = 10 cm at 500 nm, one 10 m/s layer, 1 kHz, sampled
 at 24 and 48 px across. Rows:
 
-- ``tt simulate``: ``sources.simulate.simulate`` as ``tt ingest`` runs it (frozen flow with
+- ``tt simulate``: ``sim.frozen_flow.simulate`` as ``tt ingest`` runs it (frozen flow with
   sub-pixel motion, circular mask, piston / tip / tilt removed, float32 OPD in nm);
 - ``FrozenFlow.step``: the raw phase screens alone (no mask, no mode removal);
 - ``hcipy``: ``InfiniteAtmosphericLayer`` stepped frame by frame as its documentation shows
@@ -37,16 +37,16 @@ RATE = 1000.0
 
 
 def scenario(n_pix: int, frames: int):
-    from telemetry_tools.sources.atmosphere import Layer
-    from telemetry_tools.sources.simulate import Scenario
+    from telemetry_tools.optics.atmosphere import Layer
+    from telemetry_tools.scenarios.frozen_flow import Scenario
 
     return Scenario(layers=(Layer(r0=R0, speed=SPEED),), diameter=DIAMETER, n_pix=n_pix,
                     rate=RATE, frames=frames, seed=1)
 
 
 def bench_ours(n_pix: int, frames: int, repeat: int) -> list[tuple[str, float, int, float]]:
-    from telemetry_tools.sources import atmosphere
-    from telemetry_tools.sources.simulate import make_flow, simulate
+    from telemetry_tools.optics import atmosphere
+    from telemetry_tools.sim.frozen_flow import make_flow, simulate
 
     atmosphere._MATRICES.clear()       # the first build pays for the kriging matrices
     t = time.perf_counter()

@@ -64,7 +64,7 @@ def tt(*args: str) -> subprocess.CompletedProcess:
 
 def grid_flops(m: int, ls: list[int], ns: list[int], E: int, lag: int = 2) -> float:
     """Expected flops of one ``tt grid`` run (the same counts as ``benchmarks/bench_grid.py``)."""
-    from telemetry_tools.control.eof import score_costs
+    from telemetry_tools.control.filters import score_costs
 
     n_max = max(ns)
     K, N = n_max - 1 + lag, m * n_max
@@ -157,7 +157,7 @@ def main() -> None:
               f"(ingest {t_ingest:.0f} s, grid {t_grid:.0f} s)", flush=True)
 
     # The paper's three-panel figures from the tables just written.
-    from telemetry_tools.search.scorer import TableScorer
+    from telemetry_tools.search.scorers import TableScorer
     from telemetry_tools.sinks.figures import heatmap_panels_png
     from telemetry_tools.sinks.tables import read_table
 

@@ -16,13 +16,8 @@ from telemetry_tools.search.anneal import (
     check_anneal_params,
     convergence,
 )
-from telemetry_tools.search.scorer import (
-    CachingScorer,
-    Cell,
-    FunctionScorer,
-    SearchSpace,
-    TableScorer,
-)
+from telemetry_tools.search.scorers import CachingScorer, FunctionScorer, TableScorer
+from telemetry_tools.search.space import Cell, SearchSpace
 
 L_VALUES = tuple(range(5000, 65000, 5000))  # 12 values
 N_VALUES = tuple(range(1, 11))  # 10 values

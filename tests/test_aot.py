@@ -14,8 +14,9 @@ aotpy = pytest.importorskip("aotpy")
 fits = pytest.importorskip("astropy.io.fits")
 
 from telemetry_tools.cli import main  # noqa: E402
+from telemetry_tools.io.aot_common import ns_to_seconds, seconds_to_ns  # noqa: E402
+from telemetry_tools.io.aot_read import is_aot  # noqa: E402
 from telemetry_tools.log.reader import LogReader  # noqa: E402
-from telemetry_tools.sources import aot as aotmod  # noqa: E402
 
 T0_UNIX = 1_765_000_000.0  # a Unix time in late 2025
 
@@ -103,7 +104,8 @@ def assert_one_line_error(code: int, err: str, cmd: str, *needles: str) -> None:
 @pytest.fixture(scope="module")
 def emulator_aot(tmp_path_factory):
     """2 000 frames of the bench emulator's closed loop written by aotpy as an AOT file."""
-    from telemetry_tools.sources.bench import Bench, default_bench_path, load_bench_scenario
+    from telemetry_tools.scenarios.bench import default_bench_path, load_bench_scenario
+    from telemetry_tools.sim.bench import Bench
 
     sc = load_bench_scenario(default_bench_path()).replace(frames=2000, latency=2.3)
     bench = Bench(sc)
@@ -134,10 +136,10 @@ def test_is_aot_tells_aot_from_plain_fits(emulator_aot, tmp_path):
     fits.PrimaryHDU(np.zeros((5, 4, 4), np.float32)).writeto(cube)
     text = tmp_path / "notes.fits"
     text.write_text("not a FITS file at all\n" * 200)
-    assert aotmod.is_aot(emulator_aot["path"])
-    assert not aotmod.is_aot(cube)
-    assert not aotmod.is_aot(text)
-    assert not aotmod.is_aot(tmp_path / "missing.fits")
+    assert is_aot(emulator_aot["path"])
+    assert not is_aot(cube)
+    assert not is_aot(text)
+    assert not is_aot(tmp_path / "missing.fits")
 
 
 def test_plain_fits_cube_still_goes_to_the_array_importer(tmp_path, capsys):
@@ -174,7 +176,7 @@ def test_emulator_aot_ingest_export_round_trip(emulator_aot, tmp_path, capsys):
         assert np.array_equal(bits(c.data), bits(e["commands"]))
         assert s.frames.tolist() == e["frames"].tolist() == c.frames.tolist()
         # log times are the AOT Unix time stamps to the ns
-        assert np.array_equal(c.times_ns, aotmod.seconds_to_ns(T0_UNIX + e["frames"] / 1000.0))
+        assert np.array_equal(c.times_ns, seconds_to_ns(T0_UNIX + e["frames"] / 1000.0))
         assert np.array_equal(r.array_attachment("interaction_matrix.npy"), e["D"])
         assert np.array_equal(r.array_attachment("control_matrix.npy"), e["R"])
         assert np.array_equal(r.array_attachment("influence_functions.npy"), e["ifs"])
@@ -274,7 +276,7 @@ def test_pol_latency_comes_from_the_scan_when_the_file_records_no_delay(emulator
 
 def test_export_of_a_bench_log(tmp_path, capsys):
     """A log written by the bench emulator exports to AOT with its own streams and matrices."""
-    from telemetry_tools.sources.bench import default_bench_path
+    from telemetry_tools.scenarios.bench import default_bench_path
 
     text = default_bench_path().read_text(encoding="utf-8")
     text = text.replace("frames = 70000", "frames = 1500").replace(
@@ -457,16 +459,16 @@ def test_dropped_frames_from_time_stamps_only(tmp_path, capsys):
         assert r.gaps("/dm/commands") == [(60, 2)]
         b = r.read("/wfs/slopes")
         assert b.frames[-1] == 101
-        assert np.array_equal(b.times_ns, aotmod.seconds_to_ns(ts))
+        assert np.array_equal(b.times_ns, seconds_to_ns(ts))
 
 
 def test_unix_seconds_ns_conversion_round_trips():
     rng = np.random.default_rng(11)
     ts = T0_UNIX + np.sort(rng.uniform(0, 86_400, 10_000))
-    ns = aotmod.seconds_to_ns(ts)
-    assert np.array_equal(aotmod.ns_to_seconds(ns), ts)
+    ns = seconds_to_ns(ts)
+    assert np.array_equal(ns_to_seconds(ns), ts)
     assert np.all(np.abs(ns - ts * 1e9) < 1024)   # float64 product is only good to ~256 ns
-    assert aotmod.seconds_to_ns(np.array([1.5]))[0] == 1_500_000_000
+    assert seconds_to_ns(np.array([1.5]))[0] == 1_500_000_000
 
 
 def test_separate_time_axes_for_slopes_and_commands(tmp_path):

@@ -8,7 +8,7 @@ import pytest
 from scipy import integrate, special
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.sources.atmosphere import (
+from telemetry_tools.optics.atmosphere import (
     KOLMOGOROV,
     FrozenFlow,
     Layer,

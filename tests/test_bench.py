@@ -7,7 +7,10 @@ import pytest
 
 from telemetry_tools.cli import main
 from telemetry_tools.errors import TTError
-from telemetry_tools.sources import bench as B
+from telemetry_tools.optics.dm import DeformableMirror
+from telemetry_tools.optics.wfs import ShackHartmann
+from telemetry_tools.scenarios import bench as scenarios_bench
+from telemetry_tools.sim.bench import Bench
 
 SHORT = """
 type = "bench"
@@ -24,8 +27,8 @@ drop_frames = {drops}
 
 
 @pytest.fixture(scope="module")
-def bench() -> B.Bench:
-    return B.Bench(B.load_bench_scenario(B.default_bench_path()))
+def bench() -> Bench:
+    return Bench(scenarios_bench.load_bench_scenario(scenarios_bench.default_bench_path()))
 
 
 def test_default_scenario_geometry(bench):
@@ -38,7 +41,7 @@ def test_default_scenario_geometry(bench):
 
 def test_influence_function_coupling_at_the_neighbour():
     # One pixel per actuator: pixel centres sit on the actuators.
-    dm = B.DeformableMirror(actuators=8, coupling=0.25, pupil_pixels=8, diameter=8.0)
+    dm = DeformableMirror(actuators=8, coupling=0.25, pupil_pixels=8, diameter=8.0)
     IF = dm.influence_functions()
     j = int(np.flatnonzero(np.all(np.isclose(dm.positions_, [0.5, 0.5]), axis=1))[0])
     iy, ix = 4, 4                                 # pixel at (0.5, 0.5)
@@ -51,8 +54,8 @@ def test_influence_function_coupling_at_the_neighbour():
 
 def test_shack_hartmann_slopes_equal_the_integrated_gradient():
     """Slope = (1/s) ∫ [W(x1, y) − W(x0, y)] dy, checked by quadrature on the Gaussian."""
-    dm = B.DeformableMirror(actuators=12, coupling=0.2, pupil_pixels=24, diameter=10.0)
-    sh = B.ShackHartmann(subapertures=10, diameter=10.0)
+    dm = DeformableMirror(actuators=12, coupling=0.2, pupil_pixels=24, diameter=10.0)
+    sh = ShackHartmann(subapertures=10, diameter=10.0)
     G = sh.response(dm)
     sig = dm.sigma_
     rng = np.random.default_rng(0)
@@ -74,8 +77,8 @@ def test_shack_hartmann_slopes_equal_the_integrated_gradient():
 
 def test_slopes_of_a_tilt():
     """A wide Gaussian is locally a known gradient: slope = dW/dx · s at the sub-aperture."""
-    dm = B.DeformableMirror(actuators=4, coupling=0.999, pupil_pixels=8, diameter=10.0)
-    sh = B.ShackHartmann(subapertures=10, diameter=10.0)
+    dm = DeformableMirror(actuators=4, coupling=0.999, pupil_pixels=8, diameter=10.0)
+    sh = ShackHartmann(subapertures=10, diameter=10.0)
     G = sh.response(dm)
     a, b = dm.positions_[0]
     sig = dm.sigma_
@@ -92,7 +95,7 @@ def test_interaction_matrix_by_poking_the_bench_equals_the_model(bench):
     np.testing.assert_allclose(bench.interaction_matrix, bench.wfs.response(bench.dm),
                                rtol=1e-12, atol=1e-15)
     # Poke three actuators on the emulated bench (open loop: gain 0, no noise) and read slopes.
-    from telemetry_tools.control.closed_loop import ClosedLoop, IntegratorController
+    from telemetry_tools.control.loop import ClosedLoop, IntegratorController
 
     loop = ClosedLoop(bench.interaction_matrix, bench.control_matrix, 2.0)
     x = np.zeros((3, bench.m))
@@ -118,8 +121,8 @@ def test_control_matrix_inverts_the_controllable_modes(bench):
 
 
 def test_bench_streams_do_not_depend_on_the_block_size():
-    sc = B.load_bench_scenario(SHORT.format(frames=100, latency=2.3, drops="[]"))
-    a = B.Bench(sc)
+    sc = scenarios_bench.load_bench_scenario(SHORT.format(frames=100, latency=2.3, drops="[]"))
+    a = Bench(sc)
     b = a.copy()
     one = a.step(600)
     parts = [b.step(k) for k in (250, 1, 349)]
@@ -141,13 +144,13 @@ def test_loop_corrects_and_turbulence_is_in_the_dm_range(bench):
 
 def test_bad_scenarios_are_one_line_errors():
     with pytest.raises(TTError, match="unknown key 'gian'"):
-        B.load_bench_scenario('type = "bench"\n[control]\ngian = 0.2\n')
+        scenarios_bench.load_bench_scenario('type = "bench"\n[control]\ngian = 0.2\n')
     with pytest.raises(TTError, match="latency"):
-        B.load_bench_scenario('type = "bench"\n[control]\nlatency = 0.5\n')
+        scenarios_bench.load_bench_scenario('type = "bench"\n[control]\nlatency = 0.5\n')
     with pytest.raises(TTError, match="coupling"):
-        B.load_bench_scenario('type = "bench"\n[dm]\ncoupling = 1.5\n')
+        scenarios_bench.load_bench_scenario('type = "bench"\n[dm]\ncoupling = 1.5\n')
     with pytest.raises(TTError, match="drop_frames"):
-        B.load_bench_scenario('type = "bench"\n[record]\ndrop_frames = [[3]]\n')
+        scenarios_bench.load_bench_scenario('type = "bench"\n[record]\ndrop_frames = [[3]]\n')
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +167,7 @@ def test_ingest_writes_streams_truth_and_matrices(short_log):
     from telemetry_tools.log.reader import LogReader
 
     toml, out = short_log
-    sc = B.load_bench_scenario(toml)
+    sc = scenarios_bench.load_bench_scenario(toml)
     with LogReader(out) as r:
         ch = r.channels
         assert {"/wfs/slopes", "/dm/commands", "/truth/dm_projection", "/pol/commands"} <= set(ch)
@@ -176,7 +179,7 @@ def test_ingest_writes_streams_truth_and_matrices(short_log):
         for name in ("interaction_matrix.npy", "control_matrix.npy", "influence_functions.npy",
                      "pupil_mask.npy", "actuator_mask.npy", "subaperture_mask.npy"):
             assert name in att
-        bench = B.Bench(sc)
+        bench = Bench(sc)
         np.testing.assert_array_equal(r.array_attachment("interaction_matrix.npy"),
                                       bench.interaction_matrix.astype(np.float32))
         np.testing.assert_array_equal(r.array_attachment("control_matrix.npy"),
@@ -219,7 +222,7 @@ def test_bench_dm_vectors_are_scored_on_the_recorded_pupil(short_log, capsys):
     import json
 
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.replay import load
+    from telemetry_tools.playback.telemetry import load
 
     _, out = short_log
     with LogReader(out) as reader:
@@ -243,18 +246,18 @@ def test_ingest_refuses_to_overwrite(short_log, capsys):
 
 def test_random_drops_come_from_the_seed():
     text = SHORT.format(frames=100, latency=2.0, drops="[[10, 3]]") + "drop_rate = 0.02\n"
-    sc = B.load_bench_scenario(text)
-    a, b = B.Bench(sc).step(4000).recorded, B.Bench(sc).step(4000).recorded
+    sc = scenarios_bench.load_bench_scenario(text)
+    a, b = Bench(sc).step(4000).recorded, Bench(sc).step(4000).recorded
     np.testing.assert_array_equal(a, b)
     assert not a[10:13].any()
     assert 40 < (~a).sum() < 130                       # 3 + ~2 % of 4 000
-    other = B.Bench(sc.replace(seed=6)).step(4000).recorded
+    other = Bench(sc.replace(seed=6)).step(4000).recorded
     assert not np.array_equal(a, other)
 
 
 def test_unknown_bench_key_names_the_key_and_the_nearest_known_one():
 
-    from telemetry_tools.sources.bench import default_bench_path, load_bench_scenario
+    from telemetry_tools.scenarios.bench import default_bench_path, load_bench_scenario
 
     text = default_bench_path().read_text().replace("actuators = 24", "actuator = 24")
     with pytest.raises(TTError, match=r"unknown key 'actuator' in \[dm\] \(did you mean "
@@ -265,7 +268,7 @@ def test_unknown_bench_key_names_the_key_and_the_nearest_known_one():
 
 def test_truth_phase_maps_are_the_dm_projection_through_the_influence_functions(tmp_path):
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.sources.bench import default_bench_path
+    from telemetry_tools.scenarios.bench import default_bench_path
 
     text = default_bench_path().read_text()
     text = text.replace("frames = 70000", "frames = 200").replace("truth_phase = false",

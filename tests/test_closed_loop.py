@@ -9,18 +9,16 @@ import numpy as np
 import pytest
 
 from telemetry_tools.cli import main
-from telemetry_tools.control.closed_loop import (
-    ClosedLoop,
-    IntegratorController,
-    closed_loop_check,
-    split_latency,
-)
-from telemetry_tools.sources import bench as B
+from telemetry_tools.control.latency import split_latency
+from telemetry_tools.control.loop import ClosedLoop, IntegratorController
+from telemetry_tools.experiments.closed_loop import closed_loop_check
+from telemetry_tools.scenarios.bench import default_bench_path, load_bench_scenario
+from telemetry_tools.sim.bench import Bench
 
 
 @pytest.fixture(scope="module")
-def bench() -> B.Bench:
-    return B.Bench(B.load_bench_scenario(B.default_bench_path()))
+def bench() -> Bench:
+    return Bench(load_bench_scenario(default_bench_path()))
 
 
 class _Generic(IntegratorController):
@@ -52,8 +50,8 @@ def test_modal_integrator_equals_the_per_frame_loop(bench, latency):
 
 
 def test_closed_loop_check_eof_beats_the_integrator_in_replay_and_loop():
-    sc = B.load_bench_scenario(B.default_bench_path())
-    bench = B.Bench(sc)
+    sc = load_bench_scenario(default_bench_path())
+    bench = Bench(sc)
     # l = 20 000, n = 3 is the shortest training that beats the integrator here (n = 2 needs
     # l > 16 000: at l = 12 000 EOF is 2x worse); the full l = 60 000, n = 5 is in the report.
     chk = closed_loop_check(bench, bench.metric().rms_nm, l=20000, n=3, alpha=6333.0,
@@ -92,9 +90,9 @@ def _hand_replay(X, frames, n, lag, l, alpha, start, rms_fn, eval_frames=None): 
 
 def test_replay_across_dropped_frames_equals_removing_the_windows_by_hand(tmp_path, capsys):
     """Open-loop phase log (pupil maps) with dropped frames."""
-    from telemetry_tools import metrics
+    from telemetry_tools.control import metrics
     from telemetry_tools.log.writer import write_log
-    from telemetry_tools.sources.pupil import circular_mask
+    from telemetry_tools.optics.pupil import circular_mask
 
     rng = np.random.default_rng(3)
     mask = circular_mask(8)
@@ -132,7 +130,7 @@ def test_replay_across_dropped_frames_equals_removing_the_windows_by_hand(tmp_pa
 def bench_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("cl")
     toml = d / "b.toml"
-    toml.write_text(B.default_bench_path().read_text().replace("frames = 70000", "frames = 24000")
+    toml.write_text(default_bench_path().read_text().replace("frames = 70000", "frames = 24000")
                     .replace("drop_frames = []", "drop_frames = [[5000, 3], [9000, 1]]"))
     out = d / "b.mcap"
     assert main(["ingest", str(toml), "-o", str(out), "-q"]) == 0
@@ -140,8 +138,8 @@ def bench_log(tmp_path_factory):
 
 
 def test_replay_of_a_bench_log_with_dropped_frames_equals_the_hand_result(bench_log, capsys):
-    from telemetry_tools.control.pol import DMMetric
     from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.optics.dm import DMMetric
 
     l, n, alpha = 6000, 1, 6333.0  # noqa: E741
     assert main(["replay", str(bench_log), "--l", str(l), "--n", str(n), "--alpha", str(alpha),

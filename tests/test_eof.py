@@ -8,16 +8,11 @@ import numpy as np
 import pytest
 
 from telemetry_tools.control.covariance import GridCovariance, normal_equations
-from telemetry_tools.control.eof import (
-    EOF,
-    EigenFilters,
-    FactoredFilters,
-    parse_alpha,
-    residual_rms,
-)
+from telemetry_tools.control.eof import EOF, residual_rms
+from telemetry_tools.control.filters import EigenFilters, FactoredFilters, parse_alpha
 from telemetry_tools.control.linalg import blas_guard, ridge_df, ridge_df_from_factor, solve_ridge
+from telemetry_tools.control.metrics import rms
 from telemetry_tools.errors import TTError
-from telemetry_tools.metrics import rms
 
 
 def dense_fit(X, n, lag, alpha, start, l, target="state"):  # noqa: E741

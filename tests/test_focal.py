@@ -8,7 +8,7 @@ import pytest
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics.focal import FocalPlane, contrast_curve, parse_dark_zone
-from telemetry_tools.sources.pupil import circular_mask
+from telemetry_tools.optics.pupil import circular_mask
 
 hcipy = pytest.importorskip("hcipy")
 

@@ -9,15 +9,17 @@ import json
 import numpy as np
 import pytest
 
-from telemetry_tools.focal_replay import FocalConfig
-from telemetry_tools.replay import RAD2_500NM_IN_NM2, Telemetry, replay
+from telemetry_tools.playback.engine import replay
+from telemetry_tools.playback.focal import FocalConfig
+from telemetry_tools.playback.telemetry import RAD2_500NM_IN_NM2, Telemetry
 
 
 def simulated(name: str, frames: int) -> Telemetry:
     from importlib.resources import files
 
-    from telemetry_tools.sources.pupil import circular_mask
-    from telemetry_tools.sources.simulate import load_scenario, simulate
+    from telemetry_tools.optics.pupil import circular_mask
+    from telemetry_tools.scenarios.frozen_flow import load_scenario
+    from telemetry_tools.sim.frozen_flow import simulate
 
     sc = load_scenario(files("telemetry_tools.sample_data") / name)
     sc = dataclasses.replace(sc, frames=frames)

@@ -10,15 +10,10 @@ import numpy as np
 import pytest
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.playback.split import grid_split
 from telemetry_tools.search.grid import parse_range, run_grid, space_from_args
-from telemetry_tools.search.scorer import (
-    CachingScorer,
-    Cell,
-    FunctionScorer,
-    SearchSpace,
-    TableScorer,
-    grid_split,
-)
+from telemetry_tools.search.scorers import CachingScorer, FunctionScorer, TableScorer
+from telemetry_tools.search.space import Cell, SearchSpace
 
 # -- ranges ---------------------------------------------------------------------------------------
 
@@ -214,7 +209,7 @@ def rrd_entities(path):
 
 def test_grid_recording_verifies_and_holds_the_cells(tmp_path):
     from telemetry_tools.search.anneal import anneal
-    from telemetry_tools.search.scorer import CellScore
+    from telemetry_tools.search.scorers import CellScore
     from telemetry_tools.sinks.rerun import rrd_recording
     from telemetry_tools.sinks.rerun_search import log_anneal, log_grid, search_blueprint
 
@@ -284,7 +279,7 @@ def naive_cell(X, l, n, alpha, lag, start, E):  # noqa: E741
     from scipy.linalg import cho_factor, cho_solve
 
     from telemetry_tools.control.covariance import history_matrix
-    from telemetry_tools.metrics import rms
+    from telemetry_tools.control.metrics import rms
 
     x = X.astype(np.float64)
     D = history_matrix(x, n, start, start + l)
@@ -301,7 +296,7 @@ EOF_SPACE = SearchSpace((300, 700, 1500), (1, 2, 4), (10.0, 6333.0))
 
 @pytest.fixture(scope="module")
 def eof_grid():
-    from telemetry_tools.search.scorer import EOFScorer
+    from telemetry_tools.search.scorers import EOFScorer
 
     X = frozen_frames()
     sc = EOFScorer(X, EOF_SPACE, lag=2)
@@ -320,7 +315,7 @@ def test_every_grid_cell_equals_the_single_cell_formula(eof_grid):
         assert s.median == pytest.approx(np.median(ref), rel=1e-6)
         assert s.p90 == pytest.approx(np.percentile(ref, 90), rel=1e-6)
     # the hold column is "no prediction" on each cell's own evaluation frames
-    from telemetry_tools.metrics import rms
+    from telemetry_tools.control.metrics import rms
 
     for row in res.frame.itertuples():
         a = start + row.l
@@ -337,7 +332,7 @@ def test_every_grid_cell_equals_the_single_cell_formula(eof_grid):
 
 def test_single_cell_path_equals_grid_path(eof_grid):
     """Annealing asks for cells one at a time (stored checkpoints); same numbers as the grid."""
-    from telemetry_tools.search.scorer import EOFScorer
+    from telemetry_tools.search.scorers import EOFScorer
 
     X, sc, res = eof_grid
     lazy = CachingScorer(EOFScorer(X, EOF_SPACE, lag=2))
@@ -350,7 +345,8 @@ def test_single_cell_path_equals_grid_path(eof_grid):
 
 
 def test_grid_cells_equal_replay(eof_grid):
-    from telemetry_tools.replay import Telemetry, replay
+    from telemetry_tools.playback.engine import replay
+    from telemetry_tools.playback.telemetry import Telemetry
 
     X, sc, res = eof_grid
     fr = np.arange(len(X), dtype=np.int64)

@@ -25,8 +25,8 @@ from hypothesis import strategies as st
 
 from telemetry_tools.cli import main
 from telemetry_tools.log.reader import LogReader
-from telemetry_tools.sources import pupil
-from telemetry_tools.sources.simulate import load_scenario
+from telemetry_tools.optics import pupil
+from telemetry_tools.scenarios.frozen_flow import load_scenario
 
 SENTINEL = b"a previous log that must survive\n"
 SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
@@ -798,7 +798,8 @@ def test_default_ingest_builds_the_shipped_scenario(tmp_path):
     assert m["lag_frames"] == "2" and m["source_file"] == "default.toml"
     assert float(m["r0_m"]) == pytest.approx(0.1)          # D / r0 = 100
     # the same frames as the library's simulator, frame for frame
-    from telemetry_tools.sources.simulate import default_scenario_path, simulate
+    from telemetry_tools.scenarios.frozen_flow import default_scenario_path
+    from telemetry_tools.sim.frozen_flow import simulate
 
     sc = load_scenario(default_scenario_path())
     ref = next(simulate(sc.replace(frames=10)))

@@ -14,7 +14,8 @@ from hypothesis.extra import numpy as hnp
 from telemetry_tools.errors import TTError
 from telemetry_tools.log import schemas as sch
 from telemetry_tools.log.errors import LogError
-from telemetry_tools.log.reader import LogReader, copy_rows
+from telemetry_tools.log.reader import LogReader
+from telemetry_tools.log.records import copy_rows
 from telemetry_tools.log.writer import LogWriter, write_log
 
 RATE = 1000.0

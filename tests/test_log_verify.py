@@ -21,7 +21,7 @@ from telemetry_tools.log.errors import DamagedLog, LogError
 from telemetry_tools.log.reader import LogReader
 from telemetry_tools.log.recover import recover
 from telemetry_tools.log.writer import write_log
-from telemetry_tools.sources.simulate import default_scenario_path
+from telemetry_tools.scenarios.frozen_flow import default_scenario_path
 
 COMPRESSIONS = ("none", "zstd", "lz4")
 

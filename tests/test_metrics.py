@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import telemetry_tools.metrics as mt
+from telemetry_tools.control import metrics as mt
+from telemetry_tools.control.metrics import gain, gain_table, psd, rms, summary
 from telemetry_tools.errors import TTError
-from telemetry_tools.metrics import gain, gain_table, psd, rms, summary
 
 
 def test_rms_known_values_and_piston():

@@ -5,15 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from telemetry_tools.control import pol
+from telemetry_tools.control.latency import estimate_latency
+from telemetry_tools.control.pol import POLReconstructor, reconstruct
 from telemetry_tools.errors import TTError
-from telemetry_tools.sources import bench as B
+from telemetry_tools.scenarios.bench import default_bench_path, load_bench_scenario
+from telemetry_tools.sim.bench import Bench
 
 
 def _run(latency: float, frames: int, noise: float = 1.0, seed: int = 2):
-    sc = B.load_bench_scenario(B.default_bench_path()).replace(latency=latency, noise_nm=noise,
+    sc = load_bench_scenario(default_bench_path()).replace(latency=latency, noise_nm=noise,
                                                                seed=seed)
-    b = B.Bench(sc)
+    b = Bench(sc)
     return b, b.step(frames)
 
 
@@ -27,7 +29,7 @@ def test_pol_matches_the_true_turbulence_on_the_dm_within_the_noise(run2):
     R, D = b.control_matrix, b.interaction_matrix
     met = b.metric()
     noise = blk.slopes - (blk.truth - blk.applied) @ D.T
-    pf, P = pol.reconstruct(blk.slopes, blk.commands, R, 2.0, dtype=np.float64)
+    pf, P = reconstruct(blk.slopes, blk.commands, R, 2.0, dtype=np.float64)
     assert pf[0] == 2 and pf[-1] == 5999              # needs c(t − 2): starts at frame d
     x = blk.truth[pf]
     Rn = noise[pf] @ R.T
@@ -40,7 +42,7 @@ def test_pol_matches_the_true_turbulence_on_the_dm_within_the_noise(run2):
     assert truth_nm > 100
     assert err < 1.4 * noise_nm
     # The "slopes" form R (s + D ĉ_a) is the turbulence seen through R D plus the noise, exactly.
-    pf2, P2 = pol.reconstruct(blk.slopes, blk.commands, R, 2.0, interaction_matrix=D,
+    pf2, P2 = reconstruct(blk.slopes, blk.commands, R, 2.0, interaction_matrix=D,
                               dtype=np.float64)
     np.testing.assert_allclose(P2 - x @ (R @ D).T, Rn, atol=1e-8)
 
@@ -48,12 +50,12 @@ def test_pol_matches_the_true_turbulence_on_the_dm_within_the_noise(run2):
 def test_pol_with_a_fractional_latency_interpolates_the_commands():
     b, blk = _run(2.3, 3000, noise=0.0)
     R, D = b.control_matrix, b.interaction_matrix
-    pf, P = pol.reconstruct(blk.slopes, blk.commands, R, 2.3, interaction_matrix=D,
+    pf, P = reconstruct(blk.slopes, blk.commands, R, 2.3, interaction_matrix=D,
                             dtype=np.float64)
     assert pf[0] == 3                                  # needs c(t − 3)
     np.testing.assert_allclose(P, blk.truth[pf] @ (R @ D).T, atol=1e-8)
     # the wrong (whole) latency leaves a copy of the command increments
-    pw, Pw = pol.reconstruct(blk.slopes, blk.commands, R, 2.0, interaction_matrix=D,
+    pw, Pw = reconstruct(blk.slopes, blk.commands, R, 2.0, interaction_matrix=D,
                              dtype=np.float64)
     assert pw[0] == 2
     assert np.abs(Pw[1:] - blk.truth[pf] @ (R @ D).T).max() > 1e-3
@@ -66,30 +68,30 @@ def test_streaming_equals_whole_and_gaps_cost_d_more_frames(run2):
     keep[1000:1004] = False
     fr = np.flatnonzero(keep)
     s, c = blk.slopes[keep], blk.commands[keep]
-    pf, P = pol.reconstruct(s, c, R, 2.3, frames=fr)
-    rec = pol.POLReconstructor(R, 2.3)
+    pf, P = reconstruct(s, c, R, 2.3, frames=fr)
+    rec = POLReconstructor(R, 2.3)
     parts = [rec.step(fr[a:e], s[a:e], c[a:e]) for a, e in ((0, 700), (700, 701), (701, 5996))]
     np.testing.assert_array_equal(np.concatenate([p[0] for p in parts]), pf)
     np.testing.assert_allclose(np.concatenate([p[1] for p in parts]), P, rtol=1e-6, atol=1e-5)
     missing = sorted(set(range(3, 6000)) - set(pf.tolist()))
     assert missing == list(range(1000, 1004 + 3))      # gap + d + 1 frames (fractional)
     with pytest.raises(TTError, match="control matrix has shape"):
-        pol.reconstruct(s, c, R.T, 2.0)
+        reconstruct(s, c, R.T, 2.0)
     with pytest.raises(TTError, match="latency"):
-        pol.reconstruct(s, c, R, 0.5)
+        reconstruct(s, c, R, 0.5)
 
 
 @pytest.mark.parametrize("latency", [2.0, 2.3, 1.5, 3.7])
 def test_estimated_latency_equals_the_simulated_one(latency):
     b, blk = _run(latency, 8000, seed=4)
-    est = pol.estimate_latency(blk.slopes, blk.commands, b.control_matrix,
+    est = estimate_latency(blk.slopes, blk.commands, b.control_matrix,
                                interaction_matrix=b.interaction_matrix)
     assert est.latency == pytest.approx(latency, abs=0.02)
     assert est.contrast() > 5                          # a sharp minimum
     # the scan curve has its minimum there too
     assert abs(est.taus[np.argmin(est.costs)] - latency) <= 0.05 + 1e-9
     # without the interaction matrix (pseudo-inverse of R) it lands within 0.1 frame
-    est2 = pol.estimate_latency(blk.slopes, blk.commands, b.control_matrix)
+    est2 = estimate_latency(blk.slopes, blk.commands, b.control_matrix)
     assert est2.latency == pytest.approx(latency, abs=0.1)
 
 
@@ -99,14 +101,14 @@ def test_latency_scan_skips_dropped_frames():
     keep[[500, 501, 2500, 4000]] = False
     keep[6000:6100] = False
     fr = np.flatnonzero(keep)
-    est = pol.estimate_latency(blk.slopes[keep], blk.commands[keep], b.control_matrix,
+    est = estimate_latency(blk.slopes[keep], blk.commands[keep], b.control_matrix,
                                frames=fr, interaction_matrix=b.interaction_matrix)
     assert est.latency == pytest.approx(2.3, abs=0.02)
     assert est.frames_used < 8000 - 5 * 14
 
 
 def test_gap_free_stretches_and_valid_windows():
-    from telemetry_tools.replay import contiguous_runs, drop_gap_windows
+    from telemetry_tools.playback.split import contiguous_runs, drop_gap_windows
 
     fr = np.array([0, 1, 2, 3, 5, 6, 7, 8, 9, 20])
     assert [(fr[a], fr[b - 1] + 1) for a, b in contiguous_runs(fr)] == [(0, 4), (5, 10),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.sources.pupil import (
+from telemetry_tools.optics.pupil import (
     MODE_NAMES,
     circular_mask,
     mode_basis,

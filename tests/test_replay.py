@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.replay import Telemetry, contiguous_runs, drop_gap_windows, replay, split
+from telemetry_tools.playback.engine import replay
+from telemetry_tools.playback.split import contiguous_runs, drop_gap_windows, split
+from telemetry_tools.playback.telemetry import Telemetry
 
 
 def frozen_field(T: int, side: int = 10, speed: float = 0.3, seed: int = 0) -> np.ndarray:
@@ -85,7 +87,7 @@ def test_gaps_are_never_straddled():
 
 def test_replay_matches_a_direct_fit_and_beats_the_hold():
     from telemetry_tools.control.eof import EOF
-    from telemetry_tools.metrics import rms
+    from telemetry_tools.control.metrics import rms
 
     X = frozen_field(3000, side=8, speed=0.3)
     res = replay(tel_from(X), l=2000, n=2, alpha=1e-3, lag=2, map_every=50)
@@ -198,7 +200,7 @@ def test_dm_vector_log_recording_shows_mirror_surfaces(tmp_path):
     eof, hold = (out["controllers"][k]["median_rms_nm"] for k in ("eof", "no_prediction"))
     assert eof < 0.1 * hold
     # hold residual in nm on the pupil, through the influence functions, piston removed
-    from telemetry_tools.control.pol import DMMetric
+    from telemetry_tools.optics.dm import DMMetric
 
     t0 = out["eval_frames"][0]
     ref = DMMetric(IF, pupil).rms_nm(cmds[t0:] - cmds[t0 - 2:-2])
@@ -223,7 +225,7 @@ def test_gain_scan_on_dm_vectors_scores_in_nm_and_modal_needs_dm_vectors(tmp_pat
     from dm_logs import write_dm_vector_log
 
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.replay import load
+    from telemetry_tools.playback.telemetry import load
 
     path, *_ = write_dm_vector_log(tmp_path / "dm.mcap")
     with LogReader(path) as reader:

@@ -15,7 +15,8 @@ import sys
 import numpy as np
 import pytest
 
-from telemetry_tools.replay import RAD2_500NM_IN_NM2, Telemetry, replay
+from telemetry_tools.playback.engine import replay
+from telemetry_tools.playback.telemetry import RAD2_500NM_IN_NM2, Telemetry
 
 pytestmark = pytest.mark.slow
 
@@ -23,8 +24,9 @@ pytestmark = pytest.mark.slow
 def simulated(name: str, frames: int) -> Telemetry:
     from importlib.resources import files
 
-    from telemetry_tools.sources.pupil import circular_mask
-    from telemetry_tools.sources.simulate import load_scenario, simulate
+    from telemetry_tools.optics.pupil import circular_mask
+    from telemetry_tools.scenarios.frozen_flow import load_scenario
+    from telemetry_tools.sim.frozen_flow import simulate
 
     sc = load_scenario(files("telemetry_tools.sample_data") / name)
     sc = dataclasses.replace(sc, frames=frames)

@@ -10,9 +10,9 @@ import pytest
 
 from telemetry_tools.control.baselines import Hold
 from telemetry_tools.control.eof import EOF
+from telemetry_tools.control.metrics import rms
 from telemetry_tools.control.rolling import RollingEOF
 from telemetry_tools.errors import TTError
-from telemetry_tools.metrics import rms
 
 LAG = 2
 

@@ -13,8 +13,10 @@ from telemetry_tools.cli import main
 from telemetry_tools.control.baselines import Integrator, gain_scan, settle_frames
 from telemetry_tools.log.reader import LogReader
 from telemetry_tools.log.writer import write_log
-from telemetry_tools.replay import contiguous_runs, load, replay
-from telemetry_tools.sources.pupil import circular_mask
+from telemetry_tools.optics.pupil import circular_mask
+from telemetry_tools.playback.engine import replay
+from telemetry_tools.playback.split import contiguous_runs
+from telemetry_tools.playback.telemetry import load
 
 
 def hand_rms(rows: np.ndarray) -> np.ndarray:
@@ -280,7 +282,8 @@ def test_mask_on_vector_data_is_an_error(tmp_path, capsys):
 
 
 def test_unstable_bench_loop_is_refused_at_ingest_naming_the_first_bad_frame(tmp_path, capsys):
-    from telemetry_tools.sources.bench import Bench, load_bench_scenario
+    from telemetry_tools.scenarios.bench import load_bench_scenario
+    from telemetry_tools.sim.bench import Bench
 
     text = ('type = "bench"\nname = "unstable"\nseed = 5\nframes = 600\n'
             '[[atmosphere.layers]]\nspeed = 10.0\n[control]\ngain = 5.0\n')

@@ -27,9 +27,9 @@ def add_focal_options(p: argparse.ArgumentParser, replay: bool = False) -> None:
 
 
 def focal_config(args: argparse.Namespace) -> Any:
-    """A :class:`~telemetry_tools.focal_replay.FocalConfig` from the parsed options."""
-    from telemetry_tools.focal_replay import FocalConfig
+    """A :class:`~telemetry_tools.playback.focal.FocalConfig` from the parsed options."""
     from telemetry_tools.optics.focal import parse_dark_zone
+    from telemetry_tools.playback.focal import FocalConfig
 
     dz = parse_dark_zone(args.dark_zone) if args.dark_zone else None
     if not (args.wavelength > 0):

@@ -50,7 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _parse_cell(text: str, space: Any) -> Any:
     from telemetry_tools.errors import TTError
-    from telemetry_tools.search.scorer import Cell
+    from telemetry_tools.search.space import Cell
 
     parts = [t.strip() for t in text.split(",")]
     try:
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     start = _parse_cell(args.start_cell, space) if args.start_cell else None
 
     from telemetry_tools.search.anneal import anneal_runs
-    from telemetry_tools.search.scorer import CachingScorer
+    from telemetry_tools.search.scorers import CachingScorer
 
     cache = CachingScorer(scorer)
     multi = anneal_runs(cache, runs=args.runs, steps=args.steps, temp=args.temp,
@@ -141,7 +141,7 @@ def _scorer(args: argparse.Namespace) -> tuple[Any, bool]:
         if any(v is not None for v in (args.l_range, args.n_range, args.alpha_range)):
             raise TTError("--grid gives the l, n and alpha axes; drop --l / --n / --alpha "
                           "(or anneal on the log without --grid)")
-        from telemetry_tools.search.scorer import TableScorer
+        from telemetry_tools.search.scorers import TableScorer
         from telemetry_tools.sinks.tables import read_table
 
         df, params = read_table(args.grid)
@@ -157,7 +157,7 @@ def _scorer(args: argparse.Namespace) -> tuple[Any, bool]:
 
 def _values(scorer: Any, cache: Any, alpha_index: int) -> np.ndarray:
     """Median map for drawing: the table, or the cells built so far (NaN elsewhere)."""
-    from telemetry_tools.search.scorer import TableScorer
+    from telemetry_tools.search.scorers import TableScorer
 
     space = scorer.space
     if isinstance(scorer, TableScorer):

@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telemetry_tools.sources.aot import export_aot
+    from telemetry_tools.io.aot_write import export_aot
 
     t0 = time.perf_counter()
     report = export_aot(args.log, args.output, force=args.force, quiet=args.quiet)

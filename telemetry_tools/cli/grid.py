@@ -43,12 +43,14 @@ def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
 def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ...],
                 alphas: tuple[float, ...] | None, keep_series: bool = True,
                 metric: str = "rms") -> Any:
-    """Read the log and build the :class:`~telemetry_tools.search.scorer.EOFScorer` over
+    """Read the log and build the :class:`~telemetry_tools.search.scorers.EOFScorer` over
     ``ls × ns × alphas`` (``alphas`` None: replay's default for the log's units)."""
     from telemetry_tools.errors import TTError
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.replay import contiguous_runs, default_channel, load, log_lag
-    from telemetry_tools.search.scorer import EOFScorer, SearchSpace, grid_split
+    from telemetry_tools.playback.split import contiguous_runs, grid_split
+    from telemetry_tools.playback.telemetry import default_channel, load, log_lag
+    from telemetry_tools.search.scorers import EOFScorer
+    from telemetry_tools.search.space import SearchSpace
 
     if not Path(args.log).exists():
         raise TTError(f"log {args.log} does not exist; create one with tt ingest or give a path")
@@ -80,7 +82,7 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
         # Each frame scored by its focal-plane metric (lower is better); the mean over the
         # evaluation frames is the long-exposure value tt replay reports.
         from telemetry_tools.cli._focal import focal_config
-        from telemetry_tools.focal_replay import frame_metric
+        from telemetry_tools.playback.focal import frame_metric
 
         rms_fn, minfo = frame_metric(tel, metric, focal_config(args))
         info.update(minfo)
@@ -91,7 +93,7 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
 def resolve_alpha(text: str | None, units: str = "nm") -> tuple[float, ...]:
     """The alpha axis from ``--alpha`` (default replay's: 1 rad² at 500 nm in nm²)."""
     from telemetry_tools.errors import TTError
-    from telemetry_tools.replay import default_alpha
+    from telemetry_tools.playback.telemetry import default_alpha
     from telemetry_tools.search.grid import parse_range
 
     if text is None:
@@ -245,7 +247,7 @@ def _write_grid_outputs(result: Any, outs: dict[str, Path], force: bool, series:
 def run_metric(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ...],
                alphas: tuple[float, ...] | None, outs: dict[str, Path]) -> int:
     """``tt grid --metric strehl|contrast``: the same grid scored in the focal plane."""
-    from telemetry_tools.focal_replay import metric_grid
+    from telemetry_tools.playback.focal import metric_grid
     from telemetry_tools.search.grid import run_grid
     from telemetry_tools.sinks.tables import jsonable
 

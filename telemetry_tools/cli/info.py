@@ -71,7 +71,7 @@ def describe(reader: Any) -> dict[str, Any]:
 def pupil_info(reader: Any) -> dict[str, Any] | None:
     """The points replay scores on and how they were chosen (None when the log has neither a
     pupil mask nor influence functions: maps are then scored on every point)."""
-    from telemetry_tools.replay import dm_pupil
+    from telemetry_tools.playback.telemetry import dm_pupil
 
     names = reader.attachment_names
     if "influence_functions.npy" in names:

@@ -48,7 +48,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _source_kind(source: Path) -> str:
     from telemetry_tools.errors import TTError
-    from telemetry_tools.sources.arrays import FITS_SUFFIXES, is_array_spec, split_spec
+    from telemetry_tools.io.arrays import FITS_SUFFIXES, is_array_spec, split_spec
 
     path, _member = split_spec(source)
     name = path.name.lower()
@@ -59,14 +59,9 @@ def _source_kind(source: Path) -> str:
             raise TTError(f"scenario {path} does not exist")
         return "scenario"
     if any(name.endswith(s) for s in FITS_SUFFIXES) and _member is None and path.exists():
-        try:
-            # (not ``from ... import aot``: without the module that raises a plain ImportError)
-            import telemetry_tools.sources.aot as aot
-        except ModuleNotFoundError as exc:
-            if exc.name != "telemetry_tools.sources.aot":
-                raise
-            return "array"
-        if aot.is_aot(path):
+        from telemetry_tools.io.aot_read import is_aot
+
+        if is_aot(path):
             return "aot"
         return "array"
     if is_array_spec(source):
@@ -78,7 +73,7 @@ def _source_kind(source: Path) -> str:
 
 
 def _scenario_type(path: Path) -> str:
-    from telemetry_tools.sources.simulate import scenario_type
+    from telemetry_tools.scenarios.loading import scenario_type
 
     return scenario_type(path)
 
@@ -92,13 +87,20 @@ def _ingest_scenario(path: Path, writer: Any, quiet: bool, out: Path,
 
     from telemetry_tools import __version__
     from telemetry_tools.log.schemas import schema_version
+    from telemetry_tools.optics import pupil
     from telemetry_tools.progress import Progress
-    from telemetry_tools.sources import pupil, simulate
+    from telemetry_tools.scenarios.frozen_flow import (
+        block_frames,
+        check_disk,
+        load_scenario,
+        scenario_metadata,
+    )
+    from telemetry_tools.sim import frozen_flow as sim_frozen_flow
 
     text = path.read_text(encoding="utf-8")
-    sc = simulate.load_scenario(path)  # (refuses a scenario that cannot fit in memory)
-    simulate.check_disk(sc, out.parent if str(out.parent) else ".", compression)
-    meta = {str(k): str(v) for k, v in simulate.scenario_metadata(sc).items()}
+    sc = load_scenario(path)  # (refuses a scenario that cannot fit in memory)
+    check_disk(sc, out.parent if str(out.parent) else ".", compression)
+    meta = {str(k): str(v) for k, v in scenario_metadata(sc).items()}
     n_pix, rate, frames = int(sc.n_pix), float(sc.rate), int(sc.frames)
     meta.setdefault("schema_version", schema_version())
     meta.setdefault("units", "nm")
@@ -115,7 +117,7 @@ def _ingest_scenario(path: Path, writer: Any, quiet: bool, out: Path,
     dt = 1e9 / rate
     done = 0
     with Progress(frames, f"simulate {path.name}", quiet=quiet) as bar:
-        for block in simulate.simulate(sc, block=simulate.block_frames(n_pix)):
+        for block in sim_frozen_flow.simulate(sc, block=block_frames(n_pix)):
             k = block.shape[0]
             fr = np.arange(done, done + k, dtype=np.int64)
             writer.write("/wfs/phase", fr, np.round(fr * dt).astype(np.int64), block)
@@ -138,9 +140,11 @@ def run(args: argparse.Namespace) -> int:
         parse_units(args.units, args.wavelength)
     out = check_output(args.output, args.force)  # fail before the work, not after it
     if args.source is None:
-        from telemetry_tools.sources import simulate
+        from telemetry_tools.scenarios.frozen_flow import (
+            default_scenario_path,
+        )
 
-        source = Path(simulate.default_scenario_path())
+        source = Path(default_scenario_path())
         kind = "scenario"
     else:
         source = Path(args.source)
@@ -156,18 +160,19 @@ def run(args: argparse.Namespace) -> int:
         if kind == "scenario":
             stype = _scenario_type(source)
             if stype == "bench":
-                from telemetry_tools.sources import bench
+                from telemetry_tools.importers import bench
 
                 # a bool asks the source for its own bar (quiet when True)
                 meta = bench.ingest_bench(source, writer, bool(args.quiet))
             else:
                 meta = _ingest_scenario(source, writer, args.quiet, out, args.compression)
         elif kind == "aot":
-            from telemetry_tools.sources import aot
+            from telemetry_tools.importers.aot import ingest_aot
 
-            meta = aot.ingest_aot(source, writer, bool(args.quiet))
+            meta = ingest_aot(source, writer, bool(args.quiet))
         else:
-            from telemetry_tools.sources.arrays import ingest_array, open_array
+            from telemetry_tools.importers.arrays import ingest_array
+            from telemetry_tools.io.arrays import open_array
 
             with open_array(source) as src:
                 total = src.n_frames

@@ -59,11 +59,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telemetry_tools.control.eof import parse_alpha
+    from telemetry_tools.control.filters import parse_alpha
     from telemetry_tools.errors import TTError
     from telemetry_tools.fileio import check_output
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.replay import default_alpha, format_table, load, log_lag, replay
+    from telemetry_tools.playback.engine import replay
+    from telemetry_tools.playback.telemetry import default_alpha, load, log_lag
+    from telemetry_tools.sinks.text import format_table
 
     alpha: float | str | None = None
     if args.alpha is not None:
@@ -93,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         alpha = default_alpha(tel.units)
     focal_skipped = None
     if focal is not None and args.metric == "rms":
-        from telemetry_tools.focal_replay import pupil_geometry
+        from telemetry_tools.playback.focal import pupil_geometry
 
         try:
             pupil_geometry(tel)
@@ -114,12 +116,12 @@ def run(args: argparse.Namespace) -> int:
             log_replay(rec, res)
     check = None
     if bench_log and args.closed_loop != "off":
-        from telemetry_tools.sources.bench import closed_loop_check_for_log
+        from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
 
         check = closed_loop_check_for_log(
             reader.metadata, l=args.l, n=args.n, alpha=float(res.eof_info["alpha_abs"]),
             lag=lag, eval_frames=args.closed_loop_eval, quiet=args.quiet)
-    from telemetry_tools.focal_replay import format_focal, scores
+    from telemetry_tools.playback.focal import format_focal, scores
 
     out = res.to_json()
     out.pop("_frames", None)
@@ -150,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         for p in out.get("figures", []):
             print(f"figure: {p}")
         if check is not None:
-            from telemetry_tools.control.closed_loop import format_check
+            from telemetry_tools.sinks.text import format_check
 
             print()
             print(format_check(check))

@@ -44,8 +44,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from telemetry_tools.control.metrics import rms_lastaxis
 from telemetry_tools.errors import TTError
-from telemetry_tools.metrics import rms_lastaxis
 from telemetry_tools.progress import Progress
 
 # Size of one block of residuals kept while scanning gains (bytes of the (B, G, m) buffer).

@@ -46,7 +46,7 @@ Public API
 - :class:`GridCovariance` ``(n_max, lag, start, checkpoints)``: one pass over a frames array with a
   checkpoint at every grid ``l``; ``.equations(l, n)``, and ``.score(frames, l, ns, alpha,
   eval_frames, target)`` → ``{n: per-frame residual RMS (E,)}`` through one Cholesky factor for
-  every ``n`` (:class:`telemetry_tools.control.eof.FactoredFilters`).
+  every ``n`` (:class:`telemetry_tools.control.filters.FactoredFilters`).
 - :func:`history_matrix`, :func:`dense_normal_equations`: the naive reference (forms ``D``), for
   tests and benchmarks only.
 """
@@ -462,7 +462,7 @@ class GridCovariance:
         Evaluation prediction times are ``[start + l, start + l + eval_frames)``; one Cholesky
         factor of the ``max(ns)`` equations serves every ``n`` in ``ns``.
         """
-        from telemetry_tools.control.eof import FactoredFilters
+        from telemetry_tools.control.filters import FactoredFilters
 
         ns = sorted({int(v) for v in ns})
         if not ns or ns[0] < 1 or ns[-1] > self.n_max:

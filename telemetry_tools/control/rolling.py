@@ -101,7 +101,7 @@ class RollingEOF:
     # -- checks ----------------------------------------------------------------------------
     def _params(self) -> tuple[int, int, int, int, float]:
         from telemetry_tools.control.covariance import _check_lag_n, _check_target
-        from telemetry_tools.control.eof import parse_alpha
+        from telemetry_tools.control.filters import parse_alpha
 
         n, lag = _check_lag_n(self.n, self.lag)
         _check_target(self.target)
@@ -146,7 +146,7 @@ class RollingEOF:
         return np.array(eof.filter_)
 
     def _solve(self, sums, n: int) -> np.ndarray:
-        from telemetry_tools.control.eof import resolve_alpha
+        from telemetry_tools.control.filters import resolve_alpha
         from telemetry_tools.control.linalg import solve_ridge
 
         eq = sums.equations(n, target=self.target)

@@ -21,9 +21,9 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.log.reader import (
+from telemetry_tools.log.reader import LogReader
+from telemetry_tools.log.records import (
     _OP,
-    LogReader,
     attachment_crc_ok,
     expand_chunk,
     parse_chunk,

@@ -1,1 +1,1 @@
-"""Optics of the residuals: focal-plane images (PSF, Strehl, coronagraph) and temporal spectra."""
+"""Optical models: pupil, atmosphere, deformable mirror, wavefront sensor, focal plane (PSF, Strehl, coronagraph) and temporal spectra; pure numpy/scipy."""

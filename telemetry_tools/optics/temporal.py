@@ -1,6 +1,6 @@
 """Temporal diagnostics of residuals: PSDs, rejection transfer functions, per-mode variance.
 
-Pure numpy (scipy inside :func:`telemetry_tools.metrics.psd`). Inputs are ``(frames, m)`` rows in
+Pure numpy (scipy inside :func:`telemetry_tools.control.metrics.psd`). Inputs are ``(frames, m)`` rows in
 nm (pupil points, or orthonormal modal coefficients in nm), time along axis 0.
 """
 
@@ -27,7 +27,7 @@ def mean_psd(rows: np.ndarray, rate: float, nperseg: int | None = None
     freqs : array (f,) Hz
     power : array (f,) nm²/Hz
     """
-    from telemetry_tools.metrics import psd
+    from telemetry_tools.control.metrics import psd
 
     x = np.asarray(rows)
     if x.ndim != 2 or x.shape[1] == 0:

@@ -10,7 +10,7 @@ For iteration ``i = 0, 1, …`` (step ``i + 1``; step 0 is the start cell):
   current cell if ``diff < 0`` or ``u < exp(-diff / t)`` with ``u`` a uniform draw in ``[0, 1)``
   (one draw every step, so the random stream does not depend on the scores).
 
-Each distinct cell is evaluated once (:class:`~telemetry_tools.search.scorer.CachingScorer`); the
+Each distinct cell is evaluated once (:class:`~telemetry_tools.search.scorers.CachingScorer`); the
 walk records how many distinct filter builds it needed. :func:`anneal_runs` repeats from seeds
 ``seed, seed + 1, …`` (run ``r`` is exactly a single run with seed ``seed + r``) and
 :func:`convergence` reports per step the fraction of runs within a tolerance of the optimum.
@@ -26,14 +26,8 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.search.scorer import (
-    AXES,
-    CachingScorer,
-    Cell,
-    Scorer,
-    SearchSpace,
-    TableScorer,
-)
+from telemetry_tools.search.scorers import CachingScorer, Scorer, TableScorer
+from telemetry_tools.search.space import AXES, Cell, SearchSpace
 
 CONVERGENCE_STEPS = (1, 2, 5, 10, 20, 50, 100, 200, 400)
 
@@ -344,7 +338,7 @@ def anneal_runs(scorer: Scorer, runs: int, steps: int = 400, temp: float = 119.0
     """``runs`` annealing walks sharing one cache (a grid table makes every step a lookup).
 
     The optimum for the statistics is, in order: ``optimum`` if given, the table's minimum when
-    the scorer is a :class:`~telemetry_tools.search.scorer.TableScorer`, else the best cell any run
+    the scorer is a :class:`~telemetry_tools.search.scorers.TableScorer`, else the best cell any run
     sampled (then ``optimum_known`` is False).
     """
     from telemetry_tools.progress import Progress

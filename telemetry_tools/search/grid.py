@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.search.scorer import CellScore, Scorer, SearchSpace
+from telemetry_tools.search.scorers import CellScore, Scorer
+from telemetry_tools.search.space import SearchSpace
 
 COLUMNS = ("l", "n", "alpha", "lag", "start", "eval", "median_nm", "mean_nm", "p90_nm",
            "hold_nm", "seconds")

@@ -122,7 +122,7 @@ def replay_blueprint(res: Any) -> Any:
 
 
 def log_replay(rec: Any, res: Any) -> None:
-    """Log a :class:`~telemetry_tools.replay.ReplayResult` into an open recording."""
+    """Log a :class:`~telemetry_tools.playback.engine.ReplayResult` into an open recording."""
     import rerun as rr
 
     frames = np.asarray(res.target_frames, dtype=np.int64)

@@ -117,7 +117,7 @@ def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
     """Log a :class:`~telemetry_tools.search.grid.GridResult`: map(s), curves, per-cell series."""
     import rerun as rr
 
-    from telemetry_tools.search.scorer import Cell
+    from telemetry_tools.search.space import Cell
 
     space = result.space
     opt = result.optimum
@@ -150,7 +150,7 @@ def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
 
 
 def log_metric_grid(rec: Any, mg: Any) -> None:
-    """Log a :class:`~telemetry_tools.focal_replay.MetricGrid`: the map and the curves against l."""
+    """Log a :class:`~telemetry_tools.playback.focal.MetricGrid`: the map and the curves against l."""
     import rerun as rr
 
     space = mg.space

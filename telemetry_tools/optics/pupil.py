@@ -2,7 +2,7 @@
 
 Pure numpy. Pixel ``(i, j)`` of an ``n_pix`` square has its centre at
 ``(x, y) = (j - (n_pix - 1) / 2, i - (n_pix - 1) / 2)`` pixels from the pupil centre, so row
-``i`` is y and column ``j`` is x, the same convention as :mod:`telemetry_tools.sources.atmosphere`.
+``i`` is y and column ``j`` is x, the same convention as :mod:`telemetry_tools.optics.atmosphere`.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from telemetry_tools.errors import TTError
 
 #: Names accepted by :func:`mode_basis`, in Noll order (the order they are orthonormalised in).
 MODE_NAMES = ("piston", "tip", "tilt", "focus", "astig45", "astig0")
+
 
 PTT = ("piston", "tip", "tilt")
 

@@ -1,6 +1,6 @@
 """Focal-plane and temporal metrics of a replay's residuals (the glue between replay and optics).
 
-Turns a :class:`~telemetry_tools.replay.Telemetry`'s residual rows into OPD at the pupil points
+Turns a :class:`~telemetry_tools.playback.telemetry.Telemetry`'s residual rows into OPD at the pupil points
 (directly for pupil maps; through the influence functions for DM vectors), then asks
 :mod:`telemetry_tools.optics` for the long-exposure PSF, Strehl, perfect-coronagraph image,
 contrast curve, residual PSDs and rejection. No files here.
@@ -18,6 +18,8 @@ from telemetry_tools.errors import TTError
 from telemetry_tools.optics.focal import DEFAULT_WAVELENGTH_NM
 
 DEFAULT_DARK_ZONE = (3.0, 10.0)
+
+
 METRICS = ("rms", "strehl", "contrast")
 
 
@@ -49,7 +51,7 @@ class PupilGeometry:
 
 def pupil_geometry(tel: Any) -> PupilGeometry:
     """Pupil amplitude and OPD conversion for a telemetry stream (TTError if it has no pupil)."""
-    from telemetry_tools.control.pol import MirrorSurfaces
+    from telemetry_tools.optics.dm import MirrorSurfaces
     from telemetry_tools.optics.focal import (
         actuators_across,
         control_radius_from_actuators,

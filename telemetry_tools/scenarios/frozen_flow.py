@@ -1,86 +1,39 @@
-"""Scenario TOML -> frames of pupil OPD: the frozen-flow simulator's front end.
-
-A scenario file describes the telescope, the sampling and the turbulent layers::
-
-    name = "default"
-    type = "simulate"          # or "bench" (handled by telemetry_tools.sources.bench)
-    diameter = 10.0            # m
-    n_pix = 24                 # samples across the pupil
-    obstruction = 0.0          # fraction of the diameter
-    rate = 1000.0              # Hz
-    frames = 70000
-    lag = 2                    # frames, recorded as metadata for replay
-    seed = 1
-    # r0 = 0.10                # total r0 (m at 500 nm) when layers give a weight instead of r0
-    remove_modes = ["piston", "tip", "tilt"]
-
-    [[layers]]
-    r0 = 0.10                  # m at 500 nm  (or weight = 0.6 with a total r0)
-    L0 = inf                   # outer scale, m; inf = Kolmogorov
-    speed = 10.0               # m/s
-    direction = 0.0            # degrees, counter-clockwise from +x (pixel columns)
-    altitude = 0.0             # m
-
-:func:`simulate` yields blocks of float32 OPD maps in nm (500 nm phase * 500 / 2 pi), zeros
-outside the pupil, with the listed modes removed over the valid points.
-"""
+"""Frozen-flow scenarios: the typed model, its defaults, metadata and loading."""
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import importlib.resources
 import math
 import os
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from telemetry_tools.errors import TTError
+from telemetry_tools.optics import pupil
+from telemetry_tools.optics.atmosphere import WAVELENGTH_NM, Layer, resolve_r0
 from telemetry_tools.quantities import check_rate_hz
-from telemetry_tools.sources import pupil
-from telemetry_tools.sources.atmosphere import WAVELENGTH_NM, FrozenFlow, Layer, resolve_r0
 
 if sys.version_info >= (3, 11):
-    import tomllib
+    pass
 else:  # pragma: no cover
-    import tomli as tomllib
-
-SCENARIO_TYPES = ("simulate", "bench")
+    pass
+from telemetry_tools.scenarios.loading import (
+    _integer,
+    _number,
+    parse_scenario,
+    read_scenario,
+    unknown_key,
+)
 
 _TOP_KEYS = ("name", "description", "type", "diameter", "n_pix", "obstruction", "rate", "frames",
              "lag", "seed", "r0", "remove_modes", "layers")
+
+
 _LAYER_KEYS = ("r0", "weight", "L0", "speed", "direction", "altitude")
-
-
-def _number(key: str, value: Any, unit: str, *, positive: bool = False, minimum: float | None = None,
-            below: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TTError(f"{key} must be a number ({unit}), got {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise TTError(f"{key} must be finite ({unit}), got {value!r}")
-    if positive and v <= 0:
-        raise TTError(f"{key} must be > 0 ({unit}), got {value!r}")
-    if minimum is not None and v < minimum:
-        raise TTError(f"{key} must be >= {minimum:g} ({unit}), got {value!r}")
-    if below is not None and v >= below:
-        raise TTError(f"{key} must be < {below:g} ({unit}), got {value!r}")
-    return v
-
-
-def _integer(key: str, value: Any, unit: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)) or \
-            (isinstance(value, float) and not value.is_integer()):
-        raise TTError(f"{key} must be a whole number ({unit}), got {value!r}")
-    v = int(value)
-    if v < minimum:
-        raise TTError(f"{key} must be >= {minimum} ({unit}), got {value!r}")
-    return v
 
 
 @dataclass(frozen=True)
@@ -215,52 +168,6 @@ class Scenario:
         return "\n".join(lines) + "\n"
 
 
-def read_scenario(path_or_text: str | os.PathLike[str]) -> tuple[str, str, str | None]:
-    """(text, label, path) from a path or from TOML text (a str with a newline or '=' is text;
-    then path is None). Shared by every scenario type."""
-    if isinstance(path_or_text, os.PathLike) or (
-            isinstance(path_or_text, str) and "\n" not in path_or_text and "=" not in path_or_text):
-        path = Path(path_or_text)
-        if path.is_dir():
-            raise TTError(f"{path} is a directory, not a scenario file; give the path of a "
-                          ".toml scenario")
-        if not path.is_file():
-            raise TTError(f"scenario file {path} not found; give the path of a .toml scenario")
-        try:
-            return path.read_text(encoding="utf-8"), path.name, str(path)
-        except (OSError, UnicodeDecodeError) as exc:
-            raise TTError(f"cannot read scenario {path}: {exc}".replace("\n", " ")) from None
-    if not isinstance(path_or_text, str):
-        raise TTError(f"give a scenario path or TOML text, got {type(path_or_text).__name__}")
-    return path_or_text, "scenario", None
-
-
-def parse_scenario(text: str, label: str) -> dict[str, Any]:
-    """The TOML of a scenario of any type; bad TOML or an unknown type is one line."""
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise TTError(f"{label}: not valid TOML: {exc}".replace("\n", " ")) from None
-    kind = data.get("type", "simulate")
-    if kind not in SCENARIO_TYPES:
-        raise TTError(f"{label}: type must be one of {', '.join(SCENARIO_TYPES)}, got {kind!r}")
-    return data
-
-
-def unknown_key(label: str, key: str, where: str, allowed: tuple[str, ...]) -> TTError:
-    """The error for an unknown scenario key, with the nearest known key as a hint."""
-    near = difflib.get_close_matches(key, allowed, n=1)
-    hint = f" (did you mean {near[0]!r}?)" if near else ""
-    return TTError(f"{label}: unknown key {key!r} in {where}{hint}; allowed keys: "
-                   f"{', '.join(allowed)}")
-
-
-def scenario_type(path_or_text: str | os.PathLike[str]) -> str:
-    """The ``type`` of a scenario file or text: ``"simulate"`` (default) or ``"bench"``."""
-    text, label, _ = read_scenario(path_or_text)
-    return str(parse_scenario(text, label).get("type", "simulate"))
-
-
 def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
     """Read and validate a ``type = "simulate"`` scenario from a TOML path or TOML text.
 
@@ -271,7 +178,7 @@ def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
     data = parse_scenario(text, label)
     if data.get("type", "simulate") == "bench":
         raise TTError(f'{label} is a bench scenario (type = "bench"); load it with '
-                      f"telemetry_tools.sources.bench, or check scenario_type() first")
+                      f"telemetry_tools.sim.bench, or check scenario_type() first")
     for key in data:
         if key not in _TOP_KEYS:
             raise unknown_key(label, key, "the top level", _TOP_KEYS)
@@ -304,96 +211,15 @@ def default_scenario_path() -> Path:
         "default.toml")))
 
 
-def make_flow(scenario: Scenario) -> FrozenFlow:
-    """The :class:`FrozenFlow` behind a scenario (raw phase, no mask, no mode removal)."""
-    return FrozenFlow(scenario.layers, r0=scenario.r0, diameter=scenario.diameter,
-                      n_pix=scenario.n_pix, rate=scenario.rate, seed=scenario.seed)
-
-
-# Frames per fused step / mode-removal / cast pass, chosen from the frame size so the float64
-# temporaries (~1 MiB each) stay in L2 cache: 5-10x faster than whole-block passes through memory.
-_PASS_ELEMENTS = 1 << 17
-
-
-def _pass_frames(n_pix: int) -> int:
-    """Frames per pass; a function of the geometry only, so the bytes never depend on blocking."""
-    return int(min(256, max(8, _PASS_ELEMENTS // (n_pix * n_pix))))
-
-
-def simulate(scenario: Scenario, block: int = 1000) -> Iterator[np.ndarray]:
-    """Stream the scenario's frames as OPD maps in nm.
-
-    Parameters
-    ----------
-    scenario : Scenario
-    block : int
-        Frames per yielded array (the last one may be shorter). The frames do not depend on it.
-
-    Yields
-    ------
-    numpy.ndarray, float32, shape (k, n_pix, n_pix)
-        OPD in nm at the pupil, zeros outside the mask, ``scenario.remove_modes`` removed over
-        the valid points (in float64, before the cast).
-    """
-    from telemetry_tools.sources.atmosphere import _one_blas_thread
-
-    if isinstance(block, bool) or int(block) != block or block < 1:
-        raise TTError(f"block must be a whole number of frames >= 1, got {block!r}")
-    block = int(block)
-    n = scenario.n_pix
-    P = n * n
-    flow = make_flow(scenario)
-    mask = pupil.circular_mask(n, scenario.obstruction).ravel()
-    # Modes on the whole square (zero outside the pupil), so no gather / scatter of valid points.
-    basis = np.zeros((P, len(scenario.remove_modes)))
-    basis[mask] = pupil.mode_basis(mask.reshape(n, n), scenario.remove_modes)
-    basis_t = np.ascontiguousarray(basis.T)
-    weight = mask * (WAVELENGTH_NM / (2.0 * np.pi))   # rad -> nm inside, 0 outside
-    sub = _pass_frames(n)
-    phase = np.empty((sub, n, n))
-    fit = np.empty((sub, P))
-    stage = np.empty((sub, P), dtype=np.float32)
-    staged = 0              # frames of ``stage`` not handed out yet (its last ``staged`` rows)
-
-    def one_pass(dst: np.ndarray) -> None:
-        # Always a whole pass of ``sub`` frames (the same arithmetic for every frame count).
-        ph = flow.step(sub, out=phase).reshape(sub, P)
-        if basis.shape[1]:
-            np.matmul(ph @ basis, basis_t, out=fit)
-            np.subtract(ph, fit, out=fit)
-            np.multiply(fit, weight, out=dst, casting="same_kind")
-        else:
-            np.multiply(ph, weight, out=dst, casting="same_kind")
-
-    remaining = scenario.frames
-    while remaining > 0:
-        k = min(block, remaining)
-        out = np.empty((k, P), dtype=np.float32)
-        done = 0
-        # many small matrix products: one BLAS thread (threads cost more than they give here)
-        with _one_blas_thread():
-            while done < k:
-                if staged:
-                    take = min(staged, k - done)
-                    out[done:done + take] = stage[sub - staged:sub - staged + take]
-                    staged -= take
-                elif k - done >= sub:
-                    one_pass(out[done:done + sub])
-                    take = sub
-                else:
-                    one_pass(stage)
-                    staged = sub
-                    continue
-                done += take
-        remaining -= k
-        yield out.reshape(k, n, n)
-
-
 # Working memory of :func:`simulate`, measured with tracemalloc (n_pix 32-192, winds along and
 # across the grid): the yielded float32 block (4 bytes per pixel and frame) plus, per layer, the
 # extruded screen and its kriging matrices (<= 1 430 bytes per pupil pixel at 30°; 1 500 here).
 _SCREEN_BYTES_PER_PIXEL = 1500
+
+
 _BASE_BYTES = 16 << 20
+
+
 #: Frames per simulated block: at most 1 000, and at most ~64 MB of float32 frames.
 _BLOCK_BYTES = 64 << 20
 

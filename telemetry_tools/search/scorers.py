@@ -1,24 +1,7 @@
-"""One scorer interface for every hyper-parameter search (grid, annealing, later Optuna).
-
-A *cell* is one point ``(l, n, alpha)`` of a discrete search space. A *scorer* turns a batch of
-cells into scores (median / mean / p90 residual RMS in nm over the evaluation frames; the median
-is the objective). Searches only talk to this interface, so a grid, an annealer and an external
-optimiser plug in side by side, and a scorer can share work inside a batch (the EOF scorer builds
-every ``n`` of one ``l`` from one Cholesky factor).
-
-- :class:`SearchSpace`, :class:`Cell`, :class:`CellScore`: the vocabulary.
-- :class:`Scorer`: the protocol (``space``, ``evaluate(cells)``, ``describe()``).
-- :class:`CachingScorer`: evaluates each distinct cell once and counts the distinct filter builds.
-- :class:`FunctionScorer`: any ``f(cell) -> nm`` (synthetic objectives, tests).
-- :class:`TableScorer`: lookups in a grid that is already known (annealing statistics).
-- :class:`EOFScorer`: EOF filters on a frames array, built on the ``control`` numerics.
-
-Pure numpy (pandas only inside :meth:`TableScorer.from_frame`).
-"""
+"""Scorers: EOF cells from shared covariances, table lookups, synthetic objectives, caching."""
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -27,110 +10,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from telemetry_tools.errors import TTError
-
-AXES = ("l", "n", "alpha")
-
-
-@dataclass(frozen=True, order=True)
-class Cell:
-    """One point of the search space: training length ``l`` (histories), history length ``n``
-    (frames), regularisation ``alpha`` (data units squared, nm²)."""
-
-    l: int  # noqa: E741 - the paper's name
-    n: int
-    alpha: float = 1.0
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"l": int(self.l), "n": int(self.n), "alpha": float(self.alpha)}
-
-
-def _strictly_increasing(name: str, values: Sequence[float]) -> None:
-    if len(values) == 0:
-        raise TTError(f"the {name} axis is empty; give at least one value (e.g. --{name} 5)")
-    if any(b <= a for a, b in zip(values, values[1:], strict=False)):
-        raise TTError(f"the {name} axis {list(values)} is not strictly increasing; "
-                      "list the values in increasing order without repeats")
-
-
-@dataclass(frozen=True)
-class SearchSpace:
-    """A discrete grid ``l × n × alpha``; every axis strictly increasing.
-
-    Cells are indexed by integer triples ``(i_l, i_n, i_alpha)``; the order of :meth:`cells`
-    is C order (``l`` slowest, ``alpha`` fastest).
-    """
-
-    l: tuple[int, ...]  # noqa: E741
-    n: tuple[int, ...]
-    alpha: tuple[float, ...] = (1.0,)
-
-    def __post_init__(self) -> None:
-        ls = tuple(int(v) for v in self.l)
-        ns = tuple(int(v) for v in self.n)
-        als = tuple(float(v) for v in self.alpha)
-        object.__setattr__(self, "l", ls)
-        object.__setattr__(self, "n", ns)
-        object.__setattr__(self, "alpha", als)
-        for name, vals in (("l", ls), ("n", ns), ("alpha", als)):
-            _strictly_increasing(name, vals)
-        if ls[0] < 1 or ns[0] < 1:
-            raise TTError(f"l and n must be at least 1 (got l from {ls[0]}, n from {ns[0]})")
-        if als[0] < 0 or not all(math.isfinite(a) for a in als):
-            raise TTError(f"alpha must be finite and >= 0 (got {list(als)})")
-
-    # -- shape and indexing -------------------------------------------------------------------
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        return (len(self.l), len(self.n), len(self.alpha))
-
-    @property
-    def size(self) -> int:
-        return len(self.l) * len(self.n) * len(self.alpha)
-
-    def values(self, axis: str) -> tuple:
-        """The values of axis ``"l"``, ``"n"`` or ``"alpha"``."""
-        if axis not in AXES:
-            raise KeyError(axis)
-        return getattr(self, axis)
-
-    @property
-    def free_axes(self) -> tuple[int, ...]:
-        """Indices (into :data:`AXES`) of the axes with more than one value: where moves happen."""
-        return tuple(k for k, s in enumerate(self.shape) if s > 1)
-
-    def cell_at(self, index: Sequence[int]) -> Cell:
-        i, j, k = (int(v) for v in index)
-        return Cell(self.l[i], self.n[j], self.alpha[k])
-
-    def index_of(self, cell: Cell) -> tuple[int, int, int]:
-        """The integer index of ``cell``; TTError if it is not on the grid."""
-        try:
-            return (self.l.index(int(cell.l)), self.n.index(int(cell.n)),
-                    _float_index(self.alpha, cell.alpha))
-        except ValueError:
-            raise TTError(f"cell l={cell.l}, n={cell.n}, alpha={cell.alpha:g} is not on the grid "
-                          f"(l in {list(self.l)}, n in {list(self.n)}, alpha in "
-                          f"{list(self.alpha)}); choose grid values") from None
-
-    def cells(self) -> list[Cell]:
-        return [Cell(a, b, c) for a in self.l for b in self.n for c in self.alpha]
-
-    def contains(self, cell: Cell) -> bool:
-        try:
-            self.index_of(cell)
-        except TTError:
-            return False
-        return True
-
-    def as_dict(self) -> dict[str, list]:
-        return {"l": list(self.l), "n": list(self.n), "alpha": list(self.alpha)}
-
-
-def _float_index(values: tuple[float, ...], x: float) -> int:
-    for k, v in enumerate(values):
-        if v == x or abs(v - x) <= 1e-12 * max(abs(v), abs(x)):
-            return k
-    raise ValueError(x)
+from telemetry_tools.playback.split import grid_split
+from telemetry_tools.search.space import Cell, SearchSpace
 
 
 @dataclass(frozen=True)
@@ -310,64 +191,6 @@ class TableScorer:
         return {"scorer": "table", **self.params}
 
 
-# -- the EOF scorer ------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class GridSplit:
-    """Where the data of a grid go (the replay split with ``start`` shared by every cell).
-
-    Training prediction times of cell ``l`` are ``[start, start + l)``; its evaluation prediction
-    times ``[start + l, start + l + eval)``, targets ``lag`` frames later.
-    """
-
-    frames: int
-    start: int
-    lag: int
-    eval: int
-
-    def last_frame(self, l: int) -> int:  # noqa: E741
-        """One past the last frame a cell with training length ``l`` reads."""
-        return self.start + l + self.lag + self.eval
-
-    def largest_l(self) -> int:
-        """The largest training length that fits the log with this start, lag and eval."""
-        return self.frames - self.start - self.lag - self.eval
-
-
-def grid_split(frames: int, space: SearchSpace, lag: int = 2, eval_frames: int | None = None,
-               start: int | None = None) -> GridSplit:
-    """Check that every cell of ``space`` fits ``frames`` frames and fix start and eval.
-
-    ``start`` defaults to ``n_max - 1`` (so every ``n`` trains on the same prediction times);
-    ``eval_frames`` defaults to what the largest ``l`` leaves, so every cell is scored on the same
-    number of frames. Raises TTError naming the largest ``l`` that fits otherwise.
-    """
-    n_max, l_max = max(space.n), max(space.l)
-    if lag < 1:
-        raise TTError(f"lag must be at least 1 frame (got {lag})")
-    if start is None:
-        start = n_max - 1
-    if start < n_max - 1:
-        raise TTError(f"start {start} is too early for n = {n_max}: a history needs n - 1 = "
-                      f"{n_max - 1} earlier frames; use --start {n_max - 1} or later")
-    if eval_frames is None:
-        eval_frames = frames - start - l_max - lag
-        if eval_frames < 1:
-            fit = frames - start - lag - 1
-            raise TTError(f"the largest cell (l = {l_max}) does not fit the log: {frames} frames "
-                          f"with start {start} and lag {lag} leave no evaluation frame; the "
-                          f"largest l that fits is {max(fit, 0)}")
-    if eval_frames < 1:
-        raise TTError(f"--eval must be at least 1 frame (got {eval_frames})")
-    split = GridSplit(frames, int(start), int(lag), int(eval_frames))
-    if split.last_frame(l_max) > frames:
-        raise TTError(f"the largest cell (l = {l_max}) does not fit the log: it needs "
-                      f"{split.last_frame(l_max)} frames (start {start} + l + lag {lag} + eval "
-                      f"{eval_frames}) but the log has {frames}; the largest l that fits is "
-                      f"{max(split.largest_l(), 0)}")
-    return split
-
-
 class EOFScorer:
     """EOF filters scored on a frames array, every cell exactly as ``tt replay`` scores it.
 
@@ -450,7 +273,7 @@ class EOFScorer:
     def _score_sums(self, sums: Any, l: int, alphas: Sequence[float],  # noqa: E741
                     ns_by_alpha: dict[float, list[int]]) -> dict[tuple[float, int], np.ndarray]:
         """Per-frame RMS of cells ``(l, alpha, n)`` from the lag sums of ``l``."""
-        from telemetry_tools.control.eof import FactoredFilters
+        from telemetry_tools.control.filters import FactoredFilters
 
         out: dict[tuple[float, int], np.ndarray] = {}
         n_top = max(max(v) for v in ns_by_alpha.values())
@@ -540,7 +363,7 @@ class EOFScorer:
         self.timings_["accumulate"] += time.perf_counter() - t_seg
 
     def _cell_score(self, c: Cell, r: np.ndarray, seconds: float) -> CellScore:
-        from telemetry_tools.metrics import summary
+        from telemetry_tools.control.metrics import summary
 
         s = summary(r)
         return CellScore(c, s["median_rms_nm"], s["mean_rms_nm"], s["p90_rms_nm"], seconds,
@@ -549,7 +372,7 @@ class EOFScorer:
     def hold_rms(self, l: int) -> np.ndarray:  # noqa: E741
         """Per-frame RMS of "no prediction" (hold the frame measured at ``t`` until ``t + lag``)
         on the evaluation frames of training length ``l``: the baseline a cell must beat."""
-        from telemetry_tools.metrics import rms
+        from telemetry_tools.control.metrics import rms
 
         a = self.split.start + int(l)
         E, lag = self.split.eval, self.lag

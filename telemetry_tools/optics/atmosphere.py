@@ -38,20 +38,31 @@ from telemetry_tools.errors import TTError
 #: Wavelength at which r0 is given and phase is returned (nm).
 WAVELENGTH_NM = 500.0
 
+
 #: The Kolmogorov structure-function constant: D(r) = KOLMOGOROV * (r / r0)^(5/3) (= 6.8839).
 KOLMOGOROV = 2.0 * (24.0 / 5.0 * math.gamma(6.0 / 5.0)) ** (5.0 / 6.0)
+
 
 # Von Kármán covariance C(r) = (L0/r0)^(5/3) * _VK * x^(5/6) K_(5/6)(x), x = 2 pi r / L0.
 _VK = (math.gamma(11.0 / 6.0) / (2.0 ** (5.0 / 6.0) * math.pi ** (8.0 / 3.0))
        * (24.0 / 5.0 * math.gamma(6.0 / 5.0)) ** (5.0 / 6.0))
+
+
 # lim_{x->0} x^(5/6) K_(5/6)(x)
 _VK0 = 2.0 ** (-1.0 / 6.0) * math.gamma(5.0 / 6.0)
+
 
 # Rendering limits: elements per interpolation sub-block (keeps temporaries ~ a few MB and in
 # cache) and screen rows drawn per sub-block (bounds memory for very fast winds).
 _BLOCK_ELEMENTS = 1 << 18
+
+
 _BLOCK_ROWS = 2048
+
+
 _NOISE_ROWS = 64
+
+
 _FAR_SPACING = 2
 
 
@@ -90,6 +101,8 @@ def _positive(name: str, value: object, unit: str, allow_inf: bool = False) -> f
 #: r0 from 0.1 mm (far below any telescope's, ~2 cm at a poor site) to 1 km (no turbulence), and
 #: winds up to 1 km/s (jet streams reach ~100 m/s).
 R0_RANGE_M = (1e-4, 1e3)
+
+
 SPEED_MAX_MS = 1e3
 
 
@@ -185,6 +198,8 @@ def resolve_r0(layers: Iterable[Layer], r0: float | None) -> list[float]:
 
 
 _CONTROLLER = None
+
+
 _MATRICES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
 

@@ -1,0 +1,328 @@
+"""EOF filters from normal equations: one Cholesky factor for every n, eigen-filters for many alphas, alpha parsing."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.control.covariance import (
+    NormalEquations,
+)
+from telemetry_tools.errors import TTError
+
+#: Up to this ``N`` :class:`EOF` computes the whole spectrum of ``D Dᵀ`` (exact extremes).
+SPECTRUM_EXACT_MAX = 2_000
+
+
+_SCORE_CHUNK = 1024
+
+
+#: Measured rate of a triangular solve with many right-hand sides over a GEMM of the same flops
+#: (OpenBLAS 0.3.31, 2 cores: ≈ 38 vs 52 GF/s); weights the two scoring schemes' flop counts.
+TRSM_SLOWDOWN = 1.35
+
+
+def score_costs(m: int, ns: Sequence[int], E: int) -> dict[str, float]:
+    """GEMM-equivalent flops of scoring ``E`` frames for every ``n`` in ``ns`` by each scheme.
+
+    ``"running"``: ``z = L⁻¹ h`` (``N_top²·E`` triangular) then ``Σ_b G_b z_b``
+    (``2·m·N_top·E``); ``"filters"``: ``F_n = G_n L_n⁻¹`` (``m·N_n²`` triangular) then
+    ``F_n h`` (``2·m·N_n·E``) for each ``n``.
+    """
+    top = m * max(ns)
+    running = TRSM_SLOWDOWN * top * top * E + 2.0 * m * top * E
+    filters = sum(TRSM_SLOWDOWN * m * (m * n) ** 2 + 2.0 * m * (m * n) * E for n in ns)
+    return {"running": running, "filters": filters}
+
+
+def parse_alpha(value: float | int | str) -> tuple[float, bool]:
+    """``(number, relative)`` from ``1.0``, ``"6333"`` or ``"1e-6rel"`` (relative form).
+
+    Raises TTError for anything else, for negative values and for NaN.
+    """
+    rel = False
+    if isinstance(value, str):
+        s = value.strip().lower().replace(" ", "")
+        if s.endswith("rel"):
+            rel, s = True, s[:-3]
+        try:
+            v = float(s)
+        except ValueError:
+            raise TTError(f"alpha must be a number ≥ 0 in data units squared, or a fraction of "
+                          f"the mean eigenvalue like '1e-6rel'; got {value!r}") from None
+    elif isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool):
+        v = float(value)
+    else:
+        raise TTError(f"alpha must be a number or a string like '1e-6rel'; got {value!r}")
+    if not math.isfinite(v) or v < 0:
+        raise TTError(f"alpha must be finite and ≥ 0 (got {value!r}); it is the ridge "
+                      "regularisation in data units squared")
+    return v, rel
+
+
+def resolve_alpha(value: float | int | str, alpha_unit: float) -> float:
+    """Absolute α: the number itself, or ``fraction × alpha_unit`` for the relative form."""
+    v, rel = parse_alpha(value)
+    return v * float(alpha_unit) if rel else v
+
+
+def _histories(x: np.ndarray, t0: int, t1: int, n: int) -> np.ndarray:
+    """Rows ``h_tᵀ`` for ``t ∈ [t0, t1)``, C-ordered ``(t1 - t0, m·n)`` float64."""
+    m = x.shape[1]
+    H = np.empty((t1 - t0, m * n))
+    for b in range(n):
+        H[:, b * m:(b + 1) * m] = x[t0 - b:t1 - b]
+    return H
+
+
+def _eval_window(frames: np.ndarray, t0: int, E: int | None, n: int,
+                 lag: int) -> tuple[np.ndarray, int]:
+    x = np.asarray(frames)
+    if x.ndim != 2:
+        raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+    avail = x.shape[0] - lag - t0
+    E = avail if E is None else int(E)
+    if t0 < n - 1:
+        raise TTError(f"evaluation starts at prediction time {t0} but a history of n = {n} "
+                      f"needs t ≥ {n - 1}")
+    if E < 1 or E > avail:
+        raise TTError(f"{E} evaluation frames do not fit: from prediction time {t0} with lag "
+                      f"{lag} the {x.shape[0]} frames leave {max(avail, 0)}")
+    return x, E
+
+
+def _rms(R: np.ndarray) -> np.ndarray:
+    from telemetry_tools.control.metrics import rms_lastaxis
+
+    return rms_lastaxis(R, remove_piston=True)
+
+
+class FactoredFilters:
+    """Filters for every ``n ≤ n_max`` of one training window from one Cholesky factor.
+
+    Parameters
+    ----------
+    equations : NormalEquations
+        The ``n_max`` normal equations (any ``target``).
+    alpha : float or str
+        Absolute (data units²) or relative (``"1e-6rel"``) regularisation.
+    overwrite : bool
+        Factor ``equations.gram`` and solve into ``equations.cross`` in place (saves ``N²``).
+    rms_fn : callable, optional
+        Per-frame score of residual rows ``(k, m) -> (k,)``; default the RMS over the points with
+        piston removed. DM modal coefficients use their Euclidean norm (the pupil RMS in nm).
+
+    Attributes
+    ----------
+    alpha_ : float
+        Absolute α used.
+    method_ : str
+        ``"cholesky"``, or ``"eigh"`` when ``D Dᵀ + αI`` was not positive definite (then every
+        ``n`` falls back to its own eigen-decomposition, with a warning).
+    """
+
+    def __init__(self, equations: NormalEquations, alpha: float | str = 1.0,
+                 overwrite: bool = False, rms_fn: Any = None) -> None:
+        from scipy.linalg import blas
+
+        from telemetry_tools.control.linalg import as_fortran, blas_guard, cholesky_inplace
+
+        eq = equations
+        self.rms_fn = rms_fn or _rms
+        self.m, self.n_max, self.lag, self.target = eq.m, eq.n, eq.lag, eq.target
+        self.l = eq.l
+        self.alpha_ = resolve_alpha(alpha, eq.alpha_unit)
+        A = as_fortran(eq.gram) if overwrite else np.array(eq.gram, dtype=np.float64, order="F")
+        C = eq.cross if overwrite and eq.cross.flags.c_contiguous else np.array(eq.cross)
+        N = A.shape[0]
+        L = cholesky_inplace(A, self.alpha_)
+        if L is None:
+            warnings.warn(f"EOF: D Dᵀ + αI is not positive definite at α = {self.alpha_:.4g} "
+                          f"(l = {eq.l}, n = {eq.n}); each n falls back to an eigen-"
+                          "decomposition. Use a larger alpha.", RuntimeWarning, stacklevel=2)
+            self.method_ = "eigh"
+            self._eq = NormalEquations(A, C, eq.l, eq.n, eq.lag, eq.m, eq.target, eq.alpha_unit)
+            self.L = self.G = None
+            return
+        self.method_ = "cholesky"
+        with blas_guard(N):
+            # Gᵀ = L⁻¹ crossᵀ (crossᵀ of a C array is an F array: solved in place)
+            Gt = blas.dtrsm(1.0, L, C.T, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
+        self.L = L
+        self.G = Gt.T  # (m, N)
+        self._eq = None
+
+    def filter(self, n: int) -> np.ndarray:
+        """``F_n = G_n L_n⁻¹`` (``(m, m·n)``), equal to a separate fit with history length ``n``."""
+        from scipy.linalg import blas
+
+        from telemetry_tools.control.linalg import blas_guard
+
+        self._check_n(n)
+        if self.method_ == "eigh":
+            return EigenFilters(self._eq.leading(n)).filter(self.alpha_)
+        k = self.m * n
+        with blas_guard(k):
+            Ft = blas.dtrsm(1.0, self.L[:k, :k], np.array(self.G[:, :k].T, order="F"), side=0,
+                            lower=1, trans_a=1, diag=0, overwrite_b=1)
+        return Ft.T
+
+    def rank(self, ns: Sequence[int]) -> dict[int, float]:
+        """Effective rank ``Σ λ/(λ+α)`` of ``D Dᵀ`` for each ``n`` (see the module docstring)."""
+        from telemetry_tools.control.linalg import ridge_df, ridge_df_from_factor
+
+        ns = [int(v) for v in ns]
+        for n in ns:
+            self._check_n(n)
+        if self.method_ == "eigh":
+            from scipy.linalg import eigvalsh
+
+            return {n: ridge_df(eigvalsh(self._eq.leading(n).gram), self.alpha_) for n in ns}
+        dfs = ridge_df_from_factor(self.L, self.alpha_, [self.m * n for n in ns])
+        return dict(zip(ns, dfs, strict=True))
+
+    def _check_n(self, n: int) -> None:
+        if not 1 <= int(n) <= self.n_max:
+            raise TTError(f"n = {n} is outside 1 … {self.n_max} for these filters")
+
+    def residual_rms(self, frames: np.ndarray, t0: int, E: int | None = None,
+                     ns: Sequence[int] | None = None, chunk: int = _SCORE_CHUNK,
+                     scheme: str = "auto") -> dict[int, np.ndarray]:
+        """Per-frame residual RMS (piston removed) for prediction times ``[t0, t0 + E)``.
+
+        ``frames`` is the whole array (absolute indexing); targets are ``t + lag``. Returns
+        ``{n: (E,)}`` for every ``n`` in ``ns`` (default ``1 … n_max``). ``scheme`` is
+        ``"running"``, ``"filters"`` or ``"auto"`` (the cheaper by :func:`score_costs`); both
+        give the same numbers to rounding.
+        """
+        if scheme not in ("auto", "running", "filters"):
+            raise TTError(f"scheme must be 'auto', 'running' or 'filters', got {scheme!r}")
+        from scipy.linalg import blas
+
+        from telemetry_tools.control.linalg import blas_guard
+
+        ns = sorted({int(v) for v in (ns if ns is not None else range(1, self.n_max + 1))})
+        for n in ns:
+            self._check_n(n)
+        if self.method_ == "eigh":
+            return {n: EigenFilters(self._eq.leading(n), rms_fn=self.rms_fn).residual_rms(
+                frames, t0, E, [self.alpha_], chunk)[self.alpha_] for n in ns}
+        nmax, m, lag = ns[-1], self.m, self.lag
+        x, E = _eval_window(frames, t0, E, self.n_max, lag)
+        k = m * nmax
+        out = {n: np.empty(E) for n in ns}
+        if scheme == "auto":
+            cost = score_costs(m, ns, E)
+            scheme = "filters" if cost["filters"] < cost["running"] else "running"
+        if scheme == "filters":
+            self._score_with_filters(x, t0, E, ns, out, chunk)
+            return out
+        L = self.L if nmax == self.n_max else self.L[:k, :k]
+        if nmax != self.n_max:
+            L = np.array(L, order="F")  # trsm needs a contiguous factor
+        tmp = None
+        for c0 in range(t0, t0 + E, chunk):
+            c1 = min(c0 + chunk, t0 + E)
+            H = _histories(x, c0, c1, nmax)
+            with blas_guard(k):
+                # Zᵀ rows: z_t = L⁻¹ h_t, solved in place on Hᵀ (an F array)
+                blas.dtrsm(1.0, L, H.T, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
+            R = np.array(x[c0 + lag:c1 + lag], dtype=np.float64)
+            if self.target == "increment":
+                R -= x[c0:c1]
+            if tmp is None or tmp.shape[0] != c1 - c0:
+                tmp = np.empty((c1 - c0, m))
+            for b in range(nmax):
+                np.matmul(H[:, b * m:(b + 1) * m], self.G[:, b * m:(b + 1) * m].T, out=tmp)
+                R -= tmp
+                if b + 1 in out:
+                    out[b + 1][c0 - t0:c1 - t0] = self.rms_fn(R)
+        return out
+
+
+    def _score_with_filters(self, x: np.ndarray, t0: int, E: int, ns: list[int],
+                            out: dict[int, np.ndarray], chunk: int) -> None:
+        """Explicit filters, one GEMM per ``n`` over the shared history rows of a chunk."""
+        from telemetry_tools.control.linalg import blas_guard
+
+        m, lag = self.m, self.lag
+        Fts = {n: self.filter(n).T for n in ns}  # (m·n, m) F-ordered: GEMM reads it in place
+        tmp = np.empty((min(chunk, E), m))
+        for c0 in range(t0, t0 + E, chunk):
+            c1 = min(c0 + chunk, t0 + E)
+            H = _histories(x, c0, c1, ns[-1])
+            Y = np.asarray(x[c0 + lag:c1 + lag], dtype=np.float64)
+            if self.target == "increment":
+                Y = Y - x[c0:c1]
+            R = tmp[:c1 - c0]
+            for n in ns:
+                k = m * n
+                with blas_guard(k):
+                    np.matmul(H[:, :k], Fts[n], out=R)  # a strided view: BLAS uses its lda
+                R -= Y  # the sign does not change the RMS
+                out[n][c0 - t0:c1 - t0] = self.rms_fn(R)
+
+
+class EigenFilters:
+    """Filters for many α of one ``(l, n)`` from one eigen-decomposition ``D Dᵀ = V Λ Vᵀ``.
+
+    ``F_α = (P Dᵀ V) (Λ + αI)⁻¹ Vᵀ``. Directions with ``λ + α`` below round-off are dropped
+    (a pseudo-inverse), so ``α = 0`` works on rank-deficient data.
+
+    Parameters
+    ----------
+    equations : NormalEquations
+    overwrite : bool
+        Decompose ``equations.gram`` in place.
+    rms_fn : callable, optional
+        Per-frame score of residual rows, as for :class:`FactoredFilters`.
+    """
+
+    def __init__(self, equations: NormalEquations, overwrite: bool = False,
+                 rms_fn: Any = None) -> None:
+        self.rms_fn = rms_fn or _rms
+        from scipy.linalg import eigh
+
+        from telemetry_tools.control.linalg import as_fortran, blas_guard
+
+        eq = equations
+        self.m, self.n, self.lag, self.target = eq.m, eq.n, eq.lag, eq.target
+        self.alpha_unit = eq.alpha_unit
+        A = as_fortran(eq.gram) if overwrite else np.array(eq.gram, dtype=np.float64, order="F")
+        with blas_guard(A.shape[0]):
+            self.eigenvalues, self.V = eigh(A, lower=True, overwrite_a=True, check_finite=False)
+        self.BV = np.asarray(eq.cross) @ self.V  # (m, N)
+
+    def _inverse(self, alpha: float | str) -> np.ndarray:
+        from telemetry_tools.control.linalg import _safe_inverse
+
+        return _safe_inverse(self.eigenvalues, resolve_alpha(alpha, self.alpha_unit))
+
+    def filter(self, alpha: float | str) -> np.ndarray:
+        """``F_α`` ``(m, m·n)``; costs ``2·m·N²`` flops."""
+        return (self.BV * self._inverse(alpha)) @ self.V.T
+
+    def residual_rms(self, frames: np.ndarray, t0: int, E: int | None = None,
+                     alphas: Sequence[float | str] = (1.0,),
+                     chunk: int = _SCORE_CHUNK) -> dict[Any, np.ndarray]:
+        """Per-frame residual RMS (piston removed) for each α (keys as given), ``(E,)`` each.
+
+        ``Vᵀ h_t`` is computed once per frame, then each α costs ``2·m·N`` flops per frame.
+        """
+        x, E = _eval_window(frames, t0, E, self.n, self.lag)
+        inv = {a: self._inverse(a) for a in alphas}
+        out = {a: np.empty(E) for a in alphas}
+        for c0 in range(t0, t0 + E, chunk):
+            c1 = min(c0 + chunk, t0 + E)
+            Q = _histories(x, c0, c1, self.n) @ self.V  # rows (Vᵀ h_t)ᵀ
+            Y = np.array(x[c0 + self.lag:c1 + self.lag], dtype=np.float64)
+            if self.target == "increment":
+                Y -= x[c0:c1]
+            for a in alphas:
+                R = Y - (Q * inv[a]) @ self.BV.T
+                out[a][c0 - t0:c1 - t0] = self.rms_fn(R)
+        return out

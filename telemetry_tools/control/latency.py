@@ -1,0 +1,183 @@
+"""Loop latency: whole + fractional frames, and its estimate from closed-loop telemetry."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+from telemetry_tools.validation import _BLOCK, _check_frames, _check_matrices
+
+#: Largest latency (frames) the closed-loop check's latency scan considers.
+_MAX_LATENCY = 6.0
+
+
+def split_latency(latency: float) -> tuple[int, float]:
+    """``(d, f)`` with ``latency = d + f``, ``d >= 1`` whole frames and ``0 <= f < 1``.
+
+    A fraction within 1e-9 of a whole number is rounded to it, so 2.0000000001 is 2 frames.
+    """
+    tau = float(latency)
+    if not math.isfinite(tau) or tau < 1.0:
+        raise TTError(f"loop latency must be a number of frames >= 1 (a real loop cannot use a "
+                      f"measurement before it is read out), got {latency!r}")
+    d = math.floor(tau + 1e-9)
+    f = tau - d
+    if abs(f) < 1e-9:
+        f = 0.0
+    return int(d), float(f)
+
+
+@dataclass
+class LatencyEstimate:
+    """Result of :func:`estimate_latency`."""
+
+    latency: float
+    """Latency (frames) with the smallest cost."""
+    cost: float
+    """The cost there (sum of squared increment correlations, slope units⁴; 0 is perfect)."""
+    taus: np.ndarray
+    """Latencies of the reported scan curve."""
+    costs: np.ndarray
+    """Cost at each of ``taus`` (exact, from the per-``d`` quadratics)."""
+    frames_used: int
+    """Frame pairs that entered the scan."""
+
+    def contrast(self) -> float:
+        """Smallest cost one frame either side of the minimum over the minimum (>> 1: sharp)."""
+        near = [float(np.interp(t, self.taus, self.costs))
+                for t in (self.latency - 1.0, self.latency + 1.0)
+                if self.taus[0] - 1e-9 <= t <= self.taus[-1] + 1e-9]
+        if not near:
+            return float("nan")
+        return float(min(near) / self.cost) if self.cost > 0 else float("inf")
+
+
+def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: np.ndarray, *,
+                     frames: np.ndarray | None = None, max_latency: float = 6.0,
+                     interaction_matrix: np.ndarray | None = None, max_frames: int = 20_000,
+                     step: float = 0.05, lags: int = 8) -> LatencyEstimate:
+    """Scan the loop latency in ``[1, max_latency]`` frames and return the best one.
+
+    Criterion (in slope space, where the measurement noise is white): the pseudo-open-loop
+    slopes ``y_τ(t) = s(t) + D ĉ_a,τ(t)`` are, at the true latency, ``D x(t) + n(t)``: turbulence
+    plus fresh noise, so their increments carry nothing of the loop's past. At a wrong latency
+    they keep a copy of the command increments, which the loop computed from earlier slopes. The
+    cost is ``Σ_k (mean_t Δy_τ(t) · Δ²s(t − k))²`` over ``k = 2 … lags + 1``: zero at the true
+    latency up to the turbulence's slow part (the second difference removes it). The noise of
+    frame ``t − 1`` never pairs with itself (``k >= 2``), so unlike the variance of the POL
+    increments this is unbiased however noisy the sensor is. For each whole ``d`` the cost is an
+    exact quadratic in the fraction ``f``, so the minimum is found in closed form.
+
+    Parameters
+    ----------
+    slopes, commands, control_matrix, frames
+        As for :func:`reconstruct`.
+    interaction_matrix : array (n_s, m), optional
+        ``D``; default the pseudo-inverse of the control matrix.
+    max_latency : float
+        Largest latency considered (frames).
+    max_frames : int
+        Use at most this many leading frames (20 000 pin the latency to ~0.01 frame).
+    step : float
+        Spacing of the reported scan curve (the minimum itself is exact).
+    lags : int
+        Past frames the increments are correlated with.
+
+    Only frames whose whole window (``max_latency + lags + 4`` frames back) was recorded enter
+    the sums, so dropped frames never enter a difference.
+    """
+    s = np.asarray(slopes)
+    c = np.asarray(commands)
+    if s.ndim != 2 or c.ndim != 2 or s.shape[0] != c.shape[0]:
+        raise TTError(f"slopes {s.shape} and commands {c.shape} must be (frames, values) arrays "
+                      "with the same number of rows")
+    R, _ = _check_matrices(control_matrix, interaction_matrix, s.shape[1], c.shape[1],
+                           product=False)
+    if interaction_matrix is None:
+        D = np.linalg.pinv(R)
+    else:
+        D = np.asarray(interaction_matrix, dtype=np.float64)
+    fr = _check_frames(frames, s.shape[0])
+    Dmax = int(math.floor(float(max_latency)))
+    if Dmax < 1:
+        raise TTError(f"max_latency must be >= 1 frame, got {max_latency!r}")
+    lags = int(lags)
+    if lags < 1:
+        raise TTError(f"lags must be >= 1, got {lags}")
+    fr = fr[:max_frames]
+    s, c = s[:fr.size], c[:fr.size]
+    if fr.size == 0:
+        raise TTError("no frames to estimate the latency from")
+    span = int(fr[-1] - fr[0] + 1)
+    present = np.zeros(span, dtype=bool)
+    present[fr - fr[0]] = True
+    ns = s.shape[1]
+    # Dense grids indexed by frame (missing rows stay zero and are never used: see `ok`).
+    sg = np.zeros((span, ns))
+    cg = np.zeros((span, ns))                    # commands seen through the sensor, D c
+    for a in range(0, fr.size, _BLOCK):
+        idx = fr[a:a + _BLOCK] - fr[0]
+        sg[idx] = s[a:a + _BLOCK]
+        cg[idx] = np.asarray(c[a:a + _BLOCK], dtype=np.float64) @ D.T
+    ds = np.zeros_like(sg)
+    ds[1:] = sg[1:] - sg[:-1]                    # Δs(t)
+    dcs = np.zeros_like(cg)
+    dcs[1:] = cg[1:] - cg[:-1]                   # Δ(Dc)(t)
+    u = np.zeros_like(ds)
+    u[1:] = ds[1:] - ds[:-1]                     # Δ²s(t)
+    del sg, cg
+    back = max(Dmax + 2, lags + 3)               # oldest frame a sum reaches
+    if span <= back:
+        raise TTError(f"only {span} frames; the latency scan up to {max_latency} frames needs "
+                      f"more than {back}")
+    run = np.convolve(present.astype(np.int64), np.ones(back + 1, dtype=np.int64), "full")[:span]
+    ok = np.flatnonzero(run == back + 1)
+    ok = ok[ok >= back]
+    if ok.size < 16:
+        raise TTError(f"only {ok.size} frames have {back} recorded frames before them; the "
+                      "latency scan needs a longer gap-free stretch")
+    ks = np.arange(2, lags + 2)
+    # S[k] = Σ Δs(t)·u(t−k), C[j, k] = Σ Δ(Dc)(t−j)·u(t−k), j = 1 … Dmax + 1.
+    S = np.zeros(ks.size)
+    C = np.zeros((Dmax + 2, ks.size))
+    for a in range(0, ok.size, _BLOCK):
+        t = ok[a:a + _BLOCK]
+        U = [u[t - k] for k in ks]
+        A = ds[t]
+        for i, Uk in enumerate(U):
+            S[i] += np.vdot(A, Uk)
+        for j in range(1, Dmax + 2):
+            A = dcs[t - j]
+            for i, Uk in enumerate(U):
+                C[j, i] += np.vdot(A, Uk)
+    n = float(ok.size)
+    S /= n
+    C /= n
+    quads = []                                    # (d, aa, ab, bb): cost(f) = aa + 2f ab + f² bb
+    for d in range(1, Dmax + 1):
+        av = S + C[d]
+        bv = C[d + 1] - C[d]
+        quads.append((d, float(av @ av), float(av @ bv), float(bv @ bv)))
+    best = (math.inf, 1.0)
+    for d, aa, ab, bb in quads:
+        fmax = 1.0 if d < Dmax else 0.0
+        fopt = min(max(-ab / bb, 0.0), fmax) if bb > 0 else 0.0
+        for fcand in (0.0, fopt, fmax):
+            v = aa + 2 * fcand * ab + fcand * fcand * bb
+            if v < best[0]:
+                best = (v, d + fcand)
+    taus = np.arange(1.0, Dmax + 1e-9, step)
+    costs = np.empty_like(taus)
+    for i, tau in enumerate(taus):
+        d = min(int(math.floor(tau + 1e-9)), Dmax)
+        f = tau - d
+        _, aa, ab, bb = quads[d - 1]
+        costs[i] = aa + 2 * f * ab + f * f * bb
+    lat = float(best[1])
+    if abs(lat - round(lat)) < 1e-9:
+        lat = float(round(lat))
+    return LatencyEstimate(latency=lat, cost=float(best[0]), taus=taus, costs=costs,
+                           frames_used=int(ok.size))

@@ -1,0 +1,1 @@
+"""Studies built from the parts: the closed-loop check."""

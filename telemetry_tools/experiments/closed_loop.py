@@ -1,0 +1,250 @@
+"""The closed-loop check: EOF trained offline, then run in the emulated loop against the integrator."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from telemetry_tools.control.latency import _MAX_LATENCY, split_latency
+from telemetry_tools.control.loop import (
+    ClosedLoop,
+    Controller,
+    IntegratorController,
+    PredictiveController,
+)
+from telemetry_tools.errors import TTError
+from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
+from telemetry_tools.sim.bench import Bench
+
+
+def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[str], *,
+                                   l: int = 60_000, n: int = 5, alpha: float = 1.0,  # noqa: E741
+                                   lag: int | None = None, eval_frames: int = 10_000,
+                                   mix: float = 1.0, quiet: bool = True) -> ClosedLoopCheck:
+    """Run :func:`experiments.closed_loop.closed_loop_check` on a fresh bench of this scenario."""
+
+    sc = scenario if isinstance(scenario, BenchScenario) else load_bench_scenario(scenario)
+    bench = Bench(sc)
+    return closed_loop_check(bench, bench.metric().rms_nm, l=l, n=n, alpha=alpha, lag=lag,
+                             eval_frames=eval_frames, gain=sc.gain, leak=sc.leak, mix=mix,
+                             quiet=quiet)
+
+
+def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], **kwargs: Any
+                              ) -> ClosedLoopCheck | None:
+    """The closed-loop check for a bench log (its ``telemetry_tools`` metadata), else None.
+
+    ``tt replay`` calls this for closed-loop logs: the loop can only be closed again on an
+    emulated bench, rebuilt from the scenario TOML stored in the log.
+    """
+    top = metadata.get("telemetry_tools", {})
+    if top.get("source") != "bench" or not top.get("scenario_toml"):
+        return None
+    return closed_loop_check_for_scenario(load_bench_scenario(top["scenario_toml"]), **kwargs)
+
+
+@dataclass
+class ClosedLoopCheck:
+    """EOF inside the loop against what the open-loop POL replay predicted (nm, medians)."""
+
+    eof_closed_loop_nm: float
+    """EOF in the loop, residual seen by the WFS (``R s`` through the influence functions)."""
+    eof_replay_nm: float
+    """Open-loop replay of the same filter on the POL data: ``POL(t + lag) − prediction(t)``."""
+    integrator_closed_loop_nm: float
+    """The integrator in the loop, residual seen by the WFS."""
+    integrator_replay_nm: float
+    """``baselines.Integrator`` replayed on the POL data."""
+    eof_closed_loop_true_nm: float
+    """EOF in the loop, true residual ``x − c_a`` (only an emulator knows it)."""
+    integrator_closed_loop_true_nm: float
+    """Integrator in the loop, true residual."""
+    hold_replay_nm: float
+    """No prediction replayed on the POL data."""
+    latency_frames: float
+    """Latency used for the POL (estimated from the data unless given)."""
+    l: int  # noqa: E741 - the paper's name
+    n: int
+    alpha: float
+    lag: int
+    eval_frames: int
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def gain_closed_loop(self) -> float:
+        """Integrator / EOF residual in the loop (> 1: EOF better)."""
+        return self.integrator_closed_loop_nm / self.eof_closed_loop_nm
+
+    @property
+    def gain_replay(self) -> float:
+        """Integrator / EOF residual in the replay."""
+        return self.integrator_replay_nm / self.eof_replay_nm
+
+    def as_dict(self) -> dict:
+        """Plain numbers for ``--json`` output."""
+        out = {k: getattr(self, k) for k in (
+            "eof_closed_loop_nm", "eof_replay_nm", "integrator_closed_loop_nm",
+            "integrator_replay_nm", "eof_closed_loop_true_nm", "integrator_closed_loop_true_nm",
+            "hold_replay_nm", "latency_frames", "l", "n", "alpha", "lag", "eval_frames")}
+        out["gain_closed_loop"] = self.gain_closed_loop
+        out["gain_replay"] = self.gain_replay
+        out.update(self.extra)
+        return out
+
+
+class LoopPlant(Protocol):
+    """What :func:`closed_loop_check` needs from an emulated system (``sim.bench.Bench``)."""
+
+    loop: ClosedLoop
+
+    def disturbance(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Next ``k`` frames: ``x (k, m)`` disturbance in actuator space, ``n (k, n_s)`` noise."""
+
+    def copy(self) -> LoopPlant:
+        """An independent copy with the same future disturbance."""
+
+
+def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarray], *,
+                      l: int = 60_000, n: int = 5, alpha: float = 1.0, lag: int | None = None,  # noqa: E741
+                      eval_frames: int = 10_000, gain: float = 0.2, leak: float = 0.0,
+                      latency: float | None = None, mix: float = 1.0, block: int = 4096,
+                      quiet: bool = True) -> ClosedLoopCheck:
+    """Train EOF on POL from an integrator run, close the loop with it, compare with the replay.
+
+    Timeline (frames of the plant): the integrator runs frames ``[0, T0)`` with
+    ``T0 = n − 1 + l + lag`` (the training split of ``replay.split`` with ``start = n − 1``:
+    training prediction times ``[n − 1, n − 1 + l)``). From ``T0`` the plant is copied: one copy
+    keeps the integrator, the other switches to EOF, both for ``eval_frames`` frames of the same
+    turbulence and noise. The replay numbers score the integrator run's POL on the same frames.
+
+    Parameters
+    ----------
+    plant : LoopPlant
+        A fresh emulated system (its loop must be at frame 0).
+    rms_nm : callable
+        ``(k, m) actuator-space residuals -> (k,)`` RMS in nm (``pol.DMMetric.rms_nm``).
+    l, n, alpha, lag
+        EOF hyper-parameters (``lag`` default: the loop latency rounded to whole frames).
+    eval_frames : int
+        Frames in the comparison window.
+    gain, leak : float
+        The integrator (the bench's default: gain 0.2).
+    latency : float, optional
+        Latency for the POL; default estimated from the training data (``pol.estimate_latency``).
+    mix : float
+        Prediction fraction of the EOF command (see :class:`PredictiveController`).
+    """
+    from telemetry_tools.control.baselines import Hold, Integrator
+    from telemetry_tools.control.eof import EOF
+    from telemetry_tools.control.latency import estimate_latency
+    from telemetry_tools.control.pol import reconstruct
+    from telemetry_tools.progress import Progress
+
+    loop = plant.loop
+    if lag is None:
+        lag = max(1, int(round(loop.latency)))
+    l, n, lag, E = int(l), int(n), int(lag), int(eval_frames)  # noqa: E741
+    if l < 1 or n < 1 or lag < 1 or E < 1:
+        raise TTError(f"closed-loop check needs l, n, lag, eval_frames >= 1, got l={l} n={n} "
+                      f"lag={lag} eval_frames={E}")
+    # POL needs the commands of up to ``max_latency + 1`` earlier frames; those leading frames
+    # are run but never enter training.
+    margin = int(math.floor(_MAX_LATENCY)) + 2
+    n_train_rows = n - 1 + l + lag                # POL frames the training reads
+    T0 = margin + n_train_rows                    # first compared frame
+    m = loop.m
+    R = loop.R
+
+    integ = IntegratorController(gain, leak)
+    slopes = np.empty((T0 + E, R.shape[1]), dtype=np.float32)
+    cmds = np.empty((T0 + E, m), dtype=np.float32)
+    int_true = np.empty((E, m))
+    int_wfs = np.empty((E, m))
+    eof_wfs = np.empty((E, m))
+    eof_true = np.empty((E, m))
+
+    def advance(p: LoopPlant, ctl: Controller, k: int):
+        x, noise = p.disturbance(k)
+        blk = p.loop.run_disturbance(x, noise, ctl)
+        return x, blk
+
+    with Progress(T0 + 2 * E, "closed-loop check", quiet=quiet) as prog:
+        t = 0
+        while t < T0:
+            k = min(block, T0 - t)
+            _, blk = advance(plant, integ, k)
+            slopes[t:t + k] = blk.slopes
+            cmds[t:t + k] = blk.commands
+            t += k
+            prog.update(k)
+        # Both branches see the same future turbulence and noise from the same loop state.
+        branch = plant.copy()
+        t = 0
+        while t < E:
+            k = min(block, E - t)
+            x, blk = advance(plant, integ, k)
+            slopes[T0 + t:T0 + t + k] = blk.slopes
+            cmds[T0 + t:T0 + t + k] = blk.commands
+            int_true[t:t + k] = x - blk.applied
+            int_wfs[t:t + k] = blk.slopes @ R.T
+            t += k
+            prog.update(k)
+
+        # POL of the integrator run; the latency is estimated from the training part only.
+        if latency is None:
+            est = estimate_latency(slopes[:T0], cmds[:T0], R,
+                                          interaction_matrix=loop.D)
+            latency_used = est.latency
+        else:
+            latency_used = float(latency)
+        pf, P = reconstruct(slopes, cmds, R, latency_used, dtype=np.float64)
+        off = int(pf[0])                          # POL row i is frame off + i
+        if off > margin or pf.size != T0 + E - off:
+            raise TTError(f"latency {latency_used:g} frames leaves no POL for the first "
+                          f"{off} frames; the check allows at most {_MAX_LATENCY:g}")
+        r0 = T0 - n_train_rows - off
+        model = EOF(n=n, alpha=alpha, lag=lag).fit(P[r0:r0 + n_train_rows])
+
+        # Open-loop replay on the compared frames: prediction rows p0 … p1 − 1 whose targets
+        # (lag rows later) are the frames [T0, T0 + E).
+        p0 = T0 - lag - off
+        p1 = p0 + E
+        pred = model.predict(P[p0 - n + 1:p1])
+        if pred.shape[0] < E:
+            raise TTError(f"internal: EOF.predict returned {pred.shape[0]} rows, expected {E}")
+        eof_rep = P[p0 + lag:p1 + lag] - pred[:E]
+        int_rep = Integrator(gain=gain, leak=leak, lag=lag).residuals(P, p0, p1)
+        hold_rep = Hold(lag=lag).residuals(P, p0, p1)
+
+        # EOF in the loop from the state at T0: same commands in flight, same POL history.
+        ctl = PredictiveController(model.filter_, n, mix=mix, gain=gain)
+        ctl.reset(m)
+        ctl._tt_ready = True
+        ctl.prime(P[T0 - off - n:T0 - off], cmds[T0 - ctl.cmd_.shape[0]:T0])
+        t = 0
+        while t < E:
+            k = min(block, E - t)
+            x, blk = advance(branch, ctl, k)
+            eof_wfs[t:t + k] = blk.slopes @ R.T
+            eof_true[t:t + k] = x - blk.applied
+            t += k
+            prog.update(k)
+
+    def med(a: np.ndarray) -> float:
+        return float(np.median(rms_nm(a)))
+
+    d, f = split_latency(latency_used)
+    return ClosedLoopCheck(
+        eof_closed_loop_nm=med(eof_wfs), eof_replay_nm=med(eof_rep),
+        integrator_closed_loop_nm=med(int_wfs), integrator_replay_nm=med(int_rep),
+        eof_closed_loop_true_nm=med(eof_true), integrator_closed_loop_true_nm=med(int_true),
+        hold_replay_nm=med(hold_rep), latency_frames=float(latency_used), l=l, n=n,
+        alpha=float(alpha), lag=lag, eval_frames=E,
+        extra={"eof_rank": int(getattr(model, "rank_", -1)),
+               "loop_latency_frames": float(loop.latency),
+               "pol_latency_split": [d, f], "first_compared_frame": T0})

@@ -1,0 +1,162 @@
+"""Bench scenario to log: runs the emulator and writes slopes, commands, truth and POL."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+from telemetry_tools.optics.atmosphere import WAVELENGTH_NM
+from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
+from telemetry_tools.sim.bench import Bench, BenchBlock, scenario_metadata
+
+
+def _progress(progress: Any, total: int):
+    from telemetry_tools.progress import Progress
+
+    if progress is None or isinstance(progress, bool):
+        return Progress(total, "bench", quiet=progress is not False), True
+    return progress, False
+
+
+def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: Any,
+                 progress: Any = None, *, estimate_frames: int = 20_000) -> dict[str, str]:
+    """Run a bench scenario and write its telemetry into an open ``LogWriter``.
+
+    Parameters
+    ----------
+    scenario_path : path, TOML text or BenchScenario
+        A ``type = "bench"`` scenario.
+    writer : telemetry_tools.log.writer.LogWriter
+        Open writer; not finished here (the caller owns it).
+    progress : Progress, bool or None
+        A ``Progress`` to update (frames), or ``quiet`` as a bool (None: quiet).
+    estimate_frames : int
+        Leading frames held back to estimate the latency before ``/pol/commands`` is written.
+
+    Returns
+    -------
+    dict
+        The ``telemetry_tools`` metadata record written (strings).
+    """
+    from telemetry_tools import __version__
+    from telemetry_tools.control.latency import estimate_latency
+    from telemetry_tools.control.pol import POLReconstructor
+
+    sc = scenario_path if isinstance(scenario_path, BenchScenario) else \
+        load_bench_scenario(scenario_path)
+    bench = Bench(sc)
+    m, ns, npx = bench.m, bench.n_slopes, sc.pupil_pixels
+    dt_ns = 1e9 / sc.rate_hz
+    IF = bench.influence_functions()
+    meta = {
+        "schema_version": "1", "rate_hz": repr(float(sc.rate_hz)), "units": "nm",
+        "wavelength_nm": repr(WAVELENGTH_NM), "diameter_m": repr(float(sc.diameter)),
+        "lag_frames": str(max(1, int(round(sc.latency)))), "n_pix": str(npx),
+        "obstruction": "0.0", "source": "bench", "scenario_toml": sc.toml_text,
+        "seed": str(sc.seed), "source_file": sc.source_file,
+        "source_sha256": hashlib.sha256(sc.toml_text.encode()).hexdigest(),
+        "created_by": f"telemetry_tools {__version__}", "scenario_name": sc.name,
+        "loop": "closed", "frames_simulated": str(sc.frames),
+    }
+    bmeta = scenario_metadata(sc, bench)
+    writer.add_array_attachment("interaction_matrix.npy",
+                                bench.interaction_matrix.astype(np.float32))
+    writer.add_array_attachment("control_matrix.npy", bench.control_matrix.astype(np.float32))
+    writer.add_array_attachment("influence_functions.npy", IF.astype(np.float32))
+    writer.add_array_attachment("pupil_mask.npy", bench.dm.pupil_mask_)
+    writer.add_array_attachment("actuator_mask.npy", bench.dm.actuator_mask_)
+    writer.add_array_attachment("subaperture_mask.npy", bench.wfs.subaperture_mask_)
+    writer.add_vector_channel("/wfs/slopes", ns, units="nm", frames_expected=sc.frames)
+    writer.add_vector_channel("/dm/commands", m, units="nm", frames_expected=sc.frames)
+    writer.add_vector_channel("/truth/dm_projection", m, units="nm", frames_expected=sc.frames)
+    writer.add_vector_channel("/pol/commands", m, units="nm", frames_expected=sc.frames)
+    if sc.truth_phase:
+        writer.add_image_channel("/truth/phase", npx, npx, units="nm", frames_expected=sc.frames)
+    # The recorded control matrix is float32 on disk: reconstruct POL with exactly that one.
+    R32 = bench.control_matrix.astype(np.float32).astype(np.float64)
+    D32 = bench.interaction_matrix.astype(np.float32).astype(np.float64)
+    if sc.truth_phase:
+        from telemetry_tools.optics.dm import MirrorSurfaces
+
+        surfaces = MirrorSurfaces(IF, bench.dm.pupil_mask_, outside=0.0)
+
+    prog, own = _progress(progress, sc.frames)
+    held: list[BenchBlock] = []
+    held_n = 0
+    rec = None
+    est = None
+    pol_frames = 0
+    try:
+        done = 0
+        while done < sc.frames:
+            k = min(sc.block, sc.frames - done)
+            with np.errstate(over="ignore", invalid="ignore"):
+                # an unstable loop overflows: refused just below, with the frame it starts at
+                b = bench.step(k)
+                done += k
+                keep = b.recorded
+                fr = b.frames[keep]
+                t_ns = np.round(fr * dt_ns).astype(np.int64)
+                s32 = b.slopes[keep].astype(np.float32)
+                c32 = b.commands[keep].astype(np.float32)
+            _refuse_non_finite(sc, fr, s32, c32)
+            if fr.size:
+                writer.write("/wfs/slopes", fr, t_ns, s32)
+                writer.write("/dm/commands", fr, t_ns, c32)
+                writer.write("/truth/dm_projection", fr, t_ns, b.truth[keep].astype(np.float32))
+                if sc.truth_phase:
+                    writer.write("/truth/phase", fr, t_ns, surfaces(b.truth[keep]))
+            blk = BenchBlock(fr, s32, c32, None, None)  # type: ignore[arg-type]
+            if rec is None:
+                held.append(blk)
+                held_n += fr.size
+                if held_n < estimate_frames and done < sc.frames:
+                    prog.update(k)
+                    continue
+                hf = np.concatenate([h.frames for h in held])
+                est = estimate_latency(np.concatenate([h.slopes for h in held]),
+                                              np.concatenate([h.commands for h in held]),
+                                              R32, frames=hf,
+                                              interaction_matrix=D32)
+                rec = POLReconstructor(R32, est.latency)
+                todo, held = held, []
+            else:
+                todo = [blk]
+            for h in todo:
+                pf, P = rec.step(h.frames, h.slopes, h.commands)
+                if pf.size:
+                    writer.write("/pol/commands", pf, np.round(pf * dt_ns).astype(np.int64), P)
+                    pol_frames += pf.size
+            prog.update(k)
+    finally:
+        if own:
+            prog.close()
+    assert est is not None
+    meta["pol_latency_frames"] = repr(est.latency)
+    writer.add_metadata("telemetry_tools", meta)
+    writer.add_metadata("bench", bmeta)
+    writer.add_metadata("pol", {
+        "latency_frames": repr(est.latency), "method": "commands",
+        "latency_source": "estimated (pol.estimate_latency scan)",
+        "latency_cost": repr(est.cost), "latency_contrast": repr(est.contrast()),
+        "latency_frames_used": str(est.frames_used), "frames": str(pol_frames),
+        "true_latency_frames": repr(sc.latency),
+    })
+    return meta
+
+
+def _refuse_non_finite(sc: BenchScenario, frames: np.ndarray, slopes: np.ndarray,
+                       commands: np.ndarray) -> None:
+    """TTError naming the first frame whose slopes or commands (as written, float32) are not
+    finite: the loop diverged, and a log of inf/NaN must not be written."""
+    bad = ~(np.isfinite(slopes).all(axis=1) & np.isfinite(commands).all(axis=1))
+    if bad.any():
+        first = int(frames[int(np.argmax(bad))])
+        raise TTError(f"the bench loop diverged: slopes or commands are not finite (float32) "
+                      f"from frame {first} on (control gain {sc.gain:g}, leak {sc.leak:g}, "
+                      f"latency {sc.latency:g} frames is unstable); lower [control] gain "
+                      "(0.2 is usual) or raise leak; nothing was written")

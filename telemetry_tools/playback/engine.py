@@ -1,0 +1,305 @@
+"""The replay engine: one EOF filter against the baselines on the evaluation frames."""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+from telemetry_tools.playback.split import (
+    Split,
+    _true_runs,
+    contiguous_runs,
+    drop_gap_windows,
+    split,
+)
+from telemetry_tools.playback.telemetry import Telemetry
+
+
+@dataclass
+class ControllerResult:
+    """Per-frame residual RMS of one controller over the evaluation frames."""
+
+    name: str
+    label: str
+    rms_nm: np.ndarray
+    summary: dict[str, float]
+    frames: np.ndarray | None = None
+    """Target frames of ``rms_nm`` when they are not the result's ``target_frames`` (the
+    integrator, scored only where it has settled)."""
+
+
+@dataclass
+class ReplayResult:
+    """Everything a replay produced; sinks turn it into tables, JSON and rerun recordings."""
+
+    params: dict[str, Any]
+    split: Split
+    target_frames: np.ndarray
+    controllers: dict[str, ControllerResult]
+    eof_info: dict[str, Any]
+    maps: dict[str, np.ndarray]
+    map_frames: np.ndarray
+    spectrum: np.ndarray | None
+    timings: dict[str, float]
+    warnings: list[str]
+    focal: Any = None
+    """:class:`~telemetry_tools.playback.focal.FocalResult` when focal metrics were asked for."""
+
+    def to_json(self) -> dict[str, Any]:
+        """The machine-readable summary (``tt replay --json``)."""
+        ctrl = {k: {kk: (float(vv) if kk != "frames" else int(vv)) for kk, vv in c.summary.items()}
+                | {"label": c.label} for k, c in self.controllers.items()}
+        out = dict(self.params)
+        out.update({
+            "train_frames": list(map(int, self.frame_range(self.split.train_frames))),
+            "eval_frames": list(map(int, self.frame_range(self.split.eval_frames))),
+            "controllers": ctrl,
+            "ratios": self.ratios(),
+            "eof": self.eof_info,
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "warnings": self.warnings,
+        })
+        if self.focal is not None:
+            out["focal"] = self.focal.to_json()
+        return out
+
+    def frame_range(self, pos: tuple[int, int]) -> tuple[int, int]:
+        """Positions to frame numbers (``[first, last + 1)``)."""
+        fr = self.params["_frames"]
+        return int(fr[pos[0]]), int(fr[pos[1] - 1]) + 1
+
+    def ratios(self) -> dict[str, dict[str, float]]:
+        """Median RMS of each baseline over that of each other controller (> 1: it does better)."""
+        out: dict[str, dict[str, float]] = {}
+        for name, c in self.controllers.items():
+            out[name] = {f"vs_{b}": _ratio(self.controllers[b].summary["median_rms_nm"],
+                                           c.summary["median_rms_nm"])
+                         for b in self.controllers if b != name}
+        return out
+
+
+def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 2,  # noqa: E741
+           start: int | None = None, eval: int | None = None, target: str = "state",
+           baselines: tuple[str, ...] = ("no_prediction", "integrator"), gain: float = 0.2,
+           leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
+           max_maps: int = 200, quiet: bool = True, focal: Any = None) -> ReplayResult:
+    """Train EOF on the training window of ``tel`` and score it and the baselines after it.
+
+    Parameters
+    ----------
+    tel : Telemetry
+        The loaded stream (see :func:`load`).
+    l, n, alpha, lag, target
+        EOF hyper-parameters; ``alpha`` in data units squared or relative (``"1e-6rel"``).
+    start, eval
+        Placement of the windows (see :func:`split`).
+    baselines : tuple of str
+        Any of ``"no_prediction"``, ``"integrator"``.
+    map_every : int
+        Keep input / prediction / residual maps of every ``map_every``-th evaluation frame.
+    focal : FocalConfig, optional
+        Also compute the focal-plane and temporal metrics
+        (:func:`telemetry_tools.playback.focal.focal_metrics`) of every controller.
+    """
+    from telemetry_tools.control import metrics
+    from telemetry_tools.control.baselines import Hold, Integrator
+    from telemetry_tools.control.baselines import gain_scan as run_gain_scan
+    from telemetry_tools.control.eof import EOF
+
+    sp = split(len(tel.X), l, n, lag, start, eval)
+    notes: list[str] = []
+    runs = contiguous_runs(tel.frames)
+    # Dropped frames: every history window (history + target) must lie inside one gap-free
+    # stretch; windows that span a gap are left out of training and evaluation alike.
+    train_runs = [sp.train_t]
+    keep_e = None
+    if len(runs) > 1:
+        valid = drop_gap_windows(tel.frames, n, lag)
+        a, b = sp.train_t
+        ea_, eb_ = sp.eval_t
+        if not valid[a:b].all() or not valid[ea_:eb_].all():
+            train_runs = [(a + p, a + q) for p, q in _true_runs(valid[a:b])]
+            keep_e = valid[ea_:eb_]
+            if not train_runs or not keep_e.any():
+                raise TTError(f"every {'training' if not train_runs else 'evaluation'} window "
+                              f"spans one of the log's {len(runs) - 1} gap(s); see tt info and "
+                              "choose --start / --l / --eval inside a gap-free stretch")
+            notes.append(f"{int((~valid[a:b]).sum())} training and {int((~keep_e).sum())} "
+                         f"evaluation windows span one of the log's {len(runs) - 1} gap(s) of "
+                         "dropped frames and were left out")
+    ea, eb = sp.eval_t
+    if not np.any(tel.X[ea + lag: eb + lag]):
+        # Nothing to correct: every score would be 0 and every gain 0 / 0.
+        raise TTError(f"every evaluated frame ({eb - ea}) of {tel.channel} in {tel.path} is zero"
+                      f"{' once piston is removed' if tel.rms_fn is None else ''}: there is no "
+                      "wavefront to correct; check the channel (tt info) and the recording")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    model = EOF(n=n, alpha=alpha, lag=lag, target=target)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _fit_runs(model, tel.X, train_runs, n, lag, 8192, quiet)
+    notes.extend(str(w.message) for w in caught)
+    timings["train"] = time.perf_counter() - t0
+
+    # Evaluation: histories may reach back into the training frames (they are past measurements).
+    t1 = time.perf_counter()
+    Xe = tel.X[ea - n + 1: eb + lag]
+    pred = model.predict(Xe)[: eb - ea]  # predictions made at t = ea … eb-1 for t + lag
+    truth = tel.X[ea + lag: eb + lag]
+    resid_eof = truth.astype(np.float64) - pred
+    controllers: dict[str, ControllerResult] = {}
+    rms = tel.rms(resid_eof)
+    controllers["eof"] = ControllerResult(
+        "eof", f"EOF (n={n}, l={l})", rms, metrics.summary(rms))
+    timings["eof_eval"] = time.perf_counter() - t1
+
+    resid: dict[str, np.ndarray] = {"eof": resid_eof}
+    if "no_prediction" in baselines:
+        r = Hold(lag=lag).residuals(tel.X, ea, eb)
+        rr_ = tel.rms(r)
+        controllers["no_prediction"] = ControllerResult(
+            "no_prediction", "no prediction (hold)", rr_, metrics.summary(rr_))
+        resid["no_prediction"] = r
+    settled = None
+    if "integrator" in baselines:
+        t2 = time.perf_counter()
+        g = gain
+        if gain_scan:
+            gains, med, best = run_gain_scan(tel.X, ea, eb, leak=leak, lag=lag,
+                                             rms_fn=tel.rms_fn, frames=tel.frames)
+            g = float(best)
+            notes.append(f"integrator gain scan: best gain {g:.3f} "
+                         f"({min(med):.2f} nm median) over {len(gains)} gains")
+        integ = Integrator(gain=g, leak=leak, lag=lag)
+        # The loop cannot run through dropped frames: it is closed again (flat mirror) at each
+        # gap-free stretch and scored only once settled (baselines.settle_frames).
+        r = integ.residuals(tel.X, ea, eb, frames=tel.frames)
+        settle = integ.settle_frames()
+        if settle is None:
+            notes.append(f"the integrator (gain {g:g}, lag {lag}) is unstable or marginal and "
+                         f"never settles; it is scored from {lag} frames after the loop closes")
+        settled = integ.settled(len(tel.X), ea, eb, frames=tel.frames,
+                                settle=lag if settle is None else settle)
+        if keep_e is not None:
+            settled &= keep_e
+        if not settled.any():
+            raise TTError(f"no evaluation frame is {settle} frames after a gap, the time the "
+                          f"integrator (gain {g:g}) needs to settle after restarting; choose "
+                          "--eval / --start inside a longer gap-free stretch or drop "
+                          "--baseline integrator")
+        left = int((~settled).sum()) - (0 if keep_e is None else int((~keep_e).sum()))
+        if left:
+            notes.append(f"integrator: restarted at each of the log's {len(runs) - 1} gap(s) "
+                         f"and scored from {settle} frames after each restart (settle rule: "
+                         f"lag + time for the start-up transient to decay to 0.1 %); {left} "
+                         "more evaluation frames left out of its score")
+        rr_ = tel.rms(r)
+        controllers["integrator"] = ControllerResult(
+            "integrator", f"integrator (g={g:.3g}{', leak=' + format(leak, 'g') if leak else ''})",
+            rr_, metrics.summary(rr_[settled]))
+        resid["integrator"] = r
+        timings["integrator"] = time.perf_counter() - t2
+
+    target_frames = tel.frames[ea + lag: eb + lag]
+    if settled is not None:
+        c = controllers["integrator"]
+        if not settled.all():
+            c.frames = target_frames[settled]
+        c.rms_nm = c.rms_nm[settled]
+    if keep_e is not None:
+        # Only the windows inside a gap-free stretch are scored.
+        for name, c in controllers.items():
+            if name != "integrator":
+                c.rms_nm = c.rms_nm[keep_e]
+                c.summary = metrics.summary(c.rms_nm)
+        resid = {k: r[keep_e] for k, r in resid.items()}
+        truth, pred, target_frames = truth[keep_e], pred[keep_e], target_frames[keep_e]
+    # Maps of every k-th evaluation frame for the recording.
+    idx = np.arange(0, len(target_frames), max(1, map_every))[:max_maps]
+    maps = {"input": tel.to_map(truth[idx])}
+    maps["prediction/eof"] = tel.to_map(pred[idx].astype(np.float32))
+    for name, r in resid.items():
+        maps[f"residual/{name}"] = tel.to_map(r[idx].astype(np.float32))
+    focal_res = None
+    if focal is not None:
+        from telemetry_tools.playback.focal import focal_metrics
+
+        focal_res = focal_metrics(tel, resid, truth, focal, short_index=idx, quiet=quiet)
+        notes.extend(focal_res.notes)
+        if keep_e is not None:
+            notes.append("residual PSDs join the gap-free evaluation windows end to end")
+        timings["focal"] = focal_res.seconds
+
+    eof_info = {
+        "m": int(tel.X.shape[1]),
+        "mn": int(tel.X.shape[1] * n),
+        "n_train": int(getattr(model, "n_train_", l)),
+        "rank": int(getattr(model, "rank_", -1)),
+        "alpha_abs": float(getattr(model, "alpha_", float("nan"))),
+        "eigenvalue_min": float(model.eigenvalues_[0]) if hasattr(model, "eigenvalues_") else None,
+        "eigenvalue_max": float(model.eigenvalues_[1]) if hasattr(model, "eigenvalues_") else None,
+    }
+    ratio = _ratio(controllers["eof"].summary["median_rms_nm"], controllers.get(
+        "no_prediction", controllers["eof"]).summary["median_rms_nm"])
+    if "no_prediction" in controllers and ratio > 1:
+        notes.append(f"EOF is worse than no prediction here ({ratio:.2f}× its median RMS): "
+                     f"l = {l} is too short for m·n = {eof_info['mn']} (EOF needs l of tens of "
+                     "times m·n); try a larger l, a smaller n, or --target increment")
+    spectrum = getattr(model, "spectrum_", None)
+    params = {
+        "log": tel.path, "channel": tel.channel, "units": tel.units, "rate_hz": tel.rate,
+        "rms_units": tel.units,  # the unit of every *_rms_nm value (named for the usual case)
+        "l": l, "n": n, "alpha": alpha if isinstance(alpha, str) else float(alpha), "lag": lag,
+        "target": target, "start": sp.start, "eval": sp.eval, "gain": gain, "leak": leak,
+        "_frames": tel.frames, "space": tel.space,
+    }
+    if tel.pupil:
+        params["pupil"] = dict(tel.pupil)
+    pol_meta = tel.metadata.get("pol", {})
+    if pol_meta.get("latency_frames"):
+        params["pol_latency_frames"] = float(pol_meta["latency_frames"])
+    timings["total"] = time.perf_counter() - t0
+    return ReplayResult(params=params, split=sp, target_frames=target_frames,
+                        controllers=controllers, eof_info=eof_info, maps=maps,
+                        map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
+                        warnings=_dedupe(notes), focal=focal_res)
+
+
+def _ratio(a: float, b: float) -> float:
+    """``a / b`` for medians: 1 when both are 0, inf when only ``b`` is."""
+    if b == 0:
+        return 1.0 if a == 0 else float("inf")
+    return float(a / b)
+
+
+def _fit_runs(model: Any, X: np.ndarray, runs: list[tuple[int, int]], n: int, lag: int,
+              block: int, quiet: bool) -> None:
+    """Train ``model`` on the prediction times of one or more gap-free runs ``[a, b)`` (positions).
+
+    Each run streams its own frames ``[a - n + 1, b + lag)`` after :meth:`EOF.break_run`, so no
+    history spans a gap.
+    """
+    from telemetry_tools.progress import Progress
+
+    total = sum(b - a + n - 1 + lag for a, b in runs)
+    with Progress(total, "train EOF", quiet=quiet) as bar:
+        for a, b in runs:
+            model.break_run()
+            for s in range(a - n + 1, b + lag, block):
+                e = min(s + block, b + lag)
+                model.partial_fit(X[s:e])
+                bar.update(e - s)
+    model.finalize(release=True)
+
+
+def _dedupe(items: list[str]) -> list[str]:
+    seen: dict[str, None] = {}
+    for it in items:
+        seen.setdefault(it, None)
+    return list(seen)

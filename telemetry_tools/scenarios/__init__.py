@@ -1,0 +1,1 @@
+"""Scenario files: typed models, defaults and loading (one place for keys and errors)."""

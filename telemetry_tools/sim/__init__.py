@@ -1,0 +1,1 @@
+"""Simulators as explicit stepping objects: frozen flow and the closed-loop bench."""

@@ -1,1 +1,0 @@
-"""Where telemetry comes from: simulated atmospheres, bench emulators, array files, AOT FITS."""
