@@ -13,7 +13,7 @@ import sys
 from telemetry_tools import __version__
 from telemetry_tools.errors import TTError
 
-COMMANDS = ["ingest", "info", "recover", "replay", "grid", "anneal", "export"]
+COMMANDS = ["ingest", "info", "recover", "replay", "grid", "anneal", "export", "sweep", "tune"]
 
 
 def build_parser() -> argparse.ArgumentParser:
