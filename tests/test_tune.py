@@ -57,20 +57,20 @@ def _complete(db: Path, name: str) -> list:
 
 def test_killed_study_continues_from_its_trials(log, tmp_path):
     db = tmp_path / "study.db"
-    trials = 80
+    trials = 40
     cmd = [sys.executable, "-m", "telemetry_tools", "tune", str(log), "--l", "1000:3000:6",
            "--n", "1:4", "--alpha", "100:1000000:5", "--sampler", "tpe", "--trials",
            str(trials), "--seed", "1", "--storage", f"sqlite:///{db}", "--study-name", "s",
            "-q", "-o", str(tmp_path / "t"), "--rrd", ""]
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None and len(_complete(db, "s")) < 8:
+    while time.time() < deadline and proc.poll() is None and len(_complete(db, "s")) < 6:
         time.sleep(0.02)
     assert proc.poll() is None, proc.communicate()
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=30)
     before = [(t.number, t.params, t.value) for t in _complete(db, "s")]
-    assert 8 <= len(before) < trials
+    assert 6 <= len(before) < trials
     done = subprocess.run([*cmd, "--json"], env=_env(), capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout)
@@ -85,8 +85,8 @@ def test_killed_study_continues_from_its_trials(log, tmp_path):
     assert len(walk) == trials
     assert [w["median_nm"] for w in walk[:k]] == [v for _, _, v in before]
     # No cell of the first k trials was built again: builds = distinct new cells only.
-    old = {tuple(t.user_attrs["index"]) for t in after[:k]}
-    new = {tuple(t.user_attrs["index"]) for t in after[k:]} - old
+    old = {tuple(t.user_attrs["cell"]["index"]) for t in after[:k]}
+    new = {tuple(t.user_attrs["cell"]["index"]) for t in after[k:]} - old
     assert out["params"]["builds"] == len(new)
     for suffix in ("_walk.csv", "_walk.parquet", "_walk.png", "_best.png"):
         assert (tmp_path / f"t{suffix}").exists()

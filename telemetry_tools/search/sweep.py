@@ -38,10 +38,11 @@ import numpy as np
 
 from telemetry_tools.errors import TTError
 
-# Measured by benchmarks/bench_sweep.py on the shared 2-core machine (under load): the rate at
-# which LagSums travel between two local worker processes, and single-thread accumulation speed.
-SHIP_BYTES_PER_S = 4.0e8
-ACCUMULATE_FLOPS = 1.0e10
+# Measured by benchmarks/bench_sweep.py on the shared 2-core machine (under load, load average
+# ≈ 12): lag sums of 16-84 MB moved between two local worker processes at 300-770 MB/s, and one
+# BLAS thread accumulated them at 12-26 GFLOP/s; break-even l = 4 flops / rate ≈ 270.
+SHIP_BYTES_PER_S = 3.0e8
+ACCUMULATE_FLOPS = 2.0e10
 # The ship strategy keeps every checkpoint's sums of a log in one worker until they are scored.
 SHIP_MEMORY_LIMIT = 2.0e9
 
@@ -90,6 +91,18 @@ def item_key(path: str | os.PathLike[str]) -> str:
     p = Path(path)
     h = hashlib.sha1(str(p.resolve()).encode()).hexdigest()[:8]
     return f"{p.stem}-{h}"
+
+
+def fingerprint(path: str) -> str:
+    """What identifies an input's content: a scenario's SHA-256, a log's size and mtime."""
+    p = Path(path)
+    try:
+        if p.suffix.lower() == ".toml":
+            return hashlib.sha256(p.read_bytes()).hexdigest()
+        st = p.stat()
+        return f"{st.st_size}:{st.st_mtime_ns}"
+    except OSError:
+        return "missing"
 
 
 def make_items(sources: Sequence[str], folder: Path) -> list[SweepItem]:
@@ -236,6 +249,13 @@ def ingest_task(item: dict[str, str], quiet: bool = True) -> str:
     """Simulate a scenario TOML into ``item["log"]`` (kept if already there: a resumed sweep)."""
     try:
         out = Path(item["log"])
+        if out.exists():  # simulated by an earlier run: keep it only if the TOML is the same
+            from telemetry_tools.log.reader import LogReader
+
+            text = Path(item["source"]).read_text(encoding="utf-8")
+            have = LogReader(str(out)).metadata.get("telemetry_tools", {})
+            if have.get("source_sha256") != hashlib.sha256(text.encode("utf-8")).hexdigest():
+                out.unlink()
         if not out.exists():
             from telemetry_tools.cli import main
 
@@ -390,7 +410,9 @@ class ResultsFolder:
                  items: Sequence[SweepItem], resume: bool, force: bool) -> None:
         self.path = Path(folder)
         self.spec = spec
-        meta = {"spec": spec.as_dict(), "items": [i.as_dict() for i in items]}
+        prints = {i.key: fingerprint(i.source) for i in items}
+        meta = {"spec": spec.as_dict(), "items": [i.as_dict() for i in items],
+                "fingerprints": prints}
         head = self.path / "sweep.json"
         if head.exists():
             old = json.loads(head.read_text(encoding="utf-8"))
@@ -399,6 +421,12 @@ class ResultsFolder:
                     raise TTError(f"{self.path} holds a sweep with other settings "
                                   f"({old.get('spec')}); resume with the same --l/--n/--alpha/"
                                   "--lag/--eval/--start or choose another -o")
+                for i in items:  # finished cells of an input that changed since are stale
+                    was = old.get("fingerprints", {}).get(i.key)
+                    if was is not None and was != prints[i.key] and self.done(i.key):
+                        raise TTError(f"{i.source} changed since this sweep started; remove "
+                                      f"{self.path / i.key} to recompute it, or use --force")
+                meta["fingerprints"] = {**old.get("fingerprints", {}), **prints}
             elif not force:
                 raise TTError(f"{self.path} holds a sweep already; pass --resume to continue "
                               "it or --force to start over")

@@ -30,8 +30,8 @@ from urllib.parse import urlparse
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.search.anneal import AnnealRun, Annealer, WalkStep
-from telemetry_tools.search.scorer import CachingScorer, Cell, CellScore, SearchSpace
+from telemetry_tools.search.anneal import Annealer, AnnealRun, WalkStep
+from telemetry_tools.search.scorer import CachingScorer, CellScore, SearchSpace
 
 SAMPLERS = ("tpe", "gp", "cmaes", "random", "anneal")
 
@@ -169,7 +169,7 @@ class TuneRun:
 
 
 def _trial_index(t: Any, space: SearchSpace) -> tuple[int, int, int]:
-    return tuple(int(v) for v in t.user_attrs["index"])  # type: ignore[return-value]
+    return tuple(int(v) for v in t.user_attrs["cell"]["index"])  # type: ignore[return-value]
 
 
 def _prefill(cache: CachingScorer, trials: list[Any], space: SearchSpace) -> None:
@@ -177,8 +177,9 @@ def _prefill(cache: CachingScorer, trials: list[Any], space: SearchSpace) -> Non
     for t in trials:
         cell = space.cell_at(_trial_index(t, space))
         if cell not in cache.cache:
-            cache.cache[cell] = CellScore(cell, float(t.value), float(t.user_attrs["mean_nm"]),
-                                          float(t.user_attrs["p90_nm"]))
+            a = t.user_attrs["cell"]
+            cache.cache[cell] = CellScore(cell, float(t.value), float(a["mean_nm"]),
+                                          float(a["p90_nm"]))
 
 
 def _walk(trials: list[Any], space: SearchSpace, seed: int) -> AnnealRun:
@@ -261,7 +262,7 @@ def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0
                 v, attrs = record(w.index, w.new_build)
                 study.add_trial(optuna.trial.create_trial(
                     params=_params(space, w.index), distributions=dists, value=v,
-                    user_attrs=attrs))
+                    user_attrs={"cell": attrs}))
                 bar.update()
                 if on_trial is not None:
                     on_trial(len(study.trials))
@@ -271,8 +272,8 @@ def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0
             def objective(trial: Any) -> float:
                 idx = suggest_cell(trial, space)
                 v, attrs = record(idx)
-                for k, a in attrs.items():
-                    trial.set_user_attr(k, a)
+                # One attribute: each is a separate commit (≈ 15 ms on a busy disk).
+                trial.set_user_attr("cell", attrs)
                 return v
 
             def progress(st: Any, tr: Any) -> None:
