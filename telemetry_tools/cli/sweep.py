@@ -94,7 +94,7 @@ def _client(args: argparse.Namespace) -> tuple[Any, Any]:
             raise TTError("--workers and --dashboard apply to the embedded cluster; an existing "
                           "cluster (--scheduler) has its own")
         try:
-            return Client(args.scheduler, timeout="20s"), None
+            return Client(args.scheduler, timeout="10s"), None
         except (OSError, TimeoutError, ValueError) as exc:
             raise TTError(f"cannot reach the Dask scheduler {args.scheduler}: "
                           f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}; "

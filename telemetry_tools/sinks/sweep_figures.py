@@ -20,7 +20,9 @@ def optimum_conditions_png(optima: Any, path: str | Path, force: bool = False,
 
     plt = _pyplot()
     ok = optima[optima["cells"] > 0]
-    conds = [c for c in LABELS if c in ok and np.isfinite(ok[c].to_numpy(float)).any()]
+    known = [c for c in LABELS if c in ok and np.isfinite(ok[c].to_numpy(float)).any()]
+    # Conditions that differ between logs explain something; a constant one only if none does.
+    conds = [c for c in known if len(set(ok[c].dropna())) > 1] or known
     xs = {c: ok[c].to_numpy(float) for c in conds} or {"log": np.arange(len(ok), dtype=float)}
     labels = {**LABELS, "log": "log (no conditions recorded)"}
     fig, axes = plt.subplots(2, len(xs), figsize=(4.2 * len(xs) + 1.0, 7.0), squeeze=False,
@@ -34,6 +36,10 @@ def optimum_conditions_png(optima: Any, path: str | Path, force: bool = False,
             y = ok[col].to_numpy(float)
             sc = ax.scatter(x, y, c=med, cmap="viridis", s=40, edgecolors="black",
                             linewidths=0.5)
+            if col == "n":
+                from matplotlib.ticker import MaxNLocator
+
+                ax.yaxis.set_major_locator(MaxNLocator(integer=True))
             ax.set_xlabel(labels[c])
             ax.set_ylabel(name)
             ax.grid(alpha=0.3)
