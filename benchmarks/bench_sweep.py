@@ -77,6 +77,7 @@ def warm() -> None:
 
 
 def accumulate_seconds(m: int, n: int, lag: int, frames: int) -> float:
+    import scipy.linalg  # noqa: F401
     from threadpoolctl import threadpool_limits
 
     from telemetry_tools.control.covariance import LagCovariances
@@ -126,15 +127,18 @@ def main() -> None:
     # 1. serial baseline (one process, 1 BLAS thread, as a worker runs it)
     import argparse as _ap
 
+    import scipy.linalg  # noqa: F401  (threadpoolctl limits only the BLAS already loaded)
     from threadpoolctl import threadpool_limits
 
-    t0 = time.perf_counter()
+    serial = np.inf
     with threadpool_limits(1, user_api="blas"):
-        for log in logs:
-            a = _ap.Namespace(log=log, lag=None, eval=None, start=None, channel=None,
-                              space="actuator", quiet=True)
-            run_grid(load_scorer(a, ls, ns, None, keep_series=False))
-    serial = time.perf_counter() - t0
+        for _ in range(args.repeat):  # best of, as the sweeps below
+            t0 = time.perf_counter()
+            for log in logs:
+                a = _ap.Namespace(log=log, lag=None, eval=None, start=None, channel=None,
+                                  space="actuator", quiet=True)
+                run_grid(load_scorer(a, ls, ns, None, keep_series=False))
+            serial = min(serial, time.perf_counter() - t0)
     print(f"serial baseline: {serial:.1f} s")
     sys.stdout.flush()
     rows = [("serial, 1 process", serial)]

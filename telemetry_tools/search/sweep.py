@@ -199,6 +199,9 @@ def _loaded(log: str, spec: SweepSpec) -> tuple[Any, dict[str, Any]]:
 
 
 def _blas(spec: SweepSpec) -> Any:
+    # threadpoolctl limits only the BLAS libraries already loaded: load scipy's first. (On the
+    # shared 2-core machine, 2 OpenBLAS threads under load ran a grid 6x slower than 1.)
+    import scipy.linalg  # noqa: F401
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=spec.blas_threads, user_api="blas")
@@ -285,7 +288,7 @@ def grid_task(log: str, spec: SweepSpec, ingest: str | None = None) -> str:
             scorer, cond = _loaded(log, spec)
             scorer._engine = None  # a fresh streaming pass
             res = run_grid(scorer)
-        rows = res.frame.drop(columns=[]).to_dict(orient="records")
+        rows = res.frame.to_dict(orient="records")
         return _result(rows, cond=cond, params=res.params)
     except Exception as exc:
         return _result(error=_error_text(exc))
@@ -498,10 +501,12 @@ def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str 
     futures: dict[Any, tuple[SweepItem, int | None]] = {}
     ingests: dict[str, Any] = {}
     choices: list[dict[str, Any]] = []
+    # Cell files are named by the alpha's index on the axis (one alpha, index 0, when the
+    # default alpha depends on each log's units).
     alpha_index = {} if spec.alpha is None else {float(a): k for k, a in enumerate(spec.alpha)}
-
-    def k_alpha(a: float, item_alphas: dict[float, int]) -> int:
-        return item_alphas.get(float(a), 0)
+    # Task keys name the log (readable on the dashboard) and this run (two sweeps may share a
+    # cluster).
+    run = os.urandom(4).hex()
 
     for it in items:
         done = store.done(it.key)
@@ -519,9 +524,10 @@ def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str 
         ing = None
         if it.kind == "scenario":
             ing = ingests[it.key] = client.submit(ingest_task, it.as_dict(),
-                                                  key=f"ingest-{it.key}", pure=False)
+                                                  key=f"ingest-{it.key}-{run}", pure=False)
         if split == "log" and not done:  # a partly finished log resumes by l, below
-            fut = client.submit(grid_task, it.log, spec, ing, key=f"grid-{it.key}", pure=False)
+            fut = client.submit(grid_task, it.log, spec, ing, key=f"grid-{it.key}-{run}",
+                                pure=False)
             futures[fut] = (it, None)
             choices.append({"log": it.key, "split": "log"})
             continue
@@ -532,14 +538,14 @@ def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str 
         ls = sorted(missing_by_l)
         sums = None
         if mode == "ship":
-            sums = client.submit(sums_task, it.log, spec, ls, ing, key=f"sums-{it.key}",
+            sums = client.submit(sums_task, it.log, spec, ls, ing, key=f"sums-{it.key}-{run}",
                                  pure=False)
         for i, lv in enumerate(ls):
             cells = None if len(missing_by_l[lv]) == per_l else missing_by_l[lv]
-            s_i = None if sums is None else client.submit(pick, sums, i,
-                                                          key=f"sums-{it.key}-l{lv}", pure=False)
+            s_i = None if sums is None else client.submit(
+                pick, sums, i, key=f"sums-{it.key}-l{lv}-{run}", pure=False)
             fut = client.submit(l_task, it.log, spec, lv, cells, s_i, ing,
-                                key=f"l-{it.key}-l{lv}", pure=False)
+                                key=f"l-{it.key}-l{lv}-{run}", pure=False)
             futures[fut] = (it, lv)
 
     computed = 0
@@ -557,8 +563,7 @@ def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str 
             else:
                 entry["cond"] = res["conditions"]
                 for row in res["rows"]:
-                    alphas = alpha_index or {float(row["alpha"]): 0}
-                    k = k_alpha(row["alpha"], alphas)
+                    k = alpha_index.get(float(row["alpha"]), 0)
                     store.save(it.key, row, k)
                     entry["rows"][cell_name(row["l"], row["n"], k)] = row
                     computed += 1
