@@ -10,8 +10,7 @@ The numerical core (``sources.atmosphere``, ``sources.pupil``, ``control``, ``me
 Importing this package stays light: heavy libraries are imported inside the functions that use them.
 """
 
-__version__ = "0.1.0"
-
+from telemetry_tools._version import __version__
 from telemetry_tools.errors import TTError
 
 __all__ = ["TTError", "__version__"]

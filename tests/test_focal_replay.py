@@ -71,7 +71,7 @@ def test_eof_darkens_the_dark_zone_of_the_default_scenario(short_default):
 
 def test_integrator_rejection_matches_its_transfer_function():
     from telemetry_tools.control.baselines import Hold, Integrator
-    from telemetry_tools.optics.temporal import (
+    from telemetry_tools.control.temporal import (
         hold_rejection,
         integrator_rejection,
         mean_psd,

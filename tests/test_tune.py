@@ -47,10 +47,16 @@ def _env() -> dict[str, str]:
 
 
 def _complete(db: Path, name: str) -> list:
+    if not db.exists():
+        return []
     try:
         st = optuna.load_study(study_name=name, storage=f"sqlite:///{db}")
-    except KeyError:  # not created yet
+    except KeyError:  # the study is not created yet
         return []
+    except Exception as exc:  # noqa: BLE001 - racing tt tune's first schema set-up of the file
+        if "alembic_version" in str(exc) or "locked" in str(exc):
+            return []
+        raise
     return [t for t in st.get_trials(deepcopy=False)
             if t.state == optuna.trial.TrialState.COMPLETE]
 

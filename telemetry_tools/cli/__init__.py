@@ -12,7 +12,7 @@ import importlib
 import os
 import sys
 
-from telemetry_tools import __version__
+from telemetry_tools._version import __version__
 from telemetry_tools.errors import TTError
 
 COMMANDS = ["ingest", "info", "recover", "replay", "grid", "anneal", "export", "sweep", "tune"]

@@ -85,7 +85,7 @@ def _ingest_scenario(path: Path, writer: Any, quiet: bool, out: Path,
 
     import numpy as np
 
-    from telemetry_tools import __version__
+    from telemetry_tools._version import __version__
     from telemetry_tools.log.schemas import schema_version
     from telemetry_tools.optics import pupil
     from telemetry_tools.progress import Progress

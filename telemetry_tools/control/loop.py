@@ -9,6 +9,7 @@ from typing import Protocol
 
 import numpy as np
 
+from telemetry_tools.blas import eigh_one_thread
 from telemetry_tools.control.latency import split_latency
 from telemetry_tools.errors import TTError
 
@@ -185,14 +186,6 @@ class _Lazy:
         return self.modalT.T @ self.V.T
 
 
-def _eigh_1thread(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    # Two OpenBLAS threads on a busy 2-core machine made this 40x slower (3.3 s vs 0.08 s).
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(1):
-        return np.linalg.eigh(a)
-
-
 class ClosedLoop:
     """The loop recursion as an explicit stepping object (state: the last ``d + 1`` commands).
 
@@ -237,7 +230,7 @@ class ClosedLoop:
         else:
             # A Tikhonov (or truncated-SVD) reconstructor makes R D diagonal in the eigenbasis of
             # DᵀD; anything else falls back to the general path.
-            _, V = _eigh_1thread(self.D.T @ self.D)
+            _, V = eigh_one_thread(self.D.T @ self.D)
             mu = np.einsum("ij,ij->j", V, self.M @ V)
         if V.shape != (m, m) or mu.shape != (m,):
             return None, None

@@ -46,7 +46,7 @@ def ingest_aot(path: str | os.PathLike[str], writer: Any, quiet: bool = True) ->
 
 def _ingest_streams(p: Path, aot: AOTLoop, writer: Any, quiet: bool) -> dict[str, str]:
     """Attachments, channels and frames of ``aot`` into ``writer``; the top metadata record."""
-    from telemetry_tools import __version__
+    from telemetry_tools._version import __version__
     from telemetry_tools.log.schemas import schema_version
     from telemetry_tools.progress import Progress
 
@@ -193,10 +193,3 @@ def _aot_record(aot: AOTLoop) -> dict[str, str]:
     return aot_meta
 
 
-def _subaperture_map(mask: np.ndarray, sv: int) -> np.ndarray | None:
-    mask = np.asarray(mask, bool)
-    if mask.ndim != 2 or int(mask.sum()) != sv:
-        return None
-    out = np.full(mask.shape, -1, dtype=np.int32)
-    out[mask] = np.arange(sv, dtype=np.int32)
-    return out

@@ -27,7 +27,7 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
     (``units_converted_from``, ``units_scale_to_nm``); other units (counts, adu, V, or a unit
     the file names that tt does not know) are kept and label every output.
     """
-    from telemetry_tools import __version__
+    from telemetry_tools._version import __version__
     from telemetry_tools.log.schemas import schema_version
     from telemetry_tools.quantities import check_rate_hz, parse_rate_hz, parse_units
 

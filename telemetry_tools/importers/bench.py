@@ -42,7 +42,7 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
     dict
         The ``telemetry_tools`` metadata record written (strings).
     """
-    from telemetry_tools import __version__
+    from telemetry_tools._version import __version__
     from telemetry_tools.control.latency import estimate_latency
     from telemetry_tools.control.pol import POLReconstructor
 

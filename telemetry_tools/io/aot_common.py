@@ -44,3 +44,12 @@ _ATM_SERIES = (("r0_m", "r0"), ("seeing_arcsec", "seeing"), ("tau0_s", "tau0"),
 _ATM_LAYERS = (("layer_weights", "layers_relative_weight"), ("layer_heights_m", "layers_height"),
                ("L0_m", "layers_l0"), ("wind_speed_ms", "layers_wind_speed"),
                ("wind_direction_deg", "layers_wind_direction"))
+
+
+def _subaperture_map(mask: np.ndarray, sv: int) -> np.ndarray | None:
+    mask = np.asarray(mask, bool)
+    if mask.ndim != 2 or int(mask.sum()) != sv:
+        return None
+    out = np.full(mask.shape, -1, dtype=np.int32)
+    out[mask] = np.arange(sv, dtype=np.int32)
+    return out

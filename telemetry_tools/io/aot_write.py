@@ -11,8 +11,14 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.importers.aot import _subaperture_map
-from telemetry_tools.io.aot_common import _ATM_LAYERS, _ATM_SERIES, COMMANDS, SLOPES, ns_to_seconds
+from telemetry_tools.io.aot_common import (
+    _ATM_LAYERS,
+    _ATM_SERIES,
+    COMMANDS,
+    SLOPES,
+    _subaperture_map,
+    ns_to_seconds,
+)
 from telemetry_tools.io.aot_read import _one_line, _shape
 
 
@@ -30,7 +36,7 @@ def system_from_log(reader: Any, quiet: bool = True) -> tuple[Any, dict[str, Any
 
     import aotpy
 
-    from telemetry_tools import __version__
+    from telemetry_tools._version import __version__
     from telemetry_tools.progress import Progress
 
     name = Path(reader.path).name

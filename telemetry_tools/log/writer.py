@@ -31,7 +31,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from telemetry_tools import __version__
+from telemetry_tools._version import __version__
 from telemetry_tools.errors import TTError
 from telemetry_tools.log import schemas as sch
 

@@ -101,10 +101,10 @@ def tikhonov_control_matrix(interaction_matrix: np.ndarray, regularisation: floa
 
     ``R D = V diag(μ) Vᵀ`` with ``μ = σ²/(σ² + λ)``: the modes the loop runs in.
     """
-    from telemetry_tools.control.loop import _eigh_1thread
+    from telemetry_tools.blas import eigh_one_thread
 
     D = np.asarray(interaction_matrix, dtype=np.float64)
-    w, V = _eigh_1thread(D.T @ D)
+    w, V = eigh_one_thread(D.T @ D)
     w = np.clip(w, 0.0, None)
     lam = float(regularisation) * float(w.max())
     if lam <= 0 and w.min() <= 0:

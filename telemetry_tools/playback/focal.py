@@ -169,8 +169,8 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
     """
     import time
 
+    from telemetry_tools.control.temporal import mean_psd, mode_variance, rejection
     from telemetry_tools.optics.focal import FocalPlane, contrast_curve
-    from telemetry_tools.optics.temporal import mean_psd, mode_variance, rejection
     from telemetry_tools.progress import Progress
 
     t0 = time.perf_counter()

@@ -103,7 +103,7 @@ def contrast_png(res: Any, path: str | Path, force: bool = False, dpi: int = DPI
 
 def psd_png(res: Any, path: str | Path, force: bool = False, dpi: int = DPI) -> Path:
     """Residual PSDs against the open-loop input, and the rejection transfer function."""
-    from telemetry_tools.optics.temporal import hold_rejection, integrator_rejection
+    from telemetry_tools.control.temporal import hold_rejection, integrator_rejection
 
     plt = _pyplot()
     f = res.focal
