@@ -136,7 +136,7 @@ def main() -> None:
         from telemetry_tools.playback.telemetry import default_alpha, load
         from telemetry_tools.search.scorers import EOFScorer
 
-        tel = load(LogReader(log), quiet=True)
+        tel = load(LogReader(log))
         sc = EOFScorer(tel.X, space, lag=int(params.get("lag", 2)),
                        eval_frames=int(params.get("eval")) if params.get("eval") else None,
                        keep_series=False)

@@ -152,7 +152,7 @@ def main() -> None:
     tmp = tempfile.TemporaryDirectory(prefix="bench_grid_")
     log = Path(args.log) if args.log else make_default_log(Path(tmp.name))
     t0 = time.perf_counter()
-    tel = load(LogReader(log), quiet=True)
+    tel = load(LogReader(log))
     X = tel.X
     T, m = X.shape
     lag = int(float(tel.metadata.get("telemetry_tools", {}).get("lag_frames", 2)))
@@ -161,7 +161,7 @@ def main() -> None:
           f"{time.perf_counter() - t0:.1f} s; lag {lag}, alpha {alpha:.1f} nm²")
 
     space = SearchSpace(L_VALUES, N_VALUES, (alpha,))
-    sc = EOFScorer(X, space, lag=lag, keep_series=False, quiet=True)
+    sc = EOFScorer(X, space, lag=lag, keep_series=False)
     start, E = sc.split.start, sc.split.eval
     print(f"grid {len(L_VALUES)} l × {len(N_VALUES)} n = {space.size} cells; start {start}, "
           f"{E} evaluation frames per cell\n")

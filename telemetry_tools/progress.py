@@ -1,60 +1,151 @@
-"""A dependency-free progress bar on stderr (quiet when asked, or when stderr is not a terminal)."""
+"""Progress reporting: the core takes an optional callback; the bar (tqdm) lives at the edge.
+
+A core function that does long work takes ``progress=None`` and reports through :func:`track`:
+
+* ``None``: nothing is reported (the default; the core never draws);
+* a callable ``f(k)``: called with each increment of work done (the increments add up to the
+  total work: frames, cells, runs...);
+* a :class:`Reporter` (``start(total, label, unit)``, ``update(k)``, ``close()``): told the total
+  and label first, e.g. :class:`Bar`, the command line's tqdm bar on stderr.
+
+``import telemetry_tools.progress`` does not import tqdm; :class:`Bar` imports it when it starts.
+"""
 
 from __future__ import annotations
 
+import os
 import sys
-import time
-from typing import TextIO
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any, Protocol, TextIO, runtime_checkable
 
 
-class Progress:
-    """Progress over a known total, drawn on one stderr line at most ~10 times a second.
+@runtime_checkable
+class Reporter(Protocol):
+    """Something that shows progress over a known total (the command line's bar)."""
 
-    Parameters
-    ----------
-    total : int
-        Units of work expected (frames, cells, steps).
-    label : str
-        Short text before the bar.
-    quiet : bool
-        Draw nothing.
-    stream : file, optional
-        Where to draw; defaults to ``sys.stderr``.
+    def start(self, total: int, label: str, unit: str) -> None: ...
+
+    def update(self, k: int) -> None: ...
+
+    def close(self) -> None: ...
+
+
+#: What a core function's ``progress`` argument may be.
+ProgressArg = Reporter | Callable[[int], None] | None
+
+
+class _Step:
+    """What :func:`track` yields: ``update(k)`` reports ``k`` more units of work."""
+
+    __slots__ = ("_f",)
+
+    def __init__(self, update: Callable[[int], None]) -> None:
+        self._f = update
+
+    def update(self, k: int = 1) -> None:
+        self._f(int(k))
+
+
+def _ignore(k: int) -> None:
+    pass
+
+
+@contextmanager
+def track(progress: ProgressArg, total: int, label: str = "",
+          unit: str = "frames") -> Iterator[_Step]:
+    """Report work on ``progress`` (see the module docstring) for the ``with`` block."""
+    if progress is None:
+        yield _Step(_ignore)
+        return
+    start = getattr(progress, "start", None)
+    if start is None:
+        if not callable(progress):
+            raise TypeError(f"progress must be None, a callable f(k) or a Reporter, got "
+                            f"{type(progress).__name__}")
+        yield _Step(progress)
+        return
+    start(max(int(total), 0), label, unit)
+    try:
+        yield _Step(progress.update)
+    finally:
+        progress.close()
+
+
+def updater(progress: ProgressArg) -> Callable[[int], None]:
+    """``f(k)`` reporting ``k`` more units on a started ``progress`` (the caller owns start/close)."""
+    if progress is None:
+        return _ignore
+    update = getattr(progress, "update", None)
+    return update if update is not None else progress  # type: ignore[return-value]
+
+
+def _forced() -> bool | None:
+    """``TT_PROGRESS=1`` draws the bar even when stderr is not a terminal; ``0`` never draws."""
+    value = os.environ.get("TT_PROGRESS", "").strip().lower()
+    if value in ("1", "true", "yes", "always", "on"):
+        return True
+    if value in ("0", "false", "no", "never", "off"):
+        return False
+    return None
+
+
+class Bar:
+    """The command line's progress bar: tqdm on stderr, one bar per :meth:`start`.
+
+    Draws nothing with ``quiet`` (``--quiet``), nor when the stream is not a terminal unless
+    forced (``force=True`` or ``TT_PROGRESS=1`` in the environment).
+    """
+
+    def __init__(self, quiet: bool = False, force: bool | None = None,
+                 stream: TextIO | None = None) -> None:
+        self.quiet = quiet
+        self.force = _forced() if force is None else force
+        self.stream = stream
+        self._bar: Any = None
+
+    @property
+    def enabled(self) -> bool:
+        """Whether a bar is drawn (decided now: the stream may change under tests)."""
+        if self.quiet or self.force is False:
+            return False
+        if self.force:
+            return True
+        stream = self.stream if self.stream is not None else sys.stderr
+        isatty = getattr(stream, "isatty", None)
+        return bool(isatty and isatty())
+
+    def start(self, total: int, label: str, unit: str) -> None:
+        self.close()
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=total, desc=label, unit=unit, unit_scale=False,
+                         file=self.stream if self.stream is not None else sys.stderr,
+                         mininterval=0.1, dynamic_ncols=True, leave=True)
+
+    def update(self, k: int = 1) -> None:
+        if self._bar is not None:
+            self._bar.update(int(k))
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+class Progress(Bar):
+    """A :class:`Bar` started at once, for work the command line does itself.
+
+    ``with Progress(total, label, quiet=args.quiet) as bar: bar.update(k)``.
     """
 
     def __init__(self, total: int, label: str = "", quiet: bool = False,
-                 stream: TextIO | None = None, unit: str = "frames") -> None:
-        self.total = max(int(total), 1)
-        self.label = label
-        self.unit = unit
-        self.stream = stream if stream is not None else sys.stderr
-        self.quiet = quiet
-        self.done = 0
-        self._t0 = time.perf_counter()
-        self._last = 0.0
-
-    def update(self, k: int = 1) -> None:
-        """Advance by ``k`` units and redraw if enough time has passed."""
-        self.done += int(k)
-        now = time.perf_counter()
-        if not self.quiet and (now - self._last > 0.1 or self.done >= self.total):
-            self._last = now
-            self._draw(now)
-
-    def _draw(self, now: float) -> None:
-        frac = min(self.done / self.total, 1.0)
-        width = 30
-        bar = "#" * int(frac * width) + "-" * (width - int(frac * width))
-        rate = self.done / max(now - self._t0, 1e-9)
-        self.stream.write(f"\r{self.label} [{bar}] {frac:6.1%} {self.done}/{self.total} "
-                          f"{self.unit} ({rate:,.0f}/s)")
-        self.stream.flush()
-
-    def close(self) -> None:
-        """Finish the line."""
-        if not self.quiet and self._last:
-            self.stream.write("\n")
-            self.stream.flush()
+                 stream: TextIO | None = None, unit: str = "frames",
+                 force: bool | None = None) -> None:
+        super().__init__(quiet=quiet, force=force, stream=stream)
+        self.start(max(int(total), 0), label, unit)
 
     def __enter__(self) -> Progress:
         return self

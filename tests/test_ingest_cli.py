@@ -330,7 +330,7 @@ def test_subprocess_exit_codes_and_no_traceback(bad_dir, tmp_path):
 
 # -- --json ----------------------------------------------------------------------------------------
 
-def test_json_is_one_object_for_ingest_info_and_recover(tmp_path, capsys):
+def test_json_is_one_object_for_ingest_info_and_recover(tmp_path, capsys, monkeypatch):
     toml = tmp_path / "s.toml"
     toml.write_text(small_toml(frames=2500, n_pix=12))
     log = tmp_path / "s.mcap"
@@ -380,10 +380,14 @@ def test_json_is_one_object_for_ingest_info_and_recover(tmp_path, capsys):
     code, out, err = tt(capsys, "ingest", toml, "-o", tmp_path / "t.mcap", "-q")
     assert code == 0 and out.startswith(f"wrote {tmp_path / 't.mcap'}: 2,500 frames of /wfs/phase")
     assert out.count("\n") == 1 and err == ""
-    # without --quiet the work shows a progress bar on stderr, never on stdout
+    # without --quiet the work shows a progress bar on stderr, never on stdout: on a terminal,
+    # or when forced with TT_PROGRESS=1 (stderr is captured here, not a terminal)
+    code, out, err = tt(capsys, "ingest", toml, "-o", tmp_path / "t.mcap", "--force", "--json")
+    assert code == 0 and json.loads(out)["frames"] == {"/wfs/phase": 2500} and err == ""
+    monkeypatch.setenv("TT_PROGRESS", "1")
     code, out, err = tt(capsys, "ingest", toml, "-o", tmp_path / "t.mcap", "--force", "--json")
     assert code == 0 and json.loads(out)["frames"] == {"/wfs/phase": 2500}
-    assert "simulate s.toml" in err and "100.0%" in err
+    assert "simulate s.toml" in err and "100%" in err and "2500/2500" in err
     code, out, err = tt(capsys, "info", log, "--json")
     assert code == 0 and json.loads(out)["frames"] == 2500 and "verify" in err
 

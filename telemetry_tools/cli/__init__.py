@@ -11,6 +11,7 @@ import contextlib
 import importlib
 import os
 import sys
+from typing import Any
 
 from telemetry_tools import __version__
 from telemetry_tools.errors import TTError
@@ -46,6 +47,14 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.default is None or action.default is False or "default" in text:
             return text
         return super()._get_help_string(action)
+
+
+def progress_bar(args: argparse.Namespace) -> Any:
+    """The progress bar of a command (tqdm on stderr; nothing with --quiet or off a terminal,
+    unless TT_PROGRESS=1), to pass as ``progress=`` to the library."""
+    from telemetry_tools.progress import Bar
+
+    return Bar(quiet=bool(getattr(args, "quiet", False)))
 
 
 def add_common(p: argparse.ArgumentParser, json_flag: bool = True, force: bool = False) -> None:

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 from telemetry_tools.cli.grid import add_search_data_options
 
 
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     cache = CachingScorer(scorer)
     multi = anneal_runs(cache, runs=args.runs, steps=args.steps, temp=args.temp,
                         step_size=args.step_size, seed=args.seed, start=start,
-                        quiet=args.quiet)
+                        progress=progress_bar(args))
     first = multi.runs[0]
     params = {**scorer.describe(), "steps": args.steps, "temp": args.temp,
               "step_size": args.step_size, "seed": args.seed, "runs": args.runs,

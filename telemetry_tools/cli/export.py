@@ -6,7 +6,7 @@ import argparse
 import json
 import time
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from telemetry_tools.io.aot_write import export_aot
 
     t0 = time.perf_counter()
-    report = export_aot(args.log, args.output, force=args.force, quiet=args.quiet)
+    report = export_aot(args.log, args.output, force=args.force, progress=progress_bar(args))
     report["seconds"] = round(time.perf_counter() - t0, 3)
     if args.json:
         print(json.dumps(report))

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
@@ -68,7 +68,7 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
     space = SearchSpace(ls, ns, alphas or resolve_alpha(None, units))
     # Check the fit on the frame count before reading any frame.
     sp = grid_split(int(reader.channels[ch].count), space, lag, args.eval, args.start)
-    tel = load(reader, ch, stop=sp.last_frame(max(space.l)), quiet=args.quiet,
+    tel = load(reader, ch, stop=sp.last_frame(max(space.l)), progress=progress_bar(args),
                space=getattr(args, "space", "actuator"))
     first = sp.start - max(space.n) + 1
     runs = contiguous_runs(tel.frames[first:])
@@ -87,7 +87,7 @@ def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ..
         rms_fn, minfo = frame_metric(tel, metric, focal_config(args))
         info.update(minfo)
     return EOFScorer(tel.X, space, lag=lag, eval_frames=sp.eval, start=sp.start,
-                     keep_series=keep_series, quiet=args.quiet, info=info, rms_fn=rms_fn)
+                     keep_series=keep_series, progress=progress_bar(args), info=info, rms_fn=rms_fn)
 
 
 def resolve_alpha(text: str | None, units: str = "nm") -> tuple[float, ...]:
@@ -192,7 +192,11 @@ def run(args: argparse.Namespace) -> int:
     if args.metric != "rms":
         return run_metric(args, ls, ns, alphas, outs)
     scorer = load_scorer(args, ls, ns, alphas, keep_series=not args.no_series and "rrd" in outs)
-    result = run_grid(scorer, quiet=args.quiet)
+    if not args.quiet:
+        sp = scorer.space
+        print(f"grid: {len(sp.l)} l × {len(sp.n)} n × {len(sp.alpha)} alpha = {sp.size} cells",
+              file=sys.stderr)
+    result = run_grid(scorer)
     write_grid_outputs(result, outs, args.force, series=not args.no_series)
     if args.json:
         out = {"params": result.params, "optimum": result.optimum,
@@ -252,7 +256,7 @@ def run_metric(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ...
     from telemetry_tools.sinks.tables import jsonable
 
     scorer = load_scorer(args, ls, ns, alphas, keep_series=False, metric=args.metric)
-    mg = metric_grid(run_grid(scorer, quiet=args.quiet), scorer, args.metric)
+    mg = metric_grid(run_grid(scorer), scorer, args.metric)
     if "csv" in outs:
         from telemetry_tools.sinks.tables import write_csv
 

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -162,14 +162,15 @@ def run(args: argparse.Namespace) -> int:
             if stype == "bench":
                 from telemetry_tools.importers import bench
 
-                # a bool asks the source for its own bar (quiet when True)
-                meta = bench.ingest_bench(source, writer, bool(args.quiet))
+                meta = bench.ingest_bench(source, writer, progress_bar(args))
             else:
                 meta = _ingest_scenario(source, writer, args.quiet, out, args.compression)
         elif kind == "aot":
             from telemetry_tools.importers.aot import ingest_aot
 
-            meta = ingest_aot(source, writer, bool(args.quiet))
+            note = None if args.quiet else (
+                lambda line: print(f"tt ingest: note: {line}", file=sys.stderr))
+            meta = ingest_aot(source, writer, progress_bar(args), note=note)
         else:
             from telemetry_tools.importers.arrays import ingest_array
             from telemetry_tools.io.arrays import open_array

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -32,16 +32,14 @@ def run(args: argparse.Namespace) -> int:
     from telemetry_tools.errors import TTError
     from telemetry_tools.fileio import atomic_output, check_output
     from telemetry_tools.log.recover import recover
-    from telemetry_tools.progress import Progress
 
     src = Path(args.log)
     if not src.is_file():
         raise TTError(f"{src} does not exist" if not src.exists() else f"{src} is not a file")
     out = Path(args.output) if args.output else src.with_name(src.stem + ".recovered.mcap")
     check_output(out, args.force, inputs=(src,))
-    with Progress(src.stat().st_size, f"recover {src.name}", quiet=args.quiet,
-                  unit="bytes") as bar, atomic_output(out, args.force) as fh:
-        report = recover(src, fh, compression=args.compression, progress=bar)
+    with atomic_output(out, args.force) as fh:
+        report = recover(src, fh, compression=args.compression, progress=progress_bar(args))
     if args.json:
         d = report.to_dict()
         d["output"] = str(out)

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     lag = args.lag
     if lag is None:
         lag = log_lag(reader.metadata)
-    tel = load(reader, args.channel, quiet=args.quiet, space=args.space)
+    tel = load(reader, args.channel, progress=progress_bar(args), space=args.space)
     bench_log = reader.metadata.get("telemetry_tools", {}).get("source") == "bench"
     if args.closed_loop == "on" and not bench_log:
         raise TTError(f"--closed-loop on needs a bench log (tt ingest of a type = \"bench\" "
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
                  lag=lag, start=args.start, eval=args.eval, target=args.target,
                  baselines=tuple(args.baseline or ("no_prediction", "integrator")),
                  gain=args.gain, leak=args.leak, gain_scan=args.gain_scan,
-                 map_every=args.map_every, quiet=args.quiet, focal=focal)
+                 map_every=args.map_every, progress=progress_bar(args), focal=focal)
     if args.rrd:
         from telemetry_tools.sinks.rerun import rrd_recording
         from telemetry_tools.sinks.rerun_replay import log_replay, replay_blueprint
@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
 
         check = closed_loop_check_for_log(
             reader.metadata, l=args.l, n=args.n, alpha=float(res.eof_info["alpha_abs"]),
-            lag=lag, eval_frames=args.closed_loop_eval, quiet=args.quiet)
+            lag=lag, eval_frames=args.closed_loop_eval, progress=progress_bar(args))
     from telemetry_tools.playback.focal import format_focal, scores
 
     out = res.to_json()

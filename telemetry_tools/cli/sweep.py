@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -131,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         res = run_sweep(args.sources, spec, client, folder, split=args.split,
                         covariances=args.covariances, resume=args.resume, force=args.force,
-                        quiet=args.quiet)
+                        progress=progress_bar(args))
     finally:
         client.close()
         if cluster is not None:

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 from telemetry_tools.cli.grid import add_search_data_options
 
 
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     name = args.study_name or default_study_name(args.grid or args.log, args.sampler, args.seed)
     describe = scorer.describe()
     res = run_tune(scorer, args.sampler, args.trials, args.seed, storage, name, describe,
-                   args.temp, args.step_size, quiet=args.quiet)
+                   args.temp, args.step_size, progress=progress_bar(args))
     params = {**describe, **res.params, "grid_table": args.grid}
     _write(outs, args, res, scorer, known, params)
     run_ = res.run

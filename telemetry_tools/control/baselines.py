@@ -46,7 +46,7 @@ import numpy as np
 
 from telemetry_tools.control.metrics import rms_lastaxis
 from telemetry_tools.errors import TTError
-from telemetry_tools.progress import Progress
+from telemetry_tools.progress import ProgressArg, track
 
 # Size of one block of residuals kept while scanning gains (bytes of the (B, G, m) buffer).
 _SCAN_BLOCK_BYTES = 16 * 2**20
@@ -121,7 +121,7 @@ class Hold:
 def _closed_loop(X: np.ndarray, start: int, keep: int, stop: int, gains: np.ndarray,
                  leak: float, lag: int, block: np.ndarray,
                  on_block: Callable[[np.ndarray], None] | None = None,
-                 progress: Progress | None = None) -> None:
+                 progress: Any = None) -> None:
     """Run the integrator loop over frames ``[start, stop)`` for every gain at once.
 
     The residuals of frames ``[keep, stop)`` are written, in order, into ``block (B, G, m)``;
@@ -215,7 +215,7 @@ def loop_runs(frames: np.ndarray | None, T: int) -> list[tuple[int, int]]:
 def _run_loop(X: np.ndarray, runs: list[tuple[int, int]], start: int, t0: int, t1: int,
               gains: np.ndarray, leak: float, lag: int, block: np.ndarray,
               on_block: Callable[[np.ndarray], None] | None = None,
-              progress: Progress | None = None) -> None:
+              progress: Any = None) -> None:
     """:func:`_closed_loop` over target frames ``[t0 + lag, t1 + lag)``, closed again (flat
     mirror) at the first frame of each run; residual rows land in order in ``block`` (with
     ``on_block``) or, without it, at their own rows of ``block``."""
@@ -329,7 +329,7 @@ class GainScan(NamedTuple):
 
 def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
               leak: float = 0.0, lag: int = 2, warmup: int | None = None,
-              remove_piston: bool = True, quiet: bool = True,
+              remove_piston: bool = True, progress: ProgressArg = None,
               rms_fn: Any = None, frames: np.ndarray | None = None) -> GainScan:
     """Find the integrator gain with the smallest median residual RMS (like cacao's mscangain).
 
@@ -349,8 +349,8 @@ def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
         As for :class:`Integrator`.
     remove_piston : bool
         Remove each frame's mean before the RMS.
-    quiet : bool
-        No progress bar.
+    progress : callable or Reporter, optional
+        Told the work done (see :mod:`telemetry_tools.progress`).
     rms_fn : callable, optional
         Per-frame score of residual rows ``(k, m) -> (k,)`` instead of the RMS over the points
         (DM vectors: nm on the pupil through the influence functions, as replay scores them).
@@ -384,7 +384,7 @@ def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
 
     runs = loop_runs(frames, X.shape[0])
     with np.errstate(over="ignore", invalid="ignore"), \
-            Progress(n, "gain scan", quiet=quiet) as prog:
+            track(progress, n, "gain scan") as prog:
         _run_loop(X, runs, start, t0, t1, g, leak, lag, block, on_block, prog)
     scores[~np.isfinite(scores)] = np.inf
     if frames is None:

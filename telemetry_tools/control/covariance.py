@@ -59,6 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.progress import ProgressArg
 
 TARGETS = ("state", "increment")
 
@@ -420,9 +421,9 @@ class GridCovariance:
         self.chunk = chunk
         self._sums: dict[int, LagSums] = {}
 
-    def fit(self, frames: np.ndarray, quiet: bool = True) -> GridCovariance:
+    def fit(self, frames: np.ndarray, progress: ProgressArg = None) -> GridCovariance:
         """Accumulate every checkpoint in one pass over ``frames (T, m)`` (absolute indexing)."""
-        from telemetry_tools.progress import Progress
+        from telemetry_tools.progress import track
 
         x = np.asarray(frames)
         if x.ndim != 2 or x.shape[1] == 0:
@@ -435,7 +436,7 @@ class GridCovariance:
                           f"{max(x.shape[0] - self.start - self.lag, 0)}")
         acc = LagCovariances(x.shape[1], self.n_max, self.lag, self.checkpoints, self.chunk)
         step = max(self.chunk, 1)
-        with Progress(b - a, "lag covariances", quiet=quiet) as bar:
+        with track(progress, b - a, "lag covariances") as bar:
             for s in range(a, b, step):
                 e = min(s + step, b)
                 for snap in acc.update(x[s:e]):

@@ -41,7 +41,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.progress import Progress
+from telemetry_tools.progress import ProgressArg, track
 
 
 def _window_sums(X: np.ndarray, s0: int, s1: int, n: int, lag: int):
@@ -154,7 +154,7 @@ class RollingEOF:
         return solve_ridge(eq.gram, eq.cross, alpha, overwrite=True).filter
 
     def segments(self, X: np.ndarray, t0: int, t1: int,
-                 quiet: bool = True) -> Iterator[tuple[int, int, np.ndarray]]:
+                 progress: ProgressArg = None) -> Iterator[tuple[int, int, np.ndarray]]:
         """Yield ``(a, b, F)``: filter ``F (m, m·n)`` serves prediction times ``[a, b)``.
 
         Lazy: one filter in memory at a time (plus the previous one when blending).
@@ -169,7 +169,7 @@ class RollingEOF:
         F = None
         sums = None
         starts = list(range(t0, t1, every))
-        with Progress(len(starts), "rolling EOF", quiet=quiet, unit="retrains") as bar:
+        with track(progress, len(starts), "rolling EOF", "retrains") as bar:
             for p in starts:
                 if not use_inc:
                     F_new = self._fit_window(x, p, n, lag, l)
@@ -201,22 +201,22 @@ class RollingEOF:
         for j in range(n):
             out += x[a - j:b - j].astype(np.float64, copy=False) @ F[:, j * m:(j + 1) * m].T
 
-    def predict(self, X: np.ndarray, t0: int, t1: int, quiet: bool = True) -> np.ndarray:
+    def predict(self, X: np.ndarray, t0: int, t1: int, progress: ProgressArg = None) -> np.ndarray:
         """Predictions made at ``t ∈ [t0, t1)`` for frames ``t + lag``, ``(t1 − t0, m)`` float64."""
         n = int(self.n)
         x = np.asarray(X)
         out = None
-        for a, b, F in self.segments(x, t0, t1, quiet):
+        for a, b, F in self.segments(x, t0, t1, progress):
             if out is None:
                 out = np.empty((int(t1) - int(t0), x.shape[1]))
             self._apply(x, a, b, F, n, out[a - t0:b - t0])
         assert out is not None
         return out
 
-    def residuals(self, X: np.ndarray, t0: int, t1: int, quiet: bool = True) -> np.ndarray:
+    def residuals(self, X: np.ndarray, t0: int, t1: int, progress: ProgressArg = None) -> np.ndarray:
         """Residuals ``x_{t+lag} − F h_t`` at target frames ``t + lag``, ``t ∈ [t0, t1)``."""
         x = np.asarray(X)
-        pred = self.predict(x, t0, t1, quiet)
+        pred = self.predict(x, t0, t1, progress)
         lag = int(self.lag)
         np.subtract(x[int(t0) + lag:int(t1) + lag], pred, out=pred)
         return pred

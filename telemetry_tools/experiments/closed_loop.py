@@ -18,6 +18,7 @@ from telemetry_tools.control.loop import (
     PredictiveController,
 )
 from telemetry_tools.errors import TTError
+from telemetry_tools.progress import ProgressArg
 from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
 from telemetry_tools.sim.bench import Bench
 
@@ -25,14 +26,14 @@ from telemetry_tools.sim.bench import Bench
 def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[str], *,
                                    l: int = 60_000, n: int = 5, alpha: float = 1.0,  # noqa: E741
                                    lag: int | None = None, eval_frames: int = 10_000,
-                                   mix: float = 1.0, quiet: bool = True) -> ClosedLoopCheck:
+                                   mix: float = 1.0, progress: ProgressArg = None) -> ClosedLoopCheck:
     """Run :func:`experiments.closed_loop.closed_loop_check` on a fresh bench of this scenario."""
 
     sc = scenario if isinstance(scenario, BenchScenario) else load_bench_scenario(scenario)
     bench = Bench(sc)
     return closed_loop_check(bench, bench.metric().rms_nm, l=l, n=n, alpha=alpha, lag=lag,
                              eval_frames=eval_frames, gain=sc.gain, leak=sc.leak, mix=mix,
-                             quiet=quiet)
+                             progress=progress)
 
 
 def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], **kwargs: Any
@@ -113,7 +114,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                       l: int = 60_000, n: int = 5, alpha: float = 1.0, lag: int | None = None,  # noqa: E741
                       eval_frames: int = 10_000, gain: float = 0.2, leak: float = 0.0,
                       latency: float | None = None, mix: float = 1.0, block: int = 4096,
-                      quiet: bool = True) -> ClosedLoopCheck:
+                      progress: ProgressArg = None) -> ClosedLoopCheck:
     """Train EOF on POL from an integrator run, close the loop with it, compare with the replay.
 
     Timeline (frames of the plant): the integrator runs frames ``[0, T0)`` with
@@ -143,7 +144,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     from telemetry_tools.control.eof import EOF
     from telemetry_tools.control.latency import estimate_latency
     from telemetry_tools.control.pol import reconstruct
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     loop = plant.loop
     if lag is None:
@@ -173,7 +174,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         blk = p.loop.run_disturbance(x, noise, ctl)
         return x, blk
 
-    with Progress(T0 + 2 * E, "closed-loop check", quiet=quiet) as prog:
+    with track(progress, T0 + 2 * E, "closed-loop check") as prog:
         t = 0
         while t < T0:
             k = min(block, T0 - t)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -14,15 +14,19 @@ from telemetry_tools.errors import TTError
 from telemetry_tools.io.aot_common import COMMANDS, SLOPES
 from telemetry_tools.io.aot_read import _BLOCK, AOTLoop, _one_line, read_aot
 from telemetry_tools.io.arrays import file_sha256
+from telemetry_tools.progress import ProgressArg
 
 
-def ingest_aot(path: str | os.PathLike[str], writer: Any, quiet: bool = True) -> dict[str, str]:
+def ingest_aot(path: str | os.PathLike[str], writer: Any, progress: ProgressArg = None,
+               note: Callable[[str], None] | None = None) -> dict[str, str]:
     """Write one AOT control loop into an open ``LogWriter``; returns the metadata written.
 
     Channels ``/wfs/slopes`` and ``/dm/commands`` (``tt.FrameVector``), the matrices and masks
     as attachments, and metadata records ``telemetry_tools``, ``aot`` and (when the file has
     them) ``atmosphere``. Dropped frames (gaps in the frame numbers, or in the time stamps when
-    there are no frame numbers) stay gaps in the log, which ``tt info`` lists.
+    there are no frame numbers) stay gaps in the log, which ``tt info`` lists. ``progress``
+    is told the frames done (:mod:`telemetry_tools.progress`); ``note`` receives a one-line
+    summary of what the reader assumed about the file, when it assumed anything.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -31,24 +35,24 @@ def ingest_aot(path: str | os.PathLike[str], writer: Any, quiet: bool = True) ->
         # hashlib releases the GIL: the file is hashed while aotpy reads it and the log is written
         sha = pool.submit(file_sha256, p)
         aot = read_aot(p)
-        meta = _ingest_streams(p, aot, writer, quiet)
+        meta = _ingest_streams(p, aot, writer, progress)
         meta["source_sha256"] = sha.result()
     writer.add_metadata("telemetry_tools", meta)
     writer.add_metadata("aot", _aot_record(aot))
     if aot.atmosphere:
         writer.add_metadata("atmosphere", aot.atmosphere)
-    if aot.notes and not quiet:
+    if aot.notes and note is not None:
         more = f" (+{len(aot.notes) - 1} more, see the log's aot metadata)" \
             if len(aot.notes) > 1 else ""
-        print(f"tt ingest: note: {p.name}: {aot.notes[0]}{more}", file=sys.stderr)
+        note(f"{p.name}: {aot.notes[0]}{more}")
     return meta
 
 
-def _ingest_streams(p: Path, aot: AOTLoop, writer: Any, quiet: bool) -> dict[str, str]:
+def _ingest_streams(p: Path, aot: AOTLoop, writer: Any, progress: ProgressArg) -> dict[str, str]:
     """Attachments, channels and frames of ``aot`` into ``writer``; the top metadata record."""
     from telemetry_tools import __version__
     from telemetry_tools.log.schemas import schema_version
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     rate = aot.rate_hz
     meta = {
@@ -78,7 +82,7 @@ def _ingest_streams(p: Path, aot: AOTLoop, writer: Any, quiet: bool) -> dict[str
                               frames_expected=int(aot.commands.shape[0]))
     dt = 1e9 / rate
     total = aot.slopes.shape[0] + aot.commands.shape[0]
-    with Progress(total, f"import {p.name}", quiet=quiet) as bar:
+    with track(progress, total, f"import {p.name}") as bar:
         for topic, data, frames, times in (
                 (SLOPES, aot.slopes, aot.slope_frames, aot.slope_times_ns),
                 (COMMANDS, aot.commands, aot.command_frames, aot.command_times_ns)):
@@ -88,13 +92,13 @@ def _ingest_streams(p: Path, aot: AOTLoop, writer: Any, quiet: bool) -> dict[str
                 j = min(i + _BLOCK, data.shape[0])
                 writer.write(topic, frames[i:j], times[i:j], data[i:j])
                 bar.update(j - i)
-    pol = _write_pol(aot, writer, quiet)
+    pol = _write_pol(aot, writer, progress)
     if pol is not None:
         meta["pol_latency_frames"] = pol["latency_frames"]
     return meta
 
 
-def _write_pol(aot: AOTLoop, writer: Any, quiet: bool) -> dict[str, str] | None:
+def _write_pol(aot: AOTLoop, writer: Any, progress: ProgressArg) -> dict[str, str] | None:
     """``/pol/commands`` (what ``tt replay`` trains on) when the file has what POL needs.
 
     POL(t) = R s(t) + the command on the mirror during exposure t (possibly fractional latency),
@@ -105,7 +109,7 @@ def _write_pol(aot: AOTLoop, writer: Any, quiet: bool) -> dict[str, str] | None:
     """
     from telemetry_tools.control.latency import estimate_latency
     from telemetry_tools.control.pol import POLReconstructor
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     R = aot.arrays.get("control_matrix.npy")
     why = None
@@ -158,7 +162,7 @@ def _write_pol(aot: AOTLoop, writer: Any, quiet: bool) -> dict[str, str] | None:
     writer.add_vector_channel("/pol/commands", aot.n_actuators, units=aot.command_units,
                               frames_expected=T)
     done = 0
-    with Progress(T, "pseudo-open loop", quiet=quiet) as bar:
+    with track(progress, T, "pseudo-open loop") as bar:
         for i in range(0, T, 8192):
             j = min(i + 8192, T)
             pf, P = rec.step(frames[i:j], aot.slopes[i:j], aot.commands[i:j])

@@ -9,11 +9,12 @@ import numpy as np
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.io.arrays import _to_nm, file_sha256, load_mask, open_array
+from telemetry_tools.progress import ProgressArg, updater
 
 
 def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | None,
                  units: str | None = None, mask: str | os.PathLike[str] | np.ndarray | None = None,
-                 topic: str | None = None, progress: Any = None, block: int = 4096,
+                 topic: str | None = None, progress: ProgressArg = None, block: int = 4096,
                  wavelength_nm: float | None = None) -> dict[str, str]:
     """Stream an array file into an open ``LogWriter``.
 
@@ -31,6 +32,7 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
     from telemetry_tools.log.schemas import schema_version
     from telemetry_tools.quantities import check_rate_hz, parse_rate_hz, parse_units
 
+    tick = updater(progress)  # the frames written (the caller's bar knows the total)
     src = open_array(spec)
     with src:
         if rate_hz is None:
@@ -97,8 +99,7 @@ def ingest_array(spec: str | os.PathLike[str], writer: Any, *, rate_hz: float | 
             writer.write(topic, frames, np.round(frames * dt).astype(np.int64), data)
             if nonzero is not None:
                 nonzero |= (data != 0).any(axis=0)
-            if progress is not None:
-                progress.update(data.shape[0])
+            tick(data.shape[0])
         if nonzero is not None:
             # no mask given: the pupil is where the maps are ever non-zero
             writer.add_array_attachment("pupil_mask.npy", nonzero if nonzero.any() else

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 from typing import Any
@@ -10,20 +11,13 @@ import numpy as np
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics.atmosphere import WAVELENGTH_NM
+from telemetry_tools.progress import ProgressArg, track
 from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
 from telemetry_tools.sim.bench import Bench, BenchBlock, scenario_metadata
 
 
-def _progress(progress: Any, total: int):
-    from telemetry_tools.progress import Progress
-
-    if progress is None or isinstance(progress, bool):
-        return Progress(total, "bench", quiet=progress is not False), True
-    return progress, False
-
-
 def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: Any,
-                 progress: Any = None, *, estimate_frames: int = 20_000) -> dict[str, str]:
+                 progress: ProgressArg = None, *, estimate_frames: int = 20_000) -> dict[str, str]:
     """Run a bench scenario and write its telemetry into an open ``LogWriter``.
 
     Parameters
@@ -32,8 +26,8 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
         A ``type = "bench"`` scenario.
     writer : telemetry_tools.log.writer.LogWriter
         Open writer; not finished here (the caller owns it).
-    progress : Progress, bool or None
-        A ``Progress`` to update (frames), or ``quiet`` as a bool (None: quiet).
+    progress : callable or Reporter, optional
+        Told the frames simulated (see :mod:`telemetry_tools.progress`).
     estimate_frames : int
         Leading frames held back to estimate the latency before ``/pol/commands`` is written.
 
@@ -49,11 +43,11 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
     sc = scenario_path if isinstance(scenario_path, BenchScenario) else \
         load_bench_scenario(scenario_path)
     bench = Bench(sc)
-    m, ns, npx = bench.m, bench.n_slopes, sc.pupil_pixels
-    dt_ns = 1e9 / sc.rate_hz
+    m, ns, npx = bench.m, bench.n_slopes, sc.n_pix
+    dt_ns = 1e9 / sc.rate
     IF = bench.influence_functions()
     meta = {
-        "schema_version": "1", "rate_hz": repr(float(sc.rate_hz)), "units": "nm",
+        "schema_version": "1", "rate_hz": repr(float(sc.rate)), "units": "nm",
         "wavelength_nm": repr(WAVELENGTH_NM), "diameter_m": repr(float(sc.diameter)),
         "lag_frames": str(max(1, int(round(sc.latency)))), "n_pix": str(npx),
         "obstruction": "0.0", "source": "bench", "scenario_toml": sc.toml_text,
@@ -84,7 +78,8 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
 
         surfaces = MirrorSurfaces(IF, bench.dm.pupil_mask_, outside=0.0)
 
-    prog, own = _progress(progress, sc.frames)
+    bar = contextlib.ExitStack()
+    prog = bar.enter_context(track(progress, sc.frames, "bench"))
     held: list[BenchBlock] = []
     held_n = 0
     rec = None
@@ -133,8 +128,7 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
                     pol_frames += pf.size
             prog.update(k)
     finally:
-        if own:
-            prog.close()
+        bar.close()
     assert est is not None
     meta["pol_latency_frames"] = repr(est.latency)
     writer.add_metadata("telemetry_tools", meta)

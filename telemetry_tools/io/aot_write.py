@@ -14,13 +14,14 @@ from telemetry_tools.errors import TTError
 from telemetry_tools.importers.aot import _subaperture_map
 from telemetry_tools.io.aot_common import _ATM_LAYERS, _ATM_SERIES, COMMANDS, SLOPES, ns_to_seconds
 from telemetry_tools.io.aot_read import _one_line, _shape
+from telemetry_tools.progress import ProgressArg
 
 
 def _unix_times(meta: dict[str, str], key: str) -> bool:
     return meta.get(key) == "unix"
 
 
-def system_from_log(reader: Any, quiet: bool = True) -> tuple[Any, dict[str, Any]]:
+def system_from_log(reader: Any, progress: ProgressArg = None) -> tuple[Any, dict[str, Any]]:
     """Build an ``aotpy.AOSystem`` (one SCAO control loop) from a log with slopes and commands.
 
     Returns the system and a small report (frames, shapes). Raises TTError when the log lacks
@@ -31,7 +32,7 @@ def system_from_log(reader: Any, quiet: bool = True) -> tuple[Any, dict[str, Any
     import aotpy
 
     from telemetry_tools import __version__
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     name = Path(reader.path).name
     missing = [t for t in (SLOPES, COMMANDS) if t not in reader.channels]
@@ -52,7 +53,7 @@ def system_from_log(reader: Any, quiet: bool = True) -> tuple[Any, dict[str, Any
     if ns % d:
         raise TTError(f"{SLOPES} of {name} has {ns} values per frame, not {d} per subaperture")
     sv = ns // d
-    with Progress(si.count + ci.count, f"read {name}", quiet=quiet) as bar:
+    with track(progress, si.count + ci.count, f"read {name}") as bar:
         s = reader.read(SLOPES)
         bar.update(len(s))
         c = reader.read(COMMANDS)
@@ -209,7 +210,7 @@ def _atmosphere_from_meta(meta: dict[str, dict[str, str]]) -> Any:
 
 
 def export_aot(log_path: str | os.PathLike[str], out: str | os.PathLike[str],
-               force: bool = False, quiet: bool = True) -> dict[str, Any]:
+               force: bool = False, progress: ProgressArg = None) -> dict[str, Any]:
     """Write the closed-loop streams of a log as an AOT FITS file (atomically).
 
     Refuses to overwrite ``out`` without ``force``; the file appears only when complete.
@@ -222,7 +223,7 @@ def export_aot(log_path: str | os.PathLike[str], out: str | os.PathLike[str],
         raise TTError(f"{src} does not exist" if not src.exists() else f"{src} is not a file")
     outp = check_output(out, force, inputs=(src,))
     with LogReader(src) as reader:
-        system, report = system_from_log(reader, quiet=quiet)
+        system, report = system_from_log(reader, progress=progress)
     with atomic_path(outp, force, suffix=".fits") as tmp:
         try:
             system.write_to_file(tmp, file_type="fits", overwrite=True)

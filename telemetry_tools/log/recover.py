@@ -31,6 +31,7 @@ from telemetry_tools.log.records import (
     walk_records,
 )
 from telemetry_tools.log.writer import CHECK_RECORD, FRAMES_RECORD, MAGIC, LogWriter
+from telemetry_tools.progress import ProgressArg, track
 
 _NAMES = {v: k for k, v in _OP.items()}
 _MAX_RECORD = 1 << 34  # 16 GiB: anything longer is a damaged length field
@@ -187,7 +188,7 @@ def _hint_frames(hints: LogReader | None, offset: int) -> dict[str, tuple[int, i
 
 
 def recover(src_path: str | os.PathLike[str], dst_stream: BinaryIO,
-            compression: str | None = None, progress: Any = None) -> RecoveryReport:
+            compression: str | None = None, progress: ProgressArg = None) -> RecoveryReport:
     """Copy every intact chunk (and the schemas, channels, metadata, attachments) of a damaged
     log into a new log written to ``dst_stream``.
 
@@ -199,8 +200,8 @@ def recover(src_path: str | os.PathLike[str], dst_stream: BinaryIO,
         Where the new log goes (e.g. from ``fileio.atomic_output``).
     compression : str, optional
         Chunk compression of the new log; default: that of the source's first intact chunk.
-    progress : Progress, optional
-        Advanced by the bytes walked.
+    progress : callable or Reporter, optional
+        Told the bytes walked (see :mod:`telemetry_tools.progress`); the file size is the total.
 
     Returns
     -------
@@ -222,9 +223,10 @@ def recover(src_path: str | os.PathLike[str], dst_stream: BinaryIO,
                           "nothing to recover")
         hints = LogReader.summary_only(path)
         report = RecoveryReport(source=path, size=size, summary_intact=hints is not None)
-        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm, \
+                track(progress, size, f"recover {os.path.basename(path)}", "B") as step:
             try:
-                _recover(mm, size, hints, report, dst_stream, compression, progress)
+                _recover(mm, size, hints, report, dst_stream, compression, step)
             finally:
                 if hints is not None:
                     hints.close()

@@ -18,6 +18,7 @@ from telemetry_tools.playback.split import (
     split,
 )
 from telemetry_tools.playback.telemetry import Telemetry
+from telemetry_tools.progress import ProgressArg
 
 
 @dataclass
@@ -87,7 +88,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
            start: int | None = None, eval: int | None = None, target: str = "state",
            baselines: tuple[str, ...] = ("no_prediction", "integrator"), gain: float = 0.2,
            leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
-           max_maps: int = 200, quiet: bool = True, focal: Any = None) -> ReplayResult:
+           max_maps: int = 200, progress: ProgressArg = None, focal: Any = None) -> ReplayResult:
     """Train EOF on the training window of ``tel`` and score it and the baselines after it.
 
     Parameters
@@ -143,7 +144,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     model = EOF(n=n, alpha=alpha, lag=lag, target=target)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        _fit_runs(model, tel.X, train_runs, n, lag, 8192, quiet)
+        _fit_runs(model, tel.X, train_runs, n, lag, 8192, progress)
     notes.extend(str(w.message) for w in caught)
     timings["train"] = time.perf_counter() - t0
 
@@ -230,7 +231,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     if focal is not None:
         from telemetry_tools.playback.focal import focal_metrics
 
-        focal_res = focal_metrics(tel, resid, truth, focal, short_index=idx, quiet=quiet)
+        focal_res = focal_metrics(tel, resid, truth, focal, short_index=idx, progress=progress)
         notes.extend(focal_res.notes)
         if keep_e is not None:
             notes.append("residual PSDs join the gap-free evaluation windows end to end")
@@ -279,16 +280,16 @@ def _ratio(a: float, b: float) -> float:
 
 
 def _fit_runs(model: Any, X: np.ndarray, runs: list[tuple[int, int]], n: int, lag: int,
-              block: int, quiet: bool) -> None:
+              block: int, progress: ProgressArg) -> None:
     """Train ``model`` on the prediction times of one or more gap-free runs ``[a, b)`` (positions).
 
     Each run streams its own frames ``[a - n + 1, b + lag)`` after :meth:`EOF.break_run`, so no
     history spans a gap.
     """
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     total = sum(b - a + n - 1 + lag for a, b in runs)
-    with Progress(total, "train EOF", quiet=quiet) as bar:
+    with track(progress, total, "train EOF") as bar:
         for a, b in runs:
             model.break_run()
             for s in range(a - n + 1, b + lag, block):

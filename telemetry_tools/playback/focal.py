@@ -16,6 +16,7 @@ import numpy as np
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics.focal import DEFAULT_WAVELENGTH_NM
+from telemetry_tools.progress import ProgressArg
 
 DEFAULT_DARK_ZONE = (3.0, 10.0)
 
@@ -155,7 +156,7 @@ class FocalResult:
 
 def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
                   config: FocalConfig, short_index: np.ndarray | None = None,
-                  quiet: bool = True) -> FocalResult:
+                  progress: ProgressArg = None) -> FocalResult:
     """PSF, Strehl, coronagraphic contrast, PSDs and rejection of each controller's residuals.
 
     Parameters
@@ -171,7 +172,7 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
 
     from telemetry_tools.optics.focal import FocalPlane, contrast_curve
     from telemetry_tools.optics.temporal import mean_psd, mode_variance, rejection
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     t0 = time.perf_counter()
     geo = pupil_geometry(tel)
@@ -197,7 +198,7 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
     p_in = p_in * tin.shape[1] * w_in
     out: dict[str, ControllerFocal] = {}
     total = sum(len(r) for r in resid.values())
-    with Progress(total, "focal plane", quiet=quiet) as bar:
+    with track(progress, total, "focal plane") as bar:
         for name, r in resid.items():
             opd = geo.to_opd(r)
             res = fp.analyse(opd, dz, progress=bar)

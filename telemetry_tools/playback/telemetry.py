@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.progress import ProgressArg
 
 
 @dataclass
@@ -61,7 +62,7 @@ def default_channel(reader: Any) -> str:
 
 
 def load(reader: Any, channel: str | None = None, stop: int | None = None,
-         quiet: bool = True, space: str = "actuator") -> Telemetry:
+         progress: ProgressArg = None, space: str = "actuator") -> Telemetry:
     """Read ``channel`` of an open :class:`~telemetry_tools.log.reader.LogReader` into memory.
 
     Only the valid pupil points are kept (the mask attachment), as float32 ``(T, m)``.
@@ -73,7 +74,7 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     """
     if space not in ("actuator", "modal"):
         raise TTError(f"space must be 'actuator' or 'modal', got {space!r}")
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     channel = channel or default_channel(reader)
     if channel not in reader.channels:
@@ -100,7 +101,7 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     frames = np.empty(total, dtype=np.int64)
     times = np.empty(total, dtype=np.int64)
     pos = 0
-    with Progress(total, f"read {channel}", quiet=quiet) as bar:
+    with track(progress, total, f"read {channel}") as bar:
         for block in reader.iter_blocks(channel):
             k = min(len(block.frames), total - pos)
             if k <= 0:

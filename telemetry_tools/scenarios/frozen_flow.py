@@ -1,49 +1,47 @@
-"""Frozen-flow scenarios: the typed model, its defaults, metadata and loading."""
+"""Frozen-flow scenarios: the typed model, its defaults, metadata and loading.
+
+The model (pydantic v2, imported with this module and never by ``import telemetry_tools``) is the
+one place for the fields, their defaults, units and ranges. To add a key, add one field here (and
+one validator if it has a rule of its own); the TOML loader, the did-you-mean hint, ``to_toml`` and
+the error lines follow from the field list.
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.resources
 import math
 import os
-import sys
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import BaseModel, BeforeValidator, field_validator, model_validator
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics import pupil
-from telemetry_tools.optics.atmosphere import WAVELENGTH_NM, Layer, resolve_r0
+from telemetry_tools.optics.atmosphere import WAVELENGTH_NM, resolve_r0
 from telemetry_tools.quantities import check_rate_hz
+from telemetry_tools.scenarios.fields import MODEL_CONFIG, Number, Text, Whole, field
+from telemetry_tools.scenarios.loading import as_layers, build, parse_scenario, read_scenario
 
-if sys.version_info >= (3, 11):
-    pass
-else:  # pragma: no cover
-    pass
-from telemetry_tools.scenarios.loading import (
-    _integer,
-    _number,
-    parse_scenario,
-    read_scenario,
-    unknown_key,
-)
-
-_TOP_KEYS = ("name", "description", "type", "diameter", "n_pix", "obstruction", "rate", "frames",
-             "lag", "seed", "r0", "remove_modes", "layers")
+_Layers = Annotated[tuple, BeforeValidator(lambda v: as_layers(v, "[[layers]]"))]
 
 
-_LAYER_KEYS = ("r0", "weight", "L0", "speed", "direction", "altitude")
+def _top_name(key: str | None) -> str:
+    return "the top level" if key is None else key
 
 
-@dataclass(frozen=True)
-class Scenario:
+class Scenario(BaseModel):
     """A simulated telemetry run: telescope, sampling, turbulence and seed.
+
+    Every field is also a TOML key of a ``type = "simulate"`` file (``rate_hz`` and
+    ``pupil_pixels`` are accepted as aliases of ``rate`` and ``n_pix``, the bench's old spellings).
+    Bad values raise :class:`~telemetry_tools.errors.TTError` with one line naming the key.
 
     Parameters
     ----------
     layers : tuple of Layer
-        Turbulent layers (at least one).
+        Turbulent layers (at least one; TOML ``[[layers]]`` tables).
     name, description : str
         Labels recorded in the log.
     diameter : float
@@ -65,60 +63,71 @@ class Scenario:
     remove_modes : tuple of str
         Modes removed from every frame over the valid points (see ``pupil.MODE_NAMES``).
     source_text : str, optional
-        The TOML text this scenario was read from (recorded as provenance).
+        The TOML text this scenario was read from (recorded as provenance; not compared).
     """
 
-    layers: tuple[Layer, ...] = ()
-    name: str = "scenario"
-    description: str = ""
-    diameter: float = 10.0
-    n_pix: int = 48
-    obstruction: float = 0.0
-    rate: float = 1000.0
-    frames: int = 70_000
-    lag: int = 2
-    seed: int = 0
-    r0: float | None = None
-    remove_modes: tuple[str, ...] = pupil.PTT
-    source_text: str | None = field(default=None, compare=False, repr=False)
+    model_config = MODEL_CONFIG
 
-    def __post_init__(self) -> None:
-        set_ = object.__setattr__
-        for key in ("name", "description"):
-            if not isinstance(getattr(self, key), str):
-                raise TTError(f"{key} must be a string, got {getattr(self, key)!r}")
-        set_(self, "diameter", _number("diameter", self.diameter, "m", positive=True))
-        set_(self, "n_pix", _integer("n_pix", self.n_pix, "samples across the pupil", 2))
-        set_(self, "obstruction", _number("obstruction", self.obstruction,
-                                          "fraction of the diameter", minimum=0.0, below=1.0))
-        set_(self, "rate", _number("rate", self.rate, "Hz", positive=True))
-        set_(self, "frames", _integer("frames", self.frames, "frames", 1))
-        check_rate_hz(self.rate, "rate", self.frames)
-        set_(self, "lag", _integer("lag", self.lag, "frames", 1))
-        set_(self, "seed", _integer("seed", self.seed, "integer", 0))
-        if self.r0 is not None:
-            set_(self, "r0", _number("r0", self.r0, "m at 500 nm", positive=True))
-        modes = self.remove_modes
-        if isinstance(modes, str) or not all(isinstance(m, str) for m in modes):
+    layers: _Layers = field(())
+    name: Text = field("scenario")
+    description: Text = field("")
+    diameter: Number = field(10.0, "m", gt=0)
+    n_pix: Whole = field(48, "samples across the pupil", aliases=("pupil_pixels",), ge=2)
+    obstruction: Number = field(0.0, "fraction of the diameter", ge=0, lt=1)
+    rate: Number = field(1000.0, "Hz", aliases=("rate_hz",), gt=0)
+    frames: Whole = field(70_000, "frames", ge=1)
+    lag: Whole = field(2, "frames", ge=1)
+    seed: Whole = field(0, "integer", ge=0)
+    r0: Number | None = field(None, "m at 500 nm", gt=0)
+    remove_modes: tuple[str, ...] = field(pupil.PTT)
+    source_text: str | None = field(None, internal=True, repr=False)
+
+    def __init__(self, **data: Any) -> None:
+        from pydantic import ValidationError
+
+        from telemetry_tools.scenarios.loading import model_error
+
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            raise model_error(exc, type(self), _top_name) from None
+
+    @field_validator("remove_modes", mode="before")
+    @classmethod
+    def _modes(cls, modes: Any) -> tuple[str, ...]:
+        if isinstance(modes, str) or not isinstance(modes, (list, tuple)) or \
+                not all(isinstance(m, str) for m in modes):
             raise TTError(f"remove_modes must be a list of mode names, got {modes!r}")
         for m in modes:
             if m not in pupil.MODE_NAMES:
                 raise TTError(f"remove_modes: unknown mode {m!r}; choose from "
                               f"{', '.join(pupil.MODE_NAMES)}")
-        set_(self, "remove_modes", tuple(modes))
-        layers = (self.layers,) if isinstance(self.layers, Layer) else tuple(self.layers)
-        if not layers:
+        return tuple(modes)
+
+    @model_validator(mode="after")
+    def _turbulence(self) -> Scenario:
+        if not self.layers:
             raise TTError("a scenario needs at least one [[layers]] table")
-        for ly in layers:
-            if not isinstance(ly, Layer):
-                raise TTError(f"layers must be Layer objects, got {type(ly).__name__}")
-        set_(self, "layers", layers)
-        resolve_r0(layers, self.r0)
+        resolve_r0(self.layers, self.r0)
+        return self
+
+    @model_validator(mode="after")
+    def _resources(self) -> Scenario:
+        check_rate_hz(self.rate, "rate", self.frames)
         check_memory(self)  # before the mask below, which alone is n_pix² bytes
         mask = pupil.circular_mask(self.n_pix, self.obstruction)
         if mask.sum() < len(self.remove_modes) + 1:
             raise TTError(f"n_pix = {self.n_pix} with obstruction = {self.obstruction:g} leaves "
                           f"{int(mask.sum())} valid points, too few; raise n_pix")
+        return self
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        keys = [k for k in type(self).model_fields if k != "source_text"]
+        return all(getattr(self, k) == getattr(other, k) for k in keys)
+
+    __hash__ = None  # type: ignore[assignment]
 
     @property
     def r0_layers(self) -> list[float]:
@@ -133,39 +142,43 @@ class Scenario:
     def replace(self, **changes: Any) -> Scenario:
         """A copy with some fields changed (validated again; the source text is dropped)."""
         changes.setdefault("source_text", None)
-        return dataclasses.replace(self, **changes)
+        return type(self)(**{**{k: getattr(self, k) for k in type(self).model_fields}, **changes})
 
     def to_toml(self) -> str:
         """The scenario as TOML text that :func:`load_scenario` reads back to an equal Scenario."""
-        def val(v: Any) -> str:
-            if isinstance(v, bool):
-                return "true" if v else "false"
-            if isinstance(v, int):
-                return str(v)
-            if isinstance(v, float):
-                if math.isinf(v):
-                    return "inf" if v > 0 else "-inf"
-                return repr(v)
-            if isinstance(v, str):
-                return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-            if isinstance(v, (tuple, list)):
-                return "[" + ", ".join(val(x) for x in v) + "]"
-            raise TypeError(type(v))
-
-        lines = [f"name = {val(self.name)}", f"description = {val(self.description)}",
+        lines = [f"name = {_toml(self.name)}", f"description = {_toml(self.description)}",
                  'type = "simulate"']
-        for key in ("diameter", "n_pix", "obstruction", "rate", "frames", "lag", "seed"):
-            lines.append(f"{key} = {val(getattr(self, key))}")
-        if self.r0 is not None:
-            lines.append(f"r0 = {val(self.r0)}")
-        lines.append(f"remove_modes = {val(list(self.remove_modes))}")
+        for key in type(self).model_fields:
+            v = getattr(self, key)
+            if key in ("name", "description", "layers", "source_text") or v is None:
+                continue
+            lines.append(f"{key} = {_toml(list(v) if isinstance(v, tuple) else v)}")
         for ly in self.layers:
             lines += ["", "[[layers]]"]
-            for key in _LAYER_KEYS:
+            for key in LAYER_KEYS:
                 v = getattr(ly, key)
                 if v is not None:
-                    lines.append(f"{key} = {val(v)}")
+                    lines.append(f"{key} = {_toml(v)}")
         return "\n".join(lines) + "\n"
+
+
+LAYER_KEYS = ("r0", "weight", "L0", "speed", "direction", "altitude")
+
+
+def _toml(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    raise TypeError(type(v))
 
 
 def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
@@ -179,28 +192,13 @@ def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
     if data.get("type", "simulate") == "bench":
         raise TTError(f'{label} is a bench scenario (type = "bench"); load it with '
                       f"telemetry_tools.sim.bench, or check scenario_type() first")
-    for key in data:
-        if key not in _TOP_KEYS:
-            raise unknown_key(label, key, "the top level", _TOP_KEYS)
-    raw_layers = data.get("layers")
-    if raw_layers is None:
+    if "layers" not in data:
         raise TTError(f"{label}: no [[layers]] table; add at least one turbulent layer")
-    if not isinstance(raw_layers, list) or not all(isinstance(t, dict) for t in raw_layers):
-        raise TTError(f"{label}: layers must be an array of tables, written [[layers]]")
-    layers = []
-    for i, table in enumerate(raw_layers, start=1):
-        for key in table:
-            if key not in _LAYER_KEYS:
-                raise unknown_key(label, key, f"[[layers]] #{i}", _LAYER_KEYS)
-        try:
-            layers.append(Layer(**table))
-        except TTError as exc:
-            raise TTError(f"{label}: [[layers]] #{i}: {exc}") from None
-    kwargs = {k: v for k, v in data.items() if k not in ("layers", "type")}
-    if "remove_modes" in kwargs and isinstance(kwargs["remove_modes"], list):
-        kwargs["remove_modes"] = tuple(kwargs["remove_modes"])
+    data.pop("type", None)
+    if "source_text" in data:  # not a TOML key
+        raise TTError(f"{label}: unknown key 'source_text' in the top level")
     try:
-        return Scenario(layers=tuple(layers), source_text=text, **kwargs)
+        return build(Scenario, {**data, "source_text": text}, _top_name)
     except TTError as exc:
         raise TTError(f"{label}: {exc}") from None
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.progress import ProgressArg
 from telemetry_tools.search.scorers import CachingScorer, Scorer, TableScorer
 from telemetry_tools.search.space import AXES, Cell, SearchSpace
 
@@ -334,19 +335,19 @@ def convergence(best_so_far: np.ndarray, optimum_score: float, tol: float = 0.1,
 
 def anneal_runs(scorer: Scorer, runs: int, steps: int = 400, temp: float = 119.0,
                 step_size: int = 5, seed: int = 0, start: Cell | None = None,
-                optimum: tuple[Cell, float] | None = None, quiet: bool = True) -> MultiAnneal:
+                optimum: tuple[Cell, float] | None = None, progress: ProgressArg = None) -> MultiAnneal:
     """``runs`` annealing walks sharing one cache (a grid table makes every step a lookup).
 
     The optimum for the statistics is, in order: ``optimum`` if given, the table's minimum when
     the scorer is a :class:`~telemetry_tools.search.scorers.TableScorer`, else the best cell any run
     sampled (then ``optimum_known`` is False).
     """
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     check_anneal_params(steps=steps, temp=temp, step_size=step_size, runs=runs)
     cache = scorer if isinstance(scorer, CachingScorer) else CachingScorer(scorer)
     out: list[AnnealRun] = []
-    with Progress(runs, "anneal", quiet=quiet, unit="runs") as bar:
+    with track(progress, runs, "anneal", "runs") as bar:
         for r in range(int(runs)):
             out.append(Annealer(cache, temp, step_size, seed + r, start).run(steps))
             bar.update()

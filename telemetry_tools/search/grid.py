@@ -154,17 +154,13 @@ class GridResult:
         return self.frame[column].to_numpy(dtype=np.float64).reshape(self.space.shape)
 
 
-def run_grid(scorer: Scorer, space: SearchSpace | None = None, quiet: bool = True) -> GridResult:
+def run_grid(scorer: Scorer, space: SearchSpace | None = None) -> GridResult:
     """Score every cell of ``space`` (default the scorer's) in one batch; see module docs."""
     import pandas as pd
 
     space = scorer.space if space is None else space
     cells = space.cells()
     t0 = time.perf_counter()
-    if not quiet:
-        import sys
-        print(f"grid: {len(space.l)} l × {len(space.n)} n × {len(space.alpha)} alpha = "
-              f"{space.size} cells", file=sys.stderr)
     scores = scorer.evaluate(cells)
     seconds = time.perf_counter() - t0
     params = dict(scorer.describe())

@@ -11,6 +11,7 @@ import numpy as np
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.playback.split import grid_split
+from telemetry_tools.progress import ProgressArg
 from telemetry_tools.search.space import Cell, SearchSpace
 
 
@@ -219,8 +220,8 @@ class EOFScorer:
         First training prediction time, shared by every cell; default ``n_max - 1``.
     keep_series : bool
         Keep each cell's per-frame RMS series (``CellScore.rms``).
-    quiet : bool
-        No progress bar.
+    progress : callable or Reporter, optional
+        Told the work done (see :mod:`telemetry_tools.progress`).
     info : dict, optional
         Provenance to report in :meth:`describe` (log path, channel…).
     rms_fn : callable, optional
@@ -238,7 +239,7 @@ class EOFScorer:
 
     def __init__(self, frames: np.ndarray, space: SearchSpace, lag: int = 2,
                  eval_frames: int | None = None, start: int | None = None,
-                 keep_series: bool = True, quiet: bool = True,
+                 keep_series: bool = True, progress: ProgressArg = None,
                  info: dict[str, Any] | None = None, rms_fn: Any = None) -> None:
         x = np.asarray(frames)
         if x.ndim != 2 or x.shape[1] == 0:
@@ -248,7 +249,7 @@ class EOFScorer:
         self.split = grid_split(x.shape[0], space, lag, eval_frames, start)
         self.lag = self.split.lag
         self.keep_series = keep_series
-        self.quiet = quiet
+        self.progress = progress
         self.info = dict(info or {})
         self._engine: Any = None
         self.timings_: dict[str, float] = {"accumulate": 0.0, "score": 0.0}
@@ -266,7 +267,7 @@ class EOFScorer:
 
             t0 = time.perf_counter()
             self._engine = GridCovariance(self.n_max, self.lag, self.split.start,
-                                          self.space.l).fit(self.frames, quiet=self.quiet)
+                                          self.space.l).fit(self.frames, progress=self.progress)
             self.timings_["accumulate"] += time.perf_counter() - t0
         return self._engine
 
@@ -334,7 +335,7 @@ class EOFScorer:
                       seconds: dict[tuple[int, float, int], float]) -> None:
         """One pass; score each ``l`` when the pass reaches it, then drop its sums."""
         from telemetry_tools.control.covariance import LagCovariances
-        from telemetry_tools.progress import Progress
+        from telemetry_tools.progress import track
 
         x = self.frames
         ls = sorted(want)
@@ -343,7 +344,7 @@ class EOFScorer:
         b = self.split.start + ls[-1] + self.lag
         step = 4096
         t_seg = time.perf_counter()
-        with Progress(b - a, "grid", quiet=self.quiet) as bar:
+        with track(self.progress, b - a, "grid") as bar:
             for s in range(a, b, step):
                 e = min(s + step, b)
                 for snap in acc.update(x[s:e]):

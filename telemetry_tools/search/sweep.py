@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.progress import ProgressArg
 
 # Measured by benchmarks/bench_sweep.py on the shared 2-core machine (under load, load average
 # ≈ 12): lag sums of 16-84 MB moved between two local worker processes at 300-770 MB/s, and one
@@ -190,7 +191,7 @@ def _loaded(log: str, spec: SweepSpec) -> tuple[Any, dict[str, Any]]:
         from telemetry_tools.log.reader import LogReader
 
         args = argparse.Namespace(log=log, lag=spec.lag, eval=spec.eval, start=spec.start,
-                                  channel=spec.channel, space=spec.space, quiet=True)
+                                  channel=spec.channel, space=spec.space, quiet=True)  # no bar in a worker
         scorer = load_scorer(args, spec.l, spec.n, spec.alpha, keep_series=False)
         cond = log_conditions(LogReader(log).metadata)
         _LOADED.clear()  # one log at a time: frames can be large
@@ -248,7 +249,7 @@ def _result(rows: list[dict[str, Any]] | None = None, error: str | None = None,
                                 **extra}))
 
 
-def ingest_task(item: dict[str, str], quiet: bool = True) -> str:
+def ingest_task(item: dict[str, str], progress: ProgressArg = None) -> str:
     """Simulate a scenario TOML into ``item["log"]`` (kept if already there: a resumed sweep)."""
     try:
         out = Path(item["log"])
@@ -469,7 +470,7 @@ class ResultsFolder:
 
 def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str | Path,
               split: str = "auto", covariances: str = "auto", resume: bool = False,
-              force: bool = False, quiet: bool = True,
+              force: bool = False, progress: ProgressArg = None,
               on_result: Callable[[int], None] | None = None) -> SweepResult:
     """Run the sweep of ``spec`` over ``sources`` on a Dask ``client``; see the module docs.
 
@@ -477,7 +478,7 @@ def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str 
     """
     from distributed import as_completed
 
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     if split not in ("auto", "log", "l"):
         raise TTError(f"--split {split!r}: use auto, log or l")
@@ -549,7 +550,7 @@ def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str 
             futures[fut] = (it, lv)
 
     computed = 0
-    with Progress(total, "sweep", quiet=quiet, unit="cells") as bar:
+    with track(progress, total, "sweep", "cells") as bar:
         bar.update(reused)
         landed = 0
         for fut in as_completed(list(futures)):

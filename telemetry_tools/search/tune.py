@@ -30,6 +30,7 @@ from urllib.parse import urlparse
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.progress import ProgressArg
 from telemetry_tools.search.anneal import Annealer, AnnealRun, WalkStep
 from telemetry_tools.search.scorers import CachingScorer, CellScore
 from telemetry_tools.search.space import SearchSpace
@@ -207,13 +208,13 @@ def _walk(trials: list[Any], space: SearchSpace, seed: int) -> AnnealRun:
 def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0,
              storage: str | None = None, study_name: str = "tt-tune",
              describe: dict[str, Any] | None = None, temp: float = 119.0, step_size: int = 5,
-             quiet: bool = True, on_trial: Callable[[int], None] | None = None) -> TuneRun:
+             progress: ProgressArg = None, on_trial: Callable[[int], None] | None = None) -> TuneRun:
     """Run (or continue) a study of ``trials`` trials in all on ``scorer``'s grid.
 
     ``describe`` (what defines the scores) is stored with the study; continuing a study made
     with other settings or another sampler is a TTError.
     """
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     optuna = _optuna()
     if sampler not in SAMPLERS:
@@ -252,7 +253,7 @@ def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0
         return s.median, {"index": list(idx), **space.cell_at(idx).as_dict(),
                           "mean_nm": s.mean, "p90_nm": s.p90, "new_build": new}
 
-    with Progress(int(trials), f"tune {sampler}", quiet=quiet, unit="trials") as bar:
+    with track(progress, int(trials), f"tune {sampler}", "trials") as bar:
         bar.update(resumed)
         if sampler == "anneal":
             ann = Annealer(cache, temp, step_size, seed)

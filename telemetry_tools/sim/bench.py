@@ -18,7 +18,7 @@ from telemetry_tools.optics.wfs import (
     poke_interaction_matrix,
     tikhonov_control_matrix,
 )
-from telemetry_tools.scenarios.bench import BenchScenario, _validate
+from telemetry_tools.scenarios.bench import BenchScenario
 
 
 @dataclass
@@ -68,9 +68,10 @@ class Bench:
         from telemetry_tools.optics.atmosphere import FrozenFlow
         from telemetry_tools.optics.pupil import mode_basis
 
-        _validate(scenario)
+        if not isinstance(scenario, BenchScenario):  # (a BenchScenario is valid when built)
+            raise TTError(f"Bench takes a BenchScenario, got {type(scenario).__name__}")
         self.scenario = sc = scenario
-        self.dm = DeformableMirror(sc.actuators, sc.coupling, sc.pupil_pixels, sc.diameter)
+        self.dm = DeformableMirror(sc.actuators, sc.coupling, sc.n_pix, sc.diameter)
         self.wfs = ShackHartmann(sc.subapertures, sc.diameter, sc.min_illumination)
         self.interaction_matrix = poke_interaction_matrix(self.wfs.response(self.dm))
         self.control_matrix, modes = tikhonov_control_matrix(self.interaction_matrix,
@@ -84,7 +85,7 @@ class Bench:
         turb_seed, noise_seed, drop_seed = ss.spawn(3)
         own_r0 = all(ly.r0 is not None for ly in sc.layers)
         self._flow = FrozenFlow(list(sc.layers), r0=None if own_r0 else sc.r0,
-                                diameter=sc.diameter, n_pix=sc.actuators, rate=sc.rate_hz,
+                                diameter=sc.diameter, n_pix=sc.actuators, rate=sc.rate,
                                 seed=turb_seed)
         self._noise_rng = np.random.default_rng(noise_seed)
         self._drop_rng = np.random.default_rng(drop_seed)
@@ -158,7 +159,7 @@ def scenario_metadata(sc: BenchScenario, bench: Bench | None = None) -> dict[str
     b = bench or Bench(sc)
     return {
         "actuators_across": str(sc.actuators), "n_actuators": str(b.m),
-        "coupling": repr(sc.coupling), "pupil_pixels": str(sc.pupil_pixels),
+        "coupling": repr(sc.coupling), "pupil_pixels": str(sc.n_pix),
         "subapertures_across": str(sc.subapertures), "n_subapertures": str(b.wfs.n_valid),
         "n_slopes": str(b.n_slopes), "noise_nm": repr(sc.noise_nm),
         "gain": repr(sc.gain), "leak": repr(sc.leak), "latency_frames": repr(sc.latency),
