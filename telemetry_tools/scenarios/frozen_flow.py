@@ -121,13 +121,17 @@ class Scenario(BaseModel):
                           f"{int(mask.sum())} valid points, too few; raise n_pix")
         return self
 
+    def _key(self) -> tuple:
+        return tuple(getattr(self, k) for k in type(self).model_fields if k != "source_text")
+
     def __eq__(self, other: object) -> bool:
+        # the source text is provenance: a scenario read back from to_toml() is the same one
         if type(other) is not type(self):
             return NotImplemented
-        keys = [k for k in type(self).model_fields if k != "source_text"]
-        return all(getattr(self, k) == getattr(other, k) for k in keys)
+        return self._key() == other._key()  # type: ignore[attr-defined]
 
-    __hash__ = None  # type: ignore[assignment]
+    def __hash__(self) -> int:
+        return hash(self._key())
 
     @property
     def r0_layers(self) -> list[float]:
