@@ -154,7 +154,6 @@ def child_breakeven(m: int, n: int, l: int) -> dict:  # noqa: E741
 
 
 def child_physics(frames: int, eval_frames: int) -> dict:
-    import dataclasses
     from importlib.resources import files
 
     from telemetry_tools.control.covariance import GridCovariance
@@ -165,7 +164,7 @@ def child_physics(frames: int, eval_frames: int) -> dict:
 
     sc = load_scenario(files("telemetry_tools.sample_data") / "paper_r0-15cm_v11.toml")
     l = frames - 2 - 2 - eval_frames  # noqa: E741
-    sc = dataclasses.replace(sc, frames=frames)
+    sc = sc.replace(frames=frames)
     mask = circular_mask(sc.n_pix, sc.obstruction)
     t0 = time.perf_counter()
     X = np.concatenate([blk[:, mask] for blk in simulate(sc)])

@@ -3,7 +3,6 @@ path, the CLI's table / JSON / figures, and the rejection transfer function agai
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -22,7 +21,7 @@ def simulated(name: str, frames: int) -> Telemetry:
     from telemetry_tools.sim.frozen_flow import simulate
 
     sc = load_scenario(files("telemetry_tools.sample_data") / name)
-    sc = dataclasses.replace(sc, frames=frames)
+    sc = sc.replace(frames=frames)
     mask = circular_mask(sc.n_pix, sc.obstruction)
     X = np.concatenate([blk[:, mask] for blk in simulate(sc)])
     fr = np.arange(len(X), dtype=np.int64)

@@ -7,7 +7,6 @@ none); the increment target at l = 20 000, n = 1 → 11.8 nm. Default 24 px case
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import subprocess
 import sys
@@ -29,7 +28,7 @@ def simulated(name: str, frames: int) -> Telemetry:
     from telemetry_tools.sim.frozen_flow import simulate
 
     sc = load_scenario(files("telemetry_tools.sample_data") / name)
-    sc = dataclasses.replace(sc, frames=frames)
+    sc = sc.replace(frames=frames)
     mask = circular_mask(sc.n_pix, sc.obstruction)
     X = np.concatenate([blk[:, mask] for blk in simulate(sc)])
     fr = np.arange(len(X), dtype=np.int64)
