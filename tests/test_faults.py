@@ -304,7 +304,12 @@ def test_a_really_full_tmpfs(work, command):
                     "-q"]
         r = run_tt(*args, cwd=src, env=work["env"])
         assert r.returncode == 1, r.stderr
-        one_line(r, command, "No space left on device")
+        # ingest estimates the log's size first and may refuse before writing (naming the free
+        # space); a write that still runs out is ENOSPC. Either way: one line, nothing left.
+        needle = "No space left on device"
+        if command == "ingest" and "is free on" in r.stderr:
+            needle = "is free on"
+        one_line(r, command, needle)
         assert list(mnt.iterdir()) == []
 
 
