@@ -29,21 +29,27 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="anneal over a precomputed grid (CSV or Parquet from tt grid) instead of "
                    "building filters from LOG")
     p.add_argument("--steps", type=int, default=400, help="iterations per run")
-    p.add_argument("--temp", type=float, default=119.0,
-                   help="initial temperature T (nm); cooled as T / (i + 1)")
+    p.add_argument("--temp", type=float, default=None,
+                   help="initial temperature T in the score's units, cooled as T / (i + 1) "
+                   "(default 119 nm; 1 decade for --metric strehl / contrast, which anneal on "
+                   "log10(1 - Strehl) / log10(contrast))")
     p.add_argument("--step-size", type=int, default=5, help="largest move per axis (grid steps)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first run")
     p.add_argument("--runs", type=int, default=1, help="runs from seeds S, S+1, …")
     p.add_argument("--start-cell", default=None, metavar="L,N[,ALPHA]",
                    help="preset start cell (default: a random cell for each run)")
-    p.add_argument("--tol", type=float, default=0.1,
-                   help="tolerance (nm) of the convergence statistics")
+    p.add_argument("--tol", type=float, default=None,
+                   help="tolerance of the convergence statistics (default 0.1 nm; 0.01 decade "
+                   "for --metric strehl / contrast)")
     p.add_argument("-o", "--output", default="anneal", metavar="PREFIX",
                    help="prefix of the output files")
     p.add_argument("--png", default=None, metavar="PATH",
                    help="walk PNG (default PREFIX_walk.png; '' for no PNGs)")
     p.add_argument("--rrd", default=None, metavar="PATH",
                    help="rerun recording (default PREFIX.rrd; '' for none)")
+    from telemetry_tools.cli._focal import add_focal_options
+
+    add_focal_options(p)
     add_common(p, json_flag=True, force=True)
     p.set_defaults(run=run)
 
@@ -69,7 +75,9 @@ def _parse_cell(text: str, space: Any) -> Any:
 def run(args: argparse.Namespace) -> int:
     from telemetry_tools.errors import TTError
     from telemetry_tools.search.anneal import check_anneal_params
+    from telemetry_tools.search.objectives import objective_defaults, objective_of
 
+    args.temp, args.tol = objective_defaults(args.metric, args.temp, args.tol)
     check_anneal_params(steps=args.steps, temp=args.temp, step_size=args.step_size,
                         runs=args.runs, seed=args.seed)
     if not (np.isfinite(args.tol) and args.tol >= 0):
@@ -103,11 +111,12 @@ def run(args: argparse.Namespace) -> int:
               "grid_table": args.grid}
     conv = multi.convergence(tol=args.tol) if args.runs > 1 else None
     _write(outs, args, multi, cache, known, params, conv)
+    o = objective_of(cache)
     summary = {
-        "best": first.best.as_dict() | {"median_nm": first.best_score},
+        "best": first.best.as_dict() | _scored(o, first.best_score),
         "builds": first.builds, "cells": space.size,
-        "optimum": multi.optimum.as_dict() | {"median_nm": multi.optimum_score,
-                                              "known": multi.optimum_known},
+        "optimum": multi.optimum.as_dict() | _scored(o, multi.optimum_score)
+        | {"known": multi.optimum_known},
         "distinct_builds_all_runs": multi.distinct_builds,
     }
     if args.json:
@@ -119,14 +128,14 @@ def run(args: argparse.Namespace) -> int:
         if args.runs > 1:
             fw = multi.first_within(args.tol)
             out["runs"] = [{"seed": r.seed, "best": r.best.as_dict(),
-                            "best_nm": r.best_score, "builds": r.builds,
+                            f"best_{o.entity}": r.best_score, "builds": r.builds,
                             "first_within_tol": int(f)} for r, f in zip(multi.runs, fw,
                                                                       strict=True)]
             out["convergence"] = conv.to_dict(orient="records")
         json.dump(jsonable(out), sys.stdout, indent=1)
         sys.stdout.write("\n")
     else:
-        print(_format(args, multi, summary, conv, space, _units(params)))
+        print(_format(args, multi, summary, conv, space, _units(params), o.column))
         for k, v in outs.items():
             print(f"{k}: {v}")
     return 0
@@ -136,23 +145,25 @@ def _scorer(args: argparse.Namespace) -> tuple[Any, bool]:
     """The scorer and whether the whole grid is known (a table)."""
     from telemetry_tools.errors import TTError
     from telemetry_tools.search.grid import parse_range
+    from telemetry_tools.search.objectives import metric_scorer
 
+    metric = getattr(args, "metric", "rms")  # tt tune shares this scorer
     if args.grid:
         if any(v is not None for v in (args.l_range, args.n_range, args.alpha_range)):
             raise TTError("--grid gives the l, n and alpha axes; drop --l / --n / --alpha "
                           "(or anneal on the log without --grid)")
-        from telemetry_tools.search.scorers import TableScorer
         from telemetry_tools.sinks.tables import read_table
 
         df, params = read_table(args.grid)
-        return TableScorer.from_frame(df, {"grid_params": params}), True
+        return metric_scorer(None, metric, (df, {"grid_params": params})), True
     from telemetry_tools.cli.grid import load_scorer, resolve_alpha
 
     # Only an absent option takes the default: an empty --l "" is an error, as in tt grid.
     ls = parse_range("5000:60000:12" if args.l_range is None else args.l_range, True, "l")
     ns = parse_range("1:10" if args.n_range is None else args.n_range, True, "n")
     alphas = resolve_alpha(args.alpha_range) if args.alpha_range is not None else None
-    return load_scorer(args, ls, ns, alphas, keep_series=False), False
+    return metric_scorer(load_scorer(args, ls, ns, alphas, keep_series=False, metric=metric),
+                         metric), False
 
 
 def _values(scorer: Any, cache: Any, alpha_index: int) -> np.ndarray:
@@ -192,18 +203,24 @@ def _write_all(outs: dict[str, Path], args: argparse.Namespace, multi: Any, cach
                                                   "optimum_nm": multi.optimum_score,
                                                   "optimum_known": multi.optimum_known},
                   args.force)
+    from telemetry_tools.search.objectives import objective_of
+
     k = space.index_of(first.best)[2]
-    values = _values(cache.inner, cache, k)
+    o = objective_of(cache)  # the score (median RMS, log10 contrast…) and how to draw it
+    values = o.shown(_values(cache.inner, cache, k))
     u = _units(params)
-    title = (f"T = {args.temp:g}, step size {args.step_size}, seed {args.seed}: best l = "
-             f"{first.best.l:,}, n = {first.best.n}, {first.best_score:.3g} {u}")
+    best = (f"{first.best_score:.3g} {u}" if o.metric == "rms" else
+            f"{o.value} {o.metric_value(first.best_score):.3g}")
+    title = (f"T = {args.temp:g} {u}, step size {args.step_size}, seed {args.seed}: best l = "
+             f"{first.best.l:,}, n = {first.best.n}, {best}")
     if "png" in outs:
         from telemetry_tools.sinks.figures import best_so_far_png, walk_png
 
-        walk_png(values, space.l, space.n, first, outs["png"], args.force, title=title, units=u)
+        walk_png(values, space.l, space.n, first, outs["png"], args.force, title=title, units=u,
+                 label=o.shown_label, log=o.shown_log)
         bsf = multi.best_so_far if args.runs > 1 else first.best_so_far
         best_so_far_png(bsf, outs["best_png"], args.force, optimum=multi.optimum_score,
-                        tol=args.tol, title="best median RMS so far", units=u)
+                        tol=args.tol, title=f"best {o.label} so far", units=u, label=o.label)
         if "convergence_png" in outs:
             from telemetry_tools.sinks.figures import convergence_png
 
@@ -223,13 +240,17 @@ def _write_all(outs: dict[str, Path], args: argparse.Namespace, multi: Any, cach
 
         with rrd_recording(outs["rrd"], "tt_anneal", jsonable(params), force=args.force,
                            blueprint=search_blueprint(grid=False, cells=False, anneal=True,
-                                                      ranges={"step": (0, args.steps)})) as rec:
+                                                      ranges={"step": (0, args.steps)},
+                                                      label=o.shown_label or f"{o.label} ({u})",
+                                                      scores=f"{o.label} ({u})")) as rec:
             log_params(rec, "tt anneal", jsonable(params))
             bi = space.index_of(first.best)
-            log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]), units=u)
+            log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]),
+                        units=u if o.metric == "rms" else "",
+                        tensor=f"/grid/{o.value or 'median_nm'}")
             log_anneal(rec, first)
             if args.runs > 1:
-                log_convergence(rec, multi.best_so_far, multi.optimum_score, args.tol)
+                log_convergence(rec, multi.best_so_far, multi.optimum_score, args.tol, units=u)
 
 
 def _units(params: dict[str, Any]) -> str:
@@ -237,19 +258,25 @@ def _units(params: dict[str, Any]) -> str:
     return str(params.get("units") or params.get("grid_params", {}).get("units") or "nm")
 
 
+def _scored(o: Any, score: float) -> dict[str, float]:
+    """A score under its objective's column (and the metric itself for strehl / contrast)."""
+    return {o.column: score} | ({o.value: o.metric_value(score)} if o.value else {})
+
+
 def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv: Any,
-            space: Any, units: str = "nm") -> str:
+            space: Any, units: str = "nm", column: str = "median_nm") -> str:
     first = multi.runs[0]
     b = summary["best"]
     lines = [f"simulated annealing: {args.steps} steps, T = {args.temp:g}, step size "
              f"{args.step_size}, over {space.size} cells ({len(space.l)} l × {len(space.n)} n"
              f" × {len(space.alpha)} alpha)",
              f"run seed {first.seed}: best l = {b['l']}, n = {b['n']}, alpha = {b['alpha']:g}: "
-             f"median {b['median_nm']:.4g} {units}, {first.builds} distinct filter builds"]
+             f"{_what(column)} {b[column]:.4g} {units}{_also(b)}, {first.builds} distinct filter "
+             "builds"]
     o = summary["optimum"]
     what = "grid optimum" if o["known"] else "best cell any run sampled"
     lines.append(f"{what}: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: "
-                 f"{o['median_nm']:.4g} {units}")
+                 f"{_what(column)} {o[column]:.4g} {units}{_also(o)}")
     if args.runs > 1:
         fw = multi.first_within(args.tol)
         got = fw[fw >= 0]
@@ -264,3 +291,15 @@ def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv:
             lines.append(f"{r.step:>6d}{r.within_tol:>16.3f}{r.exact:>10.3f}"
                          f"{r.mean_builds:>13.1f}")
     return "\n".join(lines)
+
+
+def _what(column: str) -> str:
+    return "median" if column == "median_nm" else column
+
+
+def _also(scored: dict[str, Any]) -> str:
+    """The metric next to its log10 score: " (contrast 3.7e-04)"."""
+    for k in ("contrast", "strehl"):
+        if k in scored:
+            return f" ({k} {scored[k]:.4g})"
+    return ""

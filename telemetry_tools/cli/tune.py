@@ -39,15 +39,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="allow a --storage URL that points at a database server")
     p.add_argument("--study-name", default=None,
                    help="study name (default tt-tune:LOG:SAMPLER:SEED)")
-    p.add_argument("--temp", type=float, default=119.0, help="anneal: initial temperature (nm)")
+    p.add_argument("--temp", type=float, default=None, help="anneal: initial temperature "
+                   "(default 119 nm; 1 decade for --metric strehl / contrast)")
     p.add_argument("--step-size", type=int, default=5, help="anneal: largest move per axis")
-    p.add_argument("--tol", type=float, default=0.1, help="tolerance (nm) for the summary")
+    p.add_argument("--tol", type=float, default=None, help="tolerance for the summary "
+                   "(default 0.1 nm; 0.01 decade for --metric strehl / contrast)")
     p.add_argument("-o", "--output", default="tune", metavar="PREFIX",
                    help="prefix of the output files")
     p.add_argument("--png", default=None, metavar="PATH",
                    help="walk PNG (default PREFIX_walk.png; '' for no PNGs)")
     p.add_argument("--rrd", default=None, metavar="PATH",
                    help="rerun recording (default PREFIX.rrd; '' for none)")
+    from telemetry_tools.cli._focal import add_focal_options
+
+    add_focal_options(p)
     add_common(p, json_flag=True, force=True)
     p.set_defaults(run=run)
 
@@ -57,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from telemetry_tools.cli.grid import output_paths
     from telemetry_tools.errors import TTError
     from telemetry_tools.search.anneal import check_anneal_params
+    from telemetry_tools.search.objectives import objective, objective_defaults
     from telemetry_tools.search.tune import (
         check_storage,
         default_study_name,
@@ -64,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         run_tune,
     )
 
+    args.temp, args.tol = objective_defaults(args.metric, args.temp, args.tol)
+    o = objective(args.metric)
     if args.trials < 1:
         raise TTError(f"--trials must be a positive integer (got {args.trials})")
     if args.sampler == "anneal":
@@ -87,8 +95,10 @@ def run(args: argparse.Namespace) -> int:
     opt = None
     if known:
         c, v = scorer.optimum()
-        opt = {**c.as_dict(), "median_nm": v}
-    best = {**run_.best.as_dict(), "median_nm": run_.best_score}
+        opt = {**c.as_dict(), o.column: v}
+    best = {**run_.best.as_dict(), o.column: run_.best_score}
+    if o.value:  # the metric itself next to its log10 score
+        best[o.value] = o.metric_value(run_.best_score)
     if args.json:
         from telemetry_tools.sinks.tables import jsonable
 
@@ -101,12 +111,13 @@ def run(args: argparse.Namespace) -> int:
         lines = [f"{args.sampler}: {len(run_.walk)} trials over {scorer.space.size} cells "
                  f"({res.resumed_trials} from the study, {res.new_trials} new), "
                  f"{res.cache.builds} filter builds in this run",
-                 f"best l = {best['l']}, n = {best['n']}, alpha = {best['alpha']:g}: median "
-                 f"{best['median_nm']:.4g} nm"]
+                 f"best l = {best['l']}, n = {best['n']}, alpha = {best['alpha']:g}: "
+                 f"{o.label} {best[o.column]:.4g} {o.units}"]
         if opt is not None:
             b = run_.best_so_far
-            hit = np.flatnonzero(b <= opt["median_nm"] + args.tol + 1e-12)
-            lines.append(f"grid optimum {opt['median_nm']:.4g} nm; within {args.tol:g} nm at "
+            hit = np.flatnonzero(b <= opt[o.column] + args.tol + 1e-12)
+            lines.append(f"grid optimum {opt[o.column]:.4g} {o.units}; within {args.tol:g} "
+                         f"{o.units} at "
                          + (f"trial {hit[0] + 1}" if hit.size else "no trial"))
         print("\n".join(lines))
         for k, v in outs.items():
@@ -125,16 +136,19 @@ def _write(outs: dict[str, Any], args: argparse.Namespace, res: Any, scorer: Any
     write_csv(walk, outs["walk_csv"], params, args.force)
     write_parquet(walk, outs["walk_parquet"], params, args.force)
     k = space.index_of(run.best)[2]
-    values = _values(scorer, res.cache, k)
+    o = run.objective
+    values = o.shown(_values(scorer, res.cache, k))
     title = (f"{args.sampler}, seed {args.seed}: best l = {run.best.l:,}, n = {run.best.n}, "
-             f"{run.best_score:.3g} nm")
+             f"{run.best_score:.3g} {o.units}")
     optimum = scorer.optimum()[1] if known else None
     if "png" in outs:
         from telemetry_tools.sinks.figures import best_so_far_png, walk_png
 
-        walk_png(values, space.l, space.n, run, outs["png"], args.force, title=title)
+        walk_png(values, space.l, space.n, run, outs["png"], args.force, title=title,
+                 label=o.shown_label, log=o.shown_log)
         best_so_far_png(run.best_so_far, outs["best_png"], args.force, optimum=optimum,
-                        tol=args.tol, title=f"best median RMS so far ({args.sampler})")
+                        tol=args.tol, title=f"best {o.label} so far ({args.sampler})",
+                        units=o.units, label=o.label)
     if "rrd" in outs:
         from telemetry_tools.sinks.rerun import rrd_recording
         from telemetry_tools.sinks.rerun_search import (
@@ -146,9 +160,10 @@ def _write(outs: dict[str, Any], args: argparse.Namespace, res: Any, scorer: Any
         from telemetry_tools.sinks.tables import jsonable
 
         with rrd_recording(outs["rrd"], "tt_tune", jsonable(params), force=args.force,
-                           blueprint=search_blueprint(grid=False, cells=False,
-                                                      anneal=True)) as rec:
+                           blueprint=search_blueprint(grid=False, cells=False, anneal=True,
+                                                      scores=f"{o.label} ({o.units})")) as rec:
             log_params(rec, "tt tune", jsonable(params))
             bi = space.index_of(run.best)
-            log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]))
+            log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]),
+                        units=o.units if o.metric == "rms" else "")
             log_anneal(rec, run)

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.search.objectives import OBJECTIVES, Objective, objective_of
 from telemetry_tools.search.scorers import CachingScorer, Scorer, TableScorer
 from telemetry_tools.search.space import AXES, Cell, SearchSpace
 
@@ -90,7 +91,9 @@ class Annealer:
         Wrapped in a :class:`CachingScorer` unless it already is one (share one cache between
         annealers by passing the same ``CachingScorer``).
     temp : float
-        Initial temperature ``T`` (nm of median RMS); the cooled temperature is ``T / (i + 1)``.
+        Initial temperature ``T`` in the scores' units (nm of median RMS, or decades for a
+        focal-plane objective, see :mod:`~telemetry_tools.search.objectives`); the cooled
+        temperature is ``T / (i + 1)``.
     step_size : int
         Largest move per axis, in grid steps.
     seed : int
@@ -200,7 +203,8 @@ class Annealer:
         check_anneal_params(steps=steps)
         for _ in range(int(steps)):
             self.step()
-        return AnnealRun(list(self.walk), self.seed, self.temp, self.step_size, self.space)
+        return AnnealRun(list(self.walk), self.seed, self.temp, self.step_size, self.space,
+                         objective_of(self.scorer))
 
 
 @dataclass
@@ -212,6 +216,8 @@ class AnnealRun:
     temp: float
     step_size: int
     space: SearchSpace
+    objective: Objective = OBJECTIVES["rms"]
+    """What the scores are (median RMS nm, or log10 of a focal-plane metric) and their units."""
 
     @property
     def steps(self) -> int:
@@ -238,9 +244,19 @@ class AnnealRun:
         return np.array([w.builds for w in self.walk])
 
     def frame(self) -> Any:
-        """The walk as a pandas DataFrame, one row per sampled point."""
+        """The walk as a pandas DataFrame, one row per sampled point.
+
+        Score columns are named after the objective: ``median_nm, diff_nm, current_nm,
+        best_nm`` for RMS; e.g. ``log10_contrast, diff_dex, current_log10_contrast,
+        best_log10_contrast`` plus the metric itself (``contrast, best_contrast``) otherwise.
+        """
         import pandas as pd
 
+        o = self.objective
+        rms = o.metric == "rms"
+        score, diff = o.column, f"diff_{o.units}"
+        current, best = ("current_nm", "best_nm") if rms else (f"current_{o.column}",
+                                                                f"best_{o.column}")
         rows = []
         for w in self.walk:
             r: dict[str, Any] = {"step": w.step}
@@ -248,16 +264,24 @@ class AnnealRun:
                 r.update({f"{name}{a}": v for a, v in zip(AXES, (c.l, c.n, c.alpha), strict=True)})
                 if name == "":
                     r.update({"i_l": w.index[0], "i_n": w.index[1], "i_alpha": w.index[2],
-                              "median_nm": w.score, "accepted": w.accepted, "diff_nm": w.diff,
+                              score: w.score})
+                    if not rms:
+                        r[o.value] = o.metric_value(w.score)
+                    r.update({"accepted": w.accepted, diff: w.diff,
                               "temperature": w.temperature, "metropolis": w.metropolis,
                               "u": w.u, "new_build": w.new_build})
                 elif name == "current_":
-                    r["current_nm"] = w.current_score
+                    r[current] = w.current_score
                 else:
-                    r["best_nm"] = w.best_score
+                    r[best] = w.best_score
+                    if not rms:
+                        r[f"best_{o.value}"] = o.metric_value(w.best_score)
             r["builds"] = w.builds
             rows.append(r)
-        return pd.DataFrame(rows)
+        df = pd.DataFrame(rows)
+        df.attrs["objective"] = o.label
+        df.attrs["units"] = o.units
+        return df
 
 
 def anneal(scorer: Scorer, steps: int = 400, temp: float = 119.0, step_size: int = 5,

@@ -31,6 +31,7 @@ import numpy as np
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.search.anneal import Annealer, AnnealRun, WalkStep
+from telemetry_tools.search.objectives import objective_of
 from telemetry_tools.search.scorers import CachingScorer, CellScore
 from telemetry_tools.search.space import SearchSpace
 
@@ -183,7 +184,7 @@ def _prefill(cache: CachingScorer, trials: list[Any], space: SearchSpace) -> Non
                                           float(a["p90_nm"]))
 
 
-def _walk(trials: list[Any], space: SearchSpace, seed: int) -> AnnealRun:
+def _walk(trials: list[Any], space: SearchSpace, seed: int, objective: Any = None) -> AnnealRun:
     """Finished trials in order as a walk (every trial 'accepted'; current = the trial)."""
     steps: list[WalkStep] = []
     best_idx, best = None, math.inf
@@ -201,7 +202,7 @@ def _walk(trials: list[Any], space: SearchSpace, seed: int) -> AnnealRun:
                               math.nan, math.nan, cell, v, space.cell_at(best_idx), best, new,
                               len(seen)))
         prev = v
-    return AnnealRun(steps, seed, math.nan, 0, space)
+    return AnnealRun(steps, seed, math.nan, 0, space, objective or objective_of(None))
 
 
 def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0,
@@ -287,9 +288,10 @@ def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0
     finished = [t for t in study.get_trials(deepcopy=False)
                 if t.state == optuna.trial.TrialState.COMPLETE][:int(trials)]
     if sampler == "anneal":
-        run = AnnealRun(ann.walk[:int(trials)], int(seed), float(temp), int(step_size), space)
+        run = AnnealRun(ann.walk[:int(trials)], int(seed), float(temp), int(step_size), space,
+                        objective_of(cache))
     else:
-        run = _walk(finished, space, int(seed))
+        run = _walk(finished, space, int(seed), objective_of(cache))
     params = {"sampler": sampler, "trials": int(trials), "seed": int(seed),
               "storage": storage or "memory", "study_name": study_name,
               "resumed_trials": resumed, "new_trials": len(finished) - resumed,

@@ -150,11 +150,13 @@ def grid_heatmap_png(result: Any, path: str | Path, force: bool = False,
 
 def walk_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int],
              walk: Any, path: str | Path, force: bool = False, title: str | None = None,
-             size: tuple[float, float] = (14.0, 6.0), dpi: int = DPI, units: str = "nm") -> Path:
+             size: tuple[float, float] = (14.0, 6.0), dpi: int = DPI, units: str = "nm",
+             label: str | None = None, log: bool | None = None) -> Path:
     """Annealing walk over the heat map: accepted path (left), every sampled point (right).
 
     ``walk`` is an :class:`~telemetry_tools.search.anneal.AnnealRun` (only the ``l`` and ``n``
     axes are drawn; with several alphas, ``values`` is the slice to draw under the walk).
+    ``label`` / ``log``: colour bar label and scale of ``values`` (default median RMS).
     """
     plt = _pyplot()
     v = np.asarray(values, dtype=np.float64)
@@ -165,7 +167,7 @@ def walk_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int
     fig, axes = plt.subplots(1, 2, figsize=size, layout="constrained")
     for ax in axes:
         _draw_heatmap(ax, v, l_values, n_values, (best[0], best[1]), annotate=v.size <= 150,
-                      colorbar=ax is axes[1], units=units)
+                      colorbar=ax is axes[1], units=units, label=label, log=log)
     # The path of the current cell, with a little jitter so repeated visits stay visible.
     rng = np.random.default_rng(0)
     jit = rng.uniform(-0.12, 0.12, size=(len(cur), 2))
@@ -190,8 +192,9 @@ def walk_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int
 def best_so_far_png(best_so_far: np.ndarray, path: str | Path, force: bool = False,
                     optimum: float | None = None, tol: float = 0.1, title: str | None = None,
                     size: tuple[float, float] = (10.0, 4.5), dpi: int = DPI,
-                    units: str = "nm") -> Path:
-    """Best median RMS (in ``units``) against step for one run ``(steps + 1,)`` or many ``(R, steps + 1)``.
+                    units: str = "nm", label: str = "median RMS") -> Path:
+    """Best score (``label`` in ``units``, default median RMS) against step for one run
+    ``(steps + 1,)`` or many ``(R, steps + 1)``.
 
     With several runs the median over runs and the 10–90 % band are drawn. A dashed line marks
     the first step within ``tol`` nm of ``optimum`` (of the median curve).
@@ -220,7 +223,7 @@ def best_so_far_png(best_so_far: np.ndarray, path: str | Path, force: bool = Fal
                 ax.axvline(hit[0], ls="--", color="k",
                            label=f"within {tol:g} {units} at step {hit[0]}")
         ax.set_xlabel("step")
-        ax.set_ylabel(f"best median RMS ({units})")
+        ax.set_ylabel(f"best {label} ({units})")
         ax.set_xlim(0, max(last, 1))
         lo, hi = float(np.nanmin(b)), float(np.nanmax(b))
         if lo > 0 and hi / lo > 20:  # EOF scores span decades (hundreds of nm to < 1 nm)

@@ -31,8 +31,10 @@ def _alpha_part(a: float) -> str:
 
 def search_blueprint(grid: bool = True, cells: bool = True, anneal: bool = False,
                      label: str = "median RMS (nm)",
-                     ranges: dict[str, tuple[int, int]] | None = None) -> Any:
-    """A layout: heat map and parameters on top, series below."""
+                     ranges: dict[str, tuple[int, int]] | None = None,
+                     scores: str = "scores (nm)") -> Any:
+    """A layout: heat map and parameters on top, series below (``scores``: the annealing
+    scores' plot title, with their unit)."""
     import rerun.blueprint as rrb
 
     top = [rrb.Spatial2DView(origin="/grid/heatmap", name=f"{label}: l rows × n columns"),
@@ -51,7 +53,7 @@ def search_blueprint(grid: bool = True, cells: bool = True, anneal: bool = False
                                         **whole("eval_frame")))
     if anneal:
         # One unit per plot: scores (nm), filter builds (count), acceptance (0/1).
-        for origin, name in (("/anneal/scores", "annealing: scores (nm)"),
+        for origin, name in (("/anneal/scores", f"annealing: {scores}"),
                              ("/anneal/builds", "annealing: distinct filters built"),
                              ("/anneal/accepted", "annealing: accepted (1) / rejected (0)"),
                              ("/anneal/convergence", "runs: fraction converged")):
@@ -178,9 +180,11 @@ def log_anneal(rec: Any, run: Any, prefix: str = "/anneal", on_map: bool = True)
 
     w = run.walk
     steps = np.array([x.step for x in w], dtype=np.int64)
-    for name, vals in (("scores/candidate_nm", [x.score for x in w]),
-                       ("scores/current_nm", [x.current_score for x in w]),
-                       ("scores/best_nm", [x.best_score for x in w]),
+    # Entities named after the objective's units: scores/best_nm, scores/best_log10_contrast…
+    sfx = run.objective.entity if hasattr(run, "objective") else "nm"
+    for name, vals in ((f"scores/candidate_{sfx}", [x.score for x in w]),
+                       (f"scores/current_{sfx}", [x.current_score for x in w]),
+                       (f"scores/best_{sfx}", [x.best_score for x in w]),
                        ("builds", [x.builds for x in w]),
                        ("accepted", [float(x.accepted) for x in w])):
         ent = f"{prefix}/{name}"
@@ -203,18 +207,19 @@ def log_anneal(rec: Any, run: Any, prefix: str = "/anneal", on_map: bool = True)
         rec.reset_time()
 
 
-def log_convergence(rec: Any, best_so_far: np.ndarray, optimum: float, tol: float = 0.1) -> None:
-    """Fractions of runs within ``tol`` nm of the optimum and at it, per step."""
+def log_convergence(rec: Any, best_so_far: np.ndarray, optimum: float, tol: float = 0.1,
+                    units: str = "nm") -> None:
+    """Fractions of runs within ``tol`` (``units``) of the optimum and at it, per step."""
     import rerun as rr
 
     b = np.atleast_2d(np.asarray(best_so_far, dtype=np.float64))
     eps = 1e-9 * max(abs(optimum), 1e-300)
     steps = np.arange(b.shape[1], dtype=np.int64)
     # Fractions and nm on separate entities (separate plots), never one axis.
-    for name, vals in ((f"convergence/within_{tol:g}nm", np.mean(b <= optimum + tol + eps,
-                                                                 axis=0)),
+    for name, vals in ((f"convergence/within_{tol:g}{units}", np.mean(b <= optimum + tol + eps,
+                                                                      axis=0)),
                        ("convergence/exact", np.mean(b <= optimum + eps, axis=0)),
-                       ("scores/median_best_nm", np.median(b, axis=0))):
+                       (f"scores/median_best_{units}", np.median(b, axis=0))):
         ent = f"/anneal/{name}"
         rec.log(ent, rr.SeriesLines(names=name), static=True)
         rec.send_columns(ent, indexes=[rr.TimeColumn("step", sequence=steps)],

@@ -1,0 +1,140 @@
+"""Do two objectives pick different cells? The RMS optimum against a focal-plane optimum.
+
+Each cell of a grid is evaluated on the frames after its own training window (``tt grid``'s
+split: the windows nest in ``l``), so two cells of different ``l`` are scored on different
+frames. Whether their scores differ beyond what the evaluation frames alone make them differ is
+measured here with a moving-block bootstrap of each cell's per-frame series (blocks keep the
+frame-to-frame correlation of frozen flow), paired when both cells share their evaluation frames.
+Pure numpy; no files.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from telemetry_tools.errors import TTError
+
+
+def block_indices(length: int, block: int, draws: int, rng: np.random.Generator) -> np.ndarray:
+    """(draws, length) frame indices of moving-block bootstrap resamples of a series."""
+    if length < 1:
+        raise TTError("a bootstrap needs at least one evaluation frame")
+    block = max(1, min(int(block), length))
+    k = -(-length // block)  # blocks per resample (the last one cut)
+    starts = rng.integers(0, length - block + 1, size=(int(draws), k))
+    idx = (starts[:, :, None] + np.arange(block)[None, None, :]).reshape(int(draws), -1)
+    return idx[:, :length]
+
+
+def bootstrap_difference(a: np.ndarray, b: np.ndarray, stat: Callable[..., Any],
+                         paired: bool, block: int = 500, draws: int = 1000,
+                         seed: int = 0) -> tuple[float, float]:
+    """``stat(a) − stat(b)`` and its bootstrap standard error.
+
+    ``paired``: ``a`` and ``b`` are per-frame series on the same frames (resampled together);
+    otherwise they are resampled independently.
+    """
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    rng = np.random.default_rng(seed)
+    ia = block_indices(len(a), block, draws, rng)
+    ib = ia if paired and len(a) == len(b) else block_indices(len(b), block, draws, rng)
+    diff = stat(a[ia], axis=1) - stat(b[ib], axis=1)
+    return float(stat(a) - stat(b)), float(np.std(diff, ddof=1))
+
+
+@dataclass(frozen=True)
+class OptimaComparison:
+    """The RMS optimum and the focal-plane optimum of one grid, and whether they differ."""
+
+    rms_cell: Any
+    metric_cell: Any
+    metric: str
+    rms_at: dict[str, float]  # median RMS (nm) at both cells
+    metric_at: dict[str, float]  # long-exposure metric at both cells
+    metric_diff: float  # metric(rms cell) − metric(metric cell): > 0 means the metric cell wins
+    metric_se: float
+    rms_diff: float  # median RMS(metric cell) − median RMS(rms cell)
+    rms_se: float
+    hold_metric_ratio: float  # hold's metric on the rms cell's frames / on the metric cell's
+    block: int
+    draws: int
+
+    @property
+    def same(self) -> bool:
+        return self.rms_cell == self.metric_cell
+
+    @property
+    def z(self) -> float:
+        """The metric's difference in bootstrap standard errors (0 when the cells agree)."""
+        return 0.0 if self.same or self.metric_se == 0 else self.metric_diff / self.metric_se
+
+    @property
+    def differs(self) -> bool:
+        """Different cells whose metric differs by more than 2 bootstrap standard errors."""
+        return (not self.same) and abs(self.z) > 2.0
+
+    def verdict(self) -> str:
+        if self.same:
+            return "same cell"
+        what = "beyond" if self.differs else "within"
+        return (f"different cells, {what} the evaluation noise ({self.metric} differs by "
+                f"{abs(self.z):.1f} σ)")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"metric": self.metric, "rms_optimum": self.rms_cell.as_dict(),
+                "metric_optimum": self.metric_cell.as_dict(),
+                "median_rms_nm": self.rms_at, self.metric: self.metric_at,
+                "metric_difference": self.metric_diff, "metric_se": self.metric_se,
+                "rms_difference_nm": self.rms_diff, "rms_se_nm": self.rms_se,
+                "z": self.z, "same": self.same, "differs": self.differs,
+                "hold_metric_ratio": self.hold_metric_ratio,
+                "bootstrap": {"block_frames": self.block, "draws": self.draws},
+                "verdict": self.verdict()}
+
+
+def compare_optima(space: Any, rms_series: dict[Any, np.ndarray],
+                   metric_series: dict[Any, np.ndarray], metric: str,
+                   hold_metric: dict[int, float] | None = None, block: int = 500,
+                   draws: int = 1000, seed: int = 0) -> OptimaComparison:
+    """Compare the cell of lowest median RMS with the cell of best long-exposure metric.
+
+    Parameters
+    ----------
+    space : SearchSpace
+    rms_series, metric_series : dict of Cell -> (E,) per-frame series
+        Per-frame RMS (nm) and per-frame metric (dark-zone contrast, or ``1 − S`` for Strehl:
+        lower is better, the long-exposure value is the mean) of every cell.
+    metric : "contrast" or "strehl"
+    hold_metric : dict of l -> the hold's long-exposure metric on that l's evaluation frames
+        (how much the frames alone change the metric between the two cells).
+    block, draws, seed : moving-block bootstrap parameters.
+    """
+    if metric not in ("contrast", "strehl"):
+        raise TTError(f"metric must be contrast or strehl, got {metric!r}")
+    cells = space.cells()
+    med = {c: float(np.median(rms_series[c])) for c in cells}
+    mean = {c: float(np.mean(metric_series[c])) for c in cells}
+    c_rms = min(cells, key=lambda c: med[c])
+    c_met = min(cells, key=lambda c: mean[c])
+    paired = c_rms.l == c_met.l
+    md, mse = bootstrap_difference(metric_series[c_rms], metric_series[c_met], np.mean, paired,
+                                   block, draws, seed)
+    rd, rse = bootstrap_difference(rms_series[c_met], rms_series[c_rms], np.median, paired,
+                                   block, draws, seed + 1)
+
+    def shown(c: Any) -> float:  # 1 − S back to S for the report
+        return 1.0 - mean[c] if metric == "strehl" else mean[c]
+
+    # For Strehl the series are 1 − S, so md = S(metric cell) − S(rms cell): the same sign.
+    ratio = float("nan")
+    if hold_metric:
+        ratio = float(hold_metric[int(c_rms.l)] / hold_metric[int(c_met.l)])
+    return OptimaComparison(c_rms, c_met, metric, {"rms_optimum": med[c_rms],
+                                                   "metric_optimum": med[c_met]},
+                            {"rms_optimum": shown(c_rms), "metric_optimum": shown(c_met)},
+                            md, mse, rd, rse, ratio, int(block), int(draws))
