@@ -2,7 +2,8 @@
 
     python examples/contrast_vs_rms.py LOG.mcap [LOG.mcap ...] [--l 10000:30000:3] [--n 1:3]
                                        [--eval 5000] [--metric contrast] [--json OUT.json]
-    python examples/contrast_vs_rms.py --quick      # a small simulated case, seconds
+    python examples/contrast_vs_rms.py --quick      # a small simulated case, seconds (a test
+                                                    # runs it; EOF is not converged there)
 
 For each log it scores the same ``l × n`` grid twice, exactly as ``tt grid`` and
 ``tt grid --metric contrast`` do (same split, same filters: every cell's residual scored once by
@@ -33,53 +34,67 @@ from typing import Any
 
 import numpy as np
 
+QUICK = "paper_r0-20cm_v11.toml"  # piston / tip / tilt removed, as in the paper
+
+
 
 def simulated_quick() -> Any:
-    """The shipped default scenario (24 px) cut to 4 000 frames, in memory."""
+    """A paper scenario (r0 = 20 cm, 11 m/s) at 8 px across, 6 000 frames, in memory."""
     from importlib.resources import files
 
     from telemetry_tools.optics.pupil import circular_mask
-    from telemetry_tools.playback.telemetry import Telemetry
+    from telemetry_tools.playback.telemetry import Telemetry, remove_piston_rows
     from telemetry_tools.scenarios.frozen_flow import load_scenario
     from telemetry_tools.sim.frozen_flow import simulate
 
-    sc = dataclasses.replace(load_scenario(files("telemetry_tools.sample_data") / "default.toml"),
-                             frames=4000)
+    sc = dataclasses.replace(load_scenario(files("telemetry_tools.sample_data") / QUICK),
+                             frames=6000, n_pix=8)
     mask = circular_mask(sc.n_pix, sc.obstruction)
-    x = np.concatenate([blk[:, mask] for blk in simulate(sc)])
+    # piston out, as tt ingest + load do (the score ignores it, so the fit must not chase it)
+    x = remove_piston_rows(np.concatenate([blk[:, mask] for blk in simulate(sc)]))
     fr = np.arange(len(x), dtype=np.int64)
     return Telemetry(X=x, frames=fr, times_ns=fr * 10**6, mask=mask, rate=sc.rate, units="nm",
-                     channel="/wfs/phase", path="default.toml (4000 frames, in memory)")
+                     channel="/wfs/phase", path=f"{QUICK} (8 px, 6000 frames, in memory)")
 
 
 def compare_log(tel: Any, space: Any, lag: int, eval_frames: int | None, config: Any,
                 metric: str, block: int, draws: int, seed: int) -> dict[str, Any]:
-    """Both grids on one telemetry stream and the comparison of their optima."""
+    """Both grids on one telemetry stream and the comparison of their optima (overall, and of
+    ``n`` at each ``l``, where both cells share their evaluation frames)."""
     from telemetry_tools.playback.focal import frame_metric
     from telemetry_tools.search.compare import compare_optima
     from telemetry_tools.search.grid import run_grid
     from telemetry_tools.search.scorers import EOFScorer
+    from telemetry_tools.search.space import SearchSpace
 
     t0 = time.perf_counter()
     rms = EOFScorer(tel.X, space, lag=lag, eval_frames=eval_frames, keep_series=True,
                     rms_fn=tel.rms_fn)
+    fn, info = frame_metric(tel, metric, config)
+    foc = rms.rescored(fn)  # one pass of lag covariances for both scores
     g_rms = run_grid(rms)
     t1 = time.perf_counter()
-    fn, info = frame_metric(tel, metric, config)
-    foc = EOFScorer(tel.X, space, lag=lag, eval_frames=eval_frames, keep_series=True, rms_fn=fn)
     g_foc = run_grid(foc)
     t2 = time.perf_counter()
     rs = {s.cell: s.rms for s in g_rms.scores}
     fs = {s.cell: s.rms for s in g_foc.scores}
     hold = {int(v): float(np.mean(foc.hold_rms(v))) for v in space.l}
+    hold_rms = {int(v): float(np.median(rms.hold_rms(v))) for v in space.l}
     cmp = compare_optima(space, rs, fs, metric, hold, block=block, draws=draws, seed=seed)
+    per_l = {}
+    for v in space.l:  # the best n at each l: paired (same evaluation frames)
+        sub = SearchSpace((v,), space.n, space.alpha)
+        per_l[int(v)] = compare_optima(sub, rs, fs, metric, hold, block=block, draws=draws,
+                                       seed=seed).as_dict()
     value = {f"{c.l},{c.n}": (1.0 - float(np.mean(fs[c])) if metric == "strehl"
                               else float(np.mean(fs[c]))) for c in space.cells()}
     return {"log": tel.path, "points": int(tel.X.shape[1]), "lag": lag,
             "eval": rms.split.eval, "start": rms.split.start, "focal": info,
             "median_rms_nm": {f"{c.l},{c.n}": float(np.median(rs[c])) for c in space.cells()},
-            metric: value, "hold_" + metric: hold, "comparison": cmp.as_dict(),
-            "seconds": {"rms_grid": round(t1 - t0, 1), "metric_grid": round(t2 - t1, 1)}}
+            metric: value, "hold_" + metric: hold, "hold_median_rms_nm": hold_rms,
+            "comparison": cmp.as_dict(), "best_n_per_l": per_l,
+            "seconds": {"accumulate_and_rms_grid": round(t1 - t0, 1),
+                        "metric_grid": round(t2 - t1, 1)}}
 
 
 def markdown(rows: list[dict[str, Any]], metric: str) -> str:
@@ -110,7 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("logs", nargs="*", help="MCAP logs (tt ingest)")
     p.add_argument("--quick", action="store_true",
-                   help="a 4 000-frame default scenario in memory, a 2 × 2 grid (seconds)")
+                   help="the r0 = 20 cm paper scenario at 8 px, 6 000 frames, in memory, a "
+                   "2 × 2 grid (seconds; checks the plumbing: EOF is far from converged at "
+                   "l = 4 500)")
     p.add_argument("--l", dest="l_range", default="10000:30000:3")
     p.add_argument("--n", dest="n_range", default="1:3")
     p.add_argument("--eval", type=int, default=5000)
@@ -136,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     if args.quick:
         tel = simulated_quick()
-        space = SearchSpace((1000, 2000), (1, 2), (float(default_alpha("nm")),))
+        space = SearchSpace((2000, 4500), (1, 2), (float(default_alpha("nm")),))
         rows.append(compare_log(tel, space, 2, 1000, config, args.metric, 100, 200, args.seed))
     if not args.quick and not args.logs:
         p.error("give MCAP logs or --quick")

@@ -142,3 +142,28 @@ def test_contrast_vs_rms_example_quick_runs_and_reports_both_optima(tmp_path):
     assert f"{c['rms_optimum']['l']},{c['rms_optimum']['n']}" == min(rms, key=rms.get)
     assert c["contrast"]["metric_optimum"] == pytest.approx(cells[best])
     assert c["same"] == (c["rms_optimum"] == c["metric_optimum"])
+
+
+def test_rescored_scorer_shares_the_sums_and_equals_a_fresh_one():
+    from test_search_cli import frozen_flow
+
+    from telemetry_tools.search.scorers import EOFScorer
+    from telemetry_tools.search.space import SearchSpace
+
+    x = frozen_flow(1500, 8, speed=0.37, seed=4).reshape(1500, -1)
+    space = SearchSpace((400, 800), (1, 2), (50.0,))
+
+    def peak(rows):  # any per-frame score of the residual rows
+        return np.abs(rows).max(axis=1)
+
+    base = EOFScorer(x, space, lag=2, eval_frames=300)
+    other = base.rescored(peak)
+    assert other._engine is base._engine  # one accumulation for both
+    fresh = EOFScorer(x, space, lag=2, eval_frames=300, rms_fn=peak)
+    cells = space.cells()
+    for a, b in zip(other.evaluate(cells), fresh.evaluate(cells), strict=True):
+        assert a.mean == pytest.approx(b.mean, rel=1e-9) and a.median != 0
+    plain = EOFScorer(x, space, lag=2, eval_frames=300)
+    for a, b in zip(base.evaluate(cells), plain.evaluate(cells), strict=True):
+        assert a.median == pytest.approx(b.median, rel=1e-9)  # the RMS scorer is unchanged
+    assert other.evaluate(cells)[0].median != base.evaluate(cells)[0].median

@@ -369,6 +369,21 @@ class EOFScorer:
         return CellScore(c, s["median_rms_nm"], s["mean_rms_nm"], s["p90_rms_nm"], seconds,
                          r if self.keep_series else None, {"frames": s["frames"]})
 
+    def rescored(self, rms_fn: Any, info: dict[str, Any] | None = None) -> EOFScorer:
+        """The same cells scored by another per-frame function (e.g. a focal-plane metric),
+        sharing this scorer's lag sums: one accumulation pass serves both. The sums of every
+        ``l`` are kept in memory (``(n_max + lag)·m²`` float64 each), so both then build cells
+        on demand rather than in one streaming pass."""
+        import copy
+
+        other = copy.copy(self)
+        other._engine = self._stored_engine()
+        other.rms_fn = rms_fn
+        other.info = {**self.info, **(info or {})}
+        other.timings_ = {"accumulate": 0.0, "score": 0.0}
+        other.warnings_ = []
+        return other
+
     def hold_rms(self, l: int) -> np.ndarray:  # noqa: E741
         """Per-frame RMS of "no prediction" (hold the frame measured at ``t`` until ``t + lag``)
         on the evaluation frames of training length ``l``: the baseline a cell must beat."""
