@@ -121,6 +121,28 @@ def markdown(rows: list[dict[str, Any]], metric: str) -> str:
     return "\n".join(out)
 
 
+def markdown_per_l(rows: list[dict[str, Any]], metric: str) -> str:
+    """The best n at each l by both scores (same evaluation frames: a paired bootstrap)."""
+    unit = "contrast" if metric == "contrast" else "Strehl"
+    fmt = "{:.3g}" if metric == "contrast" else "{:.5f}"
+    out = [f"| case | l | best n by RMS: median RMS, {unit} | best n by {unit}: {unit}, "
+           f"median RMS | hold: median RMS, {unit} | differ beyond the noise? |",
+           "|---|---|---|---|---|---|"]
+    for r in rows:
+        for v, c in r["best_n_per_l"].items():
+            a, b = c["rms_optimum"], c["metric_optimum"]
+            m, rm = c[metric], c["median_rms_nm"]
+            verdict = ("no: same n" if c["same"] else
+                       f"{'yes' if c['differs'] else 'no'}: {abs(c['z']):.1f} σ (paired)")
+            out.append(f"| {Path(str(r['log'])).name} | {int(v):,} | n = {a['n']}: "
+                       f"{rm['rms_optimum']:.3f} nm, {fmt.format(m['rms_optimum'])} | "
+                       f"n = {b['n']}: {fmt.format(m['metric_optimum'])}, "
+                       f"{rm['metric_optimum']:.3f} nm | "
+                       f"{r['hold_median_rms_nm'][v]:.3f} nm, "
+                       f"{fmt.format(r['hold_' + metric][v])} | {verdict} |")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("logs", nargs="*", help="MCAP logs (tt ingest)")
@@ -138,7 +160,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--draws", type=int, default=1000, help="bootstrap resamples")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, metavar="PATH", help="write every number here")
+    p.add_argument("--tables", nargs="+", default=None, metavar="JSON",
+                   help="only print the tables of earlier --json outputs (no computation)")
     args = p.parse_args(argv)
+    if args.tables:
+        rows = [r for f in args.tables for r in json.loads(Path(f).read_text())]
+        print(markdown(rows, args.metric) + "\n\n" + markdown_per_l(rows, args.metric))
+        return 0
 
     from telemetry_tools.log.reader import LogReader
     from telemetry_tools.optics.focal import parse_dark_zone
@@ -173,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
                                 args.draws, args.seed))
         print(f"  {rows[-1]['seconds']}", file=sys.stderr)
     print(markdown(rows, args.metric))
+    print()
+    print(markdown_per_l(rows, args.metric))
     if args.json:
         from telemetry_tools.sinks.tables import jsonable
 
