@@ -62,7 +62,7 @@ def compare_log(tel: Any, space: Any, lag: int, eval_frames: int | None, config:
     """Both grids on one telemetry stream and the comparison of their optima (overall, and of
     ``n`` at each ``l``, where both cells share their evaluation frames)."""
     from telemetry_tools.playback.focal import frame_metric
-    from telemetry_tools.search.compare import compare_optima
+    from telemetry_tools.search.compare import compare_optima, ranking_disagreements
     from telemetry_tools.search.grid import run_grid
     from telemetry_tools.search.scorers import EOFScorer
     from telemetry_tools.search.space import SearchSpace
@@ -86,6 +86,8 @@ def compare_log(tel: Any, space: Any, lag: int, eval_frames: int | None, config:
         sub = SearchSpace((v,), space.n, space.alpha)
         per_l[int(v)] = compare_optima(sub, rs, fs, metric, hold, block=block, draws=draws,
                                        seed=seed).as_dict()
+        per_l[int(v)]["ranked_differently"] = ranking_disagreements(
+            sub.cells(), rs, fs, block=block, draws=draws, seed=seed)
     value = {f"{c.l},{c.n}": (1.0 - float(np.mean(fs[c])) if metric == "strehl"
                               else float(np.mean(fs[c]))) for c in space.cells()}
     return {"log": tel.path, "points": int(tel.X.shape[1]), "lag": lag,
@@ -126,8 +128,9 @@ def markdown_per_l(rows: list[dict[str, Any]], metric: str) -> str:
     unit = "contrast" if metric == "contrast" else "Strehl"
     fmt = "{:.3g}" if metric == "contrast" else "{:.5f}"
     out = [f"| case | l | best n by RMS: median RMS, {unit} | best n by {unit}: {unit}, "
-           f"median RMS | hold: median RMS, {unit} | differ beyond the noise? |",
-           "|---|---|---|---|---|---|"]
+           f"median RMS | hold: median RMS, {unit} | differ beyond the noise? | n ranked "
+           f"differently (RMS-better → {unit}-better: z RMS, z {unit}) |",
+           "|---|---|---|---|---|---|---|"]
     for r in rows:
         for v, c in r["best_n_per_l"].items():
             a, b = c["rms_optimum"], c["metric_optimum"]
@@ -139,7 +142,11 @@ def markdown_per_l(rows: list[dict[str, Any]], metric: str) -> str:
                        f"n = {b['n']}: {fmt.format(m['metric_optimum'])}, "
                        f"{rm['metric_optimum']:.3f} nm | "
                        f"{r['hold_median_rms_nm'][v]:.3f} nm, "
-                       f"{fmt.format(r['hold_' + metric][v])} | {verdict} |")
+                       f"{fmt.format(r['hold_' + metric][v])} | {verdict} | "
+                       + ("; ".join(f"{d['rms_better']['n']} → {d['metric_better']['n']}: "
+                                    f"{d['z_rms']:.1f} σ, {d['z_metric']:.1f} σ"
+                                    for d in c.get("ranked_differently", [])) or "none")
+                       + " |")
     return "\n".join(out)
 
 

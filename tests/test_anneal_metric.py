@@ -167,3 +167,19 @@ def test_rescored_scorer_shares_the_sums_and_equals_a_fresh_one():
     for a, b in zip(base.evaluate(cells), plain.evaluate(cells), strict=True):
         assert a.median == pytest.approx(b.median, rel=1e-9)  # the RMS scorer is unchanged
     assert other.evaluate(cells)[0].median != base.evaluate(cells)[0].median
+
+
+def test_ranking_disagreements_finds_the_pair_the_scores_order_differently():
+    from telemetry_tools.search.compare import ranking_disagreements
+    from telemetry_tools.search.space import Cell
+
+    rng = np.random.default_rng(5)
+    cells = [Cell(100, n, 1.0) for n in (1, 2, 3)]
+    noise = rng.normal(0, 0.01, 2000)
+    rms = {cells[0]: 3.0 + noise, cells[1]: 2.0 + noise, cells[2]: 1.0 + noise}
+    # the metric agrees on 1 vs 2 and 1 vs 3 but puts n = 2 ahead of n = 3
+    met = {cells[0]: 5.0 + noise, cells[1]: 1.0 + noise, cells[2]: 2.0 + noise}
+    (d,) = ranking_disagreements(cells, rms, met, block=50, draws=200)
+    assert (d["rms_better"]["n"], d["metric_better"]["n"]) == (3, 2)
+    assert d["rms_difference_nm"] == pytest.approx(1.0) and d["paired"]
+    assert d["metric_difference"] == pytest.approx(1.0) and d["z_metric"] > 100

@@ -138,3 +138,33 @@ def compare_optima(space: Any, rms_series: dict[Any, np.ndarray],
                                                    "metric_optimum": med[c_met]},
                             {"rms_optimum": shown(c_rms), "metric_optimum": shown(c_met)},
                             md, mse, rd, rse, ratio, int(block), int(draws))
+
+
+def ranking_disagreements(cells: list[Any], rms_series: dict[Any, np.ndarray],
+                          metric_series: dict[Any, np.ndarray], block: int = 500,
+                          draws: int = 1000, seed: int = 0) -> list[dict[str, Any]]:
+    """Pairs of cells that the two scores rank in opposite order, with both differences in
+    bootstrap standard errors (paired when the cells share their evaluation frames).
+
+    For a pair ``(a, b)`` listed with ``a`` better by RMS: ``z_rms`` = (median RMS of ``b`` −
+    of ``a``) / SE > 0 and ``z_metric`` = (mean metric of ``a`` − of ``b``) / SE > 0 (``b``
+    better by the metric). Both above 2: the scores really disagree on that pair.
+    """
+    out = []
+    for i, a in enumerate(cells):
+        for b in cells[i + 1:]:
+            dr = float(np.median(rms_series[a]) - np.median(rms_series[b]))
+            dm = float(np.mean(metric_series[a]) - np.mean(metric_series[b]))
+            if dr == 0 or dm == 0 or (dr < 0) == (dm < 0):
+                continue
+            x, y = (b, a) if dr > 0 else (a, b)  # x: better by RMS, y: better by the metric
+            paired = x.l == y.l
+            r, rse = bootstrap_difference(rms_series[y], rms_series[x], np.median, paired,
+                                          block, draws, seed)
+            m, mse = bootstrap_difference(metric_series[x], metric_series[y], np.mean, paired,
+                                          block, draws, seed + 1)
+            out.append({"rms_better": x.as_dict(), "metric_better": y.as_dict(),
+                        "rms_difference_nm": r, "z_rms": r / rse if rse else float("inf"),
+                        "metric_difference": m, "z_metric": m / mse if mse else float("inf"),
+                        "paired": paired})
+    return out
