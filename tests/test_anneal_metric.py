@@ -56,6 +56,11 @@ def test_anneal_metric_scores_the_grid_cells_and_labels_its_outputs(ff_log, tmp_
     assert "median_nm" not in df.columns and params["units"] == "dex"
     for ext in ("_walk.png", "_best.png", ".rrd", "_walk.parquet"):
         assert (tmp_path / f"a{ext}").stat().st_size > 0
+    from test_grid import rrd_entities
+
+    rows = rrd_entities(tmp_path / "a.rrd")  # the recording's scores named in their units
+    assert rows[f"/anneal/scores/best_{col}"] >= 41 and f"/grid/{metric}" in rows
+    assert not any(k.endswith("_nm") for k in rows)
     # over the finished metric grid: every step a lookup, the same optimum
     code, out, err = tt(["anneal", "--grid", str(tmp_path / "g.csv"), "-o", str(tmp_path / "t"),
                          "--steps", "40", "--metric", metric, "--json", "--quiet"], capsys)
