@@ -138,8 +138,9 @@ def _write(outs: dict[str, Any], args: argparse.Namespace, res: Any, scorer: Any
     k = space.index_of(run.best)[2]
     o = run.objective
     values = o.shown(_values(scorer, res.cache, k))
-    title = (f"{args.sampler}, seed {args.seed}: best l = {run.best.l:,}, n = {run.best.n}, "
-             f"{run.best_score:.3g} {o.units}")
+    shown = (f"{run.best_score:.3g} {o.units}" if o.value is None else
+             f"{o.value} {o.metric_value(run.best_score):.3g}")
+    title = f"{args.sampler}, seed {args.seed}: best l = {run.best.l:,}, n = {run.best.n}, {shown}"
     optimum = scorer.optimum()[1] if known else None
     if "png" in outs:
         from telemetry_tools.sinks.figures import best_so_far_png, walk_png
