@@ -274,16 +274,23 @@ def test_unknown_optimum_uses_best_sampled():
     assert multi.optimum_score == min(r.best_score for r in multi.runs)
 
 
-@pytest.mark.parametrize("kw, msg", [
+@pytest.mark.parametrize("kw, flag", [
     ({"steps": 0}, "--steps"), ({"steps": -3}, "--steps"), ({"temp": 0.0}, "--temp"),
     ({"temp": -1.0}, "--temp"), ({"temp": float("nan")}, "--temp"),
     ({"step_size": 0}, "--step-size"), ({"runs": 0}, "--runs"),
     ({"seed": -1}, "--seed"),  # numpy's default_rng raised a ValueError (a traceback)
 ])
-def test_bad_parameters_are_one_line_errors(kw, msg):
+def test_bad_parameters_are_one_line_errors(kw, flag):
+    """The library names the Python argument; the command line shows its flag."""
+    from telemetry_tools.cli import render_error
+
+    (name,) = kw
     with pytest.raises(TTError) as e:
         check_anneal_params(**kw)
-    assert msg in str(e.value) and "\n" not in str(e.value)
+    text = str(e.value)
+    assert text.startswith(f"{name} must") and "\n" not in text and "--" not in text
+    assert e.value.params == (name,)
+    assert render_error(e.value, "anneal").startswith(f"{flag} must")
 
 
 def test_bad_start_and_single_cell():
@@ -292,5 +299,5 @@ def test_bad_start_and_single_cell():
     one = SearchSpace((100,), (1,))
     with pytest.raises(TTError, match="single cell"):
         Annealer(FunctionScorer(one, lambda c: 1.0))
-    with pytest.raises(TTError, match="--temp"):
+    with pytest.raises(TTError, match="^temp must"):
         anneal(bowl_table(), steps=10, temp=0)

@@ -37,7 +37,7 @@ def short_default() -> Telemetry:
 
 
 def test_eof_darkens_the_dark_zone_of_the_default_scenario(short_default):
-    res = replay(short_default, l=20_000, n=2, alpha=RAD2_500NM_IN_NM2, lag=2, eval=3_000,
+    res = replay(short_default, l=20_000, n=2, alpha=RAD2_500NM_IN_NM2, lag=2, eval_frames=3_000,
                  focal=FocalConfig())
     f = res.focal
     c = {k: v.contrast for k, v in f.controllers.items()}

@@ -355,5 +355,5 @@ def test_grid_cells_equal_replay(eof_grid):
     by_cell = {s.cell: s for s in res.scores}
     for c in (Cell(300, 4, 10.0), Cell(1500, 2, 6333.0), Cell(700, 1, 6333.0)):
         r = replay(tel, l=c.l, n=c.n, alpha=c.alpha, lag=2, start=sc.split.start,
-                   eval=sc.split.eval, baselines=())
+                   eval_frames=sc.split.eval, baselines=())
         np.testing.assert_allclose(by_cell[c].rms, r.controllers["eof"].rms_nm, rtol=1e-6)

@@ -43,7 +43,7 @@ def paper_case() -> Telemetry:
 
 
 def test_paper_case_long_training_beats_the_hold_fivefold(paper_case):
-    res = replay(paper_case, l=60_000, n=2, alpha=RAD2_500NM_IN_NM2, lag=2, eval=9_000,
+    res = replay(paper_case, l=60_000, n=2, alpha=RAD2_500NM_IN_NM2, lag=2, eval_frames=9_000,
                  baselines=("no_prediction",))
     hold = res.controllers["no_prediction"].summary["median_rms_nm"]
     eof = res.controllers["eof"].summary["median_rms_nm"]
@@ -52,14 +52,14 @@ def test_paper_case_long_training_beats_the_hold_fivefold(paper_case):
 
 
 def test_paper_case_short_training_is_worse_and_says_so(paper_case):
-    res = replay(paper_case, l=20_000, n=1, alpha=RAD2_500NM_IN_NM2, lag=2, eval=9_000,
+    res = replay(paper_case, l=20_000, n=1, alpha=RAD2_500NM_IN_NM2, lag=2, eval_frames=9_000,
                  baselines=("no_prediction",))
     hold = res.controllers["no_prediction"].summary["median_rms_nm"]
     eof = res.controllers["eof"].summary["median_rms_nm"]
     assert eof > hold, (eof, hold)
     assert any("worse than no prediction" in w for w in res.warnings), res.warnings
     assert 0 < res.eof_info["rank"] <= res.eof_info["mn"]
-    inc = replay(paper_case, l=20_000, n=1, alpha=RAD2_500NM_IN_NM2, lag=2, eval=9_000,
+    inc = replay(paper_case, l=20_000, n=1, alpha=RAD2_500NM_IN_NM2, lag=2, eval_frames=9_000,
                  target="increment", baselines=("no_prediction",))
     assert inc.controllers["eof"].summary["median_rms_nm"] <= hold
 

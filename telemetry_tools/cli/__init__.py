@@ -75,6 +75,40 @@ def input_paths(args: argparse.Namespace) -> list[str]:
     return out
 
 
+# Python argument names (api.py) -> the flags of each command, where they differ from
+# ``--name-with-dashes``; an empty flag keeps the name as it is (a positional argument).
+FLAGS: dict[str, dict[str, str]] = {
+    "*": {"eval_frames": "--eval", "out": "--output", "prefix": "--output", "source": "SOURCE",
+          "telemetry": "LOG", "wavelength_nm": "--wavelength"},
+    "ingest": {"wavelength_nm": "--wavelength"},
+}
+
+
+def flag_for(name: str, command: str) -> str:
+    """The flag of ``command`` that sets the library argument ``name``."""
+    table = {**FLAGS["*"], **FLAGS.get(command, {})}
+    return table.get(name, "--" + name.replace("_", "-"))
+
+
+def render_error(exc: TTError, command: str) -> str:
+    """The message of a library error with its argument names (``exc.params``) as flags.
+
+    Only whole words outside quotes are replaced: a quoted value the user gave stays as given.
+    """
+    import re
+
+    text = str(exc)
+    names = getattr(exc, "params", ())
+    if not names:
+        return text
+    pattern = re.compile(r"(?<![\w\-.])(" + "|".join(re.escape(n) for n in names)
+                         + r")(?![\w\-(])")
+    parts = re.split(r"('[^']*')", text)
+    for i in range(0, len(parts), 2):  # even parts lie outside quotes
+        parts[i] = pattern.sub(lambda m: flag_for(m.group(1), command), parts[i])
+    return "".join(parts)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``tt``; returns the exit code (0 ok, 1 user error, 2 usage, 130 Ctrl-C,
     143 SIGTERM). ``argv`` None: the program itself (``sys.argv``), which exits next."""
@@ -125,7 +159,7 @@ def _report(command: str, exc: BaseException) -> int:
         print(f"tt {command}: interrupted; no partial output was kept", file=sys.stderr)
         return 130
     if isinstance(exc, TTError):
-        print(f"tt {command}: error: {exc}", file=sys.stderr)
+        print(f"tt {command}: error: {render_error(exc, command)}", file=sys.stderr)
         return 1
     if isinstance(exc, BrokenPipeError):  # `tt info LOG | head`: the reader left; say no more
         with contextlib.suppress(OSError, ValueError):

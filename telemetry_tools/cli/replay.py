@@ -59,103 +59,40 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telemetry_tools.control.filters import parse_alpha
-    from telemetry_tools.errors import TTError
-    from telemetry_tools.fileio import check_output
-    from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.playback.engine import replay
-    from telemetry_tools.playback.telemetry import default_alpha, load, log_lag
+    from telemetry_tools.api import replay
     from telemetry_tools.sinks.text import format_table
 
-    alpha: float | str | None = None
-    if args.alpha is not None:
-        value, relative = parse_alpha(args.alpha)  # raises a one-line error for bad values
-        alpha = args.alpha if relative else value
-    if args.map_every < 1:
-        raise TTError(f"--map-every must be at least 1 (got {args.map_every})")
-    if args.rrd:
-        check_output(args.rrd, args.force)  # fail before the work, not after it
-    from telemetry_tools.cli._focal import focal_config
-
-    focal = None if args.no_focal else focal_config(args)
-    if focal is None and args.metric != "rms":
-        raise TTError(f"--metric {args.metric} needs the focal-plane metrics; drop --no-focal")
-    reader = LogReader(args.log)
-    lag = args.lag
-    if lag is None:
-        lag = log_lag(reader.metadata)
-    tel = load(reader, args.channel, quiet=args.quiet, space=args.space)
-    bench_log = reader.metadata.get("telemetry_tools", {}).get("source") == "bench"
-    if args.closed_loop == "on" and not bench_log:
-        raise TTError(f"--closed-loop on needs a bench log (tt ingest of a type = \"bench\" "
-                      f"scenario); {args.log} is not one")
-    if args.closed_loop_eval < 1:
-        raise TTError(f"--closed-loop-eval must be at least 1 (got {args.closed_loop_eval})")
-    if args.alpha is None:
-        alpha = default_alpha(tel.units)
-    focal_skipped = None
-    if focal is not None and args.metric == "rms":
-        from telemetry_tools.playback.focal import pupil_geometry
-
-        try:
-            pupil_geometry(tel)
-        except TTError as exc:  # RMS still works; say why the focal plane is missing
-            focal, focal_skipped = None, f"no focal-plane metrics: {exc}"
-    res = replay(tel, l=args.l, n=args.n, alpha=alpha,
-                 lag=lag, start=args.start, eval=args.eval, target=args.target,
+    res = replay(args.log, l=args.l, n=args.n, alpha=args.alpha, lag=args.lag,
+                 start=args.start, eval_frames=args.eval, target=args.target,
                  baselines=tuple(args.baseline or ("no_prediction", "integrator")),
                  gain=args.gain, leak=args.leak, gain_scan=args.gain_scan,
-                 map_every=args.map_every, quiet=args.quiet, focal=focal)
-    if args.rrd:
-        from telemetry_tools.sinks.rerun import rrd_recording
-        from telemetry_tools.sinks.rerun_replay import log_replay, replay_blueprint
-
-        params = {k: v for k, v in res.params.items() if not k.startswith("_")}
-        with rrd_recording(args.rrd, "tt_replay", params, force=args.force,
-                           blueprint=replay_blueprint(res)) as rec:
-            log_replay(rec, res)
-    check = None
-    if bench_log and args.closed_loop != "off":
-        from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
-
-        check = closed_loop_check_for_log(
-            reader.metadata, l=args.l, n=args.n, alpha=float(res.eof_info["alpha_abs"]),
-            lag=lag, eval_frames=args.closed_loop_eval, quiet=args.quiet)
-    from telemetry_tools.playback.focal import format_focal, scores
-
-    out = res.to_json()
-    out.pop("_frames", None)
-    if focal_skipped:
-        res.warnings.append(focal_skipped)
-        out["warnings"] = res.warnings
-    out["metric"] = args.metric
-    out["scores"] = scores(res, args.metric)
-    if args.figures:
-        from telemetry_tools.sinks.figures_focal import replay_figures
-
-        out["figures"] = [str(p) for p in replay_figures(res, args.figures, force=args.force)]
-    out["rrd"] = args.rrd or None
-    if check is not None:
-        out["closed_loop"] = check.as_dict()
+                 map_every=args.map_every, focal=not args.no_focal, metric=args.metric,
+                 wavelength_nm=args.wavelength, pad=args.pad, dark_zone=args.dark_zone,
+                 closed_loop=args.closed_loop, closed_loop_eval=args.closed_loop_eval,
+                 channel=args.channel, space=args.space, rrd=args.rrd or None,
+                 figures=args.figures, force=args.force, quiet=args.quiet)
+    out = res.to_dict()
     if args.json:
         json.dump(out, sys.stdout, indent=1, default=float)
         sys.stdout.write("\n")
-    else:
-        print(format_table(res))
-        if res.focal is not None:
-            print()
-            print(format_focal(res))
-        if args.metric != "rms":
-            sc = out["scores"]
-            best = (max if args.metric == "strehl" else min)(sc, key=sc.get)
-            print(f"scored by {args.metric}: best {res.controllers[best].label}")
-        for p in out.get("figures", []):
-            print(f"figure: {p}")
-        if check is not None:
-            from telemetry_tools.sinks.text import format_check
+        return 0
+    from telemetry_tools.playback.focal import format_focal
 
-            print()
-            print(format_check(check))
-        if args.rrd:
-            print(f"recording: {args.rrd}   (open it with: rerun {args.rrd})")
+    print(format_table(res))
+    if res.focal is not None:
+        print()
+        print(format_focal(res))
+    if args.metric != "rms":
+        sc = out["scores"]
+        best = (max if args.metric == "strehl" else min)(sc, key=sc.get)
+        print(f"scored by {args.metric}: best {res.controllers[best].label}")
+    for p in out.get("figures", []):
+        print(f"figure: {p}")
+    if res.closed_loop is not None:
+        from telemetry_tools.sinks.text import format_check
+
+        print()
+        print(format_check(res.closed_loop))
+    if args.rrd:
+        print(f"recording: {args.rrd}   (open it with: rerun {args.rrd})")
     return 0

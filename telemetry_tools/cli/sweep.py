@@ -66,7 +66,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _spec(args: argparse.Namespace) -> Any:
-    from telemetry_tools.cli.grid import resolve_alpha
+    from telemetry_tools.api import grid_alpha
     from telemetry_tools.errors import TTError
     from telemetry_tools.search.grid import parse_range
     from telemetry_tools.search.sweep import SweepSpec
@@ -75,7 +75,7 @@ def _spec(args: argparse.Namespace) -> Any:
         raise TTError(f"--blas-threads must be at least 1 (got {args.blas_threads})")
     ls = parse_range(args.l_range, True, "l")
     ns = parse_range(args.n_range, True, "n")
-    alphas = resolve_alpha(args.alpha_range) if args.alpha_range is not None else None
+    alphas = grid_alpha(args.alpha_range) if args.alpha_range is not None else None
     return SweepSpec(ls, ns, alphas, args.lag, args.eval, args.start, args.channel, args.space,
                      args.blas_threads)
 

@@ -54,7 +54,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from telemetry_tools.cli.anneal import _scorer
-    from telemetry_tools.cli.grid import output_paths
     from telemetry_tools.errors import TTError
     from telemetry_tools.search.anneal import check_anneal_params
     from telemetry_tools.search.tune import (
@@ -63,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         make_sampler,
         run_tune,
     )
+    from telemetry_tools.sinks.outputs import output_paths
 
     if args.trials < 1:
         raise TTError(f"--trials must be a positive integer (got {args.trials})")
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         make_sampler(args.sampler, args.seed)  # a missing package fails before any work
     names = {"walk_csv": "_walk.csv", "walk_parquet": "_walk.parquet", "png": "_walk.png",
              "best_png": "_best.png", "rrd": ".rrd"}
-    outs = output_paths(args.output, args, names)
+    outs = output_paths(args.output, names, args.force, {"png": args.png, "rrd": args.rrd})
     if "png" not in outs:
         outs.pop("best_png", None)
     storage = check_storage(args.storage, args.server_storage)

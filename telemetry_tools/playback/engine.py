@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -49,6 +49,33 @@ class ReplayResult:
     warnings: list[str]
     focal: Any = None
     """:class:`~telemetry_tools.playback.focal.FocalResult` when focal metrics were asked for."""
+    frames: np.ndarray | None = None
+    """Frame number of every position of the replayed telemetry (``(T,)`` int64)."""
+    closed_loop: Any = None
+    """:class:`~telemetry_tools.experiments.closed_loop.ClosedLoopCheck` of a bench log."""
+    metric: str = "rms"
+    """The score the result is ranked by: ``rms``, ``strehl`` or ``contrast``."""
+    outputs: dict[str, Any] = field(default_factory=dict)
+    """Files written from this result: ``rrd`` (path or None), ``figures`` (list of paths)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Everything ``tt replay --json`` prints: :meth:`to_json`, the metric and its scores,
+        the closed-loop check and the outputs written."""
+        from telemetry_tools.playback.focal import scores
+
+        out = self.to_json()
+        out["metric"] = self.metric
+        out["scores"] = scores(self, self.metric)
+        if "figures" in self.outputs:
+            out["figures"] = [str(p) for p in self.outputs["figures"]]
+        out["rrd"] = self.outputs.get("rrd") or None
+        if self.closed_loop is not None:
+            out["closed_loop"] = self.closed_loop.as_dict()
+        return out
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Median / mean / p90 residual RMS (and frame count) per controller."""
+        return {k: dict(c.summary) for k, c in self.controllers.items()}
 
     def to_json(self) -> dict[str, Any]:
         """The machine-readable summary (``tt replay --json``)."""
@@ -70,7 +97,7 @@ class ReplayResult:
 
     def frame_range(self, pos: tuple[int, int]) -> tuple[int, int]:
         """Positions to frame numbers (``[first, last + 1)``)."""
-        fr = self.params["_frames"]
+        fr = self.frames
         return int(fr[pos[0]]), int(fr[pos[1] - 1]) + 1
 
     def ratios(self) -> dict[str, dict[str, float]]:
@@ -84,7 +111,7 @@ class ReplayResult:
 
 
 def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 2,  # noqa: E741
-           start: int | None = None, eval: int | None = None, target: str = "state",
+           start: int | None = None, eval_frames: int | None = None, target: str = "state",
            baselines: tuple[str, ...] = ("no_prediction", "integrator"), gain: float = 0.2,
            leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
            max_maps: int = 200, quiet: bool = True, focal: Any = None) -> ReplayResult:
@@ -96,7 +123,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         The loaded stream (see :func:`load`).
     l, n, alpha, lag, target
         EOF hyper-parameters; ``alpha`` in data units squared or relative (``"1e-6rel"``).
-    start, eval
+    start, eval_frames
         Placement of the windows (see :func:`split`).
     baselines : tuple of str
         Any of ``"no_prediction"``, ``"integrator"``.
@@ -111,7 +138,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     from telemetry_tools.control.baselines import gain_scan as run_gain_scan
     from telemetry_tools.control.eof import EOF
 
-    sp = split(len(tel.X), l, n, lag, start, eval)
+    sp = split(len(tel.X), l, n, lag, start, eval_frames)
     notes: list[str] = []
     runs = contiguous_runs(tel.frames)
     # Dropped frames: every history window (history + target) must lie inside one gap-free
@@ -257,7 +284,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         "rms_units": tel.units,  # the unit of every *_rms_nm value (named for the usual case)
         "l": l, "n": n, "alpha": alpha if isinstance(alpha, str) else float(alpha), "lag": lag,
         "target": target, "start": sp.start, "eval": sp.eval, "gain": gain, "leak": leak,
-        "_frames": tel.frames, "space": tel.space,
+        "space": tel.space,
     }
     if tel.pupil:
         params["pupil"] = dict(tel.pupil)
@@ -268,7 +295,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     return ReplayResult(params=params, split=sp, target_frames=target_frames,
                         controllers=controllers, eof_info=eof_info, maps=maps,
                         map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
-                        warnings=_dedupe(notes), focal=focal_res)
+                        warnings=_dedupe(notes), focal=focal_res, frames=tel.frames)
 
 
 def _ratio(a: float, b: float) -> float:

@@ -290,6 +290,20 @@ class MetricGrid:
     space: Any
     metric: str
     params: dict[str, Any]
+    outputs: dict[str, Any] = field(default_factory=dict)
+    """Files written from this grid (``{kind: path}``)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """What ``tt grid --metric ... --json`` prints."""
+        from telemetry_tools.sinks.tables import jsonable
+
+        return jsonable({"params": self.params, "metric": self.metric, "optimum": self.optimum,
+                         "cells": self.frame.to_dict(orient="records"),
+                         "outputs": {k: str(v) for k, v in self.outputs.items()}})
+
+    def to_pandas(self) -> Any:
+        """One row per cell (a copy of ``frame``)."""
+        return self.frame.copy()
 
     @property
     def label(self) -> str:

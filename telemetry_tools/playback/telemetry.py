@@ -34,6 +34,111 @@ class Telemetry:
     pupil: dict[str, Any] = field(default_factory=dict)
     """How the scored points were chosen: ``source``, ``points``, ``grid_points`` (empty for
     vectors scored as they are)."""
+    lag: int | None = 2
+    """Frames between measurement and correction: the log's ``lag_frames`` (or the argument of
+    :meth:`from_array`); replay and search use it unless given another."""
+    warnings: list[str] = field(default_factory=list)
+    """What was assumed because the input did not say (e.g. no mask: every pixel)."""
+
+    @classmethod
+    def from_array(cls, frames: Any, *, mask: Any = None, rate: float | None = None,
+                   units: str = "nm", lag: int = 2, influence_functions: Any = None,
+                   pupil_mask: Any = None, space: str = "actuator",
+                   channel: str | None = None, frame_numbers: Any = None,
+                   wavelength_nm: float | None = None) -> Telemetry:
+        """Telemetry from an in-memory array, scored exactly as a log holding the same data.
+
+        Parameters
+        ----------
+        frames : ``(T, ny, nx)`` pupil maps (with ``mask``) or ``(T, m)`` vectors.
+        mask : ``(ny, nx)`` bool pupil of the maps (default: every pixel, stated in
+            ``warnings``).
+        rate : frame rate in Hz (default 1000, stated in ``warnings``).
+        units : ``nm``, ``um``, ``m``, ``rad@1650nm`` (converted to nm), or a label such as
+            ``V`` or ``counts`` (kept, every score is then in those units).
+        lag : frames between measurement and correction.
+        influence_functions : ``(m, ny, nx)`` (or ``(m, p)``) DM influence functions in nm per
+            command unit: vectors are then DM commands, scored in nm on the pupil (``pupil_mask``,
+            default the support of the influence functions), as a bench log's ``/pol/commands``.
+        space : ``"actuator"`` or ``"modal"`` for DM vectors, as :func:`load`.
+        frame_numbers : ``(T,)`` frame numbers (gaps are dropped frames); default ``0 … T-1``.
+        """
+        from telemetry_tools.quantities import check_rate_hz, parse_units
+
+        if space not in ("actuator", "modal"):
+            raise TTError(f"space must be 'actuator' or 'modal', got {space!r}")
+        notes: list[str] = []
+        a = np.asarray(frames)
+        if a.ndim not in (2, 3) or a.shape[0] < 1:
+            raise TTError(f"frames must be (T, ny, nx) maps or (T, m) vectors, got shape "
+                          f"{a.shape}")
+        if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+            raise TTError(f"frames must hold real numbers, got dtype {a.dtype}")
+        u = parse_units(units, wavelength_nm)
+        if rate is None:
+            rate = 1000.0
+            notes.append("no rate given: assumed 1000 Hz (pass rate=...; it sets the time "
+                         "axis of PSDs and recordings, not the RMS)")
+        rate = float(check_rate_hz(rate, "rate"))
+        if not isinstance(lag, (int, np.integer)) or isinstance(lag, bool) or lag < 1:
+            raise TTError(f"lag must be a whole number of frames >= 1 (got {lag!r})")
+        T = a.shape[0]  # noqa: N806
+        if frame_numbers is None:
+            fr = np.arange(T, dtype=np.int64)
+        else:
+            fr = np.asarray(frame_numbers, dtype=np.int64)
+            if fr.shape != (T,) or np.any(np.diff(fr) <= 0):
+                raise TTError(f"frame_numbers must be {T} strictly increasing integers")
+        times = np.round(fr * (1e9 / rate)).astype(np.int64)
+        m_mask = None
+        pupil: dict[str, Any] = {}
+        if a.ndim == 3:
+            if influence_functions is not None:
+                raise TTError("influence_functions apply to (T, m) DM command vectors, not to "
+                              "(T, ny, nx) maps")
+            if mask is None:
+                m_mask = np.ones(a.shape[1:], dtype=bool)
+                notes.append(f"no mask given: every one of the {m_mask.size} pixels is a pupil "
+                             "point (pass mask=... to score the pupil only)")
+                src = "all points (no mask given)"
+            else:
+                m_mask = np.asarray(mask).astype(bool)
+                if m_mask.shape != a.shape[1:]:
+                    raise TTError(f"mask has shape {m_mask.shape}, the maps {a.shape[1:]}")
+                if not m_mask.any():
+                    raise TTError("mask selects no pixel; give a pupil with True inside")
+                src = "mask argument"
+            X = a[:, m_mask].astype(np.float32)  # noqa: N806
+            pupil = {"source": src, "points": int(m_mask.sum()), "grid_points": int(m_mask.size)}
+        else:
+            if mask is not None:
+                raise TTError("mask applies to (T, ny, nx) maps; vectors take "
+                              "influence_functions (and pupil_mask) instead")
+            X = a.astype(np.float32)  # noqa: N806
+        if u.to_nm is not None and u.to_nm != 1.0:
+            X *= np.float32(u.to_nm)  # noqa: N806
+        if not np.all(np.isfinite(X)):
+            raise TTError("frames hold NaN or inf values inside the pupil; mask them out "
+                          "(mask=...) or fill them")
+        rms_fn, kind, map_fn = None, "pupil", None
+        if influence_functions is not None:
+            IF = np.asarray(influence_functions)  # noqa: N806
+            if IF.shape[0] != X.shape[1]:
+                raise TTError(f"influence_functions have {IF.shape[0]} actuators, the vectors "
+                              f"{X.shape[1]} values")
+            pm, pupil = dm_pupil_from(None if pupil_mask is None
+                                      else np.asarray(pupil_mask).astype(bool), IF,
+                                      "pupil_mask argument", "no pupil_mask given")
+            X, rms_fn, map_fn = dm_scoring(X, IF, pm, space)  # noqa: N806
+            kind = space
+        elif space == "modal":
+            raise TTError("space='modal' needs DM vectors with influence_functions")
+        if rms_fn is None:
+            remove_piston_rows(X)  # as load(): see there
+        return cls(X=X, frames=fr, times_ns=times, mask=m_mask, rate=rate, units=u.label,
+                   channel=channel or ("/wfs/phase" if a.ndim == 3 else "/pol/commands"),
+                   path="<array>", metadata={}, rms_fn=rms_fn, space=kind, map_fn=map_fn,
+                   pupil=pupil, lag=int(lag), warnings=notes)
 
     def rms(self, rows: np.ndarray) -> np.ndarray:
         """Per-frame residual RMS in nm (through the influence functions for DM vectors)."""
@@ -127,17 +232,9 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     if mask is None and "influence_functions.npy" in reader.attachment_names:
         IF = reader.array_attachment("influence_functions.npy")  # noqa: N806
         if IF.shape[0] == m:
-            from telemetry_tools.optics.dm import DMMetric, MirrorSurfaces
-
             pm, pupil = dm_pupil(reader, IF)
-            metric = DMMetric(IF, pm)
+            X, rms_fn, map_fn = dm_scoring(X, IF, pm, space)  # noqa: N806
             kind = space
-            if space == "modal":
-                X = metric.to_modes(X).astype(np.float32)
-                rms_fn = _modal_rms
-            else:
-                rms_fn = metric.rms_nm
-                map_fn = MirrorSurfaces(IF, pm) if IF.ndim == 3 else None
     if space == "modal" and kind != "modal":
         raise TTError(f"--space modal needs DM vectors with an influence_functions.npy "
                       f"attachment of as many actuators; {channel} of {reader.path} is not one")
@@ -152,7 +249,29 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
                      # the channel's own unit first (an AOT log's slopes and commands differ)
                      units=info.units or tt_meta.get("units") or "nm", channel=channel,
                      path=str(reader.path),
-                     metadata=meta, rms_fn=rms_fn, space=kind, map_fn=map_fn, pupil=pupil)
+                     metadata=meta, rms_fn=rms_fn, space=kind, map_fn=map_fn, pupil=pupil,
+                     lag=_recorded_lag(meta))
+
+
+def _recorded_lag(meta: dict[str, dict[str, str]]) -> int | None:
+    """The log's lag, or None when its metadata is unreadable (an explicit lag still works;
+    :func:`log_lag` raises the one-line error when none is given)."""
+    try:
+        return log_lag(meta)
+    except TTError:
+        return None
+
+
+def dm_scoring(X: np.ndarray, IF: np.ndarray, pm: np.ndarray, space: str  # noqa: N803
+               ) -> tuple[np.ndarray, Any, Any]:
+    """DM command rows ``X`` scored in nm on the pupil ``pm`` through the influence functions:
+    ``(X, rms_fn, map_fn)``, ``X`` turned into modal coefficients for ``space="modal"``."""
+    from telemetry_tools.optics.dm import DMMetric, MirrorSurfaces
+
+    metric = DMMetric(IF, pm)
+    if space == "modal":
+        return metric.to_modes(X).astype(np.float32), _modal_rms, None
+    return X, metric.rms_nm, (MirrorSurfaces(IF, pm) if IF.ndim == 3 else None)
 
 
 def remove_piston_rows(X: np.ndarray, block: int = 8192) -> np.ndarray:
@@ -170,15 +289,23 @@ def dm_pupil(reader: Any, influence_functions: np.ndarray) -> tuple[np.ndarray, 
     functions (:func:`telemetry_tools.optics.dm.influence_support`), never the whole grid,
     whose points no actuator reaches would lower every RMS by ``sqrt(support / grid)``.
     """
+    pm = (reader.array_attachment("pupil_mask.npy").astype(bool)
+          if "pupil_mask.npy" in reader.attachment_names else None)
+    return dm_pupil_from(pm, influence_functions)
+
+
+def dm_pupil_from(pm: np.ndarray | None, influence_functions: np.ndarray,
+                  given: str = "pupil_mask.npy", missing: str = "the log has no pupil_mask.npy"
+                  ) -> tuple[np.ndarray, dict[str, Any]]:
+    """:func:`dm_pupil` for a pupil mask ``pm`` (None: the influence functions' support)."""
     from telemetry_tools.optics.dm import SUPPORT_REL, influence_support
 
     grid = int(np.prod(np.asarray(influence_functions).shape[1:]))
-    if "pupil_mask.npy" in reader.attachment_names:
-        pm = reader.array_attachment("pupil_mask.npy").astype(bool)
-        return pm, {"source": "pupil_mask.npy", "points": int(pm.sum()), "grid_points": grid}
+    if pm is not None:
+        return pm, {"source": given, "points": int(pm.sum()), "grid_points": grid}
     pm = influence_support(influence_functions)
     return pm, {"source": f"support of the influence functions (|IF| >= {SUPPORT_REL:g} of its "
-                          "peak; the log has no pupil_mask.npy)",
+                          f"peak; {missing})",
                 "points": int(pm.sum()), "grid_points": grid}
 
 

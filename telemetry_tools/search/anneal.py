@@ -38,16 +38,18 @@ def check_anneal_params(steps: int | None = None, temp: float | None = None,
     """TTError (one line) for parameters the algorithm cannot use."""
     # numpy's default_rng takes seeds >= 0 only (and raises a ValueError otherwise)
     if seed is not None and (isinstance(seed, bool) or int(seed) != seed or seed < 0):
-        raise TTError(f"--seed must be a whole number >= 0 (got {seed})")
+        raise TTError(f"seed must be a whole number >= 0 (got {seed})", params=("seed",))
     if steps is not None and (int(steps) != steps or steps < 1):
-        raise TTError(f"--steps must be a positive integer (got {steps}); e.g. --steps 400")
+        raise TTError(f"steps must be a positive integer (got {steps}); e.g. steps=400",
+                      params=("steps",))
     if temp is not None and not (math.isfinite(temp) and temp > 0):
-        raise TTError(f"--temp must be a positive number (got {temp}); the paper uses --temp 119")
+        raise TTError(f"temp must be a positive number (got {temp}); the paper uses temp=119",
+                      params=("temp",))
     if step_size is not None and (int(step_size) != step_size or step_size < 1):
-        raise TTError(f"--step-size must be a positive integer number of grid steps "
-                      f"(got {step_size}); e.g. --step-size 5")
+        raise TTError(f"step_size must be a positive integer number of grid steps "
+                      f"(got {step_size}); e.g. step_size=5", params=("step_size",))
     if runs is not None and (int(runs) != runs or runs < 1):
-        raise TTError(f"--runs must be a positive integer (got {runs})")
+        raise TTError(f"runs must be a positive integer (got {runs})", params=("runs",))
 
 
 def accept(diff: float, t: float, u: float) -> tuple[bool, float]:

@@ -45,6 +45,16 @@ def _number(text: str, integer: bool, flag: str) -> float:
 
 def parse_range(text: str, integer: bool = True, name: str = "l",
                 minimum: float = 1) -> tuple:
+    """Parse a range (``start:stop:count``, ``start:stop``, ``a,b,c``) into a strictly
+    increasing tuple; errors name the argument ``name`` (the command line shows its flag)."""
+    try:
+        return _parse_range(text, integer, name, minimum)
+    except TTError as exc:
+        raise TTError(str(exc), params=(name,)) from None
+
+
+def _parse_range(text: str, integer: bool = True, name: str = "l",
+                 minimum: float = 1) -> tuple:
     """Parse a range of the command line into a strictly increasing tuple.
 
     Parameters
@@ -54,11 +64,11 @@ def parse_range(text: str, integer: bool = True, name: str = "l",
     integer : bool
         Integer axis (``l``, ``n``: linear spacing, rounded) or real (``alpha``: geometric).
     name : str
-        The option name for messages (``l`` gives ``--l``).
+        The argument name for messages (the command line renders ``l`` as ``--l``).
     minimum : float
         Smallest allowed value.
     """
-    flag = f"--{name}"
+    flag = name
     t = (text or "").strip()
     if not t:
         raise TTError(f"{flag} is empty; give start:stop:count (e.g. 5000:60000:12) or a list a,b,c")
@@ -133,6 +143,27 @@ class GridResult:
     scores: list[CellScore]
     params: dict[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
+    outputs: dict[str, Any] = field(default_factory=dict)
+    """Files written from this result (``{kind: path}``: csv, parquet, png, rrd)."""
+
+    def to_pandas(self) -> Any:
+        """One row per cell (a copy of ``frame``): ``l, n, alpha, …, median_nm, …``."""
+        return self.frame.copy()
+
+    def to_dict(self) -> dict[str, Any]:
+        """What ``tt grid --json`` prints: params, optimum, cells and outputs (JSON types)."""
+        from telemetry_tools.sinks.tables import jsonable
+
+        return jsonable({"params": self.params, "optimum": self.optimum,
+                         "cells": self.frame.to_dict(orient="records"),
+                         "outputs": {k: str(v) for k, v in self.outputs.items()}})
+
+    def plot(self, ax: Any = None, alpha: float | None = None) -> Any:
+        """Heat map of the median RMS (rows ``l``, columns ``n``) for one alpha (default the
+        optimum's), the optimum boxed, on ``ax`` (default a new figure). Returns the Axes."""
+        from telemetry_tools.sinks.figures import draw_grid_heatmap
+
+        return draw_grid_heatmap(self, ax=ax, alpha=alpha)
 
     @property
     def optimum(self) -> dict[str, Any]:

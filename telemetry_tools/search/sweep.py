@@ -181,17 +181,15 @@ _LOADED: dict[tuple, Any] = {}
 def _loaded(log: str, spec: SweepSpec) -> tuple[Any, dict[str, Any]]:
     """The log's EOF scorer over the whole space and its conditions, cached per process
     (a worker scoring several ``l`` of one log reads it once)."""
-    import argparse
-
     st = os.stat(log)
     key = (log, st.st_mtime_ns, st.st_size, json.dumps(spec.as_dict(), sort_keys=True))
     if key not in _LOADED:
-        from telemetry_tools.cli.grid import load_scorer
+        from telemetry_tools.api import scorer as eof_scorer
         from telemetry_tools.log.reader import LogReader
 
-        args = argparse.Namespace(log=log, lag=spec.lag, eval=spec.eval, start=spec.start,
-                                  channel=spec.channel, space=spec.space, quiet=True)
-        scorer = load_scorer(args, spec.l, spec.n, spec.alpha, keep_series=False)
+        scorer = eof_scorer(log, l=spec.l, n=spec.n, alpha=spec.alpha, lag=spec.lag,
+                            eval_frames=spec.eval, start=spec.start, channel=spec.channel,
+                            space=spec.space, keep_series=False, quiet=True)
         cond = log_conditions(LogReader(log).metadata)
         _LOADED.clear()  # one log at a time: frames can be large
         _LOADED[key] = (scorer, cond)

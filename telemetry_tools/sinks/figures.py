@@ -148,6 +148,29 @@ def grid_heatmap_png(result: Any, path: str | Path, force: bool = False,
     return heatmap_png(v, space.l, space.n, path, force, title, **kw)
 
 
+def draw_grid_heatmap(result: Any, ax: Any = None, alpha: float | None = None) -> Any:
+    """The heat map of :func:`grid_heatmap_png` on a matplotlib Axes (default a new figure, in
+    whatever backend is active: inline in a notebook); returns the Axes."""
+    import matplotlib.pyplot as plt
+
+    space = result.space
+    a = result.optimum["alpha"] if alpha is None else float(alpha)
+    k = min(range(len(space.alpha)), key=lambda q: abs(space.alpha[q] - a))
+    v = result.array("median_nm")[:, :, k]
+    units = result.params.get("units") or "nm"
+    if ax is None:
+        _fig, ax = plt.subplots(figsize=(8.0, 6.0), layout="constrained")
+    optimum = (tuple(int(x) for x in np.unravel_index(np.nanargmin(v), v.shape))
+               if np.isfinite(v).any() else None)
+    _draw_heatmap(ax, v, space.l, space.n, optimum, units=units)
+    if optimum is not None:
+        i, j = optimum
+        ax.set_title(f"EOF median residual RMS ({units}), alpha = {space.alpha[k]:g}\n"
+                     f"best: l = {int(space.l[i]):,}, n = {space.n[j]}, "
+                     f"{_fmt(v[i, j])} {units}", fontsize=11)
+    return ax
+
+
 def walk_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[int],
              walk: Any, path: str | Path, force: bool = False, title: str | None = None,
              size: tuple[float, float] = (14.0, 6.0), dpi: int = DPI, units: str = "nm") -> Path:

@@ -1,0 +1,556 @@
+"""The Python API: keyword-only functions that notebooks and the command line both call.
+
+Typical use::
+
+    import telemetry_tools as tt
+
+    tel = tt.load("telemetry.mcap")                # or tt.Telemetry.from_array(frames, ...)
+    res = tt.replay(tel, l=60_000, n=5)            # EOF against the baselines
+    res.summary()                                  # median / mean / p90 per controller
+    g = tt.grid(tel, l=[10_000, 30_000, 60_000], n=range(1, 6))
+    g.to_pandas(); g.plot()
+    a = tt.anneal(g, steps=100, seed=0)            # on a finished grid, or on telemetry
+
+Every function checks its arguments and raises :class:`~telemetry_tools.errors.TTError` (a
+``ValueError``) whose message names the Python argument (``exc.params`` lists them); the
+command line renders those names as its flags. Nothing here writes a file unless asked
+(``rrd=``, ``out=``, :func:`ingest`); heavy libraries are imported inside the functions, so
+``import telemetry_tools`` stays light.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from telemetry_tools.errors import TTError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from telemetry_tools.playback.engine import ReplayResult
+    from telemetry_tools.playback.telemetry import Telemetry
+    from telemetry_tools.search.grid import GridResult
+
+PathLike = str | os.PathLike
+
+DEFAULT_L = "5000:60000:12"
+DEFAULT_N = "1:10"
+
+
+def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
+         stop: int | None = None, quiet: bool = True) -> Telemetry:
+    """Read one stream of an MCAP log into memory for replay and search.
+
+    Parameters
+    ----------
+    path : a log written by :func:`ingest` (or ``tt ingest``).
+    channel : the stream (default ``/wfs/phase``, else ``/pol/commands``).
+    space : ``"actuator"`` or ``"modal"`` for DM vectors (both scored in nm on the pupil).
+    stop : read only the first ``stop`` frames.
+    quiet : no progress bar on stderr.
+
+    Returns
+    -------
+    Telemetry
+        ``.X`` (frames × valid points, float32), ``.frames``, ``.mask``, ``.rate``, ``.units``,
+        ``.lag`` (the log's), ``.metadata``.
+    """
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.playback.telemetry import load as _load
+
+    _check_log(path)
+    return _load(LogReader(path), channel, stop=stop, quiet=quiet, space=space)
+
+
+def _check_log(path: PathLike) -> None:
+    if not Path(path).exists():
+        raise TTError(f"log {path} does not exist; create one with tt ingest or give a path")
+
+
+def _telemetry(obj: Any, channel: str | None, space: str, quiet: bool) -> Telemetry:
+    from telemetry_tools.playback.telemetry import Telemetry
+
+    if isinstance(obj, Telemetry):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        return load(obj, channel=channel, space=space, quiet=quiet)
+    raise TTError(f"telemetry must be a Telemetry (tt.load, tt.Telemetry.from_array) or a log "
+                  f"path, got {type(obj).__name__}", params=("telemetry",))
+
+
+def _lag(tel: Telemetry, lag: int | None) -> int:
+    if lag is not None:
+        return int(lag)
+    if tel.lag is None:  # unreadable lag_frames metadata: say so
+        from telemetry_tools.playback.telemetry import log_lag
+
+        return log_lag(tel.metadata)
+    return int(tel.lag)
+
+
+def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # noqa: E741
+           alpha: float | str | None = None, lag: int | None = None, start: int | None = None,
+           eval_frames: int | None = None, target: str = "state",
+           baselines: Sequence[str] = ("no_prediction", "integrator"), gain: float = 0.2,
+           leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
+           focal: bool = True, metric: str = "rms", wavelength_nm: float = 1650.0,
+           pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
+           closed_loop: str = "auto", closed_loop_eval: int = 10000,
+           channel: str | None = None, space: str = "actuator",
+           rrd: PathLike | None = None, figures: PathLike | None = None, force: bool = False,
+           quiet: bool = True) -> ReplayResult:
+    """Train one EOF filter on the first ``l`` histories and score it next to the baselines.
+
+    Parameters
+    ----------
+    telemetry : a :class:`Telemetry` or a log path (read with ``channel``, ``space``).
+    l, n : training length (histories) and history length (frames).
+    alpha : regularisation in data units squared, or ``"1e-6rel"`` (relative to the mean
+        eigenvalue of ``D Dᵀ``); default 1 rad² at 500 nm for nm data, ``1e-6rel`` otherwise.
+    lag : frames between measurement and correction (default the telemetry's ``lag``).
+    start, eval_frames : first training prediction time (default ``n - 1``) and number of
+        evaluation frames (default all that remain).
+    target : ``"state"`` or ``"increment"``.
+    baselines : any of ``"no_prediction"``, ``"integrator"`` (with ``gain``, ``leak``;
+        ``gain_scan`` picks the best gain).
+    focal : also compute the focal-plane and temporal metrics (at ``wavelength_nm``, ``pad``
+        samples per λ/D, ``dark_zone`` ``"inner:outer"`` in λ/D); skipped with a warning when the
+        data are not pupil maps or DM vectors. ``metric`` ranks the controllers.
+    closed_loop : ``"auto"`` (bench logs), ``"on"`` or ``"off"``: EOF inside the emulated loop
+        on ``closed_loop_eval`` frames.
+    rrd, figures : a rerun recording and a folder of PNG figures to write (never overwriting
+        without ``force``).
+
+    Returns
+    -------
+    ReplayResult
+        ``.controllers`` (per-frame RMS and summaries), ``.summary()``, ``.warnings``,
+        ``.to_dict()`` (what ``tt replay --json`` prints).
+    """
+    from telemetry_tools.control.filters import parse_alpha
+    from telemetry_tools.playback.engine import replay as _replay
+    from telemetry_tools.playback.telemetry import default_alpha
+
+    if alpha is not None:
+        value, relative = parse_alpha(alpha)  # raises a one-line error for bad values
+        alpha = alpha if relative else value
+    if map_every < 1:
+        raise TTError(f"map_every must be at least 1 (got {map_every})", params=("map_every",))
+    if metric not in ("rms", "strehl", "contrast"):
+        raise TTError(f"metric must be rms, strehl or contrast (got {metric!r})",
+                      params=("metric",))
+    if closed_loop not in ("auto", "on", "off"):
+        raise TTError(f"closed_loop must be auto, on or off (got {closed_loop!r})",
+                      params=("closed_loop",))
+    if rrd:
+        from telemetry_tools.fileio import check_output
+
+        check_output(rrd, force)  # fail before the work, not after it
+    cfg = focal_config(wavelength_nm=wavelength_nm, pad=pad, dark_zone=dark_zone) \
+        if focal else None
+    if cfg is None and metric != "rms":
+        raise TTError(f"metric {metric} needs the focal-plane metrics; drop focal=False "
+                      "(--no-focal)", params=("metric",))
+    tel = _telemetry(telemetry, channel, space, quiet)
+    lag = _lag(tel, lag)
+    bench_log = tel.metadata.get("telemetry_tools", {}).get("source") == "bench"
+    if closed_loop == "on" and not bench_log:
+        raise TTError(f"closed_loop on needs a bench log (tt ingest of a type = \"bench\" "
+                      f"scenario); {tel.path} is not one", params=("closed_loop",))
+    if closed_loop_eval < 1:
+        raise TTError(f"closed_loop_eval must be at least 1 (got {closed_loop_eval})",
+                      params=("closed_loop_eval",))
+    if alpha is None:
+        alpha = default_alpha(tel.units)
+    focal_skipped = None
+    if cfg is not None and metric == "rms":
+        from telemetry_tools.playback.focal import pupil_geometry
+
+        try:
+            pupil_geometry(tel)
+        except TTError as exc:  # RMS still works; say why the focal plane is missing
+            cfg, focal_skipped = None, f"no focal-plane metrics: {exc}"
+    res = _replay(tel, l=l, n=n, alpha=alpha, lag=lag, start=start, eval_frames=eval_frames,
+                  target=target, baselines=tuple(baselines), gain=gain, leak=leak,
+                  gain_scan=gain_scan, map_every=map_every, quiet=quiet, focal=cfg)
+    res.metric = metric
+    if tel.warnings:  # what from_array assumed comes first
+        res.warnings[:0] = [w for w in tel.warnings if w not in res.warnings]
+    if bench_log and closed_loop != "off":
+        from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
+
+        res.closed_loop = closed_loop_check_for_log(
+            tel.metadata, l=l, n=n, alpha=float(res.eof_info["alpha_abs"]), lag=lag,
+            eval_frames=closed_loop_eval, quiet=quiet)
+    from telemetry_tools.sinks.outputs import write_replay_outputs
+
+    write_replay_outputs(res, rrd=rrd, figures=figures, force=force)
+    if focal_skipped:
+        res.warnings.append(focal_skipped)
+    return res
+
+
+def focal_config(*, wavelength_nm: float = 1650.0, pad: float = 4.0,
+                 dark_zone: str | tuple[float, float] | None = None) -> Any:
+    """The :class:`~telemetry_tools.playback.focal.FocalConfig` of the focal-plane metrics."""
+    from telemetry_tools.optics.focal import parse_dark_zone
+    from telemetry_tools.playback.focal import FocalConfig
+
+    dz = dark_zone
+    if isinstance(dz, str):
+        dz = parse_dark_zone(dz) if dz else None
+    if not (isinstance(wavelength_nm, (int, float)) and wavelength_nm > 0):
+        raise TTError(f"wavelength_nm must be a positive number of nm, got {wavelength_nm}",
+                      params=("wavelength_nm",))
+    return FocalConfig(wavelength_nm=float(wavelength_nm), pad=float(pad), dark_zone=dz)
+
+
+def _axis(values: Any, name: str, integer: bool = True, minimum: float = 1) -> tuple:
+    """An axis from a range string (``"5000:60000:12"``), a number or a sequence."""
+    from telemetry_tools.search.grid import parse_range
+
+    if isinstance(values, str):
+        return parse_range(values, integer, name, minimum=minimum)
+    if isinstance(values, (int, float)):
+        values = [values]
+    try:
+        items = list(values)
+    except TypeError:
+        raise TTError(f"{name} must be a range string, a number or a sequence of numbers "
+                      f"(got {type(values).__name__})", params=(name,)) from None
+    text = ",".join(repr(int(v)) if integer and float(v) == int(v) else repr(float(v))
+                    for v in items)
+    return parse_range(text, integer, name, minimum=minimum)  # one set of rules for both
+
+
+def grid_alpha(alpha: Any, units: str = "nm") -> tuple[float, ...]:
+    """The alpha axis of a grid (default replay's 1 rad² at 500 nm in nm²); absolute only."""
+    from telemetry_tools.playback.telemetry import default_alpha
+
+    if alpha is None:
+        a = default_alpha(units)
+        if isinstance(a, str):
+            raise TTError(f"the data are in {units}, not nm: give alpha in {units}² "
+                          "(a grid shares one Cholesky factor per alpha, so alpha is absolute)",
+                          params=("alpha",))
+        return (float(a),)
+    if isinstance(alpha, str) and "rel" in alpha:
+        raise TTError("the grid takes absolute alpha values (data units squared, e.g. 6333 "
+                      "nm²): a relative alpha differs between n and would need one "
+                      "factorisation per cell")
+    return _axis(alpha, "alpha", integer=False, minimum=0.0)
+
+
+def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
+           n: Any = DEFAULT_N, alpha: Any = None, lag: int | None = None,
+           eval_frames: int | None = None, start: int | None = None,
+           channel: str | None = None, space: str = "actuator", keep_series: bool = True,
+           metric: str = "rms", focal: Any = None, quiet: bool = True) -> Any:
+    """The :class:`~telemetry_tools.search.scorers.EOFScorer` that :func:`grid` and
+    :func:`anneal` use: every cell scored as :func:`replay` scores it with ``start = n_max-1``.
+
+    A log path is read only as far as the largest cell needs (its split is checked on the
+    frame count first). ``metric`` ``strehl`` / ``contrast`` scores each frame in the focal
+    plane (``focal``: a :func:`focal_config`).
+    """
+    from telemetry_tools.playback.split import contiguous_runs, grid_split
+    from telemetry_tools.playback.telemetry import Telemetry
+    from telemetry_tools.search.scorers import EOFScorer
+    from telemetry_tools.search.space import SearchSpace
+
+    ls, ns = _axis(l, "l"), _axis(n, "n")
+    if isinstance(telemetry, Telemetry):
+        tel = telemetry
+        lag = _lag(tel, lag)
+        sspace = SearchSpace(ls, ns, grid_alpha(alpha, tel.units))
+        sp = grid_split(len(tel.X), sspace, lag, eval_frames, start)
+        where = "telemetry"
+    elif isinstance(telemetry, (str, os.PathLike)):
+        from telemetry_tools.log.reader import LogReader
+        from telemetry_tools.playback.telemetry import default_channel, log_lag
+        from telemetry_tools.playback.telemetry import load as _load
+
+        _check_log(telemetry)
+        reader = LogReader(telemetry)
+        meta = reader.metadata.get("telemetry_tools", {})
+        lag = log_lag(reader.metadata) if lag is None else lag
+        ch = channel or default_channel(reader)
+        if ch not in reader.channels:
+            raise TTError(f"channel {ch} is not in {telemetry} "
+                          f"(channels: {', '.join(sorted(reader.channels))})",
+                          params=("channel",))
+        units = reader.channels[ch].units or meta.get("units") or "nm"  # as load() does
+        sspace = SearchSpace(ls, ns, grid_alpha(alpha, units))
+        # Check the fit on the frame count before reading any frame.
+        sp = grid_split(int(reader.channels[ch].count), sspace, lag, eval_frames, start)
+        tel = _load(reader, ch, stop=sp.last_frame(max(sspace.l)), quiet=quiet, space=space)
+        where = "log"
+    else:
+        raise TTError(f"telemetry must be a Telemetry, a log path or a grid result, got "
+                      f"{type(telemetry).__name__}", params=("telemetry",))
+    first = sp.start - max(sspace.n) + 1
+    runs = contiguous_runs(tel.frames[first:sp.last_frame(max(sspace.l))])
+    if len(runs) > 1:
+        raise TTError(f"the {where} has {len(runs) - 1} gap(s) inside the grid's frames; search "
+                      "a gap-free stretch (see tt info) or record the log again")
+    info = {"log": str(telemetry) if where == "log" else tel.path, "channel": tel.channel,
+            "units": tel.units, "rate_hz": tel.rate, "space": tel.space}
+    rms_fn = tel.rms_fn
+    if metric != "rms":
+        # Each frame scored by its focal-plane metric (lower is better); the mean over the
+        # evaluation frames is the long-exposure value tt replay reports.
+        from telemetry_tools.playback.focal import frame_metric
+
+        rms_fn, minfo = frame_metric(tel, metric, focal or focal_config())
+        info.update(minfo)
+    sc = EOFScorer(tel.X, sspace, lag=lag, eval_frames=sp.eval, start=sp.start,
+                   keep_series=keep_series, quiet=quiet, info=info, rms_fn=rms_fn)
+    sc.telemetry_warnings = list(tel.warnings)
+    return sc
+
+
+def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
+         n: Any = DEFAULT_N, alpha: Any = None, lag: int | None = None,
+         eval_frames: int | None = None, start: int | None = None, channel: str | None = None,
+         space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
+         pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
+         out: PathLike | None = None, png: PathLike | None = None, rrd: PathLike | None = None,
+         series: bool = True, force: bool = False, quiet: bool = True) -> GridResult:
+    """Score every cell of an ``l × n (× alpha)`` grid in one streaming pass.
+
+    Parameters
+    ----------
+    telemetry : a :class:`Telemetry` or a log path.
+    l, n, alpha : sequences of values or range strings (``"5000:60000:12"``, ``"1:10"``,
+        ``"a,b,c"``); alpha absolute (data units squared), default 1 rad² at 500 nm.
+    lag, eval_frames, start : as :func:`replay`; one split shared by every cell.
+    metric : ``rms`` (default), or ``strehl`` / ``contrast`` per frame in the focal plane
+        (then a :class:`~telemetry_tools.playback.focal.MetricGrid` is returned).
+    out : prefix of ``PREFIX.csv``, ``.parquet``, ``.png``, ``.rrd`` to write (None: nothing);
+        ``png`` / ``rrd`` replace one path (``""`` for none); ``series`` keeps the per-frame RMS
+        of every cell in the recording.
+
+    Returns
+    -------
+    GridResult
+        ``.to_pandas()``, ``.plot(ax=None)``, ``.optimum``, ``.array(column)``, ``.to_dict()``
+        (what ``tt grid --json`` prints).
+    """
+    from telemetry_tools.search.grid import run_grid
+    from telemetry_tools.sinks import outputs as sink
+
+    if metric not in ("rms", "strehl", "contrast"):
+        raise TTError(f"metric must be rms, strehl or contrast (got {metric!r})",
+                      params=("metric",))
+    l, n = _axis(l, "l"), _axis(n, "n")  # noqa: E741  (cheap checks before the outputs')
+    if alpha is not None:
+        alpha = grid_alpha(alpha)
+    outs: dict[str, Path] = {}
+    if out is not None:
+        outs = sink.output_paths(out, sink.GRID_OUTPUTS, force, {"png": png, "rrd": rrd})
+    if metric != "rms":
+        from telemetry_tools.playback.focal import metric_grid
+
+        cfg = focal_config(wavelength_nm=wavelength_nm, pad=pad, dark_zone=dark_zone)
+        sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
+                    start=start, channel=channel, space=space, keep_series=False,
+                    metric=metric, focal=cfg, quiet=quiet)
+        mg = metric_grid(run_grid(sc, quiet=quiet), sc, metric)
+        _add_warnings(mg.params, sc)
+        if outs:
+            sink.write_metric_grid_outputs(mg, outs, force)
+        return mg
+    sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
+                start=start, channel=channel, space=space,
+                keep_series=series and "rrd" in outs, quiet=quiet)
+    result = run_grid(sc, quiet=quiet)
+    _add_warnings(result.params, sc)
+    if outs:
+        sink.write_grid_outputs(result, outs, force, series=series)
+    return result
+
+
+def _add_warnings(params: dict[str, Any], sc: Any) -> None:
+    extra = getattr(sc, "telemetry_warnings", [])
+    if extra:
+        params["warnings"] = [*extra, *params.get("warnings", [])]
+
+
+@dataclass
+class AnnealResult:
+    """Simulated-annealing runs over a grid: the walks, the best cells, the convergence."""
+
+    multi: Any
+    """:class:`~telemetry_tools.search.anneal.MultiAnneal`: ``.runs``, ``.optimum``, …"""
+    cache: Any
+    """The :class:`~telemetry_tools.search.scorers.CachingScorer` every run shared."""
+    params: dict[str, Any]
+    tol: float
+    convergence: Any = None
+    """Fractions of runs within ``tol`` of the optimum per step (several runs only)."""
+    known: bool = False
+    """Whether the whole grid is known (annealing on a table)."""
+    outputs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def runs(self) -> list[Any]:
+        return self.multi.runs
+
+    @property
+    def best(self) -> dict[str, Any]:
+        """The best cell of the first run and its median."""
+        first = self.multi.runs[0]
+        return first.best.as_dict() | {"median_nm": first.best_score}
+
+    def walk(self) -> Any:
+        """The first run's walk as a DataFrame."""
+        return self.multi.runs[0].frame()
+
+    def summary(self) -> dict[str, Any]:
+        first = self.multi.runs[0]
+        m = self.multi
+        return {"best": self.best, "builds": first.builds, "cells": first.space.size,
+                "optimum": m.optimum.as_dict() | {"median_nm": m.optimum_score,
+                                                  "known": m.optimum_known},
+                "distinct_builds_all_runs": m.distinct_builds}
+
+    def to_dict(self) -> dict[str, Any]:
+        """What ``tt anneal --json`` prints."""
+        from telemetry_tools.sinks.tables import jsonable
+
+        out = {"params": self.params, **self.summary(),
+               "walk": self.walk().to_dict(orient="records"),
+               "outputs": {k: str(v) for k, v in self.outputs.items()}}
+        if len(self.multi.runs) > 1:
+            fw = self.multi.first_within(self.tol)
+            out["runs"] = [{"seed": r.seed, "best": r.best.as_dict(), "best_nm": r.best_score,
+                            "builds": r.builds, "first_within_tol": int(f)}
+                           for r, f in zip(self.multi.runs, fw, strict=True)]
+            out["convergence"] = self.convergence.to_dict(orient="records")
+        return jsonable(out)
+
+
+def _start_cell(value: Any, space: Any) -> Any:
+    from telemetry_tools.search.space import Cell
+
+    parts = [t.strip() for t in value.split(",")] if isinstance(value, str) else list(value)
+    try:
+        if len(parts) == 2:
+            cell = Cell(int(parts[0]), int(parts[1]), space.alpha[0])
+        elif len(parts) == 3:
+            cell = Cell(int(parts[0]), int(parts[1]), float(parts[2]))
+        else:
+            raise ValueError
+    except (ValueError, TypeError):
+        raise TTError(f"start_cell {value!r} is not L,N or L,N,ALPHA (e.g. 30000,4)",
+                      params=("start_cell",)) from None
+    space.index_of(cell)
+    return cell
+
+
+def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # noqa: E741
+                  lag: int | None = None, eval_frames: int | None = None,
+                  start: int | None = None, channel: str | None = None,
+                  space: str = "actuator", quiet: bool = True) -> tuple[Any, bool, str | None]:
+    """The scorer a search walks, whether it knows the whole grid, and the grid table's name.
+
+    ``source``: a :class:`~telemetry_tools.search.grid.GridResult` or a grid table path
+    (``.csv`` / ``.parquet``: every cell a lookup), else telemetry or a log (cells built).
+    """
+    from telemetry_tools.search.grid import GridResult
+    from telemetry_tools.search.scorers import TableScorer
+
+    table = None
+    if isinstance(source, GridResult):
+        table = (source.frame, source.params)
+    elif isinstance(source, (str, os.PathLike)) and str(source).lower().endswith(
+            (".csv", ".parquet", ".pq")):
+        from telemetry_tools.sinks.tables import read_table
+
+        table = read_table(source)
+    if table is not None:
+        if any(v is not None for v in (l, n, alpha)):
+            raise TTError("a grid gives the l, n and alpha axes; drop l / n / alpha (or search "
+                          "the log instead)", params=("l", "n", "alpha"))
+        name = "<GridResult>" if isinstance(source, GridResult) else str(source)
+        return TableScorer.from_frame(table[0], {"grid_params": table[1]}), True, name
+    # Only an absent axis takes the default: an empty l "" is an error, as in grid().
+    return scorer(source, l=DEFAULT_L if l is None else l, n=DEFAULT_N if n is None else n,
+                  alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
+                  channel=channel, space=space, keep_series=False, quiet=quiet), False, None
+
+
+def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # noqa: E741
+           steps: int = 400, temp: float = 119.0, step_size: int = 5, seed: int = 0,
+           runs: int = 1, start_cell: Any = None, tol: float = 0.1, lag: int | None = None,
+           eval_frames: int | None = None, start: int | None = None,
+           channel: str | None = None, space: str = "actuator", out: PathLike | None = None,
+           png: PathLike | None = None, rrd: PathLike | None = None, force: bool = False,
+           quiet: bool = True) -> AnnealResult:
+    """Simulated annealing over the grid (the paper's Appendix A).
+
+    Parameters
+    ----------
+    source : telemetry or a log path (cells built on demand, each once), a finished
+        :class:`~telemetry_tools.search.grid.GridResult`, or the path of a grid table
+        (CSV / Parquet from ``tt grid``) given as ``grid=...``-style ``Path`` ending in
+        ``.csv`` / ``.parquet`` (cells looked up).
+    l, n, alpha : the axes (default ``5000:60000:12`` × ``1:10`` × replay's alpha); a grid
+        source gives its own.
+    steps, temp, step_size : the walk; run ``r`` of ``runs`` uses seed ``seed + r``.
+    start_cell : ``(l, n[, alpha])`` or ``"L,N[,ALPHA]"`` (default a random cell per run).
+    tol : tolerance of the convergence statistics (data units).
+    out : prefix of the walk / convergence tables, PNGs and recording (None: nothing).
+    """
+    from telemetry_tools.search.anneal import anneal_runs, check_anneal_params
+    from telemetry_tools.search.scorers import CachingScorer
+    from telemetry_tools.sinks import outputs as sink
+
+    check_anneal_params(steps=steps, temp=temp, step_size=step_size, runs=runs, seed=seed)
+    if not (math.isfinite(tol) and tol >= 0):
+        raise TTError(f"tol must be >= 0 nm (got {tol})", params=("tol",))
+    outs: dict[str, Path] = {}
+    if out is not None:
+        outs = sink.output_paths(out, sink.anneal_output_names(runs), force,
+                                 {"png": png, "rrd": rrd})
+        if "png" not in outs:  # png '' turns every PNG off
+            outs.pop("best_png", None)
+            outs.pop("convergence_png", None)
+    inner, known, grid_table = search_scorer(
+        source, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
+        channel=channel, space=space, quiet=quiet)
+    sspace = inner.space
+    cell = _start_cell(start_cell, sspace) if start_cell is not None else None
+    cache = CachingScorer(inner)
+    multi = anneal_runs(cache, runs=runs, steps=steps, temp=temp, step_size=step_size,
+                        seed=seed, start=cell, quiet=quiet)
+    sc_text = start_cell if isinstance(start_cell, str) or start_cell is None else \
+        ",".join(str(v) for v in start_cell)
+    params = {**inner.describe(), "steps": steps, "temp": temp, "step_size": step_size,
+              "seed": seed, "runs": runs, "start_cell": sc_text or "random",
+              "space": sspace.as_dict(), "grid_table": grid_table}
+    conv = multi.convergence(tol=tol) if runs > 1 else None
+    res = AnnealResult(multi, cache, params, tol, conv, known=known)
+    if outs:
+        sink.write_anneal_outputs(res, outs, force)
+    return res
+
+
+def ingest(source: PathLike | None = None, out: PathLike = "telemetry.mcap", *,
+           force: bool = False, compression: str = "zstd", rate: float | None = None,
+           units: str | None = None, wavelength_nm: float | None = None,
+           mask: PathLike | None = None, topic: str | None = None,
+           quiet: bool = True) -> dict[str, Any]:
+    """Turn a source into an MCAP log: a scenario TOML (frozen flow or bench), an ESO AOT FITS
+    file or an array file (``rate``, ``units``, ``wavelength_nm``, ``mask``, ``topic`` for
+    arrays only). ``source=None`` simulates the shipped default scenario. Returns the report
+    ``tt ingest --json`` prints (output, bytes, frames per channel, source, rate). Never
+    overwrites ``out`` unless ``force``; the log appears only when complete."""
+    from telemetry_tools.importers.dispatch import ingest_source
+
+    return ingest_source(source, out, force=force, compression=compression, rate=rate,
+                         units=units, wavelength_nm=wavelength_nm, mask=mask, topic=topic,
+                         quiet=quiet)
