@@ -108,13 +108,14 @@ class Telemetry:
                 if not m_mask.any():
                     raise TTError("mask selects no pixel; give a pupil with True inside")
                 src = "mask argument"
-            X = a[:, m_mask].astype(np.float32)  # noqa: N806
+            # C order as load() fills it: the BLAS sums (and so the last bits) follow the layout
+            X = np.ascontiguousarray(a[:, m_mask], dtype=np.float32)  # noqa: N806
             pupil = {"source": src, "points": int(m_mask.sum()), "grid_points": int(m_mask.size)}
         else:
             if mask is not None:
                 raise TTError("mask applies to (T, ny, nx) maps; vectors take "
                               "influence_functions (and pupil_mask) instead")
-            X = a.astype(np.float32)  # noqa: N806
+            X = np.array(a, dtype=np.float32, order="C")  # noqa: N806  (a copy: see above)
         if u.to_nm is not None and u.to_nm != 1.0:
             X *= np.float32(u.to_nm)  # noqa: N806
         if not np.all(np.isfinite(X)):
