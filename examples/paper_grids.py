@@ -2,11 +2,15 @@
 
     python examples/paper_grids.py [--out paper_grids] [--l 20000,40000,60000] [--n 1:6]
                                    [--logs DIR] [--reuse]
-                                   [--eval 10000] [--only r0-15cm_v11,...]
+                                   [--eval 10000] [--only r0-15cm_v11,...] [--quick]
+
+``--quick`` (as CI runs it, ``tests/test_examples.py``) shrinks every scenario to 8 px and
+6 000 frames and the grid to l = 2 000 / 4 000, n = 1…2, 1 000 evaluation frames: the same
+steps in seconds, not the paper's numbers.
 
 For each shipped paper scenario (``sample_data/paper_*.toml``: one Kolmogorov frozen-flow layer,
-10 m pupil at 48 × 48 px, 1 kHz, lag 2, piston / tip / tilt removed, no noise) it runs the same
-commands a user would type::
+10 m pupil at 48 × 48 px, 1 kHz, lag 2, piston / tip / tilt removed, no noise) it runs through the
+Python API (``tt.ingest``, ``tt.grid``) what a user would type::
 
     tt ingest sample_data/paper_r0-15cm_v11.toml -o OUT/paper_r0-15cm_v11.mcap
     tt grid OUT/paper_r0-15cm_v11.mcap --l 20000,40000,60000 --n 1:6 --eval 10000 \\
@@ -46,20 +50,25 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
+import re
 import time
 from pathlib import Path
+
+import telemetry_tools as tt
 
 REPO = Path(__file__).resolve().parents[1]
 SAME_SPEED = ("r0-10cm_v11", "r0-15cm_v11", "r0-20cm_v11")  # Figure 3: 11 m/s
 SAME_R0 = ("r0-15cm_v7", "r0-15cm_v11", "r0-15cm_v14")  # Figure 4: r0 = 15 cm
 
 
-def tt(*args: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "telemetry_tools", *args]
-    print("$ tt " + " ".join(args), flush=True)
-    return subprocess.run(cmd, check=True, capture_output=True, text=True)
+def quick_scenario(toml: Path, out: Path) -> Path:
+    """A copy of the scenario at 8 px and 6 000 frames (same seed, layer and lag)."""
+    text = toml.read_text(encoding="utf-8")
+    text = re.sub(r"(?m)^n_pix = .*$", "n_pix = 8", text)
+    text = re.sub(r"(?m)^frames = .*$", "frames = 6000", text)
+    path = out / f"quick_{toml.name}"
+    path.write_text(text, encoding="utf-8")
+    return path
 
 
 def grid_flops(m: int, ls: list[int], ns: list[int], E: int, lag: int = 2) -> float:
@@ -100,10 +109,14 @@ def main() -> None:
     ap.add_argument("--n", default="1:6", help="history lengths (tt grid syntax)")
     ap.add_argument("--eval", default="10000", help="evaluation frames per cell (the paper: 10 000)")
     ap.add_argument("--only", default=None, help="comma list of scenarios (e.g. r0-15cm_v11)")
+    ap.add_argument("--quick", action="store_true",
+                    help="small scenarios and grid (seconds; as CI runs it)")
     ap.add_argument("--reuse", action="store_true",
                     help="use OUT/paper_NAME.json from an earlier run with the same grid instead "
                     "of recomputing (to run the scenarios one at a time, then assemble)")
     args = ap.parse_args()
+    if args.quick:
+        args.l, args.n, args.eval = "2000,4000", "1:2", "1000"
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -119,8 +132,12 @@ def main() -> None:
         toml = REPO / "sample_data" / f"paper_{name}.toml"
         log = Path(args.logs or out) / f"paper_{name}.mcap"
         t0 = time.perf_counter()
+        if args.quick:
+            toml = quick_scenario(toml, out)
+            log = out / f"quick_{name}.mcap"
         if not log.exists():
-            tt("ingest", str(toml), "-o", str(log), "--quiet")
+            print(f"tt.ingest({toml.name!r}, {log.name!r})", flush=True)
+            tt.ingest(toml, log)
         t_ingest = time.perf_counter() - t0
         saved = out / f"paper_{name}.json"
         res = json.loads(saved.read_text()) if args.reuse and saved.exists() else None
@@ -128,9 +145,11 @@ def main() -> None:
             res = None  # an earlier run of another grid
         if res is None:
             t0 = time.perf_counter()
-            p = tt("grid", str(log), "--l", args.l, "--n", args.n, "--eval", args.eval,
-                   "-o", str(out / f"paper_{name}"), "--json", "--quiet", "--force")
-            res = json.loads(p.stdout)
+            print(f"tt.grid({log.name!r}, l={args.l!r}, n={args.n!r}, "
+                  f"eval_frames={args.eval})", flush=True)
+            g = tt.grid(log, l=args.l, n=args.n, eval_frames=int(args.eval),
+                        out=out / f"paper_{name}", force=True)
+            res = g.to_dict()
             res["grid_args"] = [args.l, args.n, args.eval]
             res["wall_seconds"] = time.perf_counter() - t0
             saved.write_text(json.dumps(res))
