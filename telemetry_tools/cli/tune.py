@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _write(outs: dict[str, Any], args: argparse.Namespace, res: Any, scorer: Any, known: bool,
            params: dict[str, Any]) -> None:
-    from telemetry_tools.cli.anneal import _values
+    from telemetry_tools.sinks.outputs import anneal_values as _values
     from telemetry_tools.sinks.tables import write_csv, write_parquet
 
     run = res.run
