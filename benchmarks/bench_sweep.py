@@ -105,8 +105,8 @@ def main() -> None:
 
     from distributed import Client, wait
 
+    from telemetry_tools.api import scorer as eof_scorer
     from telemetry_tools.cli import main as tt
-    from telemetry_tools.cli.grid import load_scorer
     from telemetry_tools.search.grid import parse_range, run_grid
     from telemetry_tools.search.sweep import SweepSpec, local_cluster, run_sweep
 
@@ -123,8 +123,6 @@ def main() -> None:
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared machine)")
 
     # 1. serial baseline (one process, 1 BLAS thread, as a worker runs it)
-    import argparse as _ap
-
     import scipy.linalg  # noqa: F401  (threadpoolctl limits only the BLAS already loaded)
     from threadpoolctl import threadpool_limits
 
@@ -133,9 +131,7 @@ def main() -> None:
         for _ in range(args.repeat):  # best of, as the sweeps below
             t0 = time.perf_counter()
             for log in logs:
-                a = _ap.Namespace(log=log, lag=None, eval=None, start=None, channel=None,
-                                  space="actuator", quiet=True)
-                run_grid(load_scorer(a, ls, ns, None, keep_series=False))
+                run_grid(eof_scorer(log, l=ls, n=ns, keep_series=False))
             serial = min(serial, time.perf_counter() - t0)
     print(f"serial baseline: {serial:.1f} s")
     sys.stdout.flush()

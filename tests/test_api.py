@@ -213,3 +213,39 @@ def test_render_error_keeps_quoted_values():
     assert render_error(exc, "grid") == "--l value 'l' is not a number; --l takes start:stop:count"
     exc = TTError("eval_frames must be >= 1", params=("eval_frames",))
     assert render_error(exc, "replay") == "--eval must be >= 1"
+
+
+@pytest.fixture(scope="module")
+def bench_log(tmp_path_factory):
+    """A closed-loop bench log (slopes, commands, POL with influence functions), small."""
+    from telemetry_tools.scenarios.bench import default_bench_path
+
+    d = tmp_path_factory.mktemp("bench")
+    text = default_bench_path().read_text(encoding="utf-8")
+    import re
+
+    text = re.sub(r"(?m)^frames = .*$", "frames = 2500", text)
+    (d / "b.toml").write_text(text, encoding="utf-8")
+    report = tt.ingest(d / "b.toml", d / "b.mcap")
+    assert report["source"] == "bench"
+    return d / "b.mcap"
+
+
+def test_bench_replay_and_aot_round_trip_equal_the_cli(bench_log, tmp_path, capsys):
+    args = ["--l", "1500", "--n", "2", "--closed-loop-eval", "400", "--rrd", "", "--json", "-q"]
+    code, out, err = run_tt(capsys, "replay", bench_log, *args)
+    assert code == 0, err
+    cli = json.loads(out)
+    res = tt.replay(bench_log, l=1500, n=2, closed_loop_eval=400)
+    assert res.closed_loop is not None and cli["channel"] == "/pol/commands"
+    assert drop_timings(as_json(res.to_dict())) == drop_timings(cli)
+    # through an AOT file and back (the POL is rebuilt from slopes and commands on ingest)
+    fits = tmp_path / "b.fits"
+    assert run_tt(capsys, "export", bench_log, "-o", fits, "-q")[0] == 0
+    tt.ingest(fits, tmp_path / "aot.mcap")
+    code, out, err = run_tt(capsys, "replay", tmp_path / "aot.mcap", *args)
+    assert code == 0, err
+    aot_cli = json.loads(out)
+    aot = as_json(tt.replay(tmp_path / "aot.mcap", l=1500, n=2).to_dict())
+    assert drop_timings(aot) == drop_timings(aot_cli)
+    assert aot["channel"] == "/pol/commands" and aot["pupil"] == cli["pupil"]

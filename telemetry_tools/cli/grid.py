@@ -39,24 +39,6 @@ def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
                    "scored in nm on the pupil through the influence functions, as tt replay")
 
 
-def load_scorer(args: argparse.Namespace, ls: tuple[int, ...], ns: tuple[int, ...],
-                alphas: tuple[float, ...] | None, keep_series: bool = True,
-                metric: str = "rms") -> Any:
-    """:func:`telemetry_tools.api.scorer` from parsed options (kept for scripts that build a
-    Namespace; new code calls the API)."""
-    from telemetry_tools.api import focal_config, scorer
-
-    focal = None
-    if metric != "rms":
-        focal = focal_config(wavelength_nm=args.wavelength, pad=args.pad,
-                             dark_zone=args.dark_zone)
-    return scorer(args.log, l=ls, n=ns, alpha=alphas, lag=args.lag,
-                  eval_frames=getattr(args, "eval", None), start=getattr(args, "start", None),
-                  channel=getattr(args, "channel", None),
-                  space=getattr(args, "space", "actuator"), keep_series=keep_series,
-                  metric=metric, focal=focal, quiet=getattr(args, "quiet", True))
-
-
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "grid", help="EOF median residual RMS over an l × n (× alpha) grid (heat map)",
