@@ -32,7 +32,7 @@ _LAZY = {
     "Telemetry": "telemetry_tools.playback.telemetry",
     "ReplayResult": "telemetry_tools.playback.engine",
     "GridResult": "telemetry_tools.search.grid",
-    "AnnealResult": "telemetry_tools.api",
+    "AnnealResult": "telemetry_tools.search.anneal",
 }
 
 __all__ = ["AnnealResult", "GridResult", "ReplayResult", "TTError", "Telemetry", "__version__",

@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,6 +31,7 @@ from telemetry_tools.errors import TTError
 if TYPE_CHECKING:  # pragma: no cover
     from telemetry_tools.playback.engine import ReplayResult
     from telemetry_tools.playback.telemetry import Telemetry
+    from telemetry_tools.search.anneal import AnnealResult
     from telemetry_tools.search.grid import GridResult
 
 PathLike = str | os.PathLike
@@ -379,60 +379,6 @@ def _add_warnings(params: dict[str, Any], sc: Any) -> None:
         params["warnings"] = [*extra, *params.get("warnings", [])]
 
 
-@dataclass
-class AnnealResult:
-    """Simulated-annealing runs over a grid: the walks, the best cells, the convergence."""
-
-    multi: Any
-    """:class:`~telemetry_tools.search.anneal.MultiAnneal`: ``.runs``, ``.optimum``, …"""
-    cache: Any
-    """The :class:`~telemetry_tools.search.scorers.CachingScorer` every run shared."""
-    params: dict[str, Any]
-    tol: float
-    convergence: Any = None
-    """Fractions of runs within ``tol`` of the optimum per step (several runs only)."""
-    known: bool = False
-    """Whether the whole grid is known (annealing on a table)."""
-    outputs: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def runs(self) -> list[Any]:
-        return self.multi.runs
-
-    @property
-    def best(self) -> dict[str, Any]:
-        """The best cell of the first run and its median."""
-        first = self.multi.runs[0]
-        return first.best.as_dict() | {"median_nm": first.best_score}
-
-    def walk(self) -> Any:
-        """The first run's walk as a DataFrame."""
-        return self.multi.runs[0].frame()
-
-    def summary(self) -> dict[str, Any]:
-        first = self.multi.runs[0]
-        m = self.multi
-        return {"best": self.best, "builds": first.builds, "cells": first.space.size,
-                "optimum": m.optimum.as_dict() | {"median_nm": m.optimum_score,
-                                                  "known": m.optimum_known},
-                "distinct_builds_all_runs": m.distinct_builds}
-
-    def to_dict(self) -> dict[str, Any]:
-        """What ``tt anneal --json`` prints."""
-        from telemetry_tools.sinks.tables import jsonable
-
-        out = {"params": self.params, **self.summary(),
-               "walk": self.walk().to_dict(orient="records"),
-               "outputs": {k: str(v) for k, v in self.outputs.items()}}
-        if len(self.multi.runs) > 1:
-            fw = self.multi.first_within(self.tol)
-            out["runs"] = [{"seed": r.seed, "best": r.best.as_dict(), "best_nm": r.best_score,
-                            "builds": r.builds, "first_within_tol": int(f)}
-                           for r, f in zip(self.multi.runs, fw, strict=True)]
-            out["convergence"] = self.convergence.to_dict(orient="records")
-        return jsonable(out)
-
-
 def _start_cell(value: Any, space: Any) -> Any:
     from telemetry_tools.search.space import Cell
 
@@ -505,7 +451,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
     tol : tolerance of the convergence statistics (data units).
     out : prefix of the walk / convergence tables, PNGs and recording (None: nothing).
     """
-    from telemetry_tools.search.anneal import anneal_runs, check_anneal_params
+    from telemetry_tools.search.anneal import AnnealResult, anneal_runs, check_anneal_params
     from telemetry_tools.search.scorers import CachingScorer
     from telemetry_tools.sinks import outputs as sink
 

@@ -365,3 +365,57 @@ def anneal_runs(scorer: Scorer, runs: int, steps: int = 400, temp: float = 119.0
               "step_size": int(step_size), "seed": int(seed)}
     distinct = len({w.index for r in out for w in r.walk})
     return MultiAnneal(out, optimum[0], float(optimum[1]), known, distinct, params)
+
+
+@dataclass
+class AnnealResult:
+    """Simulated-annealing runs over a grid: the walks, the best cells, the convergence."""
+
+    multi: Any
+    """:class:`~telemetry_tools.search.anneal.MultiAnneal`: ``.runs``, ``.optimum``, …"""
+    cache: Any
+    """The :class:`~telemetry_tools.search.scorers.CachingScorer` every run shared."""
+    params: dict[str, Any]
+    tol: float
+    convergence: Any = None
+    """Fractions of runs within ``tol`` of the optimum per step (several runs only)."""
+    known: bool = False
+    """Whether the whole grid is known (annealing on a table)."""
+    outputs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def runs(self) -> list[Any]:
+        return self.multi.runs
+
+    @property
+    def best(self) -> dict[str, Any]:
+        """The best cell of the first run and its median."""
+        first = self.multi.runs[0]
+        return first.best.as_dict() | {"median_nm": first.best_score}
+
+    def walk(self) -> Any:
+        """The first run's walk as a DataFrame."""
+        return self.multi.runs[0].frame()
+
+    def summary(self) -> dict[str, Any]:
+        first = self.multi.runs[0]
+        m = self.multi
+        return {"best": self.best, "builds": first.builds, "cells": first.space.size,
+                "optimum": m.optimum.as_dict() | {"median_nm": m.optimum_score,
+                                                  "known": m.optimum_known},
+                "distinct_builds_all_runs": m.distinct_builds}
+
+    def to_dict(self) -> dict[str, Any]:
+        """What ``tt anneal --json`` prints."""
+        from telemetry_tools.sinks.tables import jsonable
+
+        out = {"params": self.params, **self.summary(),
+               "walk": self.walk().to_dict(orient="records"),
+               "outputs": {k: str(v) for k, v in self.outputs.items()}}
+        if len(self.multi.runs) > 1:
+            fw = self.multi.first_within(self.tol)
+            out["runs"] = [{"seed": r.seed, "best": r.best.as_dict(), "best_nm": r.best_score,
+                            "builds": r.builds, "first_within_tol": int(f)}
+                           for r, f in zip(self.multi.runs, fw, strict=True)]
+            out["convergence"] = self.convergence.to_dict(orient="records")
+        return jsonable(out)

@@ -132,7 +132,7 @@ def anneal_values(scorer: Any, cache: Any, alpha_index: int) -> np.ndarray:
 
 
 def write_anneal_outputs(result: Any, outs: dict[str, Path], force: bool) -> None:
-    """Every output of an annealing result (:class:`~telemetry_tools.api.AnnealResult`),
+    """Every output of an annealing result (:class:`~telemetry_tools.search.anneal.AnnealResult`),
     published together or not at all."""
     from telemetry_tools.fileio import output_set
 
