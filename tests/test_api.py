@@ -218,11 +218,13 @@ def test_render_error_keeps_quoted_values():
 @pytest.fixture(scope="module")
 def bench_log(tmp_path_factory):
     """A closed-loop bench log (slopes, commands, POL with influence functions), small."""
-    from telemetry_tools.scenarios.bench import default_bench_path
+    import re
+    from pathlib import Path
 
     d = tmp_path_factory.mktemp("bench")
-    text = default_bench_path().read_text(encoding="utf-8")
-    import re
+    # this checkout's scenario (the installed sample_data may be another checkout's)
+    text = (Path(__file__).resolve().parents[1] / "sample_data" / "bench_seal.toml").read_text(
+        encoding="utf-8")
 
     text = re.sub(r"(?m)^frames = .*$", "frames = 2500", text)
     (d / "b.toml").write_text(text, encoding="utf-8")
