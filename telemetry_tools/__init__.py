@@ -22,8 +22,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__version__ = "0.1.0"
-
+from telemetry_tools._version import __version__
 from telemetry_tools.api import anneal, grid, ingest, load, replay, scorer  # noqa: E402
 from telemetry_tools.errors import TTError  # noqa: E402
 

@@ -41,7 +41,7 @@ DEFAULT_N = "1:10"
 
 
 def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
-         stop: int | None = None, quiet: bool = True) -> Telemetry:
+         stop: int | None = None, progress: Any = None) -> Telemetry:
     """Read one stream of an MCAP log into memory for replay and search.
 
     Parameters
@@ -50,7 +50,8 @@ def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
     channel : the stream (default ``/wfs/phase``, else ``/pol/commands``).
     space : ``"actuator"`` or ``"modal"`` for DM vectors (both scored in nm on the pupil).
     stop : read only the first ``stop`` frames.
-    quiet : no progress bar on stderr.
+    progress : None (silent), a callable ``f(k)`` of frames done, or a Reporter (e.g.
+        :class:`telemetry_tools.progress.Bar`, a tqdm bar on stderr).
 
     Returns
     -------
@@ -62,7 +63,7 @@ def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
     from telemetry_tools.playback.telemetry import load as _load
 
     _check_log(path)
-    return _load(LogReader(path), channel, stop=stop, quiet=quiet, space=space)
+    return _load(LogReader(path), channel, stop=stop, progress=progress, space=space)
 
 
 def _check_log(path: PathLike) -> None:
@@ -70,13 +71,13 @@ def _check_log(path: PathLike) -> None:
         raise TTError(f"log {path} does not exist; create one with tt ingest or give a path")
 
 
-def _telemetry(obj: Any, channel: str | None, space: str, quiet: bool) -> Telemetry:
+def _telemetry(obj: Any, channel: str | None, space: str, progress: Any) -> Telemetry:
     from telemetry_tools.playback.telemetry import Telemetry
 
     if isinstance(obj, Telemetry):
         return obj
     if isinstance(obj, (str, os.PathLike)):
-        return load(obj, channel=channel, space=space, quiet=quiet)
+        return load(obj, channel=channel, space=space, progress=progress)
     raise TTError(f"telemetry must be a Telemetry (tt.load, tt.Telemetry.from_array) or a log "
                   f"path, got {type(obj).__name__}", params=("telemetry",))
 
@@ -101,7 +102,7 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
            closed_loop: str = "auto", closed_loop_eval: int = 10000,
            channel: str | None = None, space: str = "actuator",
            rrd: PathLike | None = None, figures: PathLike | None = None, force: bool = False,
-           quiet: bool = True) -> ReplayResult:
+           progress: Any = None) -> ReplayResult:
     """Train one EOF filter on the first ``l`` histories and score it next to the baselines.
 
     Parameters
@@ -154,7 +155,7 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
     if cfg is None and metric != "rms":
         raise TTError(f"metric {metric} needs the focal-plane metrics; drop focal=False "
                       "(--no-focal)", params=("metric",))
-    tel = _telemetry(telemetry, channel, space, quiet)
+    tel = _telemetry(telemetry, channel, space, progress)
     lag = _lag(tel, lag)
     bench_log = tel.metadata.get("telemetry_tools", {}).get("source") == "bench"
     if closed_loop == "on" and not bench_log:
@@ -175,7 +176,7 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
             cfg, focal_skipped = None, f"no focal-plane metrics: {exc}"
     res = _replay(tel, l=l, n=n, alpha=alpha, lag=lag, start=start, eval_frames=eval_frames,
                   target=target, baselines=tuple(baselines), gain=gain, leak=leak,
-                  gain_scan=gain_scan, map_every=map_every, quiet=quiet, focal=cfg)
+                  gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg)
     res.metric = metric
     if tel.warnings:  # what from_array assumed comes first
         res.warnings[:0] = [w for w in tel.warnings if w not in res.warnings]
@@ -184,7 +185,7 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
 
         res.closed_loop = closed_loop_check_for_log(
             tel.metadata, l=l, n=n, alpha=float(res.eof_info["alpha_abs"]), lag=lag,
-            eval_frames=closed_loop_eval, quiet=quiet)
+            eval_frames=closed_loop_eval, progress=progress)
     from telemetry_tools.sinks.outputs import write_replay_outputs
 
     write_replay_outputs(res, rrd=rrd, figures=figures, force=force)
@@ -248,7 +249,7 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
            n: Any = DEFAULT_N, alpha: Any = None, lag: int | None = None,
            eval_frames: int | None = None, start: int | None = None,
            channel: str | None = None, space: str = "actuator", keep_series: bool = True,
-           metric: str = "rms", focal: Any = None, quiet: bool = True) -> Any:
+           metric: str = "rms", focal: Any = None, progress: Any = None) -> Any:
     """The :class:`~telemetry_tools.search.scorers.EOFScorer` that :func:`grid` and
     :func:`anneal` use: every cell scored as :func:`replay` scores it with ``start = n_max-1``.
 
@@ -286,7 +287,7 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         sspace = SearchSpace(ls, ns, grid_alpha(alpha, units))
         # Check the fit on the frame count before reading any frame.
         sp = grid_split(int(reader.channels[ch].count), sspace, lag, eval_frames, start)
-        tel = _load(reader, ch, stop=sp.last_frame(max(sspace.l)), quiet=quiet, space=space)
+        tel = _load(reader, ch, stop=sp.last_frame(max(sspace.l)), progress=progress, space=space)
         where = "log"
     else:
         raise TTError(f"telemetry must be a Telemetry, a log path or a grid result, got "
@@ -307,7 +308,7 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         rms_fn, minfo = frame_metric(tel, metric, focal or focal_config())
         info.update(minfo)
     sc = EOFScorer(tel.X, sspace, lag=lag, eval_frames=sp.eval, start=sp.start,
-                   keep_series=keep_series, quiet=quiet, info=info, rms_fn=rms_fn)
+                   keep_series=keep_series, progress=progress, info=info, rms_fn=rms_fn)
     sc.telemetry_warnings = list(tel.warnings)
     return sc
 
@@ -318,7 +319,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
          space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
          pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
          out: PathLike | None = None, png: PathLike | None = None, rrd: PathLike | None = None,
-         series: bool = True, force: bool = False, quiet: bool = True) -> GridResult:
+         series: bool = True, force: bool = False, progress: Any = None) -> GridResult:
     """Score every cell of an ``l × n (× alpha)`` grid in one streaming pass.
 
     Parameters
@@ -357,16 +358,16 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         cfg = focal_config(wavelength_nm=wavelength_nm, pad=pad, dark_zone=dark_zone)
         sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                     start=start, channel=channel, space=space, keep_series=False,
-                    metric=metric, focal=cfg, quiet=quiet)
-        mg = metric_grid(run_grid(sc, quiet=quiet), sc, metric)
+                    metric=metric, focal=cfg, progress=progress)
+        mg = metric_grid(run_grid(sc), sc, metric)
         _add_warnings(mg.params, sc)
         if outs:
             sink.write_metric_grid_outputs(mg, outs, force)
         return mg
     sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                 start=start, channel=channel, space=space,
-                keep_series=series and "rrd" in outs, quiet=quiet)
-    result = run_grid(sc, quiet=quiet)
+                keep_series=series and "rrd" in outs, progress=progress)
+    result = run_grid(sc)
     _add_warnings(result.params, sc)
     if outs:
         sink.write_grid_outputs(result, outs, force, series=series)
@@ -400,7 +401,7 @@ def _start_cell(value: Any, space: Any) -> Any:
 def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # noqa: E741
                   lag: int | None = None, eval_frames: int | None = None,
                   start: int | None = None, channel: str | None = None,
-                  space: str = "actuator", quiet: bool = True) -> tuple[Any, bool, str | None]:
+                  space: str = "actuator", progress: Any = None) -> tuple[Any, bool, str | None]:
     """The scorer a search walks, whether it knows the whole grid, and the grid table's name.
 
     ``source``: a :class:`~telemetry_tools.search.grid.GridResult` or a grid table path
@@ -426,7 +427,7 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
     # Only an absent axis takes the default: an empty l "" is an error, as in grid().
     return scorer(source, l=DEFAULT_L if l is None else l, n=DEFAULT_N if n is None else n,
                   alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
-                  channel=channel, space=space, keep_series=False, quiet=quiet), False, None
+                  channel=channel, space=space, keep_series=False, progress=progress), False, None
 
 
 def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # noqa: E741
@@ -435,7 +436,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
            eval_frames: int | None = None, start: int | None = None,
            channel: str | None = None, space: str = "actuator", out: PathLike | None = None,
            png: PathLike | None = None, rrd: PathLike | None = None, force: bool = False,
-           quiet: bool = True) -> AnnealResult:
+           progress: Any = None) -> AnnealResult:
     """Simulated annealing over the grid (the paper's Appendix A).
 
     Parameters
@@ -467,12 +468,12 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
             outs.pop("convergence_png", None)
     inner, known, grid_table = search_scorer(
         source, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
-        channel=channel, space=space, quiet=quiet)
+        channel=channel, space=space, progress=progress)
     sspace = inner.space
     cell = _start_cell(start_cell, sspace) if start_cell is not None else None
     cache = CachingScorer(inner)
     multi = anneal_runs(cache, runs=runs, steps=steps, temp=temp, step_size=step_size,
-                        seed=seed, start=cell, quiet=quiet)
+                        seed=seed, start=cell, progress=progress)
     sc_text = start_cell if isinstance(start_cell, str) or start_cell is None else \
         ",".join(str(v) for v in start_cell)
     params = {**inner.describe(), "steps": steps, "temp": temp, "step_size": step_size,
@@ -489,14 +490,15 @@ def ingest(source: PathLike | None = None, out: PathLike = "telemetry.mcap", *,
            force: bool = False, compression: str = "zstd", rate: float | None = None,
            units: str | None = None, wavelength_nm: float | None = None,
            mask: PathLike | None = None, topic: str | None = None,
-           quiet: bool = True) -> dict[str, Any]:
+           progress: Any = None, note: Any = None) -> dict[str, Any]:
     """Turn a source into an MCAP log: a scenario TOML (frozen flow or bench), an ESO AOT FITS
     file or an array file (``rate``, ``units``, ``wavelength_nm``, ``mask``, ``topic`` for
     arrays only). ``source=None`` simulates the shipped default scenario. Returns the report
     ``tt ingest --json`` prints (output, bytes, frames per channel, source, rate). Never
-    overwrites ``out`` unless ``force``; the log appears only when complete."""
+    overwrites ``out`` unless ``force``; the log appears only when complete. ``note``: a
+    callable ``f(line)`` for what an importer assumed (AOT files)."""
     from telemetry_tools.importers.dispatch import ingest_source
 
     return ingest_source(source, out, force=force, compression=compression, rate=rate,
                          units=units, wavelength_nm=wavelength_nm, mask=mask, topic=topic,
-                         quiet=quiet)
+                         progress=progress, note=note)

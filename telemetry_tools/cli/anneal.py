@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 from telemetry_tools.cli.grid import add_search_data_options
 
 
@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
                  runs=args.runs, start_cell=args.start_cell, tol=args.tol, lag=args.lag,
                  eval_frames=args.eval, start=args.start, channel=args.channel,
                  space=args.space, out=args.output, png=args.png, rrd=args.rrd,
-                 force=args.force, quiet=args.quiet)
+                 force=args.force, progress=progress_bar(args))
     if args.json:
         json.dump(res.to_dict(), sys.stdout, indent=1)
         sys.stdout.write("\n")
@@ -86,7 +86,7 @@ def _scorer(args: argparse.Namespace) -> tuple[Any, bool]:
     sc, known, _name = search_scorer(
         args.grid or args.log, l=args.l_range, n=args.n_range, alpha=args.alpha_range,
         lag=args.lag, eval_frames=args.eval, start=args.start, channel=args.channel,
-        space=args.space, quiet=args.quiet)
+        space=args.space, progress=progress_bar(args))
     return sc, known
 
 

@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
@@ -97,11 +97,16 @@ def format_grid(result: Any) -> str:
 def run(args: argparse.Namespace) -> int:
     from telemetry_tools.api import grid
 
+    if not args.quiet:  # the cells about to be scored (ranges are checked again by grid())
+        from telemetry_tools.api import _axis
+
+        k = len(_axis(args.l_range, "l")) * len(_axis(args.n_range, "n"))
+        print(f"grid: {k} cells (l × n) per alpha", file=sys.stderr)
     result = grid(args.log, l=args.l_range, n=args.n_range, alpha=args.alpha_range,
                   lag=args.lag, eval_frames=args.eval, start=args.start, channel=args.channel,
                   space=args.space, metric=args.metric, wavelength_nm=args.wavelength,
                   pad=args.pad, dark_zone=args.dark_zone, out=args.output, png=args.png,
-                  rrd=args.rrd, series=not args.no_series, force=args.force, quiet=args.quiet)
+                  rrd=args.rrd, series=not args.no_series, force=args.force, progress=progress_bar(args))
     if args.json:
         json.dump(result.to_dict(), sys.stdout, indent=1)
         sys.stdout.write("\n")

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -48,7 +48,9 @@ def run(args: argparse.Namespace) -> int:
 
     report = ingest(args.source, args.output, force=args.force, compression=args.compression,
                     rate=args.rate, units=args.units, wavelength_nm=args.wavelength,
-                    mask=args.mask, topic=args.topic, quiet=args.quiet)
+                    mask=args.mask, topic=args.topic, progress=progress_bar(args),
+                    note=None if args.quiet else (
+                        lambda line: print(f"tt ingest: note: {line}", file=sys.stderr)))
     if args.json:
         print(json.dumps(report))
     else:

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from telemetry_tools.cli import HelpFormatter, add_common
+from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
                  wavelength_nm=args.wavelength, pad=args.pad, dark_zone=args.dark_zone,
                  closed_loop=args.closed_loop, closed_loop_eval=args.closed_loop_eval,
                  channel=args.channel, space=args.space, rrd=args.rrd or None,
-                 figures=args.figures, force=args.force, quiet=args.quiet)
+                 figures=args.figures, force=args.force, progress=progress_bar(args))
     out = res.to_dict()
     if args.json:
         json.dump(out, sys.stdout, indent=1, default=float)

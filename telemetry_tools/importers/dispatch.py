@@ -42,13 +42,14 @@ def ingest_source(source: str | os.PathLike[str] | None, out: str | os.PathLike[
                   force: bool = False, compression: str = "zstd", rate: float | None = None,
                   units: str | None = None, wavelength_nm: float | None = None,
                   mask: str | os.PathLike[str] | None = None, topic: str | None = None,
-                  quiet: bool = True) -> dict[str, Any]:
+                  progress: Any = None,
+                  note: Any = None) -> dict[str, Any]:
     """Write the log ``out`` from ``source`` (None: the shipped default scenario); returns the
     report ``tt ingest --json`` prints. ``out`` is never overwritten unless ``force``, and
-    appears only when complete."""
+    appears only when complete. ``progress``: None, a callable ``f(k)`` or a Reporter;
+    ``note``: a callable for lines an importer has to say (AOT: what it assumed)."""
     from telemetry_tools.fileio import check_output
     from telemetry_tools.log.writer import write_log
-    from telemetry_tools.progress import Progress
     from telemetry_tools.quantities import check_rate_hz, parse_units
 
     t0 = time.perf_counter()
@@ -86,25 +87,26 @@ def ingest_source(source: str | os.PathLike[str] | None, out: str | os.PathLike[
             if scenario_type(src) == "bench":
                 from telemetry_tools.importers import bench
 
-                # a bool asks the source for its own bar (quiet when True)
-                meta = bench.ingest_bench(src, writer, bool(quiet))
+                meta = bench.ingest_bench(src, writer, progress)
             else:
                 from telemetry_tools.importers.scenario import ingest_scenario
 
-                meta = ingest_scenario(src, writer, quiet, out, compression)
+                meta = ingest_scenario(src, writer, progress, out, compression)
         elif kind == "aot":
             from telemetry_tools.importers.aot import ingest_aot
 
-            meta = ingest_aot(src, writer, bool(quiet))
+            meta = ingest_aot(src, writer, progress, note=note)
         else:
             from telemetry_tools.importers.arrays import ingest_array
             from telemetry_tools.io.arrays import open_array
+            from telemetry_tools.progress import track
 
             with open_array(src) as arr:
                 total = arr.n_frames
-            with Progress(total, f"import {src.name}", quiet=quiet) as bar:
+            with track(progress, total, f"import {src.name}") as bar:
                 meta = ingest_array(src, writer, rate_hz=rate, units=units, mask=mask,
-                                    topic=topic, progress=bar, wavelength_nm=wavelength_nm)
+                                    topic=topic, progress=bar.update,
+                                    wavelength_nm=wavelength_nm)
         counts = writer.frames_written
     size = out.stat().st_size
     seconds = time.perf_counter() - t0

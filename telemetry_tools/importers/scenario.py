@@ -6,20 +6,21 @@ from pathlib import Path
 from typing import Any
 
 
-def ingest_scenario(path: Path, writer: Any, quiet: bool, out: Path,
+def ingest_scenario(path: Path, writer: Any, progress: Any, out: Path,
                     compression: str) -> dict[str, str]:
     """Simulate the frozen-flow scenario ``path`` into ``writer``; returns the metadata written.
 
-    ``out`` and ``compression`` size the disk check made before the first frame.
+    ``out`` and ``compression`` size the disk check made before the first frame; ``progress``:
+    None, a callable ``f(k)`` or a Reporter.
     """
     import hashlib
 
     import numpy as np
 
-    from telemetry_tools import __version__
+    from telemetry_tools._version import __version__
     from telemetry_tools.log.schemas import schema_version
     from telemetry_tools.optics import pupil
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
     from telemetry_tools.scenarios.frozen_flow import (
         block_frames,
         check_disk,
@@ -47,7 +48,7 @@ def ingest_scenario(path: Path, writer: Any, quiet: bool, out: Path,
     writer.add_array_attachment("pupil_mask.npy", pupil.circular_mask(n_pix, sc.obstruction))
     dt = 1e9 / rate
     done = 0
-    with Progress(frames, f"simulate {path.name}", quiet=quiet) as bar:
+    with track(progress, frames, f"simulate {path.name}") as bar:
         for block in sim_frozen_flow.simulate(sc, block=block_frames(n_pix)):
             k = block.shape[0]
             fr = np.arange(done, done + k, dtype=np.int64)

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.progress import ProgressArg
 
 # Measured by benchmarks/bench_sweep.py on the shared 2-core machine (under load, load average
 # ≈ 12): lag sums of 16-84 MB moved between two local worker processes at 300-770 MB/s, and one
@@ -189,7 +190,7 @@ def _loaded(log: str, spec: SweepSpec) -> tuple[Any, dict[str, Any]]:
 
         scorer = eof_scorer(log, l=spec.l, n=spec.n, alpha=spec.alpha, lag=spec.lag,
                             eval_frames=spec.eval, start=spec.start, channel=spec.channel,
-                            space=spec.space, keep_series=False, quiet=True)
+                            space=spec.space, keep_series=False)  # no bar in a worker
         cond = log_conditions(LogReader(log).metadata)
         _LOADED.clear()  # one log at a time: frames can be large
         _LOADED[key] = (scorer, cond)
@@ -246,7 +247,7 @@ def _result(rows: list[dict[str, Any]] | None = None, error: str | None = None,
                                 **extra}))
 
 
-def ingest_task(item: dict[str, str], quiet: bool = True) -> str:
+def ingest_task(item: dict[str, str], progress: ProgressArg = None) -> str:
     """Simulate a scenario TOML into ``item["log"]`` (kept if already there: a resumed sweep)."""
     try:
         out = Path(item["log"])
@@ -467,7 +468,7 @@ class ResultsFolder:
 
 def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str | Path,
               split: str = "auto", covariances: str = "auto", resume: bool = False,
-              force: bool = False, quiet: bool = True,
+              force: bool = False, progress: ProgressArg = None,
               on_result: Callable[[int], None] | None = None) -> SweepResult:
     """Run the sweep of ``spec`` over ``sources`` on a Dask ``client``; see the module docs.
 
@@ -475,7 +476,7 @@ def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str 
     """
     from distributed import as_completed
 
-    from telemetry_tools.progress import Progress
+    from telemetry_tools.progress import track
 
     if split not in ("auto", "log", "l"):
         raise TTError(f"--split {split!r}: use auto, log or l")
@@ -547,7 +548,7 @@ def run_sweep(sources: Sequence[str], spec: SweepSpec, client: Any, folder: str 
             futures[fut] = (it, lv)
 
     computed = 0
-    with Progress(total, "sweep", quiet=quiet, unit="cells") as bar:
+    with track(progress, total, "sweep", "cells") as bar:
         bar.update(reused)
         landed = 0
         for fut in as_completed(list(futures)):
