@@ -59,7 +59,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from telemetry_tools.cli.anneal import _scorer
-    from telemetry_tools.cli.grid import output_paths
     from telemetry_tools.errors import TTError
     from telemetry_tools.search.anneal import check_anneal_params
     from telemetry_tools.search.objectives import objective, objective_defaults
@@ -69,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         make_sampler,
         run_tune,
     )
+    from telemetry_tools.sinks.outputs import output_paths
 
     args.temp, args.tol = objective_defaults(args.metric, args.temp, args.tol)
     o = objective(args.metric)
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         make_sampler(args.sampler, args.seed)  # a missing package fails before any work
     names = {"walk_csv": "_walk.csv", "walk_parquet": "_walk.parquet", "png": "_walk.png",
              "best_png": "_best.png", "rrd": ".rrd"}
-    outs = output_paths(args.output, args, names)
+    outs = output_paths(args.output, names, args.force, {"png": args.png, "rrd": args.rrd})
     if "png" not in outs:
         outs.pop("best_png", None)
     storage = check_storage(args.storage, args.server_storage)
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _write(outs: dict[str, Any], args: argparse.Namespace, res: Any, scorer: Any, known: bool,
            params: dict[str, Any]) -> None:
-    from telemetry_tools.cli.anneal import _values
+    from telemetry_tools.sinks.outputs import anneal_values as _values
     from telemetry_tools.sinks.tables import write_csv, write_parquet
 
     run = res.run

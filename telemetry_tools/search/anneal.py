@@ -40,16 +40,18 @@ def check_anneal_params(steps: int | None = None, temp: float | None = None,
     """TTError (one line) for parameters the algorithm cannot use."""
     # numpy's default_rng takes seeds >= 0 only (and raises a ValueError otherwise)
     if seed is not None and (isinstance(seed, bool) or int(seed) != seed or seed < 0):
-        raise TTError(f"--seed must be a whole number >= 0 (got {seed})")
+        raise TTError(f"seed must be a whole number >= 0 (got {seed})", params=("seed",))
     if steps is not None and (int(steps) != steps or steps < 1):
-        raise TTError(f"--steps must be a positive integer (got {steps}); e.g. --steps 400")
+        raise TTError(f"steps must be a positive integer (got {steps}); e.g. steps=400",
+                      params=("steps",))
     if temp is not None and not (math.isfinite(temp) and temp > 0):
-        raise TTError(f"--temp must be a positive number (got {temp}); the paper uses --temp 119")
+        raise TTError(f"temp must be a positive number (got {temp}); the paper uses temp=119",
+                      params=("temp",))
     if step_size is not None and (int(step_size) != step_size or step_size < 1):
-        raise TTError(f"--step-size must be a positive integer number of grid steps "
-                      f"(got {step_size}); e.g. --step-size 5")
+        raise TTError(f"step_size must be a positive integer number of grid steps "
+                      f"(got {step_size}); e.g. step_size=5", params=("step_size",))
     if runs is not None and (int(runs) != runs or runs < 1):
-        raise TTError(f"--runs must be a positive integer (got {runs})")
+        raise TTError(f"runs must be a positive integer (got {runs})", params=("runs",))
 
 
 def accept(diff: float, t: float, u: float) -> tuple[bool, float]:
@@ -388,3 +390,57 @@ def anneal_runs(scorer: Scorer, runs: int, steps: int = 400, temp: float = 119.0
               "step_size": int(step_size), "seed": int(seed)}
     distinct = len({w.index for r in out for w in r.walk})
     return MultiAnneal(out, optimum[0], float(optimum[1]), known, distinct, params)
+
+
+@dataclass
+class AnnealResult:
+    """Simulated-annealing runs over a grid: the walks, the best cells, the convergence."""
+
+    multi: Any
+    """:class:`~telemetry_tools.search.anneal.MultiAnneal`: ``.runs``, ``.optimum``, …"""
+    cache: Any
+    """The :class:`~telemetry_tools.search.scorers.CachingScorer` every run shared."""
+    params: dict[str, Any]
+    tol: float
+    convergence: Any = None
+    """Fractions of runs within ``tol`` of the optimum per step (several runs only)."""
+    known: bool = False
+    """Whether the whole grid is known (annealing on a table)."""
+    outputs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def runs(self) -> list[Any]:
+        return self.multi.runs
+
+    @property
+    def best(self) -> dict[str, Any]:
+        """The best cell of the first run and its median."""
+        first = self.multi.runs[0]
+        return first.best.as_dict() | {"median_nm": first.best_score}
+
+    def walk(self) -> Any:
+        """The first run's walk as a DataFrame."""
+        return self.multi.runs[0].frame()
+
+    def summary(self) -> dict[str, Any]:
+        first = self.multi.runs[0]
+        m = self.multi
+        return {"best": self.best, "builds": first.builds, "cells": first.space.size,
+                "optimum": m.optimum.as_dict() | {"median_nm": m.optimum_score,
+                                                  "known": m.optimum_known},
+                "distinct_builds_all_runs": m.distinct_builds}
+
+    def to_dict(self) -> dict[str, Any]:
+        """What ``tt anneal --json`` prints."""
+        from telemetry_tools.sinks.tables import jsonable
+
+        out = {"params": self.params, **self.summary(),
+               "walk": self.walk().to_dict(orient="records"),
+               "outputs": {k: str(v) for k, v in self.outputs.items()}}
+        if len(self.multi.runs) > 1:
+            fw = self.multi.first_within(self.tol)
+            out["runs"] = [{"seed": r.seed, "best": r.best.as_dict(), "best_nm": r.best_score,
+                            "builds": r.builds, "first_within_tol": int(f)}
+                           for r, f in zip(self.multi.runs, fw, strict=True)]
+            out["convergence"] = self.convergence.to_dict(orient="records")
+        return jsonable(out)
