@@ -4,11 +4,14 @@ Same geometry for every row: 10 m pupil, r0 = 10 cm at 500 nm, one 10 m/s layer,
 at 24 and 48 px across. Rows:
 
 - ``tt simulate``: ``sim.frozen_flow.simulate`` as ``tt ingest`` runs it (frozen flow with
-  sub-pixel motion, circular mask, piston / tip / tilt removed, float32 OPD in nm);
-- ``FrozenFlow.step``: the raw phase screens alone (no mask, no mode removal);
+  sub-pixel "box" motion: a fine screen moved by whole fine rows and averaged over each pixel,
+  circular mask, piston / tip / tilt removed, float32 OPD in nm);
+- ``FrozenFlow.step``: the raw phase screens alone (no mask, no mode removal), box motion and
+  the legacy ``motion="bilinear"`` (bilinear interpolation, HCIPy's method);
 - ``hcipy``: ``InfiniteAtmosphericLayer`` stepped frame by frame as its documentation shows
-  (``layer.t = t; layer.phase_for(500e-9)``), with its default sub-pixel interpolation (the same
-  physics as ours); raw phase only, so the comparison favours HCIPy. HCIPy's kriging matrices do
+  (``layer.t = t; layer.phase_for(500e-9)``), with its default sub-pixel interpolation (the
+  physics of our legacy bilinear mode; box motion does more work per frame); raw phase only, so
+  the comparison favours HCIPy. HCIPy's kriging matrices do
   not exist for an infinite outer scale, so it runs with L0 = 1 km (near Kolmogorov);
 - ``hcipy, no interpolation``: the same layer with ``use_interpolation=False``: whole-pixel
   jumps (the screen stands still for ~20-40 frames, then moves a pixel), shown for reference only.
@@ -63,6 +66,16 @@ def bench_ours(n_pix: int, frames: int, repeat: int) -> list[tuple[str, float, i
             flow.step(1000, out=out)
 
     rows.append(("FrozenFlow.step (raw phase)", build, frames, best(step, repeat)))
+
+    legacy = make_flow(scenario(n_pix, frames).replace(motion="bilinear"))
+    legacy.step(1000)
+
+    def step_legacy() -> None:
+        for _ in range(frames // 1000):
+            legacy.step(1000, out=out)
+
+    rows.append(('FrozenFlow.step, motion="bilinear" (legacy)', 0.0, frames,
+                 best(step_legacy, repeat)))
 
     def sim() -> None:
         # a fresh simulator each time, as in `tt ingest` (matrices cached from the build above)

@@ -69,17 +69,37 @@ def bilinear_expectation(lags, dx, r0, L0=math.inf):  # noqa: N803
     return 0.5 * (d_x + d_y)
 
 
-def fresh_screens(n, r0, direction=0.0, L0=math.inf, frames=600, seeds=(0, 1, 2), rows=None):
+def box_expectation(lags, dx, r0, h, L, L0=math.inf):  # noqa: N803
+    """Mean (x, y) structure function of frames whose samples are averages of L point samples
+    h pixels apart along x (the wind), point samples across it (``motion = "box"``): with
+    triangular weights w_d = (L - |d|) / L^2 on the fine lags d h,
+    D_x(s) = sum w_d (D(s + d h) - D(|d| h)) and D_y(s) = sum w_d (D(sqrt(s^2 + (d h)^2)) - D(|d| h)).
+    """
+    s = np.asarray(lags, dtype=float)[:, None]
+    d = np.arange(-(L - 1), L)[None, :]
+    w = (L - np.abs(d)) / L**2
+
+    def sf(r):
+        return structure_function(np.abs(r) * dx, r0, L0)
+
+    d_x = np.sum(w * (sf(s + d * h) - sf(d * h)), axis=1)
+    d_y = np.sum(w * (sf(np.hypot(s, d * h)) - sf(d * h)), axis=1)
+    return 0.5 * (d_x + d_y)
+
+
+def fresh_screens(n, r0, direction=0.0, L0=math.inf, frames=600, seeds=(0, 1, 2), rows=None,
+                  motion="box"):
     """Frames ~ one pupil apart (rate 1 Hz, ~10 m/s), so each frame shows new turbulence.
-    ``rows`` = screen rows moved per frame (a fraction gives sub-pixel positions)."""
+    ``rows`` = pupil pixels moved per frame (a fraction gives sub-pixel positions). Returns the
+    frames and the first screen (its fine pitch ``h`` and box length ``L``)."""
     dx = 10.0 / n
     rows = n + 0.37 if rows is None else rows
     out = []
     for seed in seeds:
         flow = FrozenFlow([Layer(r0=r0, L0=L0, speed=rows * dx, direction=direction)],
-                          diameter=10.0, n_pix=n, rate=1.0, seed=seed)
+                          diameter=10.0, n_pix=n, rate=1.0, seed=seed, motion=motion)
         out.append(flow.step(frames))
-    return np.concatenate(out)
+    return np.concatenate(out), flow._screens[0]
 
 
 # -- closed forms --------------------------------------------------------------------------------
@@ -128,21 +148,27 @@ def exact_statistics(screen, rows):
     return S
 
 
-@pytest.mark.parametrize("n, direction, L0_px", [(12, 0.0, math.inf), (10, 30.0, math.inf),
-                                                 (12, 0.0, 15.0)])
-def test_extruded_screen_statistics_are_exact_to_one_percent(n, direction, L0_px):  # noqa: N803
+@pytest.mark.parametrize("n, direction, L0_px, speed, motion", [
+    (12, 0.0, math.inf, 1.0, "bilinear"), (10, 30.0, math.inf, 1.0, "bilinear"),
+    (12, 0.0, 15.0, 1.0, "bilinear"),
+    (6, 0.0, math.inf, 1.0, "box"), (5, 30.0, math.inf, 0.5, "box"), (6, 0.0, 8.0, 1.0, "box")])
+def test_extruded_screen_statistics_are_exact_to_one_percent(n, direction, L0_px, speed,  # noqa: N803
+                                                             motion):
     """Second-order statistics of the recursion itself, computed exactly: where the pupil starts
     (row 2 depth_max) every lag the pupil can see, and later every lag the stencil spans, are
-    within 1.2 % of the model structure function along and across the wind."""
-    screen = _ExtrudedScreen(n, 1.0, 1.0, L0_px, 1.0, direction, 1.0, np.random.SeedSequence(0))
-    W, dm = screen.W, screen.depth_max
+    within 1.2 % of the model structure function along and across the wind. With box motion the
+    rows are fine rows h pixels apart (lag d rows = d h pixels)."""
+    screen = _ExtrudedScreen(n, 1.0, 1.0, L0_px, speed, direction, 1.0,
+                             np.random.SeedSequence(0), motion=motion)
+    W, dm, h = screen.W, screen.depth_max, screen.h
     assert screen.row0 == 2 * dm
-    for rows, max_lag in ((screen.row0 + 1, 2 * n), (4 * dm, dm)):
+    assert (h == 1.0) == (motion == "bilinear")
+    for rows, max_lag in ((screen.row0 + 1, min(dm, int(2 * n / h))), (4 * dm, dm)):
         S = exact_statistics(screen, rows)
         d = np.diag(S)
         c = np.arange(W)
         along = [np.mean(d[c] + d[lag * W + c] - 2 * S[c, lag * W + c])
-                 / structure_function(lag, 1.0, L0_px) for lag in range(1, max_lag + 1)]
+                 / structure_function(lag * h, 1.0, L0_px) for lag in range(1, max_lag + 1)]
         across = [np.mean(d[c[:-lag]] + d[c[lag:]] - 2 * S[c[:-lag], c[lag:]])
                   / structure_function(lag, 1.0, L0_px) for lag in range(1, W)]
         np.testing.assert_allclose(along, 1.0, atol=0.012)
@@ -151,25 +177,30 @@ def test_extruded_screen_statistics_are_exact_to_one_percent(n, direction, L0_px
 
 # -- frames: structure functions ----------------------------------------------------------------
 
-def test_kolmogorov_structure_function_of_frames_48px():
+@pytest.mark.parametrize("motion", ["box", "bilinear"])
+def test_kolmogorov_structure_function_of_frames_48px(motion):
     """Mean structure function of sub-pixel-shifted frames (no mask, no PTT removal) within 10 %
-    of 6.88 (r/r0)^(5/3) from 2 samples to D/4, and within 4 % of what bilinear interpolation
-    of an exact pixel screen gives, at every lag from 1 sample to D/2."""
+    of 6.88 (r/r0)^(5/3) from 2 samples to D/4, and within 4 % of what the motion's sampling of
+    an exact screen gives (box average along the wind, or bilinear interpolation of a pixel
+    screen), at every lag from 1 sample to D/2."""
     n, r0 = 48, 0.15
-    frames = fresh_screens(n, r0, frames=100, seeds=range(40))
+    frames, screen = fresh_screens(n, r0, frames=100, seeds=range(40), motion=motion)
     lags = np.arange(2, n // 4 + 1)
     ratio = mean_sf(frames, lags) / structure_function(lags * 10.0 / n, r0)
     assert np.all(np.abs(ratio - 1) < 0.10), ratio.round(3)
     lags = np.arange(1, n // 2 + 1)
-    ratio = mean_sf(frames, lags) / bilinear_expectation(lags, 10.0 / n, r0)
+    want = (box_expectation(lags, 10.0 / n, r0, screen.h, screen.L) if motion == "box"
+            else bilinear_expectation(lags, 10.0 / n, r0))
+    ratio = mean_sf(frames, lags) / want
     assert np.all(np.abs(ratio - 1) < 0.04), ratio.round(3)
 
 
-def test_kolmogorov_structure_function_diagonal_wind_24px():
-    """Wind at 45 deg: bilinear interpolation in both axes smooths the smallest lags (about
-    -9 % at 2 samples), beyond that within 10 %."""
+@pytest.mark.parametrize("motion", ["box", "bilinear"])
+def test_kolmogorov_structure_function_diagonal_wind_24px(motion):
+    """Wind at 45 deg: the sampling smooths the smallest lags (about -9 % at 2 samples with
+    bilinear interpolation in both axes), beyond that within 10 %."""
     n, r0 = 24, 0.10
-    frames = fresh_screens(n, r0, direction=45.0, frames=150, seeds=range(40))
+    frames, _ = fresh_screens(n, r0, direction=45.0, frames=150, seeds=range(40), motion=motion)
     lags = np.arange(2, n // 4 + 1)
     ratio = mean_sf(frames, lags) / structure_function(lags * 10.0 / n, r0)
     assert np.all(np.abs(ratio[1:] - 1) < 0.10), ratio.round(3)
@@ -178,14 +209,18 @@ def test_kolmogorov_structure_function_diagonal_wind_24px():
 
 def test_von_karman_saturation_of_frames():
     """L0 = 4 m on a 10 m pupil: the structure function saturates as the von Kármán one
-    (numerical PSD integral), far below Kolmogorov. Whole-pixel motion: no interpolation."""
+    (numerical PSD integral, box-averaged along the wind as the frames are), far below
+    Kolmogorov."""
     n, r0, L0 = 48, 0.10, 4.0  # noqa: N806
-    frames = fresh_screens(n, r0, L0=L0, rows=float(n), frames=100, seeds=range(10))
+    frames, screen = fresh_screens(n, r0, L0=L0, rows=float(n), frames=100, seeds=range(10))
     lags = np.array([1, 2, 4, 8, 12, 16, 24])
     got = mean_sf(frames, lags)
     r = lags * 10.0 / n
     want = np.array([sf_from_psd(x, r0, L0) for x in r])
-    np.testing.assert_allclose(got / want, 1.0, atol=0.05)
+    # the box average relative to point samples, from the closed form
+    box = box_expectation(lags, 10.0 / n, r0, screen.h, screen.L, L0) / \
+        structure_function(r, r0, L0)
+    np.testing.assert_allclose(got / (want * box), 1.0, atol=0.05)
     kolmo = structure_function(r, r0)
     assert got[-1] / kolmo[-1] < 0.03            # saturated at D/2
     assert got[-1] / got[-2] < 1.1               # flat between D/3 and D/2
@@ -193,17 +228,17 @@ def test_von_karman_saturation_of_frames():
 
 def test_von_karman_sub_pixel_frames_realistic_outer_scale():
     """L0 = 25 m, sub-pixel frames: within 10 % of the von Kármán structure function (numerical
-    PSD integral) from 2 samples to D/4, and within 4 % of its bilinear-interpolation
-    expectation up to D/2. Thirty screens: with ten, the large-scale power of one screen moves
-    the D/2 point by 4 % (sampling, not bias: seeds 10-19 give -0.3 % there)."""
+    PSD integral) from 2 samples to D/4, and within 4 % of its box-average expectation up to
+    D/2. Thirty screens: with ten, the large-scale power of one screen moves the D/2 point by
+    4 % (sampling, not bias)."""
     n, r0, L0 = 48, 0.10, 25.0  # noqa: N806
-    frames = fresh_screens(n, r0, L0=L0, frames=60, seeds=range(30))
+    frames, screen = fresh_screens(n, r0, L0=L0, frames=60, seeds=range(30))
     lags = np.arange(2, n // 4 + 1)
     want = np.array([sf_from_psd(x, r0, L0) for x in lags * 10.0 / n])
     ratio = mean_sf(frames, lags) / want
     assert np.all(np.abs(ratio - 1) < 0.10), ratio.round(3)
     lags = np.arange(1, n // 2 + 1)
-    ratio = mean_sf(frames, lags) / bilinear_expectation(lags, 10.0 / n, r0, L0)
+    ratio = mean_sf(frames, lags) / box_expectation(lags, 10.0 / n, r0, screen.h, screen.L, L0)
     assert np.all(np.abs(ratio - 1) < 0.04), ratio.round(3)
 
 
@@ -240,29 +275,34 @@ def test_weights_share_a_total_r0():
 
 
 def test_amplitude_scales_as_r0_to_minus_five_sixths():
+    # (to 1e-6: the fine-row kriging systems are solved afresh for each r0, and their
+    # conditioning, ~1e8 for rows 1/40 px apart, shows in the last digits)
     a = FrozenFlow([Layer(r0=0.1, speed=10.0)], n_pix=24, seed=9).step(300)
     b = FrozenFlow([Layer(r0=0.2, speed=10.0)], n_pix=24, seed=9).step(300)
-    np.testing.assert_allclose(a, b * 2 ** (5 / 6), rtol=1e-9, atol=1e-9 * np.abs(a).max())
+    np.testing.assert_allclose(a, b * 2 ** (5 / 6), rtol=1e-6, atol=1e-6 * np.abs(a).max())
 
 
 # -- frames: Taylor frozen flow -------------------------------------------------------------------
 
-def flow_1px(n, direction, px_per_frame, seed=2):
+def flow_1px(n, direction, px_per_frame, seed=2, motion="box"):
     dx = 10.0 / n
     return FrozenFlow([Layer(r0=0.1, speed=px_per_frame * dx * 1000.0, direction=direction)],
-                      diameter=10.0, n_pix=n, rate=1000.0, seed=seed)
+                      diameter=10.0, n_pix=n, rate=1000.0, seed=seed, motion=motion)
 
 
+@pytest.mark.parametrize("motion", ["box", "bilinear"])
 @pytest.mark.parametrize("direction, di, dj", [(0.0, 0, 1), (90.0, 1, 0), (180.0, 0, -1),
                                                (270.0, -1, 0), (45.0, 1, 1), (135.0, 1, -1),
                                                (-45.0, -1, 1)])
-def test_frame_t_plus_k_is_frame_t_moved_by_v_k_dt(direction, di, dj):
+def test_frame_t_plus_k_is_frame_t_moved_by_v_k_dt(direction, di, dj, motion):
     """Motion of v k dt = 3 pixels along each axis the wind has: frame t+k equals frame t shifted
-    by (3 di, 3 dj) pixels on the overlap (the same screen points, so to rounding)."""
+    by (3 di, 3 dj) pixels on the overlap (the same screen points, so to rounding). With box
+    motion this is exact because 3 pixels are a whole number of fine rows (3 / h = 24 or 36)
+    and the screen moves by exactly j fine rows per frame."""
     n, shift = 24, 3
     step = 0.25 if di == 0 or dj == 0 else 0.25 * math.sqrt(2)   # pixels per frame along the wind
     k = 12                                                        # 12 frames = 3 px per axis
-    flow = flow_1px(n, direction, step)
+    flow = flow_1px(n, direction, step, motion=motion)
     frames = flow.step(80)
     for t in (0, 7, 50):
         a, b = frames[t], frames[t + k]
@@ -276,8 +316,8 @@ def test_frame_t_plus_k_is_frame_t_moved_by_v_k_dt(direction, di, dj):
 
 def test_sub_pixel_motion_is_bilinear_interpolation_between_pixels():
     """Wind along +x at 0.25 px/frame: frame 0 sits on whole pixels, and frame 1 is exactly
-    0.75 frame0 + 0.25 frame0 moved one pixel."""
-    flow = flow_1px(24, 0.0, 0.25)
+    0.75 frame0 + 0.25 frame0 moved one pixel (legacy motion = "bilinear")."""
+    flow = flow_1px(24, 0.0, 0.25, motion="bilinear")
     f = flow.step(5)
     np.testing.assert_allclose(f[1][:, 1:], 0.75 * f[0][:, 1:] + 0.25 * f[0][:, :-1],
                                atol=1e-10 * np.abs(f).max())
@@ -285,13 +325,14 @@ def test_sub_pixel_motion_is_bilinear_interpolation_between_pixels():
                                atol=1e-10 * np.abs(f).max())
 
 
-def test_general_direction_moves_by_v_k_dt_to_interpolation_accuracy():
+@pytest.mark.parametrize("motion", ["box", "bilinear"])
+def test_general_direction_moves_by_v_k_dt_to_interpolation_accuracy(motion):
     """30 deg wind, 0.6 px per frame: frame t+k matches frame t interpolated at x - v k dt far
     better than frame t itself or frame t moved the wrong way."""
     from scipy.ndimage import map_coordinates
 
     n, k, e = 48, 5, 0.6
-    flow = flow_1px(n, 30.0, e)
+    flow = flow_1px(n, 30.0, e, motion=motion)
     frames = flow.step(40)
     th = math.radians(30.0)
     shift_x, shift_y = e * k * math.cos(th), e * k * math.sin(th)
@@ -305,6 +346,30 @@ def test_general_direction_moves_by_v_k_dt_to_interpolation_accuracy():
         still = np.sqrt(np.mean((target - a[8:n - 8, 8:n - 8]) ** 2))
         backwards = np.sqrt(np.mean((target - wrong) ** 2))
         assert err < 0.25 * still and err < 0.2 * backwards, (err, still, backwards)
+
+
+@pytest.mark.parametrize("direction", [0.0, 90.0, 180.0, 270.0, 30.0, -135.0])
+@pytest.mark.parametrize("px_per_frame", [0.005, 0.024, 0.37, 3.0])
+def test_box_render_equals_a_direct_box_average(direction, px_per_frame):
+    """motion = "box": each sample is the mean of L fine rows starting at R(F) + o_p, R(F) =
+    F j (whole fine rows per frame; rounded below 1/64 px per frame), interpolated linearly
+    across the wind at a weight fixed in time; the pitch is h = e / j <= 1/8 px."""
+    s = _ExtrudedScreen(10, 1.0, 1.0, math.inf, px_per_frame, direction, 1.0,
+                        np.random.SeedSequence(5))
+    assert s.h <= 1 / 8 and s.L == round(1 / s.h)
+    if px_per_frame >= 1 / 64:
+        assert s.j >= 1 and s.h * s.j == pytest.approx(px_per_frame, rel=1e-12)
+    out = np.empty((20, 10, 10))
+    for f0 in (0, 20, 40):
+        s.render(f0, 20, out, add=False)
+        for f in (f0, f0 + 11, f0 + 19):
+            r = s.j * f if s.j else math.floor(f * s.e)
+            ref = np.empty(100)
+            for p in range(100):
+                rows = s.buf[r + s.o[p] - s.bs:r + s.o[p] - s.bs + s.L]
+                col = rows[:, s.c0[p]] * (1 - s.g[p]) + rows[:, s.c0[p] + 1] * s.g[p]
+                ref[p] = col.mean()
+            np.testing.assert_allclose(out[f - f0].ravel(), ref, atol=1e-12 * np.abs(ref).max())
 
 
 def test_render_paths_agree_with_direct_bilinear_interpolation():
@@ -324,7 +389,7 @@ def test_render_paths_agree_with_direct_bilinear_interpolation():
     for direction in (0.0, 90.0, 180.0, 270.0, 30.0, -135.0):
         for rows_per_frame in (0.37, 30.0):
             s = _ExtrudedScreen(10, 1.0, 1.0, math.inf, rows_per_frame, direction, 1.0,
-                                np.random.SeedSequence(5))
+                                np.random.SeedSequence(5), motion="bilinear")
             out = np.empty((20, 10, 10))
             for f0 in (0, 20, 40):
                 s.render(f0, 20, out, add=False)
@@ -333,11 +398,11 @@ def test_render_paths_agree_with_direct_bilinear_interpolation():
                     np.testing.assert_allclose(out[f - f0], ref, atol=1e-12 * np.abs(ref).max())
             if s.axis_aligned:            # the general path on the same screen agrees too
                 g = _ExtrudedScreen(10, 1.0, 1.0, math.inf, rows_per_frame, direction, 1.0,
-                                    np.random.SeedSequence(5))
+                                    np.random.SeedSequence(5), motion="bilinear")
                 g.axis_aligned = False
                 out_g = np.empty_like(out)
                 a = _ExtrudedScreen(10, 1.0, 1.0, math.inf, rows_per_frame, direction, 1.0,
-                                    np.random.SeedSequence(5))
+                                    np.random.SeedSequence(5), motion="bilinear")
                 for f0 in (0, 20, 40):
                     g.render(f0, 20, out_g, add=False)
                     a.render(f0, 20, out, add=False)
@@ -368,9 +433,17 @@ def test_different_seed_different_screens():
     a = two_layer(1).step(200)
     b = two_layer(2).step(200)
     assert not np.allclose(a, b)
-    da = (a - a.mean(axis=(1, 2), keepdims=True)).ravel()
-    db = (b - b.mean(axis=(1, 2), keepdims=True)).ravel()
-    assert abs(np.corrcoef(da, db)[0, 1]) < 0.5
+    # piston and tilt removed (a few large-scale modes dominate 200 overlapping frames)
+    n = a.shape[1]
+    c = np.arange(n) - (n - 1) / 2
+    yy, xx = np.meshgrid(c, c, indexing="ij")
+    basis = np.linalg.qr(np.stack([np.ones(n * n), xx.ravel(), yy.ravel()], axis=1))[0]
+
+    def flat(x):
+        x = x.reshape(len(x), -1)
+        return (x - (x @ basis) @ basis.T).ravel()
+
+    assert abs(np.corrcoef(flat(a), flat(b))[0, 1]) < 0.5
     # the layers of one flow are independent streams too
     one = FrozenFlow([Layer(r0=0.1), Layer(r0=0.1)], n_pix=16, seed=5)
     s0, s1 = one._screens
@@ -401,16 +474,23 @@ def test_memory_is_bounded_for_long_runs():
 
 
 def test_frames_stay_finite_and_stationary_over_a_long_run():
-    """After 100 000 frames at 2 px/frame the small-scale statistics are unchanged."""
+    """After 100 000 frames at 1 px/frame (800 000 fine rows) the small-scale statistics are
+    those of the start and of the model. 8 000 frames (500 fresh 16 px screens) each: single
+    2 000-frame stretches scatter by +-10 % around the mean (Kolmogorov large scales), in both
+    motions."""
     n = 16
     dx = 10.0 / n
-    flow = FrozenFlow([Layer(r0=0.1, speed=2 * dx)], diameter=10.0, n_pix=n, rate=1.0, seed=8)
-    early = flow.step(2000)
-    flow.step(100_000 - 4000)
-    late = flow.step(2000)
+    flow = FrozenFlow([Layer(r0=0.1, speed=dx)], diameter=10.0, n_pix=n, rate=1.0, seed=8)
+    early = flow.step(8000)
+    flow.step(100_000 - 16_000)
+    late = flow.step(8000)
     assert np.all(np.isfinite(late))
-    e, lt = mean_sf(early, [1, 2, 4]), mean_sf(late, [1, 2, 4])
+    lags = np.array([1, 2, 4])
+    s = flow._screens[0]
+    model = box_expectation(lags, dx, 0.1, s.h, s.L)
+    e, lt = mean_sf(early, lags), mean_sf(late, lags)
     np.testing.assert_allclose(lt / e, 1.0, atol=0.1)
+    np.testing.assert_allclose(lt / model, 1.0, atol=0.1)
 
 
 # -- validation ----------------------------------------------------------------------------------

@@ -113,14 +113,22 @@ def _ingest_scenario(path: Path, writer: Any, quiet: bool, out: Path,
     writer.add_metadata("telemetry_tools", meta)
     writer.add_image_channel("/wfs/phase", n_pix, n_pix, units=meta["units"],
                              frames_expected=frames)
+    truth = sc.noise is not None and sc.noise.truth
+    if truth:   # the noise-free frames, for scoring against what was there
+        writer.add_image_channel("/truth/phase", n_pix, n_pix, units=meta["units"],
+                                 frames_expected=frames)
     writer.add_array_attachment("pupil_mask.npy", pupil.circular_mask(n_pix, sc.obstruction))
     dt = 1e9 / rate
     done = 0
     with Progress(frames, f"simulate {path.name}", quiet=quiet) as bar:
-        for block in sim_frozen_flow.simulate(sc, block=block_frames(n_pix)):
+        for item in sim_frozen_flow.simulate(sc, block=block_frames(n_pix), truth=truth):
+            block, clean = item if truth else (item, None)
             k = block.shape[0]
             fr = np.arange(done, done + k, dtype=np.int64)
-            writer.write("/wfs/phase", fr, np.round(fr * dt).astype(np.int64), block)
+            t_ns = np.round(fr * dt).astype(np.int64)
+            writer.write("/wfs/phase", fr, t_ns, block)
+            if truth:
+                writer.write("/truth/phase", fr, t_ns, clean)
             done += k
             bar.update(k)
     return meta

@@ -15,9 +15,32 @@ an intrinsic random function defined by its structure function ``D(r) = 6.88 (r 
 and the draw is ordinary kriging (weights summing to one, the generalised covariance
 ``-D(r) / 2``), which is the limit of simple kriging with ``C(r) = K - D(r)/2`` as ``K -> inf``.
 
-The pupil sees the screen translated by ``v t`` (Taylor's frozen flow); pupil pixel values are
-bilinear interpolations of the screen, so motion is continuous (sub-pixel).  Frames are rendered
-in blocks: all interpolation for ``k`` frames is one set of array operations.
+The pupil sees the screen translated by ``v t`` (Taylor's frozen flow).  How sub-pixel motion is
+rendered is the layer's ``motion``:
+
+- ``"box"`` (default): rows are *fine* rows ``h = e / j <= 1/8`` pixel apart along the wind
+  (``e`` pupil pixels per frame, ``j`` whole), so the screen moves by exactly ``j`` fine rows per
+  frame, and each pupil sample is the mean of the ``L = round(1/h)`` fine rows over its pixel
+  (what a wavefront-sensor sub-aperture averages), interpolated linearly across the wind with a
+  weight fixed in time.  Frame ``F + 1`` is frame ``F`` with every box moved ``j`` rows, so no
+  statistic depends on the sub-pixel offset.  Slower than 1/64 px per frame, or under a speed
+  schedule, positions are rounded to a fine row.
+- ``"bilinear"`` (legacy): rows at the pupil pitch, samples bilinearly interpolated (as HCIPy's
+  ``InfiniteAtmosphericLayer``).  Within one pixel period a sample then changes linearly in time:
+  the flow is cyclostationary at the pixel-crossing period and a linear predictor is nearly exact
+  between crossings and fails at each one.  Kept only to reproduce earlier logs.
+
+Turbulence that changes (per :class:`Layer`): ``speed_schedule`` (ramps and steps; the screen
+moves by the schedule's exact integral), ``r0_schedule`` (the phase scaled by
+``factor^(-5/6)``), and ``boil_time``: "boiling", the layer being ``cos θ A + sin θ B`` of two
+independent frozen-flow screens with ``θ`` a Gaussian random walk of variance ``2 dt / τ`` per
+frame, so the structure function is exactly that of one screen at every time and the correlation
+in the frame moving with the wind is ``E cos Δθ = exp(-lag / τ)`` (a two-screen form of the
+AR(1) boiling of Srinath et al., Opt. Express 23, 33335, 2015; frozen flow plus boiling as
+measured by Poyneer, van Dam & Véran, JOSA A 26, 833, 2009).  Limitation: the frames stay
+mixtures of two frozen screens (a rotation in that plane, not fresh turbulence every step).
+
+Frames are rendered in blocks: all the gathering for ``k`` frames is one set of array operations.
 
 Coordinates: pixel ``(i, j)`` of the ``n_pix`` square is at ``x = j - (n_pix-1)/2``,
 ``y = i - (n_pix-1)/2`` (pixels).  A layer's ``direction`` (degrees, counter-clockwise from +x
@@ -64,6 +87,15 @@ _NOISE_ROWS = 64
 
 
 _FAR_SPACING = 2
+
+#: How a layer's screen moves between frames: ``"box"`` (default; box-averaged fine screen moved
+#: by whole fine rows, statistics independent of the sub-pixel offset) or ``"bilinear"`` (legacy:
+#: bilinear interpolation of a pixel screen, cyclostationary at the pixel-crossing period).
+MOTIONS = ("box", "bilinear")
+# Fine-row pitch bounds for "box" motion, pupil pixels: at most 1/8 px (so a box holds >= 8 fine
+# rows), at least 1/64 px (slower winds are rounded to that pitch).
+_FINE_MAX = 1.0 / 8.0
+_FINE_MIN = 1.0 / 64.0
 
 
 def von_karman_covariance(r: np.ndarray, r0: float, L0: float) -> np.ndarray:  # noqa: N803
@@ -144,6 +176,23 @@ class Layer:
         Direction the screen moves, degrees counter-clockwise from +x (pixel columns) to +y (rows).
     altitude : float
         Altitude, m (recorded; an on-axis single-pupil simulation does not depend on it).
+    speed_schedule : sequence of (t, speed), optional
+        Wind speed (m/s) against time (s from the first frame), linear between points, held
+        before the first and after the last; two points at one time make a step. Replaces
+        ``speed`` (needs ``motion = "box"``).
+    direction_schedule : sequence of (t, degrees), optional
+        Wind direction against time, interpolated like ``speed_schedule`` (no wrapping: 0 -> 90
+        turns counter-clockwise). The flow at each frame moves along that frame's direction;
+        the frozen pattern turns with the wind about the pupil centre (a step in direction
+        turns the frame at once). Needs ``motion = "box"``.
+    r0_schedule : sequence of (t, factor), optional
+        This layer's r0 against time as a factor of its r0 (the phase scales as
+        ``factor^(-5/6)``), interpolated like ``speed_schedule``.
+    boil_time : float, optional
+        Decorrelation time of the screen itself (s): the layer is ``cos θ A + sin θ B`` of two
+        independent frozen-flow screens, θ a Gaussian random walk, so the frames keep the
+        structure function exactly and decorrelate as ``exp(-τ / boil_time)`` in the frame
+        moving with the wind. None (default) is pure frozen flow.
     """
 
     r0: float | None = None
@@ -152,6 +201,10 @@ class Layer:
     speed: float = 10.0
     direction: float = 0.0
     altitude: float = 0.0
+    speed_schedule: tuple[tuple[float, float], ...] | None = None
+    direction_schedule: tuple[tuple[float, float], ...] | None = None
+    r0_schedule: tuple[tuple[float, float], ...] | None = None
+    boil_time: float | None = None
 
     def __post_init__(self) -> None:
         if self.r0 is not None and self.weight is not None:
@@ -170,6 +223,87 @@ class Layer:
         object.__setattr__(self, "direction", _finite("layer direction", self.direction, "deg"))
         object.__setattr__(self, "altitude", _finite("layer altitude", self.altitude, "m",
                                                      minimum=0.0))
+        if self.speed_schedule is not None:
+            object.__setattr__(self, "speed_schedule", _schedule(
+                "speed_schedule", self.speed_schedule, "m/s", minimum=0.0))
+        if self.direction_schedule is not None:
+            object.__setattr__(self, "direction_schedule", _schedule(
+                "direction_schedule", self.direction_schedule, "deg"))
+        if self.r0_schedule is not None:
+            object.__setattr__(self, "r0_schedule", _schedule(
+                "r0_schedule", self.r0_schedule, "factor of the layer's r0", positive=True))
+        if self.boil_time is not None:
+            object.__setattr__(self, "boil_time", _positive("layer boil_time", self.boil_time,
+                                                            "s, decorrelation time"))
+
+    @property
+    def schedule_end(self) -> float:
+        """Latest time (s) any schedule of this layer names (0 without schedules)."""
+        times = [t for sch in (self.speed_schedule, self.direction_schedule, self.r0_schedule)
+                 if sch for t, _ in sch]
+        return max(times, default=0.0)
+
+    @property
+    def max_speed(self) -> float:
+        """The fastest wind this layer has, m/s."""
+        if self.speed_schedule:
+            return max(v for _, v in self.speed_schedule)
+        return self.speed
+
+
+def _schedule(name: str, value: object, unit: str, minimum: float | None = None,
+              positive: bool = False) -> tuple[tuple[float, float], ...]:
+    """Validated ((t, value), ...) with times >= 0 and non-decreasing."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise TTError(f"{name} must be a list of [time_s, value] pairs, got {value!r}")
+    out = []
+    for pair in value:  # type: ignore[union-attr]
+        if isinstance(pair, (str, bytes)) or not hasattr(pair, "__len__") or len(pair) != 2:
+            raise TTError(f"{name} must be a list of [time_s, value] pairs ({unit}); got "
+                          f"the entry {pair!r}")
+        t = _finite(f"{name} time", pair[0], "s from the first frame", minimum=0.0)
+        v = (_positive(f"{name} value", pair[1], unit) if positive
+             else _finite(f"{name} value", pair[1], unit, minimum=minimum))
+        out.append((t, v))
+    if not out:
+        raise TTError(f"{name} needs at least one [time_s, value] pair")
+    if any(b[0] < a[0] for a, b in zip(out, out[1:], strict=False)):
+        raise TTError(f"{name}: times must not decrease, got {[t for t, _ in out]}")
+    return tuple(out)
+
+
+def schedule_values(schedule: tuple[tuple[float, float], ...], t: np.ndarray) -> np.ndarray:
+    """A schedule's value at times ``t`` (s): linear between points, held outside, and at a
+    step (two points at one time) the later value from that time on."""
+    ts = np.array([p[0] for p in schedule])
+    vs = np.array([p[1] for p in schedule])
+    t = np.asarray(t, dtype=np.float64)
+    i = np.searchsorted(ts, t, side="right")          # points at or before t: ts[:i]
+    out = np.empty_like(t)
+    before, after = i == 0, i == len(ts)
+    out[before] = vs[0]
+    out[after] = vs[-1]
+    mid = ~(before | after)
+    a, b = i[mid] - 1, i[mid]
+    span = ts[b] - ts[a]                               # > 0: equal times are never a, a+1 here
+    out[mid] = vs[a] + (vs[b] - vs[a]) * (t[mid] - ts[a]) / span
+    return out
+
+
+def schedule_integral(schedule: tuple[tuple[float, float], ...], t: np.ndarray) -> np.ndarray:
+    """Integral from 0 to ``t`` of :func:`schedule_values` (exact: trapezoids between points)."""
+    ts = np.array([p[0] for p in schedule])
+    vs = np.array([p[1] for p in schedule])
+    cum = vs[0] * ts[0] + np.concatenate([[0.0], np.cumsum(0.5 * (vs[1:] + vs[:-1])
+                                                          * np.diff(ts))])
+    t = np.asarray(t, dtype=np.float64)
+    a = np.searchsorted(ts, t, side="right") - 1          # last point at or before t
+    out = vs[0] * t                                       # before the first point
+    on = a >= 0
+    ai = a[on]
+    # from point a (its own value, the later one of a step) to t, linear in between
+    out[on] = cum[ai] + 0.5 * (vs[ai] + schedule_values(schedule, t[on])) * (t[on] - ts[ai])
+    return out
 
 
 def resolve_r0(layers: Iterable[Layer], r0: float | None) -> list[float]:
@@ -195,6 +329,7 @@ def resolve_r0(layers: Iterable[Layer], r0: float | None) -> list[float]:
         weights = [1.0]
     wsum = float(sum(weights))  # type: ignore[arg-type]
     return [total * (float(w) / wsum) ** (-3.0 / 5.0) for w in weights]  # type: ignore[arg-type]
+
 
 
 _CONTROLLER = None
@@ -230,12 +365,39 @@ class _ExtrudedScreen:
 
     def __init__(self, n_pix: int, dx: float, r0: float, L0: float, speed: float,  # noqa: N803
                  direction: float, dt: float, seed: np.random.SeedSequence,
-                 full_rows: int = 2) -> None:
+                 full_rows: int = 2, motion: str = "box",
+                 position: object = None, rotation: object = None) -> None:
+        if motion not in MOTIONS:
+            raise TTError(f"motion must be one of {', '.join(MOTIONS)}, got {motion!r}")
         self.n = n_pix
+        self.motion = motion
         self.r0_px = r0 / dx          # r0 in pixels: all distances below are in pixels
         self.L0_px = L0 / dx
         self.kolmogorov = math.isinf(L0)
-        self.e = speed * dt / dx      # screen rows crossed per frame
+        e_px = speed * dt / dx        # pupil pixels crossed per frame (the largest, if scheduled)
+        # position(frames) -> pupil pixels moved since frame 0 (a speed schedule), or None
+        self.position = position
+        # rotation(frames) -> wind direction (deg) at those frames (a direction schedule), or None
+        self.rotation = rotation
+        if (position is not None or rotation is not None) and motion == "bilinear":
+            raise TTError('speed and direction schedules need motion = "box"')
+        if motion == "bilinear":
+            self.h, self.j, self.L = 1.0, 0, 1
+        elif e_px == 0.0:
+            self.h, self.j, self.L = _FINE_MAX, 0, int(round(1.0 / _FINE_MAX))
+        elif e_px >= _FINE_MIN and position is None:
+            # Whole fine rows per frame: the motion is then exactly j rows every frame.
+            self.j = max(1, int(math.ceil(e_px / _FINE_MAX - 1e-9)))
+            self.h = e_px / self.j
+            self.L = max(1, int(round(1.0 / self.h)))
+        else:
+            # Slower than 1/64 px per frame, or a speed schedule: positions are rounded to a
+            # fine row (for a schedule, of the pitch the fastest speed would have).
+            self.j = max(1, int(math.ceil(e_px / _FINE_MAX - 1e-9)))
+            self.h = max(_FINE_MIN, e_px / self.j)
+            self.j = 0
+            self.L = int(round(1.0 / self.h))
+        self.e = e_px / self.h        # screen rows crossed per frame (fine rows for "box")
         main_seed, self._start_seed = seed.spawn(2)
         self.rng = np.random.default_rng(main_seed)
 
@@ -249,9 +411,17 @@ class _ExtrudedScreen:
         self.axis_aligned = cs == 0.0 or sn == 0.0
         col = w - w.min()
         self.W = max(int(math.ceil(col.max() - 1e-9)) + 1, 2)   # screen width across the wind
+        self.umax, self.umin = float(u.max()), float(u.min())
+        if rotation is not None:
+            # The pupil turns within the screen as the wind turns: bound it by its circle.
+            self._xy = (x.ravel(), y.ravel())
+            self.rmax = float(np.hypot(x, y).max())
+            col = w + self.rmax
+            self.W = int(math.ceil(2 * self.rmax - 1e-9)) + 2
+            self.umax, self.umin = self.rmax, -self.rmax
+            self.axis_aligned = False
         self.c0 = np.clip(np.floor(col), 0, self.W - 2).astype(np.intp)
         self.g = col - self.c0                                  # cross-wind weight, fixed in time
-        self.umax, self.umin = float(u.max()), float(u.min())
 
         # Stencil: offsets (depth back from the new row, column).
         p = full_rows
@@ -260,7 +430,7 @@ class _ExtrudedScreen:
         d = 2 * p
         while True:
             self.far_depths.append(d)
-            if d >= 2 * max(self.W, n_pix):
+            if d * self.h >= 2 * max(self.W, n_pix):
                 break
             d *= 2
         self.depth_max = self.far_depths[-1]
@@ -269,7 +439,7 @@ class _ExtrudedScreen:
             sd += [d] * self.W
             sc += list(range(self.W))
         for d in self.far_depths:
-            step = max(1, d // _FAR_SPACING)
+            step = max(1, int(d * self.h + 1e-9) // _FAR_SPACING)
             cols = np.unique(np.round(np.linspace(0, self.W - 1,
                                                   int(math.ceil((self.W - 1) / step)) + 1)))
             sd += [d] * len(cols)
@@ -286,6 +456,18 @@ class _ExtrudedScreen:
         # pupil's first rows 2 depth_max rows in, past the start-up transient (exact covariance
         # propagation: rows >= 2 depth_max are within 1 % of the model at every lag).
         self.row0 = 2 * self.depth_max
+        if motion == "box":
+            # Box of L fine rows for pixel p starts at row R(F) + o_p, R(F) = F j: fixed
+            # per-pixel offsets (rounded to a fine row, a fixed sub-h spatial error).
+            self.o = np.rint((self.umax - u) / self.h).astype(np.intp)
+            self.o_min, self.o_max = int(self.o.min()), int(self.o.max())
+            self.o += self.row0 - self.o_min
+            self.o_max += self.row0 - self.o_min
+            self.o_min = self.row0
+            if rotation is not None:
+                self.o_max = self.row0 + int(math.ceil(2 * self.rmax / self.h)) + 1
+            cols = self.c0 + np.rint(self.g).astype(np.intp) if self.axis_aligned else self.c0
+            self._box_idx = ((self.o - self.o_min) * self.W + cols).astype(np.int64)
         self.a_off = self.row0 + self.umax
         base = self.a_off - u
         self.ib = np.floor(base).astype(np.intp)
@@ -293,12 +475,12 @@ class _ExtrudedScreen:
         self.ib_min, self.ib_max = int(self.ib.min()), int(self.ib.max())
         self._pix = np.arange(n_pix * n_pix, dtype=np.intp)
         self.rr = None
-        if self.axis_aligned:
+        if self.axis_aligned and motion == "bilinear":
             # u_p are then whole or half pixels: umax - u_p is an integer row offset.
             self.rr = np.rint(self.umax - u).astype(np.intp)
             self.cc = self.c0 + np.rint(self.g).astype(np.intp)
             self._view = self._axis_view()
-        window = int(math.ceil(self.umax - self.umin)) + 2
+        window = int(math.ceil((self.umax - self.umin) / self.h)) + self.L + 2
         P = n_pix * n_pix
         self.kmax = max(1, min(_BLOCK_ELEMENTS // P,
                                int(_BLOCK_ROWS / self.e) if self.e > 0 else 1 << 30))
@@ -324,7 +506,8 @@ class _ExtrudedScreen:
         if depth in self._mats:
             return self._mats[depth]
         # Screens of the same geometry and turbulence share their matrices (many seeds, reset()).
-        key = (self.W, self.st_d.tobytes(), self.st_c.tobytes(), depth, self.r0_px, self.L0_px)
+        key = (self.W, self.st_d.tobytes(), self.st_c.tobytes(), depth, self.r0_px, self.L0_px,
+               self.h)
         if key not in _MATRICES:
             if len(_MATRICES) >= 256:
                 _MATRICES.pop(next(iter(_MATRICES)))
@@ -349,6 +532,7 @@ class _ExtrudedScreen:
         else:
             sel = self.st_d <= depth
             zd, zc = self.st_d[sel].astype(np.float64), self.st_c[sel].astype(np.float64)
+            zd = zd * self.h        # depths in pixels
             czz = self._cov(np.hypot(zd[:, None] - zd[None, :], zc[:, None] - zc[None, :]))
             czx = self._cov(np.hypot(zd[:, None], zc[:, None] - xc[None, :]))
             nz = len(zd)
@@ -432,8 +616,71 @@ class _ExtrudedScreen:
             transpose, flip_i, flip_j = True, cc[1, 0] < cc[0, 0], rr[0, 1] < rr[0, 0]
         return transpose, flip_i, flip_j
 
+    def box_starts(self, f0: int, k: int) -> np.ndarray:
+        """Fine row ``R(F)`` where pixel offsets start, frames ``f0 .. f0+k-1`` ("box")."""
+        frames = np.arange(f0, f0 + k, dtype=np.int64)
+        if self.j:
+            return frames * self.j
+        if self.position is not None:
+            return np.floor(self.position(frames) / self.h + 1e-9).astype(np.int64)
+        return np.floor(frames * self.e).astype(np.int64)
+
+    def _render_box(self, f0: int, k: int, out: np.ndarray, add: bool) -> None:
+        W, L = self.W, self.L
+        R = self.box_starts(f0, k)
+        lo = int(R[0]) + self.o_min
+        last = int(R[-1]) + self.o_max           # the last box start this block reads
+        self._keep = lo
+        self._extrude_to(last + L - 1)
+        ns = last - lo + 1
+        b = lo - self.bs
+        # Box sums of L consecutive fine rows, added in a fixed order for every row (so the
+        # bytes do not depend on where a block starts).
+        S = self.buf[b:b + ns].copy()
+        for t in range(1, L):
+            S += self.buf[b + t:b + t + ns]
+        S *= 1.0 / L
+        flat = S.ravel()
+        out2 = out.reshape(k, self.n * self.n)
+        if self.rotation is not None:
+            # this frame's wind direction: the pupil's coordinates along / across it
+            th = np.radians(self.rotation(np.arange(f0, f0 + k)))[:, None]
+            x, y = self._xy
+            cs, sn = np.cos(th), np.sin(th)
+            o = np.rint((self.rmax - (x * cs + y * sn)) / self.h).astype(np.int64)
+            col = (y * cs - x * sn) + self.rmax
+            c0 = np.clip(np.floor(col), 0, W - 2).astype(np.int64)
+            g = col - c0
+            idx = ((R - R[0])[:, None] + o) * W + c0
+            v = flat.take(idx)
+            v1 = flat.take(idx + 1)
+            v1 -= v
+            v1 *= g
+            v += v1
+            if add:
+                out2 += v
+            else:
+                out2[...] = v
+            return
+        idx = ((R - R[0]) * W)[:, None] + self._box_idx      # (k, P)
+        if self.axis_aligned:
+            v = flat.take(idx)
+        else:
+            v = flat.take(idx)
+            v1 = flat.take(idx + 1)
+            v1 -= v
+            v1 *= self.g
+            v += v1
+        if add:
+            out2 += v
+        else:
+            out2[...] = v
+
     def render(self, f0: int, k: int, out: np.ndarray, add: bool) -> None:
         """Write (or add) frames ``f0 .. f0+k-1`` into ``out`` (k, n, n), rad at 500 nm."""
+        if self.motion == "box":
+            self._render_box(f0, k, out, add)
+            return
         n, e = self.n, self.e
         lo = int(math.floor(f0 * e + self.a_off - self.umax))
         hi = int(math.floor((f0 + k - 1) * e + self.a_off - self.umin)) + 1
@@ -514,6 +761,7 @@ class _ExtrudedScreen:
         arrays = [self.buf, self.A, self.B, self._noise, self._z, self._zidx, self.ib, self.fb, self.c0, self.g, self._pix,
                   self.st_d, self.st_c, self._flat]
         arrays += [m for pair in self._mats.values() for m in pair]
+        arrays += [getattr(self, a) for a in ("o", "_box_idx") if hasattr(self, a)]
         return int(sum(a.nbytes for a in arrays))
 
 
@@ -535,6 +783,10 @@ class FrozenFlow:
         Frame rate, Hz.
     seed : int or numpy.random.SeedSequence
         Seed of every random draw (each layer gets an independent child stream).
+    motion : str
+        ``"box"`` (default): each pupil sample is the average of the screen over its pixel along
+        the wind, the screen moving by whole fine rows; ``"bilinear"``: legacy bilinear
+        interpolation (statistics depend on the sub-pixel offset; kept for comparison).
 
     Attributes
     ----------
@@ -556,7 +808,10 @@ class FrozenFlow:
 
     def __init__(self, layers: Layer | Iterable[Layer], r0: float | None = None,
                  diameter: float = 10.0, n_pix: int = 48, rate: float = 1000.0,
-                 seed: int | np.random.SeedSequence = 0) -> None:
+                 seed: int | np.random.SeedSequence = 0, motion: str = "box") -> None:
+        if motion not in MOTIONS:
+            raise TTError(f"motion must be one of {', '.join(MOTIONS)}, got {motion!r}")
+        self.motion = motion
         self.layers = (layers,) if isinstance(layers, Layer) else tuple(layers)
         for ly in self.layers:
             if not isinstance(ly, Layer):
@@ -583,12 +838,40 @@ class FrozenFlow:
             else np.random.SeedSequence(self.seed)
         children = ss.spawn(len(self.layers))
         dx = self.diameter / self.n_pix
+        dt = 1.0 / self.rate
+        self._screens = []
+        self._extra: list[dict] = []      # per layer: schedules and boiling state
         with _one_blas_thread():
-            self._screens = [
-                _ExtrudedScreen(self.n_pix, dx, r0, ly.L0, ly.speed, ly.direction,
-                                1.0 / self.rate, child)
-                for ly, r0, child in zip(self.layers, self.r0_layers_, children, strict=True)]
+            for ly, r0, child in zip(self.layers, self.r0_layers_, children, strict=True):
+                position = None
+                if ly.speed_schedule is not None:
+                    sch = ly.speed_schedule
+
+                    def position(frames, sch=sch):
+                        return schedule_integral(sch, frames * dt) / dx
+                rotation = None
+                if ly.direction_schedule is not None:
+                    dsch = ly.direction_schedule
+
+                    def rotation(frames, dsch=dsch):
+                        return schedule_values(dsch, frames * dt)
+                # Boiling layers get a second screen and a mixing-angle stream; the first
+                # screen keeps the child seed, so frozen layers draw exactly what they did.
+                seeds = [child] + (list(np.random.SeedSequence(
+                    child.entropy, spawn_key=(*child.spawn_key, 1 << 30)).spawn(2))
+                    if ly.boil_time is not None else [])
+                screens = [_ExtrudedScreen(self.n_pix, dx, r0, ly.L0, ly.max_speed,
+                                           ly.direction, dt, sd, motion=self.motion,
+                                           position=position, rotation=rotation)
+                           for sd in seeds[:2]]
+                self._screens += screens
+                extra = {"screens": screens, "r0_schedule": ly.r0_schedule, "boil": None}
+                if ly.boil_time is not None:
+                    extra["boil"] = {"rng": np.random.default_rng(seeds[2]), "theta": 0.0,
+                                     "step": math.sqrt(2.0 * dt / ly.boil_time)}
+                self._extra.append(extra)
         self._kmax = min(s.kmax for s in self._screens)
+        self._tmp = None
         self.frame = 0
 
     @property
@@ -621,8 +904,40 @@ class FrozenFlow:
             while done < k:
                 kk = min(self._kmax, k - done)
                 view = out[done:done + kk]
-                for i, s in enumerate(self._screens):
-                    s.render(self.frame + done, kk, view, add=i > 0)
+                f0 = self.frame + done
+                for i, ex in enumerate(self._extra):
+                    plain = ex["boil"] is None and ex["r0_schedule"] is None
+                    if plain:
+                        ex["screens"][0].render(f0, kk, view, add=i > 0)
+                        continue
+                    tmp = self._scratch(kk)
+                    w = np.ones((len(ex["screens"]), kk))
+                    if ex["boil"] is not None:
+                        b = ex["boil"]
+                        # θ(F) = θ(F-1) + sqrt(2 dt / τ) ξ_F: one normal per frame, in order, so
+                        # the stream does not depend on the blocking. E cos Δθ = exp(-τ/boil).
+                        steps = b["rng"].standard_normal(kk) * b["step"]
+                        # (accumulated from the previous angle: the same sums for any blocking)
+                        theta = np.add.accumulate(np.concatenate([[b["theta"]], steps]))[1:]
+                        b["theta"] = float(theta[-1])
+                        w = np.stack([np.cos(theta), np.sin(theta)])
+                    if ex["r0_schedule"] is not None:
+                        factor = schedule_values(ex["r0_schedule"],
+                                                 np.arange(f0, f0 + kk) / self.rate)
+                        w = w * factor ** (-5.0 / 6.0)
+                    for s, ws in zip(ex["screens"], w, strict=True):
+                        s.render(f0, kk, tmp, add=False)
+                        tmp *= ws[:, None, None]
+                        if i == 0 and s is ex["screens"][0]:
+                            view[...] = tmp
+                        else:
+                            view += tmp
                 done += kk
         self.frame += k
         return out
+
+    def _scratch(self, k: int) -> np.ndarray:
+        n = self.n_pix
+        if self._tmp is None or self._tmp.shape[0] < k:
+            self._tmp = np.empty((self._kmax, n, n))
+        return self._tmp[:k]

@@ -14,7 +14,7 @@ from typing import Any
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics import pupil
-from telemetry_tools.optics.atmosphere import WAVELENGTH_NM, Layer, resolve_r0
+from telemetry_tools.optics.atmosphere import MOTIONS, WAVELENGTH_NM, Layer, resolve_r0
 from telemetry_tools.quantities import check_rate_hz
 
 if sys.version_info >= (3, 11):
@@ -30,10 +30,44 @@ from telemetry_tools.scenarios.loading import (
 )
 
 _TOP_KEYS = ("name", "description", "type", "diameter", "n_pix", "obstruction", "rate", "frames",
-             "lag", "seed", "r0", "remove_modes", "layers")
+             "lag", "seed", "r0", "remove_modes", "motion", "noise", "layers")
 
 
-_LAYER_KEYS = ("r0", "weight", "L0", "speed", "direction", "altitude")
+_NOISE_KEYS = ("rms", "spectrum", "truth")
+
+
+_LAYER_KEYS = ("r0", "weight", "L0", "speed", "direction", "altitude", "speed_schedule",
+               "direction_schedule", "r0_schedule", "boil_time")
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Measurement noise added to the recorded stream (see :mod:`telemetry_tools.optics.noise`).
+
+    Parameters
+    ----------
+    rms : float
+        Expected RMS of one frame of noise over the valid points, nm (>= 0).
+    spectrum : str
+        ``"white"`` or ``"shack-hartmann"`` (power ~ 1/k^2).
+    truth : bool
+        Also record the noise-free frames as ``/truth/phase``.
+    """
+
+    rms: float = 0.0
+    spectrum: str = "white"
+    truth: bool = False
+
+    def __post_init__(self) -> None:
+        from telemetry_tools.optics.noise import NOISE_SPECTRA
+
+        object.__setattr__(self, "rms", _number("noise rms", self.rms,
+                                                "nm per sample per frame", minimum=0.0))
+        if self.spectrum not in NOISE_SPECTRA:
+            raise TTError(f"noise spectrum must be one of "
+                          f"{', '.join(repr(x) for x in NOISE_SPECTRA)}, got {self.spectrum!r}")
+        if not isinstance(self.truth, bool):
+            raise TTError(f"noise truth must be true or false, got {self.truth!r}")
 
 
 @dataclass(frozen=True)
@@ -64,6 +98,12 @@ class Scenario:
         Total r0 (m at 500 nm) when layers carry weights.
     remove_modes : tuple of str
         Modes removed from every frame over the valid points (see ``pupil.MODE_NAMES``).
+    motion : str
+        How screens move between frames: ``"box"`` (default; statistics independent of the
+        sub-pixel offset) or ``"bilinear"`` (legacy interpolation, cyclostationary at the
+        pixel-crossing period; kept to reproduce earlier logs). See ``optics.atmosphere``.
+    noise : Noise, optional
+        Measurement noise on the recorded stream (and whether to record the truth).
     source_text : str, optional
         The TOML text this scenario was read from (recorded as provenance).
     """
@@ -80,6 +120,8 @@ class Scenario:
     seed: int = 0
     r0: float | None = None
     remove_modes: tuple[str, ...] = pupil.PTT
+    motion: str = "box"
+    noise: Noise | None = None
     source_text: str | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -106,6 +148,11 @@ class Scenario:
                 raise TTError(f"remove_modes: unknown mode {m!r}; choose from "
                               f"{', '.join(pupil.MODE_NAMES)}")
         set_(self, "remove_modes", tuple(modes))
+        if self.motion not in MOTIONS:
+            raise TTError(f"motion must be one of {', '.join(repr(m) for m in MOTIONS)} "
+                          f"(\"bilinear\" is the legacy interpolation), got {self.motion!r}")
+        if self.noise is not None and not isinstance(self.noise, Noise):
+            raise TTError(f"noise must be a Noise, got {type(self.noise).__name__}")
         layers = (self.layers,) if isinstance(self.layers, Layer) else tuple(self.layers)
         if not layers:
             raise TTError("a scenario needs at least one [[layers]] table")
@@ -114,6 +161,15 @@ class Scenario:
                 raise TTError(f"layers must be Layer objects, got {type(ly).__name__}")
         set_(self, "layers", layers)
         resolve_r0(layers, self.r0)
+        duration = self.frames / self.rate
+        for i, ly in enumerate(layers, start=1):
+            if ly.schedule_end > duration:
+                raise TTError(f"layer {i}: a schedule names t = {ly.schedule_end:g} s, after the "
+                              f"run ends ({self.frames} frames at {self.rate:g} Hz = "
+                              f"{duration:g} s); keep schedule times within the run")
+            if (ly.speed_schedule is not None or ly.direction_schedule is not None) and \
+                    self.motion != "box":
+                raise TTError(f"layer {i}: speed and direction schedules need motion = \"box\"")
         check_memory(self)  # before the mask below, which alone is n_pix² bytes
         mask = pupil.circular_mask(self.n_pix, self.obstruction)
         if mask.sum() < len(self.remove_modes) + 1:
@@ -159,6 +215,10 @@ class Scenario:
         if self.r0 is not None:
             lines.append(f"r0 = {val(self.r0)}")
         lines.append(f"remove_modes = {val(list(self.remove_modes))}")
+        lines.append(f"motion = {val(self.motion)}")
+        if self.noise is not None:
+            lines += ["", "[noise]"] + [f"{k} = {val(getattr(self.noise, k))}"
+                                        for k in _NOISE_KEYS]
         for ly in self.layers:
             lines += ["", "[[layers]]"]
             for key in _LAYER_KEYS:
@@ -197,6 +257,17 @@ def load_scenario(path_or_text: str | os.PathLike[str]) -> Scenario:
         except TTError as exc:
             raise TTError(f"{label}: [[layers]] #{i}: {exc}") from None
     kwargs = {k: v for k, v in data.items() if k not in ("layers", "type")}
+    if "noise" in kwargs:
+        table = kwargs["noise"]
+        if not isinstance(table, dict):
+            raise TTError(f"{label}: noise must be a table, written [noise]")
+        for key in table:
+            if key not in _NOISE_KEYS:
+                raise unknown_key(label, key, "[noise]", _NOISE_KEYS)
+        try:
+            kwargs["noise"] = Noise(**table)
+        except TTError as exc:
+            raise TTError(f"{label}: [noise]: {exc}") from None
     if "remove_modes" in kwargs and isinstance(kwargs["remove_modes"], list):
         kwargs["remove_modes"] = tuple(kwargs["remove_modes"])
     try:
@@ -312,6 +383,10 @@ def scenario_metadata(scenario: Scenario) -> dict[str, str]:
         "frames": str(scenario.frames),
         "r0_m": repr(scenario.r0_total),
         "remove_modes": ",".join(scenario.remove_modes),
+        "motion": scenario.motion,
+        **({} if scenario.noise is None else {
+            "noise_rms_nm": repr(scenario.noise.rms), "noise_spectrum": scenario.noise.spectrum,
+            "truth_channel": "/truth/phase" if scenario.noise.truth else ""}),
     }
 
 
