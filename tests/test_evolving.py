@@ -130,7 +130,7 @@ BASE = 'name = "t"\nn_pix = 16\nframes = 200\nseed = 1\n'
 @pytest.mark.parametrize("extra, layer, words", [
     ("", "r0 = 0.1\nspeed_schedule = [[0.0, 10.0], [0.5, 12.0]]\n", "after the run ends"),
     ("", "r0 = 0.1\nr0_schedule = [[0.0, 1.0], [0.3, 0.5]]\n", "after the run ends"),
-    ("[noise]\nrms = -1.0\n", "r0 = 0.1\n", "noise rms"),
+    ("[noise]\nrms = -1.0\n", "r0 = 0.1\n", "noise.rms"),
     ("", "r0 = 0.1\nboil_time = -0.5\n", "boil_time"),
     ("", "r0 = 0.1\nboil_time = 0.0\n", "boil_time"),
     ("", "r0 = 0.1\nspeed_schedule = [[0.1, 10.0], [0.05, 12.0]]\n", "must not decrease"),

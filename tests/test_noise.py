@@ -97,7 +97,7 @@ r0 = 0.1
     sc = load_scenario(text)
     assert sc.noise == Noise(rms=1.5, spectrum="shack-hartmann", truth=True)
     assert load_scenario(sc.to_toml()) == sc
-    for bad, word in (("rms = -1.0", "noise rms"), ('spectrum = "pink"', "spectrum"),
+    for bad, word in (("rms = -1.0", "noise.rms"), ('spectrum = "pink"', "spectrum"),
                       ("colour = 1", "unknown key"), ('truth = "yes"', "truth")):
         with pytest.raises(TTError) as info:
             load_scenario(text.replace("rms = 1.5", bad) if "rms" in bad or "colour" in bad
