@@ -71,6 +71,14 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     increments this is unbiased however noisy the sensor is. For each whole ``d`` the cost is an
     exact quadratic in the fraction ``f``, so the minimum is found in closed form.
 
+    Accuracy (measured on the bench emulator, 8 000 frames, seeds 4-7, with ``D``): the
+    turbulence's slow part is not wholly removed when the screens move smoothly (box motion), which
+    biases the estimate by +0.06 ... +0.09 frame at a latency of 1.5, -0.01 ... -0.02 at 2.3 and
+    within 0.01 at 3.7; on 3 000 frames the scatter at 2.3 grows to 0.04. (Motion piecewise linear
+    in time, the legacy bilinear screens, gave errors within 0.02.) A third difference instead
+    of the second halved the bias at 1.5 on box screens but doubled it on bilinear ones, so the
+    second difference stays.
+
     Parameters
     ----------
     slopes, commands, control_matrix, frames

@@ -86,7 +86,10 @@ class Bench:
         own_r0 = all(ly.r0 is not None for ly in sc.layers)
         self._flow = FrozenFlow(list(sc.layers), r0=None if own_r0 else sc.r0,
                                 diameter=sc.diameter, n_pix=sc.actuators, rate=sc.rate,
-                                seed=turb_seed)
+                                seed=turb_seed, motion="box")
+        # box motion, as the frozen-flow scenarios: bilinear screens sampled at the actuators are
+        # piecewise linear in time between crossings, which flatters any linear predictor (EOF
+        # on the POL streams) and is not a property of the atmosphere.
         self._noise_rng = np.random.default_rng(noise_seed)
         self._drop_rng = np.random.default_rng(drop_seed)
         self._ptt = mode_basis(self.dm.actuator_mask_) if sc.remove_ptt else None
