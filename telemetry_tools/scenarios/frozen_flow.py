@@ -19,9 +19,9 @@ from pydantic import BaseModel, BeforeValidator, field_validator, model_validato
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics import pupil
-from telemetry_tools.optics.atmosphere import WAVELENGTH_NM, resolve_r0
+from telemetry_tools.optics.atmosphere import MOTIONS, WAVELENGTH_NM, resolve_r0
 from telemetry_tools.quantities import check_rate_hz
-from telemetry_tools.scenarios.fields import MODEL_CONFIG, Number, Text, Whole, field
+from telemetry_tools.scenarios.fields import MODEL_CONFIG, Flag, Number, Text, Whole, field
 from telemetry_tools.scenarios.loading import as_layers, build, parse_scenario, read_scenario
 
 _Layers = Annotated[tuple, BeforeValidator(lambda v: as_layers(v, "[[layers]]"))]
@@ -29,6 +29,62 @@ _Layers = Annotated[tuple, BeforeValidator(lambda v: as_layers(v, "[[layers]]"))
 
 def _top_name(key: str | None) -> str:
     return "the top level" if key is None else key
+
+
+def _noise_name(key: str | None) -> str:
+    return "[noise]" if key is None else f"noise.{key}"
+
+
+class Noise(BaseModel):
+    """Measurement noise added to the recorded stream (see :mod:`telemetry_tools.optics.noise`).
+
+    Parameters
+    ----------
+    rms : float
+        Expected RMS of one frame of noise over the valid points, nm (>= 0).
+    spectrum : str
+        ``"white"`` or ``"shack-hartmann"`` (power ~ 1/k^2).
+    truth : bool
+        Also record the noise-free frames as ``/truth/phase``.
+    """
+
+    model_config = MODEL_CONFIG
+
+    rms: Number = field(0.0, "nm per sample per frame", ge=0)
+    spectrum: Text = field("white")
+    truth: Flag = field(False)
+
+    def __init__(self, **data: Any) -> None:
+        from pydantic import ValidationError
+
+        from telemetry_tools.scenarios.loading import model_error
+
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            raise model_error(exc, type(self), _noise_name) from None
+
+    @field_validator("spectrum")
+    @classmethod
+    def _spectrum(cls, v: str) -> str:
+        from telemetry_tools.optics.noise import NOISE_SPECTRA
+
+        if v not in NOISE_SPECTRA:
+            raise TTError(f"noise.spectrum must be one of "
+                          f"{', '.join(repr(x) for x in NOISE_SPECTRA)}, got {v!r}")
+        return v
+
+
+def _as_noise(value: Any) -> Noise | None:
+    """A ``[noise]`` table (or a Noise, or None) as a Noise; errors name the table's key."""
+    if value is None or isinstance(value, Noise):
+        return value
+    if not isinstance(value, dict):
+        raise TTError(f"noise must be a table, written [noise], got {value!r}")
+    return Noise(**value)
+
+
+_NoiseField = Annotated[Any, BeforeValidator(_as_noise)]
 
 
 class Scenario(BaseModel):
@@ -62,6 +118,13 @@ class Scenario(BaseModel):
         Total r0 (m at 500 nm) when layers carry weights.
     remove_modes : tuple of str
         Modes removed from every frame over the valid points (see ``pupil.MODE_NAMES``).
+    motion : str
+        How screens move between frames: ``"box"`` (default; statistics independent of the
+        sub-pixel offset) or ``"bilinear"`` (legacy interpolation, cyclostationary at the
+        pixel-crossing period; kept to reproduce earlier logs). See ``optics.atmosphere``.
+    noise : Noise, optional
+        Measurement noise on the recorded stream (TOML ``[noise]``; and whether to record the
+        truth).
     source_text : str, optional
         The TOML text this scenario was read from (recorded as provenance; not compared).
     """
@@ -80,6 +143,8 @@ class Scenario(BaseModel):
     seed: Whole = field(0, "integer", ge=0)
     r0: Number | None = field(None, "m at 500 nm", gt=0)
     remove_modes: tuple[str, ...] = field(pupil.PTT)
+    motion: Text = field("box")
+    noise: _NoiseField = field(None)
     source_text: str | None = field(None, internal=True, repr=False)
 
     def __init__(self, **data: Any) -> None:
@@ -104,11 +169,29 @@ class Scenario(BaseModel):
                               f"{', '.join(pupil.MODE_NAMES)}")
         return tuple(modes)
 
+    @field_validator("motion")
+    @classmethod
+    def _motion(cls, v: str) -> str:
+        if v not in MOTIONS:
+            raise TTError(f"motion must be one of {', '.join(repr(m) for m in MOTIONS)} "
+                          f"(\"bilinear\" is the legacy interpolation), got {v!r}")
+        return v
+
     @model_validator(mode="after")
     def _turbulence(self) -> Scenario:
         if not self.layers:
             raise TTError("a scenario needs at least one [[layers]] table")
         resolve_r0(self.layers, self.r0)
+        duration = self.frames / self.rate
+        for i, ly in enumerate(self.layers, start=1):
+            if ly.schedule_end > duration:
+                raise TTError(f"[[layers]] #{i}: a schedule names t = {ly.schedule_end:g} s, "
+                              f"after the run ends ({self.frames} frames at {self.rate:g} Hz = "
+                              f"{duration:g} s); keep schedule times within the run")
+            if (ly.speed_schedule is not None or ly.direction_schedule is not None) and \
+                    self.motion != "box":
+                raise TTError(f"[[layers]] #{i}: speed and direction schedules need "
+                              f"motion = \"box\"")
         return self
 
     @model_validator(mode="after")
@@ -154,9 +237,12 @@ class Scenario(BaseModel):
                  'type = "simulate"']
         for key in type(self).model_fields:
             v = getattr(self, key)
-            if key in ("name", "description", "layers", "source_text") or v is None:
+            if key in ("name", "description", "layers", "noise", "source_text") or v is None:
                 continue
             lines.append(f"{key} = {_toml(list(v) if isinstance(v, tuple) else v)}")
+        if self.noise is not None:
+            lines += ["", "[noise]"] + [f"{k} = {_toml(getattr(self.noise, k))}"
+                                        for k in type(self.noise).model_fields]
         for ly in self.layers:
             lines += ["", "[[layers]]"]
             for key in LAYER_KEYS:
@@ -166,7 +252,8 @@ class Scenario(BaseModel):
         return "\n".join(lines) + "\n"
 
 
-LAYER_KEYS = ("r0", "weight", "L0", "speed", "direction", "altitude")
+LAYER_KEYS = ("r0", "weight", "L0", "speed", "direction", "altitude", "speed_schedule",
+              "direction_schedule", "r0_schedule", "boil_time")
 
 
 def _toml(v: Any) -> str:
@@ -314,6 +401,10 @@ def scenario_metadata(scenario: Scenario) -> dict[str, str]:
         "frames": str(scenario.frames),
         "r0_m": repr(scenario.r0_total),
         "remove_modes": ",".join(scenario.remove_modes),
+        "motion": scenario.motion,
+        **({} if scenario.noise is None else {
+            "noise_rms_nm": repr(scenario.noise.rms), "noise_spectrum": scenario.noise.spectrum,
+            "truth_channel": "/truth/phase" if scenario.noise.truth else ""}),
     }
 
 
