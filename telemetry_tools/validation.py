@@ -1,4 +1,7 @@
-"""Shared argument checks: frame arrays, matrices and block sizes."""
+"""Shared argument checks: ``(frames, points)`` arrays, frame numbers, matrices, block sizes.
+
+Each rule is written once here; the error messages are the ones the package shows everywhere.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +12,22 @@ from telemetry_tools.errors import TTError
 _BLOCK = 8192
 
 
-def _check_frames(frames: np.ndarray | None, T: int, what: str = "frames") -> np.ndarray:
+def check_points(X: np.ndarray, what: str = "frames") -> np.ndarray:
+    """``X`` as an array after checking it is ``(frames, points)``: 2-D, at least one point per
+    frame, numeric (not copied, dtype kept)."""
+    x = np.asarray(X)
+    if x.ndim != 2:
+        raise TTError(f"{what} must be a (frames, points) array, got shape {x.shape}; "
+                      "reshape pupil maps to one row per frame")
+    if x.shape[1] == 0:
+        raise TTError(f"{what} has no points per frame (shape {x.shape}); check the pupil mask")
+    if x.dtype.kind not in "fiu":
+        raise TTError(f"{what} must be numeric, got dtype {x.dtype}")
+    return x
+
+
+def check_frame_numbers(frames: np.ndarray | None, T: int, what: str = "frames") -> np.ndarray:
+    """Frame numbers ``(T,)`` as int64 (``arange(T)`` when None): whole, strictly increasing."""
     if frames is None:
         return np.arange(T, dtype=np.int64)
     f = np.asarray(frames)
@@ -25,7 +43,7 @@ def _check_frames(frames: np.ndarray | None, T: int, what: str = "frames") -> np
     return f
 
 
-def _check_matrices(control_matrix, interaction_matrix, n_s: int, m: int,
+def check_matrices(control_matrix, interaction_matrix, n_s: int, m: int,
                     product: bool = True):
     """``R`` as float64 and ``K = R D`` (None without ``D``, or when ``product`` is false),
     after checking both shapes against the telemetry."""

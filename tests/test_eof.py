@@ -12,7 +12,7 @@ from telemetry_tools.control.eof import EOF, residual_rms
 from telemetry_tools.control.filters import EigenFilters, FactoredFilters, parse_alpha
 from telemetry_tools.control.linalg import blas_guard, ridge_df, ridge_df_from_factor, solve_ridge
 from telemetry_tools.control.metrics import rms
-from telemetry_tools.errors import TTError
+from telemetry_tools.errors import NotFittedError, TTError
 
 
 def dense_fit(X, n, lag, alpha, start, l, target="state"):  # noqa: E741
@@ -88,7 +88,9 @@ def test_eof_equals_the_dense_formula(n, lag, alpha, target, block):
     stream = EOF(n=n, alpha=alpha, lag=lag, target=target)
     for s in range(0, T, block):
         stream.partial_fit(X[s:s + block])
-    assert rel(stream.filter_, F0) < 1e-8
+    with pytest.raises(NotFittedError, match="finalize"):
+        stream.filter_  # noqa: B018 - partial_fit only accumulates; finalize() solves
+    assert rel(stream.finalize().filter_, F0) < 1e-8
     assert stream.n_train_ == l
 
 
@@ -97,10 +99,11 @@ def test_partial_fit_can_continue_after_reading_attributes():
     X = rng.standard_normal((500, 4))
     model = EOF(n=2, alpha=0.1, lag=2).partial_fit(X[:200])
     F_half, _ = dense_fit(X[:200], 2, 2, 0.1, 1, 197)
-    assert rel(model.filter_, F_half) < 1e-8
+    assert rel(model.finalize().filter_, F_half) < 1e-8
     model.partial_fit(X[200:])
+    assert not hasattr(model, "filter_")  # the half-data filter is gone, not served stale
     F_all, _ = dense_fit(X, 2, 2, 0.1, 1, 497)
-    assert rel(model.filter_, F_all) < 1e-8
+    assert rel(model.finalize().filter_, F_all) < 1e-8
     with pytest.raises(TTError, match="partial_fit from the start"):
         EOF(n=2).fit(X).partial_fit(X)
 

@@ -25,6 +25,13 @@ leak that is ``z² − z + gain``: stable for ``0 < gain < 1``; at ``gain = 1`` 
 ``e^{±iπ/3}`` on the unit circle (marginally unstable, a period-6 oscillation that never decays).
 That is why "no prediction" is the open-loop :class:`Hold`, not an integrator setting.
 
+One integrator: the update ``c ← (1 − leak) c + gain · e`` is :func:`integrator_step`, used here
+(all gains at once) and by :class:`~telemetry_tools.control.loop.IntegratorController` (one
+frame at a time). The closed-loop model's command ``c(t)`` computed from exposure ``t`` is on
+the mirror during ``t + latency``, i.e. it is this module's ``c_{t+lag}``: ``Integrator(gain,
+leak, lag)`` on ``X`` gives exactly the residuals ``r(t) = x(t) − c_a(t)`` of
+``ClosedLoop(I, I, latency=lag).run(X, IntegratorController(gain, leak))`` (a test pins it).
+
 Dropped frames (``frames`` given with gaps): the loop cannot run through a gap, so it is closed
 again, with a flat mirror, at the first frame of every gap-free stretch (as a real loop that
 lost its input would be), and a residual is *settled* only from :func:`settle_frames` frames
@@ -44,9 +51,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from telemetry_tools.control.base import ParamsMixin
 from telemetry_tools.control.metrics import rms_lastaxis
 from telemetry_tools.errors import TTError
 from telemetry_tools.progress import Progress
+from telemetry_tools.validation import check_points
 
 # Size of one block of residuals kept while scanning gains (bytes of the (B, G, m) buffer).
 _SCAN_BLOCK_BYTES = 16 * 2**20
@@ -56,16 +65,6 @@ def _check_lag(lag: int) -> int:
     if isinstance(lag, bool) or int(lag) != lag or lag < 1:
         raise TTError(f"lag must be a whole number of frames >= 1, got {lag!r}")
     return int(lag)
-
-
-def _check_frames(X: np.ndarray) -> np.ndarray:
-    X = np.asarray(X)
-    if X.ndim != 2 or X.shape[1] == 0:
-        raise TTError(f"frames must be a (frames, points) array, got shape {X.shape}; "
-                      "reshape pupil maps to one row per frame")
-    if X.dtype.kind not in "fiu":
-        raise TTError(f"frames must be numeric, got dtype {X.dtype}")
-    return X
 
 
 def _check_range(X: np.ndarray, t0: int, t1: int, lag: int) -> tuple[int, int]:
@@ -89,7 +88,23 @@ def _check_gain_leak(gain: float, leak: float) -> tuple[float, float]:
     return gain, leak
 
 
-class Hold:
+def integrator_step(c_prev: np.ndarray, e: np.ndarray, gain: float | np.ndarray, a: float,
+                    out: np.ndarray, tmp: np.ndarray | None = None) -> np.ndarray:
+    """The integrator update, written once: ``out = a · c_prev + gain · e`` (``a = 1 − leak``).
+
+    ``gain`` is a number or broadcasts against ``e`` (a ``(G, 1)`` column runs every gain at
+    once); ``tmp`` is an optional scratch array of ``e``'s shape. ``out`` may be ``c_prev``.
+    """
+    tmp = np.multiply(e, gain, out=tmp)
+    if a == 1.0:
+        np.add(c_prev, tmp, out=out)
+    else:
+        np.multiply(c_prev, a, out=out)
+        out += tmp
+    return out
+
+
+class Hold(ParamsMixin):
     """No prediction: the frame measured at ``t`` is applied at ``t + lag``.
 
     Parameters
@@ -101,17 +116,22 @@ class Hold:
     def __init__(self, lag: int = 2) -> None:
         self.lag = lag
 
+    def fit(self, X: np.ndarray | None = None) -> Hold:
+        """Nothing to learn; checks the parameters (for a uniform estimator interface)."""
+        _check_lag(self.lag)
+        return self
+
     def predictions(self, X: np.ndarray, t0: int, t1: int) -> np.ndarray:
         """Shapes applied at target frames ``t + lag`` for ``t in [t0, t1)``: ``X[t]`` (float64)."""
         lag = _check_lag(self.lag)
-        X = _check_frames(X)
+        X = check_points(X)
         t0, t1 = _check_range(X, t0, t1, lag)
         return np.asarray(X[t0:t1], dtype=np.float64)
 
     def residuals(self, X: np.ndarray, t0: int, t1: int) -> np.ndarray:
         """Residuals ``X[t + lag] − X[t]`` for ``t in [t0, t1)``, shape ``(t1 − t0, m)`` float64."""
         lag = _check_lag(self.lag)
-        X = _check_frames(X)
+        X = check_points(X)
         t0, t1 = _check_range(X, t0, t1, lag)
         out = np.asarray(X[t0 + lag:t1 + lag], dtype=np.float64).copy()
         out -= X[t0:t1]
@@ -144,12 +164,7 @@ def _closed_loop(X: np.ndarray, start: int, keep: int, stop: int, gains: np.ndar
         k = (i + lag - 1) % lag              # slot of c_{τ+lag−1}, the latest command
         e = block[j] if tau >= keep else scratch
         np.subtract(X[tau], buf[i], out=e)   # e_τ = x_τ − c_τ (float32 rows upcast here)
-        np.multiply(e, g, out=tmp)
-        if a == 1.0:
-            np.add(buf[k], tmp, out=buf[i])  # c_{τ+lag} = c_{τ+lag−1} + g e_τ
-        else:
-            np.multiply(buf[k], a, out=buf[i])
-            buf[i] += tmp
+        integrator_step(buf[k], e, g, a, buf[i], tmp)  # c_{τ+lag} = a c_{τ+lag−1} + g e_τ
         if tau >= keep:
             j += 1
             if j == B:
@@ -245,7 +260,7 @@ def _settled(runs: list[tuple[int, int]], start: int, t0: int, t1: int, lag: int
     return ok
 
 
-class Integrator:
+class Integrator(ParamsMixin):
     """A leaky integrator in closed loop with a ``lag``-frame delay, on open-loop input.
 
     Perfect sensing and a perfect DM: ``e_τ = x_τ − c_τ`` and
@@ -272,6 +287,13 @@ class Integrator:
         self.lag = lag
         self.warmup = warmup
 
+    def fit(self, X: np.ndarray | None = None) -> Integrator:
+        """Nothing to learn; checks the parameters (for a uniform estimator interface)."""
+        _check_lag(self.lag)
+        _check_gain_leak(self.gain, self.leak)
+        _loop_start(0, self.warmup)
+        return self
+
     def residuals(self, X: np.ndarray, t0: int, t1: int,
                   frames: np.ndarray | None = None) -> np.ndarray:
         """Closed-loop residuals at target frames ``τ = t + lag``, ``t in [t0, t1)``.
@@ -287,7 +309,7 @@ class Integrator:
         """
         lag = _check_lag(self.lag)
         gain, leak = _check_gain_leak(self.gain, self.leak)
-        X = _check_frames(X)
+        X = check_points(X)
         t0, t1 = _check_range(X, t0, t1, lag)
         start = _loop_start(t0, self.warmup)
         out = np.empty((t1 - t0, 1, X.shape[1]), dtype=np.float64)
@@ -366,7 +388,7 @@ def gain_scan(X: np.ndarray, t0: int, t1: int, gains: np.ndarray | None = None,
     for gi in g:
         _check_gain_leak(gi, leak)
     leak = float(leak)
-    X = _check_frames(X)
+    X = check_points(X)
     t0, t1 = _check_range(X, t0, t1, lag)
     start = _loop_start(t0, warmup)
     G, m, n = g.size, X.shape[1], t1 - t0

@@ -59,6 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.validation import check_points
 
 TARGETS = ("state", "increment")
 
@@ -368,10 +369,8 @@ def normal_equations(X: np.ndarray, n: int, lag: int, start: int | None = None,
 
     ``start`` defaults to ``n - 1`` and ``l`` to every history whose target is inside ``X``.
     """
-    x = np.asarray(X)
     n, lag = _check_lag_n(n, lag)
-    if x.ndim != 2:
-        raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+    x = check_points(X)
     start = n - 1 if start is None else int(start)
     if start < n - 1:
         raise TTError(f"start {start} is too early for n = {n}: use start ≥ {n - 1}")
@@ -424,9 +423,7 @@ class GridCovariance:
         """Accumulate every checkpoint in one pass over ``frames (T, m)`` (absolute indexing)."""
         from telemetry_tools.progress import Progress
 
-        x = np.asarray(frames)
-        if x.ndim != 2 or x.shape[1] == 0:
-            raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+        x = check_points(frames)
         a = self.start - self.n_max + 1
         b = self.start + self.checkpoints[-1] + self.lag
         if b > x.shape[0]:

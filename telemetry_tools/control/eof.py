@@ -9,13 +9,15 @@ Public API
 - :class:`EOF` ``(n=5, alpha=1.0, lag=2, target="state")``: scikit-learn style estimator.
   ``fit(X)`` trains on every history of ``X (T, m)`` whose target is inside ``X`` (prediction
   times ``n-1 … T-lag-1``, ``l = T-n+1-lag``); ``partial_fit(block)`` streams the same frames in
-  blocks of any size (identical result); ``finalize()`` solves now (otherwise the first access to
-  a fitted attribute or ``predict`` does); ``predict(X)`` returns the predictions made at
+  blocks of any size (identical result) and is lazy: it only accumulates, ``finalize()`` solves
+  (``predict`` calls it; reading a fitted attribute before it raises :class:`NotFittedError`);
+  ``fit`` solves before it returns. ``predict(X)`` returns the predictions made at
   ``t = n-1 … T-1``, shape ``(T-n+1, m)``. Fitted: ``filter_ (m, N)`` (columns grouped newest
   frame first), ``n_train_``, ``alpha_`` (absolute α used), ``eigenvalues_`` (min, max of
   ``D Dᵀ``), ``rank_`` (effective rank, see below), ``full_rank_`` (``n`` × the numerical rank of
   one frame's covariance), ``spectrum_`` (eigenvalues of the lag-0 block ``Σ x_t x_tᵀ``,
-  descending), ``method_`` (``"cholesky"`` or ``"eigh"``).
+  descending), ``method_`` (``"cholesky"`` or ``"eigh"``), ``n_features_in_`` (``m``).
+  ``get_params`` / ``set_params`` as in scikit-learn (:class:`~telemetry_tools.control.base.ParamsMixin`).
 - :func:`parse_alpha` ``(value) -> (float, relative)`` and :func:`resolve_alpha`
   ``(value, alpha_unit) -> float``: ``alpha`` is in data units squared (nm² for OPD); a string
   ``"1e-6rel"`` means that fraction of the mean eigenvalue per coordinate,
@@ -60,6 +62,7 @@ from typing import Any
 
 import numpy as np
 
+from telemetry_tools.control.base import ParamsMixin, not_fitted
 from telemetry_tools.control.covariance import (
     LagCovariances,
     NormalEquations,
@@ -74,6 +77,7 @@ from telemetry_tools.control.filters import (
     resolve_alpha,
 )
 from telemetry_tools.errors import TTError
+from telemetry_tools.validation import check_points
 
 
 def residual_rms(frames: np.ndarray, l: int, n: int, alpha: float | str = 1.0,  # noqa: E741
@@ -93,7 +97,7 @@ def residual_rms(frames: np.ndarray, l: int, n: int, alpha: float | str = 1.0,  
     return ff.residual_rms(frames, start + int(l), eval_frames, [n])[n]
 
 
-class EOF:
+class EOF(ParamsMixin):
     """EOF predictive filter ``F = P Dᵀ (D Dᵀ + αI)⁻¹`` (scikit-learn style).
 
     Parameters
@@ -111,9 +115,13 @@ class EOF:
     chunk : int
         Frames per GEMM in the covariance pass.
 
-    Attributes are listed in the module docstring; they are computed by :meth:`finalize`, which
-    runs by itself on first access after :meth:`fit` / :meth:`partial_fit`.
+    Attributes are listed in the module docstring. :meth:`fit` computes them; after
+    :meth:`partial_fit` they exist once :meth:`finalize` (or :meth:`predict`, which calls it) has
+    solved. Before that, reading one raises :class:`~telemetry_tools.errors.NotFittedError`.
     """
+
+    _FITTED = ("filter_", "n_train_", "alpha_", "eigenvalues_", "rank_", "full_rank_",
+               "spectrum_", "method_", "n_features_in_")
 
     def __init__(self, n: int = 5, alpha: float | str = 1.0, lag: int = 2,
                  target: str = "state", chunk: int = 2048) -> None:
@@ -125,7 +133,20 @@ class EOF:
         self._acc: LagCovariances | None = None
         self._earlier: NormalEquations | None = None  # runs closed by break_run()
         self._released = False
-        self._fitted: dict[str, Any] | None = None
+        self._solved = False
+
+    def __getattr__(self, name: str) -> Any:
+        # Only reached when normal lookup fails: a fitted attribute that is not there yet.
+        if name in EOF._FITTED:
+            pending = self.__dict__.get("_acc") is not None or \
+                self.__dict__.get("_earlier") is not None
+            raise not_fitted(self, "finalize() after partial_fit" if pending else "fit")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def _clear_fitted(self) -> None:
+        for name in EOF._FITTED:
+            self.__dict__.pop(name, None)
+        self._solved = False
 
     # -- training --------------------------------------------------------------------------
     def _validate(self) -> None:
@@ -136,14 +157,13 @@ class EOF:
     def fit(self, X: np.ndarray) -> EOF:
         """Train on every history of ``X (T, m)`` whose target is inside ``X``."""
         self._validate()
-        x = np.asarray(X)
-        if x.ndim != 2:
-            raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+        x = check_points(X)
         need = self.n + self.lag
         if x.shape[0] < need:
             raise TTError(f"EOF needs at least n + lag = {need} frames to train, got "
                           f"{x.shape[0]}")
-        self._acc, self._earlier, self._released, self._fitted = None, None, False, None
+        self._acc, self._earlier, self._released = None, None, False
+        self._clear_fitted()
         for s in range(0, x.shape[0], max(self.chunk, 1)):
             self.partial_fit(x[s:s + self.chunk])
         self.finalize(release=True)
@@ -154,14 +174,12 @@ class EOF:
         if self._released:
             raise TTError("this EOF was trained with fit(), which releases its streaming state; "
                           "use partial_fit from the start to keep adding frames")
-        x = np.asarray(block)
-        if x.ndim != 2:
-            raise TTError(f"a block of frames must be (frames, points), got shape {x.shape}")
+        x = check_points(block, "a block of frames")
         if self._acc is None:
             self._validate()
             self._acc = LagCovariances(x.shape[1], self.n, self.lag, chunk=self.chunk)
         self._acc.update(x)
-        self._fitted = None
+        self._clear_fitted()
         return self
 
     def break_run(self) -> EOF:
@@ -175,12 +193,13 @@ class EOF:
             if self._acc.l >= 1:
                 eq = self._acc.sums(copy=False).equations(target=self.target)
                 self._earlier = eq if self._earlier is None else self._earlier + eq
-            self._acc, self._fitted = None, None
+            self._acc = None
+            self._clear_fitted()
         return self
 
     def finalize(self, release: bool = False) -> EOF:
         """Solve for the filter now (``release`` frees the streaming state)."""
-        if self._fitted is None:
+        if not self._solved:
             eq = None
             if self._acc is not None and self._acc.l >= 1:
                 # Without release the accumulator may go on, so its sums are copied.
@@ -192,10 +211,11 @@ class EOF:
             if eq is None:
                 if self._acc is not None:
                     self._acc.sums()  # raises the "not enough frames" error
-                raise AttributeError("this EOF is not fitted yet: call fit or partial_fit")
+                raise not_fitted(self, "fit or partial_fit")
             if release:
                 self._acc, self._earlier, self._released = None, None, True
-            self._fitted = self._solve(eq)
+            self.__dict__.update(self._solve(eq))
+            self._solved = True
         return self
 
     def _solve(self, eq: NormalEquations) -> dict[str, Any]:
@@ -245,7 +265,7 @@ class EOF:
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
                   "eigenvalues_": ev, "rank_": rank, "full_rank_": full_rank,
-                  "spectrum_": spectrum, "method_": sol.method, "m_": m}
+                  "spectrum_": spectrum, "method_": sol.method, "n_features_in_": m}
         if rank < 0.7 * full_rank:
             warnings.warn(
                 f"EOF: D Dᵀ is rank-deficient: effective rank {rank} of m·n = {N} (m = {m}, "
@@ -259,28 +279,12 @@ class EOF:
                 "or target='increment')", RuntimeWarning, stacklevel=3)
         return fitted
 
-    def _get(self, name: str) -> Any:
-        self.finalize()
-        assert self._fitted is not None
-        return self._fitted[name]
-
-    filter_ = property(lambda self: self._get("filter_"), doc="Filter ``(m, m·n)``.")
-    n_train_ = property(lambda self: self._get("n_train_"), doc="Training histories ``l``.")
-    alpha_ = property(lambda self: self._get("alpha_"), doc="Absolute α used.")
-    eigenvalues_ = property(lambda self: self._get("eigenvalues_"),
-                            doc="(min, max) eigenvalue of ``D Dᵀ`` (estimates above N = 2 000).")
-    rank_ = property(lambda self: self._get("rank_"), doc="Effective rank of ``D Dᵀ``.")
-    full_rank_ = property(lambda self: self._get("full_rank_"),
-                          doc="``n`` × numerical rank of one frame's covariance.")
-    spectrum_ = property(lambda self: self._get("spectrum_"),
-                         doc="Eigenvalues of the lag-0 block ``Σ x_t x_tᵀ``, descending.")
-    method_ = property(lambda self: self._get("method_"), doc="'cholesky' or 'eigh'.")
-
     # -- prediction ------------------------------------------------------------------------
     def predict(self, X: np.ndarray, chunk: int = 4096) -> np.ndarray:
         """Predictions made at ``t = n-1 … T-1`` (for frames ``t + lag``), ``(T-n+1, m)``."""
+        self.finalize()  # solves what partial_fit accumulated (fit has solved already)
         F = self.filter_
-        m, n = self._fitted["m_"], int(self.n)
+        m, n = self.n_features_in_, int(self.n)
         x = np.asarray(X)
         if x.ndim != 2 or x.shape[1] != m:
             raise TTError(f"frames must have shape (frames, {m}) like the training data; got "

@@ -13,6 +13,7 @@ from telemetry_tools.control.covariance import (
     NormalEquations,
 )
 from telemetry_tools.errors import TTError
+from telemetry_tools.validation import check_points
 
 #: Up to this ``N`` :class:`EOF` computes the whole spectrum of ``D Dᵀ`` (exact extremes).
 SPECTRUM_EXACT_MAX = 2_000
@@ -81,9 +82,7 @@ def _histories(x: np.ndarray, t0: int, t1: int, n: int) -> np.ndarray:
 
 def _eval_window(frames: np.ndarray, t0: int, E: int | None, n: int,
                  lag: int) -> tuple[np.ndarray, int]:
-    x = np.asarray(frames)
-    if x.ndim != 2:
-        raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+    x = check_points(frames)
     avail = x.shape[0] - lag - t0
     E = avail if E is None else int(E)
     if t0 < n - 1:

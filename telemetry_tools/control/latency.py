@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.validation import _BLOCK, _check_frames, _check_matrices
+from telemetry_tools.validation import _BLOCK, check_frame_numbers, check_matrices
 
 #: Largest latency (frames) the closed-loop check's latency scan considers.
 _MAX_LATENCY = 6.0
@@ -94,13 +94,13 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     if s.ndim != 2 or c.ndim != 2 or s.shape[0] != c.shape[0]:
         raise TTError(f"slopes {s.shape} and commands {c.shape} must be (frames, values) arrays "
                       "with the same number of rows")
-    R, _ = _check_matrices(control_matrix, interaction_matrix, s.shape[1], c.shape[1],
+    R, _ = check_matrices(control_matrix, interaction_matrix, s.shape[1], c.shape[1],
                            product=False)
     if interaction_matrix is None:
         D = np.linalg.pinv(R)
     else:
         D = np.asarray(interaction_matrix, dtype=np.float64)
-    fr = _check_frames(frames, s.shape[0])
+    fr = check_frame_numbers(frames, s.shape[0])
     Dmax = int(math.floor(float(max_latency)))
     if Dmax < 1:
         raise TTError(f"max_latency must be >= 1 frame, got {max_latency!r}")

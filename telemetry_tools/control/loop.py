@@ -9,6 +9,7 @@ from typing import Protocol
 
 import numpy as np
 
+from telemetry_tools.control.baselines import _check_gain_leak, integrator_step
 from telemetry_tools.control.latency import split_latency
 from telemetry_tools.errors import TTError
 
@@ -29,6 +30,10 @@ class Controller(Protocol):
 class IntegratorController:
     """``c(t) = (1 − leak) c(t − 1) + gain · r(t)``: the classic AO integrator.
 
+    The update is :func:`~telemetry_tools.control.baselines.integrator_step`, the one the replay
+    baseline :class:`~telemetry_tools.control.baselines.Integrator` runs: with ``latency = lag``
+    and ``R D = I`` the two give identical residuals (the baselines module docstring says why).
+
     Parameters
     ----------
     gain : float
@@ -42,8 +47,6 @@ class IntegratorController:
         self.leak = leak
 
     def _check(self) -> tuple[float, float]:
-        from telemetry_tools.control.baselines import _check_gain_leak
-
         return _check_gain_leak(self.gain, self.leak)
 
     def reset(self, m: int) -> None:
@@ -57,8 +60,7 @@ class IntegratorController:
 
     def update(self, r: np.ndarray, applied: np.ndarray) -> np.ndarray:
         g, leak = self._gl
-        c = self.c_ * (1.0 - leak) if leak else self.c_.copy()
-        c += g * r
+        c = integrator_step(self.c_, r, g, 1.0 - leak, np.empty_like(self.c_))
         self.c_ = c
         return c
 

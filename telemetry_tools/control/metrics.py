@@ -11,6 +11,7 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.validation import check_points
 
 # Rows converted to float64 at a time: bounds the temporary copy of float32 input (~32 MB at
 # m = 1 804) while keeping each numpy call large enough to be efficient.
@@ -21,12 +22,7 @@ def _as_frames(residuals: np.ndarray, name: str = "residuals") -> np.ndarray:
     a = np.asarray(residuals)
     if a.ndim == 1:
         a = a[None, :]
-    if a.ndim != 2:
-        raise TTError(f"{name} must be a (frames, points) array, got shape {a.shape}; "
-                      "reshape pupil maps to one row per frame")
-    if a.shape[1] == 0:
-        raise TTError(f"{name} has no points per frame (shape {a.shape}); check the pupil mask")
-    return a
+    return check_points(a, name)
 
 
 def rms_lastaxis(a: np.ndarray, remove_piston: bool = True) -> np.ndarray:

@@ -32,7 +32,7 @@ import numpy as np
 
 from telemetry_tools.control.latency import split_latency
 from telemetry_tools.errors import TTError
-from telemetry_tools.validation import _BLOCK, _check_frames, _check_matrices
+from telemetry_tools.validation import _BLOCK, check_frame_numbers, check_matrices
 
 
 class POLReconstructor:
@@ -62,7 +62,7 @@ class POLReconstructor:
         self._ready = False
 
     def _setup(self, n_s: int, m: int) -> None:
-        self.R_, self.K_ = _check_matrices(self.control_matrix, self.interaction_matrix, n_s, m)
+        self.R_, self.K_ = check_matrices(self.control_matrix, self.interaction_matrix, n_s, m)
         self.d_, self.f_ = split_latency(self.latency)
         self._tail_frames = np.empty(0, dtype=np.int64)
         self._tail_cmds = np.empty((0, m))
@@ -86,7 +86,7 @@ class POLReconstructor:
         if c.shape[1] != m or s.shape[1] != self.R_.shape[1]:
             raise TTError(f"block has {s.shape[1]} slopes and {c.shape[1]} commands per frame; "
                           f"the stream started with {self.R_.shape[1]} and {m}")
-        fr = _check_frames(frames, s.shape[0])
+        fr = check_frame_numbers(frames, s.shape[0])
         if fr.size and self._last is not None and fr[0] <= self._last:
             raise TTError(f"frame {fr[0]} comes after frame {self._last}: blocks must be in order")
         if fr.size == 0:
@@ -142,4 +142,4 @@ def reconstruct(slopes: np.ndarray, commands: np.ndarray, control_matrix: np.nda
         Use the "slopes" method.
     """
     rec = POLReconstructor(control_matrix, latency, interaction_matrix, dtype)
-    return rec.step(_check_frames(frames, np.asarray(slopes).shape[0]), slopes, commands)
+    return rec.step(check_frame_numbers(frames, np.asarray(slopes).shape[0]), slopes, commands)

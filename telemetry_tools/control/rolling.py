@@ -37,11 +37,14 @@ through :class:`~telemetry_tools.control.eof.EOF` ``.fit``. The solve itself (on
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
+from telemetry_tools.control.base import ParamsMixin, not_fitted
 from telemetry_tools.errors import TTError
 from telemetry_tools.progress import Progress
+from telemetry_tools.validation import check_points
 
 
 def _window_sums(X: np.ndarray, s0: int, s1: int, n: int, lag: int):
@@ -54,7 +57,7 @@ def _window_sums(X: np.ndarray, s0: int, s1: int, n: int, lag: int):
     return acc.sums()
 
 
-class RollingEOF:
+class RollingEOF(ParamsMixin):
     """EOF filter retrained every ``every`` frames on the latest ``l`` histories.
 
     Parameters
@@ -78,8 +81,11 @@ class RollingEOF:
         Update the window's lag covariances by adding entering and subtracting leaving frames
         when that is cheaper (``2·every < l``); otherwise re-accumulate each window.
 
-    Attributes (after :meth:`residuals` / :meth:`predict`)
-    ------------------------------------------------------
+    Attributes
+    ----------
+    Set by :meth:`segments` (so by :meth:`residuals` / :meth:`predict`); before, reading one
+    raises :class:`~telemetry_tools.errors.NotFittedError`.
+
     filter_ : array (m, m·n)
         The filter in use at the end of the run.
     updates_ : list of int
@@ -97,6 +103,12 @@ class RollingEOF:
         self.blend = blend
         self.target = target
         self.incremental = incremental
+
+    def __getattr__(self, name: str) -> Any:
+        # Only reached when normal lookup fails: nothing has been trained yet.
+        if name in ("filter_", "updates_"):
+            raise not_fitted(self, "segments, predict or residuals")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     # -- checks ----------------------------------------------------------------------------
     def _params(self) -> tuple[int, int, int, int, float]:
@@ -120,9 +132,7 @@ class RollingEOF:
 
     def _check_range(self, X: np.ndarray, t0: int, t1: int, n: int, lag: int,
                      l: int) -> tuple[np.ndarray, int, int]:  # noqa: E741
-        x = np.asarray(X)
-        if x.ndim != 2 or x.shape[1] == 0:
-            raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+        x = check_points(X)
         T = x.shape[0]
         t0, t1 = int(t0), int(t1)
         if t1 <= t0:

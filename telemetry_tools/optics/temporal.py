@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.validation import check_points
 
 # Columns per Welch call: bounds the float64 copy and the segment array scipy builds.
 _COLS = 256
@@ -29,9 +30,7 @@ def mean_psd(rows: np.ndarray, rate: float, nperseg: int | None = None
     """
     from telemetry_tools.control.metrics import psd
 
-    x = np.asarray(rows)
-    if x.ndim != 2 or x.shape[1] == 0:
-        raise TTError(f"rows must be a (frames, points) array, got shape {x.shape}")
+    x = check_points(rows, "rows")
     seg = min(x.shape[0], 1024) if nperseg is None else int(nperseg)
     total = None
     f = None

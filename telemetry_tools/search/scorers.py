@@ -12,6 +12,7 @@ import numpy as np
 from telemetry_tools.errors import TTError
 from telemetry_tools.playback.split import grid_split
 from telemetry_tools.search.space import Cell, SearchSpace
+from telemetry_tools.validation import check_points
 
 
 @dataclass(frozen=True)
@@ -240,9 +241,7 @@ class EOFScorer:
                  eval_frames: int | None = None, start: int | None = None,
                  keep_series: bool = True, quiet: bool = True,
                  info: dict[str, Any] | None = None, rms_fn: Any = None) -> None:
-        x = np.asarray(frames)
-        if x.ndim != 2 or x.shape[1] == 0:
-            raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+        x = check_points(frames)
         self.frames = x
         self.space = space
         self.split = grid_split(x.shape[0], space, lag, eval_frames, start)
