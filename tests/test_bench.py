@@ -8,7 +8,7 @@ import pytest
 from telemetry_tools.cli import main
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics.dm import DeformableMirror
-from telemetry_tools.optics.wfs import ShackHartmann
+from telemetry_tools.optics.wfs import ShackHartmann, poke_interaction_matrix
 from telemetry_tools.scenarios import bench as scenarios_bench
 from telemetry_tools.sim.bench import Bench
 
@@ -91,9 +91,33 @@ def test_slopes_of_a_tilt():
     np.testing.assert_allclose(G[sh.n_valid:, 0], gy * sh.size_, rtol=1e-3, atol=1e-9)
 
 
+def test_push_pull_poking_recovers_the_jacobian_of_a_nonlinear_sensor():
+    """s(c) = A c + B (c∘c) + K (c∘c∘c): push-pull cancels the quadratic term exactly and
+    leaves a² K from the cubic one; a one-sided poke, a transposed or unscaled result fail."""
+    rng = np.random.default_rng(11)
+    n_s, m, a = 14, 6, 2.0
+    A, B, K = (rng.standard_normal((n_s, m)) for _ in range(3))
+    B *= 0.3
+    K *= 1e-3
+
+    def sensor(c):
+        return c @ A.T + (c * c) @ B.T + (c * c * c) @ K.T
+
+    G = poke_interaction_matrix(sensor, amplitude=a, m=m)
+    assert G.shape == (n_s, m)
+    np.testing.assert_allclose(G, A + a * a * K, rtol=1e-12, atol=1e-12)
+    # the quadratic term is large: a one-sided difference would be off by a·B
+    assert np.abs(a * B).max() > 0.1 * np.abs(A).max()
+    # small pokes converge to the Jacobian at zero
+    np.testing.assert_allclose(poke_interaction_matrix(sensor, amplitude=1e-3, m=m), A,
+                               atol=1e-8)
+    # a linear sensor given as its matrix is its own interaction matrix
+    np.testing.assert_allclose(poke_interaction_matrix(A), A, rtol=1e-14)
+    with pytest.raises(TTError, match="needs m"):
+        poke_interaction_matrix(sensor)
+
+
 def test_interaction_matrix_by_poking_the_bench_equals_the_model(bench):
-    np.testing.assert_allclose(bench.interaction_matrix, bench.wfs.response(bench.dm),
-                               rtol=1e-12, atol=1e-15)
     # Poke three actuators on the emulated bench (open loop: gain 0, no noise) and read slopes.
     from telemetry_tools.control.loop import ClosedLoop, IntegratorController
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from telemetry_tools.control import metrics as mt
-from telemetry_tools.control.metrics import gain, gain_table, psd, rms, summary
+from telemetry_tools.control.metrics import gain, psd, rms, summary
 from telemetry_tools.errors import TTError
 
 
@@ -80,16 +80,10 @@ def test_psd_white_noise_level_parseval_and_tone():
         psd(x[:100], rate, nperseg=200)
 
 
-def test_gain_and_table():
+def test_gain():
     assert gain(24.0, 4.8) == pytest.approx(5.0)
     assert gain({"median_rms_nm": 57.0}, {"median_rms_nm": 24.0}) == pytest.approx(57 / 24)
     assert gain({"mean_rms_nm": 10.0}, {"mean_rms_nm": 5.0}, key="mean_rms_nm") == 2.0
     assert gain(1.0, 0.0) == float("inf")
     with pytest.raises(TTError, match="no 'p90_rms_nm'"):
         gain({"median_rms_nm": 1.0}, {"median_rms_nm": 1.0}, key="p90_rms_nm")
-    table = gain_table({"eof": {"median_rms_nm": 4.0}, "no_prediction": {"median_rms_nm": 24.0},
-                        "integrator": {"median_rms_nm": 57.0}})
-    assert table["eof"] == {"no_prediction": 6.0, "integrator": 14.25}
-    assert table["no_prediction"]["no_prediction"] == 1.0
-    assert table["integrator"]["no_prediction"] == pytest.approx(24 / 57)
-    assert gain_table({"eof": {"median_rms_nm": 4.0}}) == {"eof": {}}

@@ -58,7 +58,13 @@ def test_pol_with_a_fractional_latency_interpolates_the_commands():
     pw, Pw = reconstruct(blk.slopes, blk.commands, R, 2.0, interaction_matrix=D,
                              dtype=np.float64)
     assert pw[0] == 2
-    assert np.abs(Pw[1:] - blk.truth[pf] @ (R @ D).T).max() > 1e-3
+    # c_a = 0.7 c(t − 2) + 0.3 c(t − 3); taking c(t − 2) leaves 0.3 R D (c(t − 2) − c(t − 3))
+    truth = blk.truth[pf] @ (R @ D).T
+    err = Pw[1:] - truth
+    c = blk.commands
+    np.testing.assert_allclose(err, 0.3 * (c[pf - 2] - c[pf - 3]) @ (R @ D).T, atol=1e-8)
+    # and that copy is not a rounding-level effect: a few thousandths of the signal's RMS
+    assert np.sqrt(np.mean(err**2)) > 1e-3 * np.sqrt(np.mean(truth**2))
 
 
 def test_streaming_equals_whole_and_gaps_cost_d_more_frames(run2):

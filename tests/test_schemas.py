@@ -131,3 +131,17 @@ if __name__ == "__main__":
         sys.exit("usage: python tests/test_schemas.py --write")
     (SCHEMAS / sch.DESCRIPTOR_SET).write_text(compile_schemas(SCHEMAS), encoding="utf-8")
     print(f"wrote {SCHEMAS / sch.DESCRIPTOR_SET}")
+
+
+def test_the_one_opcode_table_matches_the_mcap_specification():
+    """Writer, reader and recovery share ``records.OPCODES``; it must be MCAP's own numbering."""
+    from mcap.opcode import Opcode
+
+    from telemetry_tools.log import recover, writer
+    from telemetry_tools.log.records import OPCODE_NAMES, OPCODES
+
+    assert OPCODES == {op.name.lower(): int(op) for op in Opcode}
+    assert OPCODE_NAMES == {int(op): op.name.lower() for op in Opcode}
+    assert (writer._OP_MESSAGE, writer._OP_CHUNK, writer._OP_MESSAGE_INDEX) == (
+        Opcode.MESSAGE, Opcode.CHUNK, Opcode.MESSAGE_INDEX)
+    assert recover._CHUNK_BYTE == bytes([Opcode.CHUNK])

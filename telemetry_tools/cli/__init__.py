@@ -28,13 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"tt {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"telemetry_tools.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"telemetry_tools.cli.{name}":
-                continue
-            raise
-        module.add_parser(sub)
+        importlib.import_module(f"telemetry_tools.cli.{name}").add_parser(sub)
     return parser
 
 

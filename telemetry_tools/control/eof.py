@@ -166,7 +166,7 @@ class EOF(ParamsMixin):
         self._clear_fitted()
         for s in range(0, x.shape[0], max(self.chunk, 1)):
             self.partial_fit(x[s:s + self.chunk])
-        self.finalize(release=True)
+        self.finalize(release=True, _stacklevel=4)  # warnings point at the caller of fit
         return self
 
     def partial_fit(self, block: np.ndarray) -> EOF:
@@ -197,7 +197,7 @@ class EOF(ParamsMixin):
             self._clear_fitted()
         return self
 
-    def finalize(self, release: bool = False) -> EOF:
+    def finalize(self, release: bool = False, _stacklevel: int = 3) -> EOF:
         """Solve for the filter now (``release`` frees the streaming state)."""
         if not self._solved:
             eq = None
@@ -214,11 +214,11 @@ class EOF(ParamsMixin):
                 raise not_fitted(self, "fit or partial_fit")
             if release:
                 self._acc, self._earlier, self._released = None, None, True
-            self.__dict__.update(self._solve(eq))
+            self.__dict__.update(self._solve(eq, _stacklevel))
             self._solved = True
         return self
 
-    def _solve(self, eq: NormalEquations) -> dict[str, Any]:
+    def _solve(self, eq: NormalEquations, stacklevel: int = 3) -> dict[str, Any]:
         from scipy.linalg import eigvalsh, lapack
 
         from telemetry_tools.control.linalg import (
@@ -271,18 +271,18 @@ class EOF(ParamsMixin):
                 f"EOF: D Dᵀ is rank-deficient: effective rank {rank} of m·n = {N} (m = {m}, "
                 f"n = {n}; these data reach at most {full_rank}) at α = {alpha:.4g}; the filter "
                 f"is under-determined: use a longer training window (l = {eq.l}), a smaller n, a "
-                "larger alpha or target='increment'", RuntimeWarning, stacklevel=3)
+                "larger alpha or target='increment'", RuntimeWarning, stacklevel=stacklevel)
         if eq.l < 10 * N:
             warnings.warn(
                 f"EOF: {eq.l} training histories is less than 10·m·n = {10 * N}; EOF needs l of "
                 "tens of times m·n before it beats no prediction (use a longer l, a smaller n, "
-                "or target='increment')", RuntimeWarning, stacklevel=3)
+                "or target='increment')", RuntimeWarning, stacklevel=stacklevel)
         return fitted
 
     # -- prediction ------------------------------------------------------------------------
     def predict(self, X: np.ndarray, chunk: int = 4096) -> np.ndarray:
         """Predictions made at ``t = n-1 … T-1`` (for frames ``t + lag``), ``(T-n+1, m)``."""
-        self.finalize()  # solves what partial_fit accumulated (fit has solved already)
+        self.finalize(_stacklevel=4)  # solves what partial_fit accumulated (fit has already)
         F = self.filter_
         m, n = self.n_features_in_, int(self.n)
         x = np.asarray(X)

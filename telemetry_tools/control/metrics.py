@@ -6,7 +6,7 @@ points (or modal coefficients of an orthonormal basis), in nm of optical path di
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -150,11 +150,3 @@ def gain(baseline: float | Mapping[str, float], controller: float | Mapping[str,
     if c == 0.0:
         return float("inf") if b > 0 else float("nan")
     return b / c
-
-
-def gain_table(summaries: Mapping[str, Mapping[str, float]],
-               baselines: Iterable[str] = ("no_prediction", "integrator"),
-               key: str = "median_rms_nm") -> dict[str, dict[str, float]]:
-    """Gains of every controller over every baseline present: ``{controller: {baseline: gain}}``."""
-    base = [b for b in baselines if b in summaries]
-    return {name: {b: gain(summaries[b], s, key) for b in base} for name, s in summaries.items()}

@@ -143,6 +143,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     from telemetry_tools.control.eof import EOF
     from telemetry_tools.control.latency import estimate_latency
     from telemetry_tools.control.pol import reconstruct
+    from telemetry_tools.playback.split import split
     from telemetry_tools.progress import Progress
 
     loop = plant.loop
@@ -155,8 +156,10 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     # POL needs the commands of up to ``max_latency + 1`` earlier frames; those leading frames
     # are run but never enter training.
     margin = int(math.floor(_MAX_LATENCY)) + 2
-    n_train_rows = n - 1 + l + lag                # POL frames the training reads
-    T0 = margin + n_train_rows                    # first compared frame
+    # The replay split of the stretch after the margin: training reads its frames
+    # [0, n − 1 + l + lag), the compared (target) frames follow.
+    sp = split(n - 1 + l + lag + E, l, n, lag, start=n - 1, eval=E)
+    T0 = margin + sp.eval_frames[0]               # first compared frame
     m = loop.m
     R = loop.R
 
@@ -207,13 +210,13 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         if off > margin or pf.size != T0 + E - off:
             raise TTError(f"latency {latency_used:g} frames leaves no POL for the first "
                           f"{off} frames; the check allows at most {_MAX_LATENCY:g}")
-        r0 = T0 - n_train_rows - off
-        model = EOF(n=n, alpha=alpha, lag=lag).fit(P[r0:r0 + n_train_rows])
+        r0 = margin - off                         # POL row of the split's frame 0
+        a, b = sp.train_frames
+        model = EOF(n=n, alpha=alpha, lag=lag).fit(P[r0 + a:r0 + b])
 
         # Open-loop replay on the compared frames: prediction rows p0 … p1 − 1 whose targets
         # (lag rows later) are the frames [T0, T0 + E).
-        p0 = T0 - lag - off
-        p1 = p0 + E
+        p0, p1 = (r0 + t for t in sp.eval_t)
         pred = model.predict(P[p0 - n + 1:p1])
         if pred.shape[0] < E:
             raise TTError(f"internal: EOF.predict returned {pred.shape[0]} rows, expected {E}")

@@ -50,16 +50,14 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.log import schemas as sch
+# ISA-L's CRC32 (carry-less multiply folding), ~25x zlib 1.2.13's: reads CRC every chunk
+from isal.isal_zlib import crc32
 
-try:  # ISA-L's CRC32 (carry-less multiply folding), ~25x zlib 1.2.13's: reads CRC every chunk
-    from isal.isal_zlib import crc32
-except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same value
-    from zlib import crc32
+from telemetry_tools.log import schemas as sch
 from telemetry_tools.log.errors import DamagedLog, LogError
 from telemetry_tools.log.records import (
     _FOOTER_LEN,
-    _OP,
+    OPCODES,
     _slow_rows,
     attachment_crc_ok,
     chunk_checked,
@@ -214,7 +212,7 @@ class LogReader:
             raise self._damaged(f"truncated at byte {size} (summary missing)", size)
         tail = self._pread(size - _FOOTER_LEN - 8, _FOOTER_LEN + 8)
         footer, magic = tail[:_FOOTER_LEN], tail[_FOOTER_LEN:]
-        footer_ok = footer[0] == _OP["footer"] and footer[1:9] == struct.pack("<Q", 20)
+        footer_ok = footer[0] == OPCODES["footer"] and footer[1:9] == struct.pack("<Q", 20)
         if magic != MAGIC or not footer_ok:
             near = sum(a == b for a, b in zip(magic, MAGIC, strict=False)) >= 7
             if near and footer_ok:
@@ -246,17 +244,17 @@ class LogReader:
         try:
             for op, a, b in walk_records(summary):
                 rec = read_record(op, memoryview(summary)[a:b])
-                if op == _OP["schema"]:
+                if op == OPCODES["schema"]:
                     self.schemas[rec.id] = rec
-                elif op == _OP["channel"]:
+                elif op == OPCODES["channel"]:
                     self._channel_records[rec.id] = rec
-                elif op == _OP["chunk_index"]:
+                elif op == OPCODES["chunk_index"]:
                     self.chunk_indexes.append(rec)
-                elif op == _OP["attachment_index"]:
+                elif op == OPCODES["attachment_index"]:
                     self.attachment_indexes.append(rec)
-                elif op == _OP["metadata_index"]:
+                elif op == OPCODES["metadata_index"]:
                     self.metadata_indexes.append(rec)
-                elif op == _OP["statistics"]:
+                elif op == OPCODES["statistics"]:
                     self.statistics = rec
         except Exception as exc:  # a damaged summary that still matched its CRC (or had none)
             raise self._damaged(f"the summary section cannot be parsed ({exc})",
@@ -274,12 +272,12 @@ class LogReader:
         for mi in sorted(self.metadata_indexes, key=lambda m: m.offset):
             raw = self._pread(mi.offset, mi.length)
             try:
-                if raw[0] != _OP["metadata"]:
+                if raw[0] != OPCODES["metadata"]:
                     raise ValueError("not a metadata record")
                 (length,) = struct.unpack_from("<Q", raw, 1)
                 if 9 + length != mi.length:
                     raise ValueError("length differs from its index")
-                rec = read_record(_OP["metadata"], memoryview(raw)[9:])
+                rec = read_record(OPCODES["metadata"], memoryview(raw)[9:])
                 if rec.name != mi.name:  # the index sits in the summary, under its CRC
                     raise ValueError(f"its name reads {rec.name!r}")
             except Exception as exc:
@@ -378,12 +376,12 @@ class LogReader:
     def _attachment(self, ai: Any) -> bytes:
         raw = self._pread(ai.offset, ai.length)
         try:
-            if raw[0] != _OP["attachment"]:
+            if raw[0] != OPCODES["attachment"]:
                 raise ValueError("not an attachment record")
             body = memoryview(raw)[9:]
             if not attachment_crc_ok(body):
                 raise ValueError("fails its CRC check")
-            rec = read_record(_OP["attachment"], body)
+            rec = read_record(OPCODES["attachment"], body)
         except Exception as exc:
             raise self._damaged(f"attachment {ai.name!r} at byte {ai.offset} {exc}",
                                 ai.offset) from None
@@ -439,14 +437,14 @@ class LogReader:
         if pos is None:  # no index: walk the records
             try:
                 return np.array([a - 9 for op, a, _ in walk_records(data)
-                                 if op == _OP["message"]
+                                 if op == OPCODES["message"]
                                  and struct.unpack_from("<H", data, a)[0] == cid], np.int64)
             except ValueError as exc:
                 raise self._damaged(f"{self._chunk_label(ci)}: {exc}",
                                     ci.chunk_start_offset) from None
         p = pos - region_offset
         try:
-            if p < 0 or p + 15 > len(index_region) or index_region[p] != _OP["message_index"]:
+            if p < 0 or p + 15 > len(index_region) or index_region[p] != OPCODES["message_index"]:
                 raise ValueError("message index record missing")
             length, chan, rlen = struct.unpack_from("<QHI", index_region, p + 1)
             if chan != cid or rlen != length - 6 or rlen % 16 or p + 9 + length > len(
@@ -684,7 +682,7 @@ class LogReader:
             self._attachment(ai)
         # the data-end record sits just before the summary
         de = self._pread(self.summary_start - 13, 13)
-        if de[0] != _OP["data_end"] or de[1:9] != struct.pack("<Q", 4):
+        if de[0] != OPCODES["data_end"] or de[1:9] != struct.pack("<Q", 4):
             raise self._damaged(f"the data-end record at byte {self.summary_start - 13} is "
                                 "damaged", self.summary_start - 13)
         (want,) = struct.unpack_from("<I", de, 9)

@@ -10,21 +10,21 @@ from typing import Any
 
 import numpy as np
 
+# ISA-L's CRC32 (carry-less multiply folding), ~25x zlib 1.2.13's: reads CRC every chunk
+from isal.isal_zlib import crc32
+
 from telemetry_tools.log import schemas as sch
-
-try:  # ISA-L's CRC32 (carry-less multiply folding), ~25x zlib 1.2.13's: reads CRC every chunk
-    from isal.isal_zlib import crc32
-except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same value
-    from zlib import crc32
-
 
 _FOOTER_LEN = 9 + 20
 
 
-_OP = {"header": 0x01, "footer": 0x02, "schema": 0x03, "channel": 0x04, "message": 0x05,
-       "chunk": 0x06, "message_index": 0x07, "chunk_index": 0x08, "attachment": 0x09,
-       "attachment_index": 0x0A, "statistics": 0x0B, "metadata": 0x0C, "metadata_index": 0x0D,
-       "summary_offset": 0x0E, "data_end": 0x0F}
+# The one table of MCAP opcodes (the writer, the reader and recovery all use it; a test checks
+# it against the mcap package's Opcode enum). A plain dict: mcap is not imported at import time.
+OPCODES = {"header": 0x01, "footer": 0x02, "schema": 0x03, "channel": 0x04, "message": 0x05,
+           "chunk": 0x06, "message_index": 0x07, "chunk_index": 0x08, "attachment": 0x09,
+           "attachment_index": 0x0A, "statistics": 0x0B, "metadata": 0x0C,
+           "metadata_index": 0x0D, "summary_offset": 0x0E, "data_end": 0x0F}
+OPCODE_NAMES = {v: k for k, v in OPCODES.items()}
 
 
 _MSG_FIXED = 9 + 22  # record header + channel, sequence, log_time, publish_time
@@ -47,7 +47,7 @@ class RawChunk:
 def parse_chunk(buf: bytes | memoryview, pos: int, limit: int | None = None) -> RawChunk:
     """Parse the chunk record at ``buf[pos]``; ValueError if it is not a consistent chunk."""
     limit = len(buf) if limit is None else limit
-    if pos + 9 + 36 > limit or buf[pos] != _OP["chunk"]:
+    if pos + 9 + 36 > limit or buf[pos] != OPCODES["chunk"]:
         raise ValueError("no chunk record here")
     (length,) = struct.unpack_from("<Q", buf, pos + 1)
     end = pos + 9 + length
@@ -145,11 +145,11 @@ def read_record(op: int, body: bytes | memoryview) -> Any:
     from mcap import records as r
     from mcap.data_stream import ReadDataStream
 
-    cls = {_OP["schema"]: r.Schema, _OP["channel"]: r.Channel, _OP["chunk_index"]: r.ChunkIndex,
-           _OP["attachment_index"]: r.AttachmentIndex, _OP["statistics"]: r.Statistics,
-           _OP["metadata"]: r.Metadata, _OP["metadata_index"]: r.MetadataIndex,
-           _OP["attachment"]: r.Attachment, _OP["header"]: r.Header,
-           _OP["data_end"]: r.DataEnd, _OP["summary_offset"]: r.SummaryOffset}.get(op)
+    cls = {OPCODES["schema"]: r.Schema, OPCODES["channel"]: r.Channel, OPCODES["chunk_index"]: r.ChunkIndex,
+           OPCODES["attachment_index"]: r.AttachmentIndex, OPCODES["statistics"]: r.Statistics,
+           OPCODES["metadata"]: r.Metadata, OPCODES["metadata_index"]: r.MetadataIndex,
+           OPCODES["attachment"]: r.Attachment, OPCODES["header"]: r.Header,
+           OPCODES["data_end"]: r.DataEnd, OPCODES["summary_offset"]: r.SummaryOffset}.get(op)
     if cls is None:
         return None
     stream = ReadDataStream(io.BytesIO(bytes(body)))
@@ -198,7 +198,7 @@ def message_layout(data: bytes, offsets: np.ndarray, cid: int, codec: sch.Codec 
         return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
     if off.min() < 0 or off.max() + _MSG_FIXED > arr.size:
         raise ValueError("message index points outside the chunk")
-    if (arr[off] != _OP["message"]).any():
+    if (arr[off] != OPCODES["message"]).any():
         raise ValueError("message index does not point at message records")
     lens = _gather(arr, off + 1, 8, "<u8").astype(np.int64)
     if (_gather(arr, off + 9, 2, "<u2") != cid).any():

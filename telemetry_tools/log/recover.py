@@ -23,7 +23,8 @@ import numpy as np
 from telemetry_tools.errors import TTError
 from telemetry_tools.log.reader import LogReader
 from telemetry_tools.log.records import (
-    _OP,
+    OPCODE_NAMES,
+    OPCODES,
     attachment_crc_ok,
     expand_chunk,
     parse_chunk,
@@ -32,7 +33,7 @@ from telemetry_tools.log.records import (
 )
 from telemetry_tools.log.writer import CHECK_RECORD, FRAMES_RECORD, MAGIC, LogWriter
 
-_NAMES = {v: k for k, v in _OP.items()}
+_CHUNK_BYTE = bytes([OPCODES["chunk"]])
 _MAX_RECORD = 1 << 34  # 16 GiB: anything longer is a damaged length field
 
 
@@ -162,7 +163,7 @@ class _Walker:
             return self.next_known(after)
         buf, pos = self.buf, after + 1
         while True:
-            pos = buf.find(b"\x06", pos, self.size)
+            pos = buf.find(_CHUNK_BYTE, pos, self.size)
             if pos < 0:
                 return None
             try:
@@ -302,17 +303,17 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
         known = walker.next_known(pos)
         if known is not None and known < end:
             # the record would swallow a record the summary knows of: its length is damaged
-            report.damaged_ranges.append((pos, known, f"{_NAMES.get(op, 'unknown')} record "
+            report.damaged_ranges.append((pos, known, f"{OPCODE_NAMES.get(op, 'unknown')} record "
                                           "with a damaged length"))
             pos = known
             continue
-        if op not in _NAMES or length > _MAX_RECORD or end > size:
+        if op not in OPCODE_NAMES or length > _MAX_RECORD or end > size:
             nxt = walker.next_start(pos)
             if nxt is None:
-                if end > size or op not in _NAMES:
+                if end > size or op not in OPCODE_NAMES:
                     report.truncated_at = size
-                    if op in _NAMES and end > size:
-                        report.damaged_ranges.append((pos, size, f"{_NAMES[op]} record cut "
+                    if op in OPCODE_NAMES and end > size:
+                        report.damaged_ranges.append((pos, size, f"{OPCODE_NAMES[op]} record cut "
                                                       "short by the end of the file"))
                     else:
                         report.damaged_ranges.append((pos, size, "not a valid record"))
@@ -320,10 +321,10 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
             report.damaged_ranges.append((pos, nxt, "not a valid record"))
             pos = nxt
             continue
-        if op == _OP["data_end"]:
+        if op == OPCODES["data_end"]:
             data_end_at = pos
             break
-        if op == _OP["chunk"]:
+        if op == OPCODES["chunk"]:
             try:
                 chunk = parse_chunk(buf, pos, size)
                 data = expand_chunk(chunk, validate_crc=True)
@@ -349,13 +350,13 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                 continue
             w = get_writer(chunk.compression or "none")
             for iop, a, b in inner:
-                if iop == _OP["schema"]:
+                if iop == OPCODES["schema"]:
                     rec = read_record(iop, data[a:b])
                     schemas[rec.id] = rec
-                elif iop == _OP["channel"]:
+                elif iop == OPCODES["channel"]:
                     rec = read_record(iop, data[a:b])
                     channels[rec.id] = rec
-                elif iop == _OP["message"] and b - a >= 22:
+                elif iop == OPCODES["message"] and b - a >= 22:
                     cid, seq, logt, pubt = struct.unpack_from("<HIQQ", data, a)
                     topic = register(w, cid)
                     if topic is None:
@@ -380,17 +381,17 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
             continue
         body = buf[pos + 9:end]
         try:
-            if op in (_OP["schema"], _OP["channel"]):
+            if op in (OPCODES["schema"], OPCODES["channel"]):
                 rec = read_record(op, body)
-                (schemas if op == _OP["schema"] else channels)[rec.id] = rec
-            elif op == _OP["metadata"]:
+                (schemas if op == OPCODES["schema"] else channels)[rec.id] = rec
+            elif op == OPCODES["metadata"]:
                 rec = read_record(op, body)
                 if rec.name == CHECK_RECORD:
                     source_check = rec.metadata
                 elif rec.name != FRAMES_RECORD:  # the new log writes its own frame table
                     # copied at the end, once the source's CRC record has been met
                     metas.append((f"{zlib.crc32(buf[pos:end]):08x}", pos, rec))
-            elif op == _OP["attachment"]:
+            elif op == OPCODES["attachment"]:
                 rec = read_record(op, body)
                 if not attachment_crc_ok(body):
                     report.lost_records.append(f"attachment {rec.name!r} at byte {pos:,} "
@@ -398,15 +399,15 @@ def _recover(buf: Any, size: int, hints: LogReader | None, report: RecoveryRepor
                 else:
                     _queue(writer, pending, "attachment", rec)
                     report.attachments.append(rec.name)
-            elif op == _OP["message_index"]:
+            elif op == OPCODES["message_index"]:
                 cid, rlen = struct.unpack_from("<HI", body, 0)
                 if rlen != length - 6 or rlen % 16:
                     raise ValueError("inconsistent message index")
-            elif op == _OP["message"]:
+            elif op == OPCODES["message"]:
                 raise ValueError("message outside a chunk")
         except (ValueError, struct.error, UnicodeDecodeError) as exc:
             nxt = walker.next_start(pos)
-            what = f"{_NAMES[op]} record unreadable ({exc})"
+            what = f"{OPCODE_NAMES[op]} record unreadable ({exc})"
             if nxt is None:
                 report.damaged_ranges.append((pos, size, what))
                 report.truncated_at = size if end > size else report.truncated_at
@@ -489,7 +490,7 @@ def _plausible(buf: Any, pos: int, size: int) -> bool:
     if pos + 9 > size:
         return False
     op, length = struct.unpack_from("<BQ", buf, pos)
-    return op in _NAMES and pos + 9 + length <= size
+    return op in OPCODE_NAMES and pos + 9 + length <= size
 
 
 def _queue(writer: LogWriter | None, pending: list, kind: str, rec: Any) -> None:

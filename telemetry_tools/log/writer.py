@@ -34,6 +34,7 @@ import numpy as np
 from telemetry_tools import __version__
 from telemetry_tools.errors import TTError
 from telemetry_tools.log import schemas as sch
+from telemetry_tools.log.records import OPCODES
 
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "none")
@@ -45,7 +46,8 @@ FRAMES_RECORD = "telemetry_tools.frames"
 CHECK_RECORD = "telemetry_tools.check"
 MAX_SEQUENCE = (1 << 32) - 1  # MCAP message sequence is uint32
 
-_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
+_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = (OPCODES[k] for k in ("message", "chunk",
+                                                                 "message_index"))
 _MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log_time, publish_time
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
 _MSG_INDEX_HEAD = struct.Struct("<BQHI")
@@ -516,7 +518,6 @@ class LogWriter:
         if self._aborted:
             raise ValueError("the writer was aborted")
         from mcap.data_stream import RecordBuilder
-        from mcap.opcode import Opcode
         from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
 
         self._finalize_chunk()
@@ -539,9 +540,9 @@ class LogWriter:
         self._write(rb.end())
         summary_start = self._pos
         groups: list[tuple[int, list[Any]]] = [
-            (Opcode.SCHEMA, self._schema_records),
-            (Opcode.CHANNEL, self._channel_records),
-            (Opcode.STATISTICS, [Statistics(
+            (OPCODES["schema"], self._schema_records),
+            (OPCODES["channel"], self._channel_records),
+            (OPCODES["statistics"], [Statistics(
                 message_count=self._message_count, schema_count=len(self._schema_records),
                 channel_count=len(self._channel_records),
                 attachment_count=len(self._attachment_indexes),
@@ -549,9 +550,9 @@ class LogWriter:
                 chunk_count=len(self._chunk_indexes),
                 message_start_time=self._msg_start or 0, message_end_time=self._msg_end,
                 channel_message_counts={c.id: c.count for c in self._channels.values()})]),
-            (Opcode.CHUNK_INDEX, self._chunk_indexes),
-            (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
-            (Opcode.METADATA_INDEX, self._metadata_indexes),
+            (OPCODES["chunk_index"], self._chunk_indexes),
+            (OPCODES["attachment_index"], self._attachment_indexes),
+            (OPCODES["metadata_index"], self._metadata_indexes),
         ]
         rb = RecordBuilder()
         summary_offsets = []
@@ -568,7 +569,7 @@ class LogWriter:
         for so in summary_offsets:
             so.write(rb)
         summary = rb.end()
-        footer_fields = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start,
+        footer_fields = struct.pack("<BQQQ", OPCODES["footer"], 20, summary_start,
                                     summary_offset_start)
         summary_crc = zlib.crc32(footer_fields, zlib.crc32(summary))
         rb = RecordBuilder()

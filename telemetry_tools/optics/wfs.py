@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -82,16 +83,31 @@ class ShackHartmann:
         return np.concatenate([sx, sy], axis=0)
 
 
-def poke_interaction_matrix(response: np.ndarray, amplitude: float = 50.0) -> np.ndarray:
-    """Interaction matrix by push-pull poking every actuator through a sensor model.
+def poke_interaction_matrix(sensor: np.ndarray | Callable[[np.ndarray], np.ndarray],
+                            amplitude: float = 50.0, m: int | None = None) -> np.ndarray:
+    """Interaction matrix ``(n_s, m)`` by push-pull poking every actuator through a sensor.
 
-    ``response`` is the noise-free sensor (slopes per unit command); each actuator is pushed and
-    pulled by ``amplitude`` nm (all pokes in one product) and the slopes differenced.
+    ``sensor`` is the noise-free sensor: a callable taking commands ``(k, m)`` (nm) to slopes
+    ``(k, n_s)`` (then ``m`` is required), or a linear sensor's matrix ``(n_s, m)`` of slopes
+    per unit command. Each actuator is pushed and pulled by ``amplitude`` nm (all pokes in one
+    call) and the slopes differenced: ``(s(+a e_j) − s(−a e_j)) / 2a``, which cancels every
+    even-order term of a nonlinear sensor (the error is ``O(a²)`` third-order terms).
     """
-    m = response.shape[1]
-    pokes = amplitude * np.eye(m)
-    push = pokes @ response.T
-    pull = -pokes @ response.T
+    if callable(sensor):
+        if m is None:
+            raise TTError("poke_interaction_matrix needs m (the number of actuators) when the "
+                          "sensor is a function")
+        sense = sensor
+    else:
+        response = np.asarray(sensor, dtype=np.float64)
+        m = response.shape[1]
+
+        def sense(commands: np.ndarray) -> np.ndarray:
+            return commands @ response.T
+
+    pokes = amplitude * np.eye(int(m))
+    push = np.asarray(sense(pokes), dtype=np.float64)
+    pull = np.asarray(sense(-pokes), dtype=np.float64)
     return ((push - pull) / (2.0 * amplitude)).T
 
 

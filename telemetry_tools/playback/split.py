@@ -40,30 +40,10 @@ def grid_split(frames: int, space: SearchSpace, lag: int = 2, eval_frames: int |
     ``eval_frames`` defaults to what the largest ``l`` leaves, so every cell is scored on the same
     number of frames. Raises TTError naming the largest ``l`` that fits otherwise.
     """
-    n_max, l_max = max(space.n), max(space.l)
-    if lag < 1:
-        raise TTError(f"lag must be at least 1 frame (got {lag})")
-    if start is None:
-        start = n_max - 1
-    if start < n_max - 1:
-        raise TTError(f"start {start} is too early for n = {n_max}: a history needs n - 1 = "
-                      f"{n_max - 1} earlier frames; use --start {n_max - 1} or later")
-    if eval_frames is None:
-        eval_frames = frames - start - l_max - lag
-        if eval_frames < 1:
-            fit = frames - start - lag - 1
-            raise TTError(f"the largest cell (l = {l_max}) does not fit the log: {frames} frames "
-                          f"with start {start} and lag {lag} leave no evaluation frame; the "
-                          f"largest l that fits is {max(fit, 0)}")
-    if eval_frames < 1:
-        raise TTError(f"--eval must be at least 1 frame (got {eval_frames})")
-    split = GridSplit(frames, int(start), int(lag), int(eval_frames))
-    if split.last_frame(l_max) > frames:
-        raise TTError(f"the largest cell (l = {l_max}) does not fit the log: it needs "
-                      f"{split.last_frame(l_max)} frames (start {start} + l + lag {lag} + eval "
-                      f"{eval_frames}) but the log has {frames}; the largest l that fits is "
-                      f"{max(split.largest_l(), 0)}")
-    return split
+    # The largest cell decides: it is the replay split of (l_max, n_max), whose start and
+    # evaluation length every smaller cell then shares.
+    sp = split(frames, max(space.l), max(space.n), lag, start, eval_frames)
+    return GridSplit(frames, sp.start, sp.lag, sp.eval)
 
 
 @dataclass(frozen=True)
@@ -104,6 +84,11 @@ def split(total: int, l: int, n: int, lag: int, start: int | None = None,  # noq
           eval: int | None = None) -> Split:
     """Validate hyper-parameters against the frames available and place the windows.
 
+    The one train/eval rule: training prediction times ``[start, start + l)`` (``start``
+    defaults to ``n − 1``), evaluation prediction times ``[start + l, start + l + eval)``
+    (``eval`` defaults to every frame left), targets ``lag`` frames later. :func:`grid_split`
+    and the closed-loop check place their windows with it.
+
     Raises
     ------
     TTError
@@ -124,7 +109,7 @@ def split(total: int, l: int, n: int, lag: int, start: int | None = None,  # noq
                       f"use --start {n - 1} or more")
     room = total - (start + l + lag)
     if room < 1:
-        largest = total - start - lag - 1
+        largest = total - start - lag - (1 if eval is None else max(int(eval), 1))
         hint = f"the largest l that fits is {largest}" if largest >= 1 else "no l fits"
         raise TTError(f"l + n + lag = {l + n + lag} does not fit the {total} frames available "
                       f"(start {start}); {hint}")
@@ -133,8 +118,10 @@ def split(total: int, l: int, n: int, lag: int, start: int | None = None,  # noq
     if eval < 1:
         raise TTError(f"--eval must be at least 1 frame (got {eval})")
     if eval > room:
+        largest = total - start - lag - eval
+        hint = f"the largest l that fits is {largest}" if largest >= 1 else "no l fits"
         raise TTError(f"--eval {eval} is more than the {room} frames after the training window; "
-                      f"use --eval {room} or a smaller l")
+                      f"use --eval {room} or a smaller l ({hint})")
     return Split(total, l, n, lag, start, eval)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -392,8 +392,3 @@ def _copy_equations(eq: Any) -> Any:
     out.gram = np.array(eq.gram, order="F", copy=True)
     out.cross = np.array(eq.cross, copy=True)
     return out
-
-
-def as_cells(space: SearchSpace, items: Iterable[Sequence[int]]) -> list[Cell]:
-    """Cells from integer indices."""
-    return [space.cell_at(i) for i in items]
