@@ -6,11 +6,12 @@ points (or modal coefficients of an orthonormal basis), in nm of optical path di
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.validation import check_points
 
 # Rows converted to float64 at a time: bounds the temporary copy of float32 input (~32 MB at
 # m = 1 804) while keeping each numpy call large enough to be efficient.
@@ -21,12 +22,7 @@ def _as_frames(residuals: np.ndarray, name: str = "residuals") -> np.ndarray:
     a = np.asarray(residuals)
     if a.ndim == 1:
         a = a[None, :]
-    if a.ndim != 2:
-        raise TTError(f"{name} must be a (frames, points) array, got shape {a.shape}; "
-                      "reshape pupil maps to one row per frame")
-    if a.shape[1] == 0:
-        raise TTError(f"{name} has no points per frame (shape {a.shape}); check the pupil mask")
-    return a
+    return check_points(a, name)
 
 
 def rms_lastaxis(a: np.ndarray, remove_piston: bool = True) -> np.ndarray:
@@ -154,11 +150,3 @@ def gain(baseline: float | Mapping[str, float], controller: float | Mapping[str,
     if c == 0.0:
         return float("inf") if b > 0 else float("nan")
     return b / c
-
-
-def gain_table(summaries: Mapping[str, Mapping[str, float]],
-               baselines: Iterable[str] = ("no_prediction", "integrator"),
-               key: str = "median_rms_nm") -> dict[str, dict[str, float]]:
-    """Gains of every controller over every baseline present: ``{controller: {baseline: gain}}``."""
-    base = [b for b in baselines if b in summaries]
-    return {name: {b: gain(summaries[b], s, key) for b in base} for name, s in summaries.items()}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -13,6 +13,7 @@ from telemetry_tools.errors import TTError
 from telemetry_tools.playback.split import grid_split
 from telemetry_tools.progress import ProgressArg
 from telemetry_tools.search.space import Cell, SearchSpace
+from telemetry_tools.validation import check_points
 
 
 @dataclass(frozen=True)
@@ -241,9 +242,7 @@ class EOFScorer:
                  eval_frames: int | None = None, start: int | None = None,
                  keep_series: bool = True, progress: ProgressArg = None,
                  info: dict[str, Any] | None = None, rms_fn: Any = None) -> None:
-        x = np.asarray(frames)
-        if x.ndim != 2 or x.shape[1] == 0:
-            raise TTError(f"frames must be a (frames, points) array, got shape {x.shape}")
+        x = check_points(frames)
         self.frames = x
         self.space = space
         self.split = grid_split(x.shape[0], space, lag, eval_frames, start)
@@ -409,8 +408,3 @@ def _copy_equations(eq: Any) -> Any:
     out.gram = np.array(eq.gram, order="F", copy=True)
     out.cross = np.array(eq.cross, copy=True)
     return out
-
-
-def as_cells(space: SearchSpace, items: Iterable[Sequence[int]]) -> list[Cell]:
-    """Cells from integer indices."""
-    return [space.cell_at(i) for i in items]
