@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, old)
     write_sweep_outputs(res, outs, force=True)
     if args.json:
-        from telemetry_tools.sinks.tables import jsonable
+        from telemetry_tools.serialize import jsonable
 
         out = {"params": res.params, "optima": res.optima.to_dict(orient="records"),
                "outputs": {k: str(v) for k, v in outs.items()}}

@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     if o.value:  # the metric itself next to its log10 score
         best[o.value] = o.metric_value(run_.best_score)
     if args.json:
-        from telemetry_tools.sinks.tables import jsonable
+        from telemetry_tools.serialize import jsonable
 
         out = {"params": params, "best": best, "optimum": opt,
                "walk": run_.frame().to_dict(orient="records"),
@@ -151,6 +151,7 @@ def _write(outs: dict[str, Any], args: argparse.Namespace, res: Any, scorer: Any
                         tol=args.tol, title=f"best {o.label} so far ({args.sampler})",
                         units=o.units, label=o.label)
     if "rrd" in outs:
+        from telemetry_tools.serialize import jsonable
         from telemetry_tools.sinks.rerun import rrd_recording
         from telemetry_tools.sinks.rerun_search import (
             log_anneal,
@@ -158,7 +159,6 @@ def _write(outs: dict[str, Any], args: argparse.Namespace, res: Any, scorer: Any
             log_params,
             search_blueprint,
         )
-        from telemetry_tools.sinks.tables import jsonable
 
         with rrd_recording(outs["rrd"], "tt_tune", jsonable(params), force=args.force,
                            blueprint=search_blueprint(grid=False, cells=False, anneal=True,

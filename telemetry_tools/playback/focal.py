@@ -296,7 +296,7 @@ class MetricGrid:
 
     def to_dict(self) -> dict[str, Any]:
         """What ``tt grid --metric ... --json`` prints."""
-        from telemetry_tools.sinks.tables import jsonable
+        from telemetry_tools.serialize import jsonable
 
         return jsonable({"params": self.params, "metric": self.metric, "optimum": self.optimum,
                          "cells": self.frame.to_dict(orient="records"),

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.search.space import SearchSpace
+
+if TYPE_CHECKING:  # only a type here: the split sits below the search
+    from telemetry_tools.search.space import SearchSpace
 
 
 @dataclass(frozen=True)

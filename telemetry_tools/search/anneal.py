@@ -432,7 +432,7 @@ class AnnealResult:
 
     def to_dict(self) -> dict[str, Any]:
         """What ``tt anneal --json`` prints."""
-        from telemetry_tools.sinks.tables import jsonable
+        from telemetry_tools.serialize import jsonable
 
         out = {"params": self.params, **self.summary(),
                "walk": self.walk().to_dict(orient="records"),

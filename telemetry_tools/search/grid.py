@@ -152,7 +152,7 @@ class GridResult:
 
     def to_dict(self) -> dict[str, Any]:
         """What ``tt grid --json`` prints: params, optimum, cells and outputs (JSON types)."""
-        from telemetry_tools.sinks.tables import jsonable
+        from telemetry_tools.serialize import jsonable
 
         return jsonable({"params": self.params, "optimum": self.optimum,
                          "cells": self.frame.to_dict(orient="records"),

@@ -241,7 +241,7 @@ def _want(scorer: Any, cells: Sequence[tuple[int, int]] | None) -> dict[float, l
 
 def _result(rows: list[dict[str, Any]] | None = None, error: str | None = None,
             cond: dict[str, Any] | None = None, **extra: Any) -> str:
-    from telemetry_tools.sinks.tables import jsonable
+    from telemetry_tools.serialize import jsonable
 
     return json.dumps(jsonable({"rows": rows or [], "error": error, "conditions": cond or {},
                                 **extra}))
@@ -259,18 +259,14 @@ def ingest_task(item: dict[str, str], progress: ProgressArg = None) -> str:
             if have.get("source_sha256") != hashlib.sha256(text.encode("utf-8")).hexdigest():
                 out.unlink()
         if not out.exists():
-            from telemetry_tools.cli import main
+            from telemetry_tools.errors import TTError
+            from telemetry_tools.importers.dispatch import ingest_source
 
             out.parent.mkdir(parents=True, exist_ok=True)
-            import contextlib
-            import io
-
-            err = io.StringIO()
-            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-                code = main(["ingest", item["source"], "-o", str(out), "-q"])
-            if code != 0:
-                msg = err.getvalue().strip().splitlines()
-                return _result(error=msg[-1] if msg else f"tt ingest exited {code}")
+            try:
+                ingest_source(item["source"], out)
+            except TTError as exc:
+                return _result(error=str(exc))
         return _result()
     except Exception as exc:  # reported in the table; the sweep goes on
         return _result(error=_error_text(exc))
@@ -446,7 +442,7 @@ class ResultsFolder:
     @staticmethod
     def _write(path: Path, obj: Any) -> None:
         from telemetry_tools.fileio import atomic_output
-        from telemetry_tools.sinks.tables import jsonable
+        from telemetry_tools.serialize import jsonable
 
         with atomic_output(path, force=True) as fh:
             fh.write(json.dumps(jsonable(obj), sort_keys=True).encode())

@@ -226,7 +226,7 @@ def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0
     space = cache.space
     if space.size < 2:
         raise TTError("the grid has a single cell; give --l or --n ranges with several values")
-    from telemetry_tools.sinks.tables import jsonable
+    from telemetry_tools.serialize import jsonable
 
     meta = jsonable({"sampler": sampler, "seed": int(seed), "space": space.as_dict(),
                      "scorer": describe or {},

@@ -58,9 +58,9 @@ def _write_grid_outputs(result: Any, outs: dict[str, Path], force: bool, series:
                  f"{Path(str(params.get('log', ''))).name}")
         grid_heatmap_png(result, outs["png"], force, title=title)
     if "rrd" in outs:
+        from telemetry_tools.serialize import jsonable
         from telemetry_tools.sinks.rerun import rrd_recording
         from telemetry_tools.sinks.rerun_search import log_grid, search_blueprint
-        from telemetry_tools.sinks.tables import jsonable
 
         with rrd_recording(outs["rrd"], "tt_grid", jsonable(params), force=force,
                            blueprint=search_blueprint(cells=series, ranges={
@@ -72,7 +72,7 @@ def _write_grid_outputs(result: Any, outs: dict[str, Path], force: bool, series:
 def write_metric_grid_outputs(mg: Any, outs: dict[str, Path], force: bool) -> None:
     """The outputs of a focal-plane metric grid (``tt grid --metric strehl|contrast``)."""
     from telemetry_tools.fileio import output_set
-    from telemetry_tools.sinks.tables import jsonable
+    from telemetry_tools.serialize import jsonable
 
     with output_set():
         if "csv" in outs:

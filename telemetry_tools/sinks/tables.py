@@ -11,37 +11,15 @@ Both refuse to overwrite without ``force`` and rename into place only when compl
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.fileio import atomic_path
+from telemetry_tools.serialize import jsonable  # noqa: F401  (re-exported)
 
 META_KEY = "telemetry_tools"
 CSV_PREFIX = f"# {META_KEY}: "
-
-
-def jsonable(obj: Any) -> Any:
-    """Parameters as plain JSON types (numpy scalars and arrays, paths, non-finite floats)."""
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items() if not str(k).startswith("_")}
-    if isinstance(obj, list | tuple):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, np.bool_ | bool):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating | float):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if obj is None or isinstance(obj, int | str):
-        return obj
-    return str(obj)
 
 
 def write_csv(df: Any, path: str | Path, params: dict[str, Any] | None = None,
