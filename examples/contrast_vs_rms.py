@@ -25,7 +25,6 @@ The paper's scenarios, cut to 40 000 frames so that the grid fits a shared machi
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -47,8 +46,8 @@ def simulated_quick() -> Any:
     from telemetry_tools.scenarios.frozen_flow import load_scenario
     from telemetry_tools.sim.frozen_flow import simulate
 
-    sc = dataclasses.replace(load_scenario(files("telemetry_tools.sample_data") / QUICK),
-                             frames=6000, n_pix=8)
+    sc = load_scenario(files("telemetry_tools.sample_data") / QUICK).replace(frames=6000,
+                                                                              n_pix=8)
     mask = circular_mask(sc.n_pix, sc.obstruction)
     # piston out, as tt ingest + load do (the score ignores it, so the fit must not chase it)
     x = remove_piston_rows(np.concatenate([blk[:, mask] for blk in simulate(sc)]))

@@ -401,14 +401,20 @@ def _start_cell(value: Any, space: Any) -> Any:
 def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # noqa: E741
                   lag: int | None = None, eval_frames: int | None = None,
                   start: int | None = None, channel: str | None = None,
-                  space: str = "actuator", progress: Any = None) -> tuple[Any, bool, str | None]:
+                  space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
+                  pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
+                  progress: Any = None) -> tuple[Any, bool, str | None]:
     """The scorer a search walks, whether it knows the whole grid, and the grid table's name.
 
     ``source``: a :class:`~telemetry_tools.search.grid.GridResult` or a grid table path
     (``.csv`` / ``.parquet``: every cell a lookup), else telemetry or a log (cells built).
+    ``metric`` ``strehl`` / ``contrast``: the score is log10 of the focal-plane metric (see
+    :mod:`~telemetry_tools.search.objectives`; a table must come from ``grid(metric=...)``).
     """
     from telemetry_tools.search.grid import GridResult
-    from telemetry_tools.search.scorers import TableScorer
+    from telemetry_tools.search.objectives import metric_scorer, objective
+
+    objective(metric)  # an unknown metric fails before any work
 
     table = None
     if isinstance(source, GridResult):
@@ -423,18 +429,23 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
             raise TTError("a grid gives the l, n and alpha axes; drop l / n / alpha (or search "
                           "the log instead)", params=("l", "n", "alpha"))
         name = "<GridResult>" if isinstance(source, GridResult) else str(source)
-        return TableScorer.from_frame(table[0], {"grid_params": table[1]}), True, name
+        return metric_scorer(None, metric, (table[0], {"grid_params": table[1]})), True, name
+    focal = None if metric == "rms" else focal_config(wavelength_nm=wavelength_nm, pad=pad,
+                                                      dark_zone=dark_zone)
     # Only an absent axis takes the default: an empty l "" is an error, as in grid().
-    return scorer(source, l=DEFAULT_L if l is None else l, n=DEFAULT_N if n is None else n,
-                  alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
-                  channel=channel, space=space, keep_series=False, progress=progress), False, None
+    sc = scorer(source, l=DEFAULT_L if l is None else l, n=DEFAULT_N if n is None else n,
+                alpha=alpha, lag=lag, eval_frames=eval_frames, start=start, channel=channel,
+                space=space, keep_series=False, metric=metric, focal=focal, progress=progress)
+    return metric_scorer(sc, metric), False, None
 
 
 def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # noqa: E741
-           steps: int = 400, temp: float = 119.0, step_size: int = 5, seed: int = 0,
-           runs: int = 1, start_cell: Any = None, tol: float = 0.1, lag: int | None = None,
-           eval_frames: int | None = None, start: int | None = None,
-           channel: str | None = None, space: str = "actuator", out: PathLike | None = None,
+           steps: int = 400, temp: float | None = None, step_size: int = 5, seed: int = 0,
+           runs: int = 1, start_cell: Any = None, tol: float | None = None,
+           lag: int | None = None, eval_frames: int | None = None, start: int | None = None,
+           channel: str | None = None, space: str = "actuator", metric: str = "rms",
+           wavelength_nm: float = 1650.0, pad: float = 4.0,
+           dark_zone: str | tuple[float, float] | None = None, out: PathLike | None = None,
            png: PathLike | None = None, rrd: PathLike | None = None, force: bool = False,
            progress: Any = None) -> AnnealResult:
     """Simulated annealing over the grid (the paper's Appendix A).
@@ -447,18 +458,26 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
         ``.csv`` / ``.parquet`` (cells looked up).
     l, n, alpha : the axes (default ``5000:60000:12`` × ``1:10`` × replay's alpha); a grid
         source gives its own.
-    steps, temp, step_size : the walk; run ``r`` of ``runs`` uses seed ``seed + r``.
+    steps, temp, step_size : the walk; run ``r`` of ``runs`` uses seed ``seed + r``; ``temp``
+        in the score's units (default 119 nm for rms, 1 decade for strehl / contrast).
     start_cell : ``(l, n[, alpha])`` or ``"L,N[,ALPHA]"`` (default a random cell per run).
-    tol : tolerance of the convergence statistics (data units).
+    tol : tolerance of the convergence statistics in the score's units (default 0.1 nm for
+        rms, 0.01 decade for strehl / contrast).
+    metric : ``rms`` (median residual RMS), or ``strehl`` / ``contrast``: the walk minimises
+        log10(1 - Strehl) / log10(contrast), each cell scored as ``grid(metric=...)`` does
+        (``wavelength_nm``, ``pad``, ``dark_zone`` as there).
     out : prefix of the walk / convergence tables, PNGs and recording (None: nothing).
     """
     from telemetry_tools.search.anneal import AnnealResult, anneal_runs, check_anneal_params
+    from telemetry_tools.search.objectives import objective, objective_defaults
     from telemetry_tools.search.scorers import CachingScorer
     from telemetry_tools.sinks import outputs as sink
 
+    temp, tol = objective_defaults(metric, temp, tol)
     check_anneal_params(steps=steps, temp=temp, step_size=step_size, runs=runs, seed=seed)
     if not (math.isfinite(tol) and tol >= 0):
-        raise TTError(f"tol must be >= 0 nm (got {tol})", params=("tol",))
+        raise TTError(f"tol must be >= 0 {objective(metric).units} (got {tol})",
+                      params=("tol",))
     outs: dict[str, Path] = {}
     if out is not None:
         outs = sink.output_paths(out, sink.anneal_output_names(runs), force,
@@ -468,7 +487,8 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
             outs.pop("convergence_png", None)
     inner, known, grid_table = search_scorer(
         source, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
-        channel=channel, space=space, progress=progress)
+        channel=channel, space=space, metric=metric, wavelength_nm=wavelength_nm, pad=pad,
+        dark_zone=dark_zone, progress=progress)
     sspace = inner.space
     cell = _start_cell(start_cell, sspace) if start_cell is not None else None
     cache = CachingScorer(inner)

@@ -188,3 +188,29 @@ def test_ranking_disagreements_finds_the_pair_the_scores_order_differently():
     assert (d["rms_better"]["n"], d["metric_better"]["n"]) == (3, 2)
     assert d["rms_difference_nm"] == pytest.approx(1.0) and d["paired"]
     assert d["metric_difference"] == pytest.approx(1.0) and d["z_metric"] > 100
+
+
+def test_api_anneal_metric_matches_the_metric_grid_and_labels_the_text(ff_log, tmp_path,  # noqa: F811
+                                                                      capsys):
+    import telemetry_tools as tt_api
+    from telemetry_tools.errors import TTError
+
+    path, _ = ff_log
+    kw = {"l": "600:1800:3", "n": "1:2", "dark_zone": "2:6", "wavelength_nm": 800.0}
+    mg = tt_api.grid(path, metric="contrast", **kw)
+    cells = {(int(r.l), int(r.n)): float(r.contrast) for r in mg.frame.itertuples()}
+    res = tt_api.anneal(path, metric="contrast", steps=40, **kw)
+    # the API's own defaults for a focal-plane metric: decades, not nm
+    assert res.params["temp"] == 1.0 and res.tol == 0.01 and res.params["units"] == "dex"
+    best = min(cells, key=cells.get)
+    assert (res.best["l"], res.best["n"]) == best
+    assert res.best["contrast"] == pytest.approx(cells[best], rel=1e-6)
+    assert res.best["log10_contrast"] == pytest.approx(math.log10(cells[best]), abs=1e-6)
+    with pytest.raises(TTError, match="metric"):
+        tt_api.anneal(path, metric="psd", steps=5, **kw)
+    # the CLI's text names the score and the metric, not "median … nm"
+    code, out, err = tt(["anneal", str(path), "-o", str(tmp_path / "a"), "--steps", "40",
+                         "--metric", "contrast", "--png", "", "--rrd", "", *OPTS], capsys)
+    assert code == 0, err
+    line = out.splitlines()[1]
+    assert "log10_contrast" in line and "dex (contrast " in line and "median" not in line

@@ -28,34 +28,42 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="anneal over a precomputed grid (CSV or Parquet from tt grid) instead of "
                    "building filters from LOG")
     p.add_argument("--steps", type=int, default=400, help="iterations per run")
-    p.add_argument("--temp", type=float, default=119.0,
-                   help="initial temperature T (nm); cooled as T / (i + 1)")
+    p.add_argument("--temp", type=float, default=None,
+                   help="initial temperature T in the score's units, cooled as T / (i + 1) "
+                   "(default 119 nm; 1 decade for --metric strehl / contrast, which anneal on "
+                   "log10(1 - Strehl) / log10(contrast))")
     p.add_argument("--step-size", type=int, default=5, help="largest move per axis (grid steps)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first run")
     p.add_argument("--runs", type=int, default=1, help="runs from seeds S, S+1, …")
     p.add_argument("--start-cell", default=None, metavar="L,N[,ALPHA]",
                    help="preset start cell (default: a random cell for each run)")
-    p.add_argument("--tol", type=float, default=0.1,
-                   help="tolerance (nm) of the convergence statistics")
+    p.add_argument("--tol", type=float, default=None,
+                   help="tolerance of the convergence statistics (default 0.1 nm; 0.01 decade "
+                   "for --metric strehl / contrast)")
     p.add_argument("-o", "--output", default="anneal", metavar="PREFIX",
                    help="prefix of the output files")
     p.add_argument("--png", default=None, metavar="PATH",
                    help="walk PNG (default PREFIX_walk.png; '' for no PNGs)")
     p.add_argument("--rrd", default=None, metavar="PATH",
                    help="rerun recording (default PREFIX.rrd; '' for none)")
+    from telemetry_tools.cli._focal import add_focal_options
+
+    add_focal_options(p)
     add_common(p, json_flag=True, force=True)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from telemetry_tools.api import anneal
+    from telemetry_tools.search.objectives import objective_defaults
 
     _not_a_table(args)
+    args.temp, args.tol = objective_defaults(args.metric, args.temp, args.tol)
     res = anneal(args.grid or args.log, l=args.l_range, n=args.n_range, alpha=args.alpha_range,
                  steps=args.steps, temp=args.temp, step_size=args.step_size, seed=args.seed,
                  runs=args.runs, start_cell=args.start_cell, tol=args.tol, lag=args.lag,
                  eval_frames=args.eval, start=args.start, channel=args.channel,
-                 space=args.space, out=args.output, png=args.png, rrd=args.rrd,
+                 space=args.space, **_focal(args), out=args.output, png=args.png, rrd=args.rrd,
                  force=args.force, progress=progress_bar(args))
     if args.json:
         json.dump(res.to_dict(), sys.stdout, indent=1)
@@ -64,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         from telemetry_tools.sinks.outputs import anneal_units
 
         print(_format(args, res.multi, res.summary(), res.convergence, res.multi.runs[0].space,
-                      anneal_units(res.params)))
+                      anneal_units(res.params), res.objective.column))
         for k, v in res.outputs.items():
             print(f"{k}: {v}")
     return 0
@@ -86,23 +94,30 @@ def _scorer(args: argparse.Namespace) -> tuple[Any, bool]:
     sc, known, _name = search_scorer(
         args.grid or args.log, l=args.l_range, n=args.n_range, alpha=args.alpha_range,
         lag=args.lag, eval_frames=args.eval, start=args.start, channel=args.channel,
-        space=args.space, progress=progress_bar(args))
+        space=args.space, **_focal(args), progress=progress_bar(args))
     return sc, known
 
 
+def _focal(args: argparse.Namespace) -> dict[str, Any]:
+    """The metric and focal-plane options as keyword arguments of the API."""
+    return {"metric": args.metric, "wavelength_nm": args.wavelength, "pad": args.pad,
+            "dark_zone": args.dark_zone}
+
+
 def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv: Any,
-            space: Any, units: str = "nm") -> str:
+            space: Any, units: str = "nm", column: str = "median_nm") -> str:
     first = multi.runs[0]
     b = summary["best"]
     lines = [f"simulated annealing: {args.steps} steps, T = {args.temp:g}, step size "
              f"{args.step_size}, over {space.size} cells ({len(space.l)} l × {len(space.n)} n"
              f" × {len(space.alpha)} alpha)",
              f"run seed {first.seed}: best l = {b['l']}, n = {b['n']}, alpha = {b['alpha']:g}: "
-             f"median {b['median_nm']:.4g} {units}, {first.builds} distinct filter builds"]
+             f"{_what(column)} {b[column]:.4g} {units}{_also(b)}, {first.builds} distinct filter "
+             "builds"]
     o = summary["optimum"]
     what = "grid optimum" if o["known"] else "best cell any run sampled"
     lines.append(f"{what}: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: "
-                 f"{o['median_nm']:.4g} {units}")
+                 f"{_what(column)} {o[column]:.4g} {units}{_also(o)}")
     if args.runs > 1:
         fw = multi.first_within(args.tol)
         got = fw[fw >= 0]
@@ -117,3 +132,15 @@ def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv:
             lines.append(f"{r.step:>6d}{r.within_tol:>16.3f}{r.exact:>10.3f}"
                          f"{r.mean_builds:>13.1f}")
     return "\n".join(lines)
+
+
+def _what(column: str) -> str:
+    return "median" if column == "median_nm" else column
+
+
+def _also(scored: dict[str, Any]) -> str:
+    """The metric next to its log10 score: " (contrast 3.7e-04)"."""
+    for k in ("contrast", "strehl"):
+        if k in scored:
+            return f" ({k} {scored[k]:.4g})"
+    return ""

@@ -413,10 +413,20 @@ class AnnealResult:
         return self.multi.runs
 
     @property
+    def objective(self) -> Objective:
+        """What the scores are (median RMS, or log10 of a focal-plane metric)."""
+        return objective_of(self.cache)
+
+    def scored(self, score: float) -> dict[str, float]:
+        """A score under its objective's column (and the metric itself for strehl / contrast)."""
+        o = self.objective
+        return {o.column: score} | ({o.value: o.metric_value(score)} if o.value else {})
+
+    @property
     def best(self) -> dict[str, Any]:
-        """The best cell of the first run and its median."""
+        """The best cell of the first run and its score."""
         first = self.multi.runs[0]
-        return first.best.as_dict() | {"median_nm": first.best_score}
+        return first.best.as_dict() | self.scored(first.best_score)
 
     def walk(self) -> Any:
         """The first run's walk as a DataFrame."""
@@ -426,8 +436,8 @@ class AnnealResult:
         first = self.multi.runs[0]
         m = self.multi
         return {"best": self.best, "builds": first.builds, "cells": first.space.size,
-                "optimum": m.optimum.as_dict() | {"median_nm": m.optimum_score,
-                                                  "known": m.optimum_known},
+                "optimum": m.optimum.as_dict() | self.scored(m.optimum_score)
+                | {"known": m.optimum_known},
                 "distinct_builds_all_runs": m.distinct_builds}
 
     def to_dict(self) -> dict[str, Any]:
@@ -439,7 +449,8 @@ class AnnealResult:
                "outputs": {k: str(v) for k, v in self.outputs.items()}}
         if len(self.multi.runs) > 1:
             fw = self.multi.first_within(self.tol)
-            out["runs"] = [{"seed": r.seed, "best": r.best.as_dict(), "best_nm": r.best_score,
+            out["runs"] = [{"seed": r.seed, "best": r.best.as_dict(),
+                            f"best_{self.objective.entity}": r.best_score,
                             "builds": r.builds, "first_within_tol": int(f)}
                            for r, f in zip(self.multi.runs, fw, strict=True)]
             out["convergence"] = self.convergence.to_dict(orient="records")

@@ -158,19 +158,23 @@ def _write_anneal(res: Any, outs: dict[str, Path], force: bool) -> None:
                                                   "optimum_known": multi.optimum_known},
                   force)
     k = space.index_of(first.best)[2]
-    values = anneal_values(res.cache.inner, res.cache, k)
+    o = res.objective  # the score (median RMS, log10 contrast…) and how to draw it
+    values = o.shown(anneal_values(res.cache.inner, res.cache, k))
     u = anneal_units(params)
-    title = (f"T = {temp:g}, step size {step_size}, seed {params['seed']}: best l = "
-             f"{first.best.l:,}, n = {first.best.n}, {first.best_score:.3g} {u}")
+    best = (f"{first.best_score:.3g} {u}" if o.metric == "rms" else
+            f"{o.value} {o.metric_value(first.best_score):.3g}")
+    title = (f"T = {temp:g} {u}, step size {step_size}, seed {params['seed']}: best l = "
+             f"{first.best.l:,}, n = {first.best.n}, {best}")
     runs = params["runs"]
     if "png" in outs:
         from telemetry_tools.sinks.figures import best_so_far_png, walk_png
 
-        walk_png(values, space.l, space.n, first, outs["png"], force, title=title, units=u)
+        walk_png(values, space.l, space.n, first, outs["png"], force, title=title, units=u,
+                 label=o.shown_label, log=o.shown_log)
         bsf = multi.best_so_far if runs > 1 else first.best_so_far
         if "best_png" in outs:
             best_so_far_png(bsf, outs["best_png"], force, optimum=multi.optimum_score,
-                            tol=tol, title="best median RMS so far", units=u)
+                            tol=tol, title=f"best {o.label} so far", units=u, label=o.label)
         if "convergence_png" in outs:
             from telemetry_tools.sinks.figures import convergence_png
 
@@ -189,13 +193,17 @@ def _write_anneal(res: Any, outs: dict[str, Path], force: bool) -> None:
 
         with rrd_recording(outs["rrd"], "tt_anneal", jsonable(params), force=force,
                            blueprint=search_blueprint(grid=False, cells=False, anneal=True,
-                                                      ranges={"step": (0, steps)})) as rec:
+                                                      ranges={"step": (0, steps)},
+                                                      label=o.shown_label or f"{o.label} ({u})",
+                                                      scores=f"{o.label} ({u})")) as rec:
             log_params(rec, "tt anneal", jsonable(params))
             bi = space.index_of(first.best)
-            log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]), units=u)
+            log_heatmap(rec, values, space.l, space.n, (bi[0], bi[1]),
+                        units=u if o.metric == "rms" else "",
+                        tensor=f"/grid/{o.value or 'median_nm'}")
             log_anneal(rec, first)
             if runs > 1:
-                log_convergence(rec, multi.best_so_far, multi.optimum_score, tol)
+                log_convergence(rec, multi.best_so_far, multi.optimum_score, tol, units=u)
 
 
 def write_replay_outputs(res: Any, rrd: str | Path | None = None,
