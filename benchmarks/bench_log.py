@@ -46,7 +46,7 @@ import numpy as np
 
 
 def frames_for(n_pix: int, count: int) -> np.ndarray:
-    from telemetry_tools.optics.atmosphere import Layer
+    from telemetry_tools.optics.turbulence import Layer
     from telemetry_tools.scenarios.frozen_flow import Scenario
     from telemetry_tools.sim.frozen_flow import simulate
 

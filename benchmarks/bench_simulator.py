@@ -40,7 +40,7 @@ RATE = 1000.0
 
 
 def scenario(n_pix: int, frames: int):
-    from telemetry_tools.optics.atmosphere import Layer
+    from telemetry_tools.optics.turbulence import Layer
     from telemetry_tools.scenarios.frozen_flow import Scenario
 
     return Scenario(layers=(Layer(r0=R0, speed=SPEED),), diameter=DIAMETER, n_pix=n_pix,
@@ -48,10 +48,10 @@ def scenario(n_pix: int, frames: int):
 
 
 def bench_ours(n_pix: int, frames: int, repeat: int) -> list[tuple[str, float, int, float]]:
-    from telemetry_tools.optics import atmosphere
+    from telemetry_tools.optics import screens
     from telemetry_tools.sim.frozen_flow import make_flow, simulate
 
-    atmosphere._MATRICES.clear()       # the first build pays for the kriging matrices
+    screens._MATRICES.clear()       # the first build pays for the kriging matrices
     t = time.perf_counter()
     flow = make_flow(scenario(n_pix, frames))
     build = time.perf_counter() - t

@@ -16,8 +16,9 @@ import sys
 import numpy as np
 
 import telemetry_tools as tt
-from telemetry_tools.optics.atmosphere import FrozenFlow, Layer
+from telemetry_tools.optics.atmosphere import FrozenFlow
 from telemetry_tools.optics.pupil import circular_mask, mode_basis, remove_modes
+from telemetry_tools.optics.turbulence import Layer
 
 ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 ap.add_argument("--quick", action="store_true", help="small data (as CI runs it)")

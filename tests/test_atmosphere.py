@@ -8,13 +8,9 @@ import pytest
 from scipy import integrate, special
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.optics.atmosphere import (
-    KOLMOGOROV,
-    FrozenFlow,
-    Layer,
-    _ExtrudedScreen,
-    structure_function,
-)
+from telemetry_tools.optics.atmosphere import FrozenFlow
+from telemetry_tools.optics.screens import _ExtrudedScreen
+from telemetry_tools.optics.turbulence import KOLMOGOROV, Layer, structure_function
 
 # Cn2 power spectrum of phase: W(f) = C r0^(-5/3) (f^2 + 1/L0^2)^(-11/6), f in cycles/m.
 PSD_C = (math.gamma(11 / 6) ** 2 / (2 * math.pi ** (11 / 3))

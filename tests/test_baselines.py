@@ -188,8 +188,9 @@ def test_integrator_vs_hold_on_frozen_flow():
 def test_reference_case_on_the_simulator():
     """DESIGN reference: 48 px, r0 = 15 cm, 11 m/s, 10 m, 1 kHz, lag 2, PTT removed:
     no prediction 24.0 nm, integrator g = 0.2 57 nm (2.4x worse)."""
-    from telemetry_tools.optics.atmosphere import WAVELENGTH_NM, FrozenFlow, Layer
+    from telemetry_tools.optics.atmosphere import FrozenFlow
     from telemetry_tools.optics.pupil import circular_mask, mode_basis, remove_modes
+    from telemetry_tools.optics.turbulence import WAVELENGTH_NM, Layer
 
     flow = FrozenFlow([Layer(speed=11.0)], r0=0.15, diameter=10.0, n_pix=48, rate=1000.0, seed=3)
     mask = circular_mask(48)

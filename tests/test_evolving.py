@@ -13,8 +13,8 @@ from test_atmosphere import box_expectation, mean_sf
 from telemetry_tools.cli import main
 from telemetry_tools.log.reader import LogReader
 from telemetry_tools.optics import pupil
-from telemetry_tools.optics.atmosphere import (
-    FrozenFlow,
+from telemetry_tools.optics.atmosphere import FrozenFlow
+from telemetry_tools.optics.turbulence import (
     Layer,
     schedule_integral,
     schedule_values,

@@ -13,7 +13,7 @@ import pytest
 
 from telemetry_tools.control.eof import EOF
 from telemetry_tools.optics import pupil
-from telemetry_tools.optics.atmosphere import Layer
+from telemetry_tools.optics.turbulence import Layer
 from telemetry_tools.scenarios.frozen_flow import Scenario
 from telemetry_tools.sim.frozen_flow import simulate
 

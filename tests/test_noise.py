@@ -6,7 +6,7 @@ import pytest
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics import pupil
-from telemetry_tools.optics.atmosphere import Layer
+from telemetry_tools.optics.turbulence import Layer
 from telemetry_tools.scenarios.frozen_flow import Noise, Scenario, load_scenario
 from telemetry_tools.sim.frozen_flow import simulate
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.optics.atmosphere import Layer
+from telemetry_tools.optics.turbulence import Layer
 from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
 from telemetry_tools.scenarios.frozen_flow import Scenario, load_scenario
 

@@ -1,4 +1,6 @@
-"""EOF filters from normal equations: one Cholesky factor for every n, eigen-filters for many alphas, alpha parsing."""
+"""EOF filters from normal equations: one Cholesky factor for every n, eigen-filters for many
+alphas, alpha parsing.
+"""
 
 from __future__ import annotations
 

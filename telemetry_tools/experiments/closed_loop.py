@@ -1,4 +1,6 @@
-"""The closed-loop check: EOF trained offline, then run in the emulated loop against the integrator."""
+"""The closed-loop check: EOF trained offline, then run in the emulated loop against the
+integrator.
+"""
 
 from __future__ import annotations
 

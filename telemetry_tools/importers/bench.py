@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.optics.atmosphere import WAVELENGTH_NM
+from telemetry_tools.optics.turbulence import WAVELENGTH_NM
 from telemetry_tools.progress import ProgressArg, track
 from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
 from telemetry_tools.sim.bench import Bench, BenchBlock, scenario_metadata

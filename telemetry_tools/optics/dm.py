@@ -1,4 +1,6 @@
-"""Deformable-mirror models: influence functions, surface maps and the pupil metric of DM vectors."""
+"""Deformable-mirror models: influence functions, surface maps and the pupil metric of DM vectors.
+
+"""
 
 from __future__ import annotations
 

@@ -30,7 +30,7 @@ _Layers = Annotated[tuple, BeforeValidator(lambda v: as_layers(v, "[[atmosphere.
 
 
 def _one_layer() -> tuple:
-    from telemetry_tools.optics.atmosphere import Layer
+    from telemetry_tools.optics.turbulence import Layer
 
     return (Layer(),)  # takes the whole atmosphere.r0
 

@@ -19,7 +19,8 @@ from pydantic import BaseModel, BeforeValidator, field_validator, model_validato
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics import pupil
-from telemetry_tools.optics.atmosphere import MOTIONS, WAVELENGTH_NM, resolve_r0
+from telemetry_tools.optics.screens import MOTIONS
+from telemetry_tools.optics.turbulence import WAVELENGTH_NM, resolve_r0
 from telemetry_tools.quantities import check_rate_hz
 from telemetry_tools.scenarios.fields import MODEL_CONFIG, Flag, Number, Text, Whole, field
 from telemetry_tools.scenarios.loading import as_layers, build, parse_scenario, read_scenario

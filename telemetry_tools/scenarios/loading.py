@@ -192,7 +192,7 @@ def as_layers(value: Any, where: str) -> tuple[Any, ...]:
     """Layers from Layer objects or TOML tables; a table's unknown key gets a did-you-mean."""
     import dataclasses
 
-    from telemetry_tools.optics.atmosphere import Layer
+    from telemetry_tools.optics.turbulence import Layer
 
     if isinstance(value, Layer):
         value = (value,)

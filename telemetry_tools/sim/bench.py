@@ -11,8 +11,8 @@ import numpy as np
 
 from telemetry_tools.control.loop import ClosedLoop, Controller, IntegratorController
 from telemetry_tools.errors import TTError
-from telemetry_tools.optics.atmosphere import WAVELENGTH_NM
 from telemetry_tools.optics.dm import DeformableMirror
+from telemetry_tools.optics.turbulence import WAVELENGTH_NM
 from telemetry_tools.optics.wfs import (
     ShackHartmann,
     poke_interaction_matrix,

@@ -9,7 +9,8 @@ import numpy as np
 
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics import pupil
-from telemetry_tools.optics.atmosphere import WAVELENGTH_NM, FrozenFlow
+from telemetry_tools.optics.atmosphere import FrozenFlow
+from telemetry_tools.optics.turbulence import WAVELENGTH_NM
 
 if sys.version_info >= (3, 11):
     pass
@@ -54,8 +55,8 @@ def simulate(scenario: Scenario, block: int = 1000, truth: bool = False
         OPD in nm at the pupil, zeros outside the mask, ``scenario.remove_modes`` removed over
         the valid points (in float64, before the cast), plus the scenario's measurement noise.
     """
-    from telemetry_tools.optics.atmosphere import _one_blas_thread
     from telemetry_tools.optics.noise import MeasurementNoise
+    from telemetry_tools.optics.screens import _one_blas_thread
 
     if isinstance(block, bool) or int(block) != block or block < 1:
         raise TTError(f"block must be a whole number of frames >= 1, got {block!r}")
