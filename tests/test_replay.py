@@ -54,7 +54,7 @@ def test_split_windows_follow_the_contract():
     assert sp.eval_frames == (54, 100)
     # every scored frame is after every training frame
     assert sp.eval_frames[0] >= sp.train_frames[1]
-    sp = split(100, l=50, n=3, lag=2, start=10, eval=5)
+    sp = split(100, l=50, n=3, lag=2, start=10, eval_frames=5)
     assert sp.eval_frames == (62, 67)
 
 
@@ -64,7 +64,7 @@ def test_split_windows_follow_the_contract():
         ({"l": 98, "n": 2, "lag": 2}, "largest l that fits is 96"),
         ({"l": 10, "n": 0, "lag": 2}, "n must be at least 1"),
         ({"l": 10, "n": 2, "lag": 0}, "lag must be at least 1"),
-        ({"l": 10, "n": 2, "lag": 2, "eval": 1000}, "use --eval"),
+        ({"l": 10, "n": 2, "lag": 2, "eval_frames": 1000}, "use eval_frames 87"),
         ({"l": 10, "n": 3, "lag": 2, "start": 0}, "--start"),
     ],
 )

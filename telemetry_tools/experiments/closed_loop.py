@@ -161,7 +161,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     margin = int(math.floor(_MAX_LATENCY)) + 2
     # The replay split of the stretch after the margin: training reads its frames
     # [0, n − 1 + l + lag), the compared (target) frames follow.
-    sp = split(n - 1 + l + lag + E, l, n, lag, start=n - 1, eval=E)
+    sp = split(n - 1 + l + lag + E, l, n, lag, start=n - 1, eval_frames=E)
     T0 = margin + sp.eval_frames[0]               # first compared frame
     m = loop.m
     R = loop.R

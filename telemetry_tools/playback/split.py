@@ -84,12 +84,12 @@ class Split:
 
 
 def split(total: int, l: int, n: int, lag: int, start: int | None = None,  # noqa: E741
-          eval: int | None = None) -> Split:
+          eval_frames: int | None = None) -> Split:
     """Validate hyper-parameters against the frames available and place the windows.
 
     The one train/eval rule: training prediction times ``[start, start + l)`` (``start``
-    defaults to ``n − 1``), evaluation prediction times ``[start + l, start + l + eval)``
-    (``eval`` defaults to every frame left), targets ``lag`` frames later. :func:`grid_split`
+    defaults to ``n − 1``), evaluation prediction times ``[start + l, start + l + eval_frames)``
+    (``eval_frames`` defaults to every frame left), targets ``lag`` frames later. :func:`grid_split`
     and the closed-loop check place their windows with it.
 
     Raises
@@ -112,20 +112,22 @@ def split(total: int, l: int, n: int, lag: int, start: int | None = None,  # noq
                       f"use --start {n - 1} or more")
     room = total - (start + l + lag)
     if room < 1:
-        largest = total - start - lag - (1 if eval is None else max(int(eval), 1))
+        largest = total - start - lag - (1 if eval_frames is None else max(int(eval_frames), 1))
         hint = f"the largest l that fits is {largest}" if largest >= 1 else "no l fits"
         raise TTError(f"l + n + lag = {l + n + lag} does not fit the {total} frames available "
                       f"(start {start}); {hint}")
-    if eval is None:
-        eval = room
-    if eval < 1:
-        raise TTError(f"--eval must be at least 1 frame (got {eval})")
-    if eval > room:
-        largest = total - start - lag - eval
+    if eval_frames is None:
+        eval_frames = room
+    if eval_frames < 1:
+        raise TTError(f"eval_frames must be at least 1 frame (got {eval_frames})",
+                      params=("eval_frames",))
+    if eval_frames > room:
+        largest = total - start - lag - eval_frames
         hint = f"the largest l that fits is {largest}" if largest >= 1 else "no l fits"
-        raise TTError(f"--eval {eval} is more than the {room} frames after the training window; "
-                      f"use --eval {room} or a smaller l ({hint})")
-    return Split(total, l, n, lag, start, eval)
+        raise TTError(f"eval_frames {eval_frames} is more than the {room} frames after the training "
+                      f"window; use eval_frames {room} or a smaller l ({hint})",
+                      params=("eval_frames",))
+    return Split(total, l, n, lag, start, eval_frames)
 
 
 def contiguous_runs(frames: np.ndarray) -> list[tuple[int, int]]:
