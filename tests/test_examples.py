@@ -18,6 +18,8 @@ EXAMPLES = REPO / "examples"
 QUICK = {
     "api_notebook.py": ["--quick"],
     "paper_grids.py": ["--quick"],
+    # run by tests/test_anneal_metric.py::test_contrast_vs_rms_example_quick_runs_and_reports_both_optima
+    "contrast_vs_rms.py": ["--quick"],
 }
 NEEDS_VIEWER = {"rrd_screenshot.py"}
 
