@@ -40,17 +40,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tol", type=float, default=None,
                    help="tolerance of the convergence statistics (default 0.1 nm; 0.01 decade "
                    "for --metric strehl / contrast)")
-    p.add_argument("-o", "--output", default="anneal", metavar="PREFIX",
+    add_walk_outputs(p, "anneal")
+    p.set_defaults(run=run)
+
+
+def add_walk_outputs(p: argparse.ArgumentParser, prefix: str) -> None:
+    """Options shared by ``tt anneal`` and ``tt tune``: output prefix, PNG, recording, the
+    focal-plane metric options and the common ones."""
+    from telemetry_tools.cli._focal import add_focal_options
+
+    p.add_argument("-o", "--output", default=prefix, metavar="PREFIX",
                    help="prefix of the output files")
     p.add_argument("--png", default=None, metavar="PATH",
                    help="walk PNG (default PREFIX_walk.png; '' for no PNGs)")
     p.add_argument("--rrd", default=None, metavar="PATH",
                    help="rerun recording (default PREFIX.rrd; '' for none)")
-    from telemetry_tools.cli._focal import add_focal_options
-
     add_focal_options(p)
     add_common(p, json_flag=True, force=True)
-    p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:

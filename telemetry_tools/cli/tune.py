@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
+from telemetry_tools.cli import HelpFormatter, progress_bar
 from telemetry_tools.cli.grid import add_search_data_options
 
 
@@ -44,16 +44,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--step-size", type=int, default=5, help="anneal: largest move per axis")
     p.add_argument("--tol", type=float, default=None, help="tolerance for the summary "
                    "(default 0.1 nm; 0.01 decade for --metric strehl / contrast)")
-    p.add_argument("-o", "--output", default="tune", metavar="PREFIX",
-                   help="prefix of the output files")
-    p.add_argument("--png", default=None, metavar="PATH",
-                   help="walk PNG (default PREFIX_walk.png; '' for no PNGs)")
-    p.add_argument("--rrd", default=None, metavar="PATH",
-                   help="rerun recording (default PREFIX.rrd; '' for none)")
-    from telemetry_tools.cli._focal import add_focal_options
+    from telemetry_tools.cli.anneal import add_walk_outputs
 
-    add_focal_options(p)
-    add_common(p, json_flag=True, force=True)
+    add_walk_outputs(p, "tune")
     p.set_defaults(run=run)
 
 
