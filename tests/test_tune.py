@@ -61,6 +61,24 @@ def _complete(db: Path, name: str) -> list:
             if t.state == optuna.trial.TrialState.COMPLETE]
 
 
+def _count_complete(db: Path) -> int:
+    """Finished trials, read without Optuna: opening the study here would create its tables
+    and race tt tune's own set-up of the fresh file."""
+    import sqlite3
+
+    if not db.exists():
+        return 0
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=0.1)
+        try:
+            return con.execute("SELECT COUNT(*) FROM trials WHERE state = 'COMPLETE'"
+                               ).fetchone()[0]
+        finally:
+            con.close()
+    except sqlite3.OperationalError:  # no table yet, or locked by the writer
+        return 0
+
+
 def test_killed_study_continues_from_its_trials(log, tmp_path):
     db = tmp_path / "study.db"
     trials = 40
@@ -70,7 +88,7 @@ def test_killed_study_continues_from_its_trials(log, tmp_path):
            "-q", "-o", str(tmp_path / "t"), "--rrd", ""]
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None and len(_complete(db, "s")) < 6:
+    while time.time() < deadline and proc.poll() is None and _count_complete(db) < 6:
         time.sleep(0.02)
     assert proc.poll() is None, proc.communicate()
     proc.send_signal(signal.SIGKILL)
@@ -133,3 +151,24 @@ def test_storage_urls(log, tmp_path, capsys):
     finally:
         os.umask(old)
     assert stat.S_IMODE(db.stat().st_mode) == 0o640
+
+
+def test_two_processes_share_one_fresh_study(log, tmp_path):
+    """Two tt tune started together on a new SQLite file both set it up and both finish; a cell
+    scored by both has one value."""
+    db = tmp_path / "shared.db"
+    cmd = [sys.executable, "-m", "telemetry_tools", "tune", str(log), "--l", "1000:3000:3",
+           "--n", "1:3", "--sampler", "random", "--trials", "6", "--storage",
+           f"sqlite:///{db}", "--study-name", "shared", "-q", "--png", "", "--rrd", ""]
+    procs = [subprocess.Popen([*cmd, "--seed", str(k), "-o", str(tmp_path / f"p{k}")],
+                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for k in (1, 2)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err.decode()
+    trials = _complete(db, "shared")
+    assert len(trials) >= 6
+    seen: dict[tuple, float] = {}
+    for t in trials:
+        key = tuple(t.user_attrs["cell"]["index"])
+        assert seen.setdefault(key, t.value) == pytest.approx(t.value, rel=1e-12)

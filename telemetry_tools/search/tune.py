@@ -206,6 +206,29 @@ def _walk(trials: list[Any], space: SearchSpace, seed: int, objective: Any = Non
     return AnnealRun(steps, seed, math.nan, 0, space, objective or objective_of(None))
 
 
+def _open_study(optuna: Any, storage: str | None, study_name: str, tries: int = 20) -> Any:
+    """Create or load the study, retrying while another process sets up the same new file.
+
+    Two processes opening one fresh SQLite file both create Optuna's tables; the loser gets
+    "table ... already exists" or "database is locked" from SQLAlchemy. The winner finishes in
+    milliseconds, so a short retry is all the sharing of one study needs.
+    """
+    import time
+
+    for attempt in range(tries):
+        try:
+            return optuna.create_study(storage=storage, study_name=study_name,
+                                       direction="minimize", load_if_exists=True)
+        except Exception as exc:  # noqa: BLE001 - SQLAlchemy's errors, without importing it
+            text = str(exc)
+            racing = ("already exists" in text or "locked" in text or "UNIQUE" in text
+                      or "alembic_version" in text)
+            if storage is None or not racing or attempt == tries - 1:
+                raise
+            time.sleep(0.05 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
 def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0,
              storage: str | None = None, study_name: str = "tt-tune",
              describe: dict[str, Any] | None = None, temp: float = 119.0, step_size: int = 5,
@@ -231,8 +254,7 @@ def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0
     meta = jsonable({"sampler": sampler, "seed": int(seed), "space": space.as_dict(),
                      "scorer": describe or {},
                      **({"temp": temp, "step_size": step_size} if sampler == "anneal" else {})})
-    study = optuna.create_study(storage=storage, study_name=study_name, direction="minimize",
-                                load_if_exists=True)
+    study = _open_study(optuna, storage, study_name)
     old = study.user_attrs.get("tt_tune")
     if old is None:
         study.set_user_attr("tt_tune", meta)
@@ -305,6 +327,10 @@ def _comparable(meta: dict[str, Any]) -> dict[str, Any]:
     sc = dict(m.get("scorer") or {})
     sc.pop("log", None)  # the same log may be named by another path
     m["scorer"] = sc
+    if m.get("sampler") != "anneal":
+        # Processes sharing one study each draw with their own seed; only the anneal walk
+        # is defined by its seed.
+        m.pop("seed", None)
     return m
 
 
