@@ -201,13 +201,13 @@ def test_not_positive_definite_falls_back_with_a_warning():
 def test_rank_deficiency_warns_when_l_is_below_mn():
     rng = np.random.default_rng(9)
     m, n = 10, 4
-    X = rng.standard_normal((20 + n - 1 + 2, m))  # l = 20 < m·n = 40
+    X = rng.standard_normal((15 + n - 1 + 2, m))  # l = 15 < m·n / 2 = 20
     with pytest.warns(RuntimeWarning) as rec:
         model = EOF(n=n, alpha=1e-6, lag=2).fit(X)
     msgs = [str(w.message) for w in rec]
-    assert any("rank-deficient" in s and "effective rank 20 of m·n = 40" in s for s in msgs), msgs
+    assert any("rank-deficient" in s and "effective rank 15 of m·n = 40" in s for s in msgs), msgs
     assert any("less than 10·m·n = 400" in s for s in msgs), msgs
-    assert model.rank_ == 20
+    assert model.rank_ == 15
 
 
 def test_increment_target_shrinks_to_no_prediction_and_matches_state_for_long_l():

@@ -48,10 +48,13 @@ directions the data determine much better than the regulariser count 1, those α
 (with ``α = 0``: the number of eigenvalues above ``N·ε·λmax``). Exact for ``N ≤ 4 000``, above
 that a 64-probe Hutchinson estimate (± ≈ ``√(2(N − df)/64)``). Data with piston/tip/tilt removed
 have ``3n`` null directions, so ``full_rank_`` (``n`` × the numerical rank of one frame's
-covariance) is the rank such data can reach. :class:`EOF` warns when ``rank_ < 0.7·full_rank_``
-(almost a third of the history directions are not determined by the training data; on the
-paper's 48 px case the long, good windows reach 0.93-1.0 of it, the default 24 px case 0.80, the
-short windows where EOF is worse than no prediction 0.15-0.59) and when
+covariance) is the rank such data can reach. :class:`EOF` warns when ``rank_ < 0.5·full_rank_``
+(half the history directions are not determined by the training data). The ratio alone does not
+tell a good filter from a bad one: on the default 24 px case (box-averaged screens, which are
+smoother than interpolated ones, so the ridge rightly swamps more directions) ``n = 5`` reaches
+0.59 at ``l = 20 000`` and 0.70 at ``l = 60 000`` (EOF 4.3 and 2.0 nm against 24 nm without
+prediction), while ``n = 2, l = 10 000`` reaches 0.81 and is worse than no prediction (81 nm);
+what separates them is the number of histories per unknown, hence the second warning, when
 ``n_train_ < 10·m·n`` (EOF needs ``l`` of tens of times ``m·n`` before it beats no prediction).
 """
 
@@ -96,6 +99,9 @@ def residual_rms(frames: np.ndarray, l: int, n: int, alpha: float | str = 1.0,  
     ff = FactoredFilters(eq, alpha, overwrite=True)
     return ff.residual_rms(frames, start + int(l), eval_frames, [n])[n]
 
+
+#: Warn when the effective rank is below this fraction of the rank the data can reach.
+RANK_WARN = 0.5
 
 class EOF(ParamsMixin):
     """EOF predictive filter ``F = P Dᵀ (D Dᵀ + αI)⁻¹`` (scikit-learn style).
@@ -266,7 +272,7 @@ class EOF(ParamsMixin):
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
                   "eigenvalues_": ev, "rank_": rank, "full_rank_": full_rank,
                   "spectrum_": spectrum, "method_": sol.method, "n_features_in_": m}
-        if rank < 0.7 * full_rank:
+        if rank < RANK_WARN * full_rank:
             warnings.warn(
                 f"EOF: D Dᵀ is rank-deficient: effective rank {rank} of m·n = {N} (m = {m}, "
                 f"n = {n}; these data reach at most {full_rank}) at α = {alpha:.4g}; the filter "
