@@ -102,7 +102,7 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
            closed_loop: str = "auto", closed_loop_eval: int = 10000,
            channel: str | None = None, space: str = "actuator",
            rrd: PathLike | None = None, figures: PathLike | None = None, force: bool = False,
-           progress: Any = None) -> ReplayResult:
+           progress: Any = None, ci_draws: int = 1000, ci_seed: int = 0) -> ReplayResult:
     """Train one EOF filter on the first ``l`` histories and score it next to the baselines.
 
     Parameters
@@ -124,6 +124,8 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
         on ``closed_loop_eval`` frames.
     rrd, figures : a rerun recording and a folder of PNG figures to write (never overwriting
         without ``force``).
+    ci_draws, ci_seed : a 95 % confidence interval on every controller's median from a
+        circular block bootstrap of its per-frame RMS (``ci_draws`` resamples, 0 for none).
 
     Returns
     -------
@@ -176,7 +178,8 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
             cfg, focal_skipped = None, f"no focal-plane metrics: {exc}"
     res = _replay(tel, l=l, n=n, alpha=alpha, lag=lag, start=start, eval_frames=eval_frames,
                   target=target, baselines=tuple(baselines), gain=gain, leak=leak,
-                  gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg)
+                  gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg,
+                  ci_draws=ci_draws, ci_seed=ci_seed)
     res.metric = metric
     if tel.warnings:  # what from_array assumed comes first
         res.warnings[:0] = [w for w in tel.warnings if w not in res.warnings]
@@ -319,7 +322,8 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
          space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
          pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
          out: PathLike | None = None, png: PathLike | None = None, rrd: PathLike | None = None,
-         series: bool = True, force: bool = False, progress: Any = None) -> GridResult:
+         series: bool = True, force: bool = False, progress: Any = None,
+         ci_draws: int = 1000, ci_seed: int = 0) -> GridResult:
     """Score every cell of an ``l × n (× alpha)`` grid in one streaming pass.
 
     Parameters
@@ -333,6 +337,9 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     out : prefix of ``PREFIX.csv``, ``.parquet``, ``.png``, ``.rrd`` to write (None: nothing);
         ``png`` / ``rrd`` replace one path (``""`` for none); ``series`` keeps the per-frame RMS
         of every cell in the recording.
+    ci_draws, ci_seed : block-bootstrap resamples (0: none) for a 95 % interval on every
+        cell's median and the cells indistinguishable from the optimum (columns
+        ``median_lo_nm … indistinguishable``; ``params["bootstrap"]`` says how).
 
     Returns
     -------
@@ -364,10 +371,15 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         if outs:
             sink.write_metric_grid_outputs(mg, outs, force)
         return mg
+    from telemetry_tools.control.bootstrap import check_draws
+
+    check_draws(ci_draws)
+    # The intervals need every cell's per-frame series (E float64 per cell: 80 kB at 10 000
+    # frames); ``series`` only decides whether the recording shows them.
     sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                 start=start, channel=channel, space=space,
-                keep_series=series and "rrd" in outs, progress=progress)
-    result = run_grid(sc)
+                keep_series=bool(ci_draws) or (series and "rrd" in outs), progress=progress)
+    result = run_grid(sc, ci_draws=ci_draws, ci_seed=ci_seed)
     _add_warnings(result.params, sc)
     if outs:
         sink.write_grid_outputs(result, outs, force, series=series)

@@ -61,6 +61,15 @@ def add_common(p: argparse.ArgumentParser, json_flag: bool = True, force: bool =
         p.add_argument("--force", action="store_true", help="overwrite existing outputs")
 
 
+def add_ci_options(p: argparse.ArgumentParser) -> None:
+    """The confidence intervals on medians (circular block bootstrap over evaluation frames)."""
+    p.add_argument("--ci-draws", type=int, default=1000, metavar="N",
+                   help="bootstrap resamples for the 95 %% confidence interval of every median "
+                   "(block length from each series' autocorrelation); 0 for none")
+    p.add_argument("--ci-seed", type=int, default=0, metavar="SEED",
+                   help="seed of the bootstrap resamples (recorded in the output)")
+
+
 # Arguments that name files a command reads: no output may be one of them (links included).
 INPUT_ARGS = ("log", "source", "grid", "mask")
 

@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
+from telemetry_tools.cli import HelpFormatter, add_ci_options, add_common, progress_bar
 
 
 def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
@@ -60,6 +60,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from telemetry_tools.cli._focal import add_focal_options
 
     add_focal_options(p)
+    add_ci_options(p)
     add_common(p, json_flag=True, force=True)
     p.set_defaults(run=run)
 
@@ -90,8 +91,40 @@ def format_grid(result: Any) -> str:
               f"{o['median_nm']:.4g} {p.get('units') or 'nm'} (mean {o['mean_nm']:.4g}, p90 {o['p90_nm']:.4g})",
               f"{space.size} cells in {result.seconds:.1f} s (hold = no prediction on the same "
              "evaluation frames)"]
+    lines += format_intervals(result)
     lines += [f"warning: {w}" for w in p.get("warnings", [])]
     return "\n".join(lines)
+
+
+def format_intervals(result: Any) -> list[str]:
+    """The optimum's confidence interval and the cells indistinguishable from it."""
+    import numpy as np
+
+    b = result.params.get("bootstrap") or {}
+    df = result.frame
+    if not b.get("draws") or "indistinguishable" not in df:
+        return [f"({b['note']})"] if b.get("note") else []
+    u = result.params.get("units") or "nm"
+    k = int(np.argmin(df["median_nm"].to_numpy()))
+    best = df.iloc[k]
+    same = df[df["indistinguishable"].to_numpy(dtype=bool)]
+    lvl = f"{100 * b['level']:g} %"
+    lines = [f"{lvl} CI of the optimum's median: {best['median_lo_nm']:.4g} – "
+             f"{best['median_hi_nm']:.4g} {u} (circular block bootstrap over its evaluation "
+             f"frames, block {int(best['ci_block'])} frames by the Politis–White rule, "
+             f"{b['draws']} resamples, seed {b['seed']})",
+             f"{len(same) - 1} other cell(s) indistinguishable from it ({lvl} interval of the "
+             "difference in medians contains 0; paired on the same frames for the same l)"
+             + (":" if 1 < len(same) <= 13 else "")]
+    if 1 < len(same) <= 13:
+        for _, r in same.iterrows():
+            if r.name == df.index[k]:
+                continue
+            how = "paired" if r["vs_best_paired"] else "independent"
+            lines.append(f"  l = {int(r['l'])}, n = {int(r['n'])}, alpha = {r['alpha']:g}: "
+                         f"{r['median_nm']:.4g} {u}, difference {r['vs_best_lo_nm']:+.3g} … "
+                         f"{r['vs_best_hi_nm']:+.3g} ({how})")
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
                   lag=args.lag, eval_frames=args.eval, start=args.start, channel=args.channel,
                   space=args.space, metric=args.metric, wavelength_nm=args.wavelength,
                   pad=args.pad, dark_zone=args.dark_zone, out=args.output, png=args.png,
-                  rrd=args.rrd, series=not args.no_series, force=args.force, progress=progress_bar(args))
+                  rrd=args.rrd, series=not args.no_series, force=args.force, progress=progress_bar(args),
+                  ci_draws=args.ci_draws, ci_seed=args.ci_seed)
     if args.json:
         json.dump(result.to_dict(), sys.stdout, indent=1)
         sys.stdout.write("\n")

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
+from telemetry_tools.cli import HelpFormatter, add_ci_options, add_common, progress_bar
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -54,6 +54,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from telemetry_tools.cli._focal import add_focal_options
 
     add_focal_options(p, replay=True)
+    add_ci_options(p)
     add_common(p, json_flag=True, force=True)
     p.set_defaults(run=run)
 
@@ -70,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
                  wavelength_nm=args.wavelength, pad=args.pad, dark_zone=args.dark_zone,
                  closed_loop=args.closed_loop, closed_loop_eval=args.closed_loop_eval,
                  channel=args.channel, space=args.space, rrd=args.rrd or None,
-                 figures=args.figures, force=args.force, progress=progress_bar(args))
+                 figures=args.figures, force=args.force, progress=progress_bar(args),
+                 ci_draws=args.ci_draws, ci_seed=args.ci_seed)
     out = res.to_dict()
     if args.json:
         json.dump(out, sys.stdout, indent=1, default=float)

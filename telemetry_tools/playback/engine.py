@@ -32,6 +32,9 @@ class ControllerResult:
     frames: np.ndarray | None = None
     """Target frames of ``rms_nm`` when they are not the result's ``target_frames`` (the
     integrator, scored only where it has settled)."""
+    median_ci: Any = None
+    """:class:`~telemetry_tools.control.bootstrap.MedianCI` of ``summary["median_rms_nm"]``
+    (a circular block bootstrap over ``rms_nm``), None when intervals were not asked for."""
 
 
 @dataclass
@@ -58,6 +61,8 @@ class ReplayResult:
     """The score the result is ranked by: ``rms``, ``strehl`` or ``contrast``."""
     outputs: dict[str, Any] = field(default_factory=dict)
     """Files written from this result: ``rrd`` (path or None), ``figures`` (list of paths)."""
+    bootstrap: dict[str, Any] = field(default_factory=dict)
+    """How the controllers' ``median_ci`` were computed (method, rule, draws, seed, level)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Everything ``tt replay --json`` prints: :meth:`to_json`, the metric and its scores,
@@ -82,6 +87,10 @@ class ReplayResult:
         """The machine-readable summary (``tt replay --json``)."""
         ctrl = {k: {kk: (float(vv) if kk != "frames" else int(vv)) for kk, vv in c.summary.items()}
                 | {"label": c.label} for k, c in self.controllers.items()}
+        for k, c in self.controllers.items():
+            if c.median_ci is not None:
+                ctrl[k]["median_ci_nm"] = [c.median_ci.low, c.median_ci.high]
+                ctrl[k]["ci_block_frames"] = c.median_ci.block
         out = dict(self.params)
         out.update({
             "train_frames": list(map(int, self.frame_range(self.split.train_frames))),
@@ -91,6 +100,7 @@ class ReplayResult:
             "eof": self.eof_info,
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "warnings": self.warnings,
+            "bootstrap": self.bootstrap,
         })
         if self.focal is not None:
             out["focal"] = self.focal.to_json()
@@ -115,7 +125,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
            start: int | None = None, eval_frames: int | None = None, target: str = "state",
            baselines: tuple[str, ...] = ("no_prediction", "integrator"), gain: float = 0.2,
            leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
-           max_maps: int = 200, progress: ProgressArg = None, focal: Any = None) -> ReplayResult:
+           max_maps: int = 200, progress: ProgressArg = None, focal: Any = None,
+           ci_draws: int = 1000, ci_seed: int = 0, ci_level: float = 0.95) -> ReplayResult:
     """Train EOF on the training window of ``tel`` and score it and the baselines after it.
 
     Parameters
@@ -133,12 +144,17 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     focal : FocalConfig, optional
         Also compute the focal-plane and temporal metrics
         (:func:`telemetry_tools.playback.focal.focal_metrics`) of every controller.
+    ci_draws, ci_seed, ci_level
+        Circular block bootstrap of each controller's per-frame RMS: a ``ci_level`` interval
+        on its median (``ControllerResult.median_ci``) from ``ci_draws`` resamples (0: none).
     """
     from telemetry_tools.control import metrics
     from telemetry_tools.control.baselines import Hold, Integrator
     from telemetry_tools.control.baselines import gain_scan as run_gain_scan
+    from telemetry_tools.control.bootstrap import check_draws, check_level
     from telemetry_tools.control.eof import EOF
 
+    check_draws(ci_draws), check_level(ci_level)  # before the work, not after it
     sp = split(len(tel.X), l, n, lag, start, eval_frames)
     notes: list[str] = []
     runs = contiguous_runs(tel.frames)
@@ -292,11 +308,31 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     pol_meta = tel.metadata.get("pol", {})
     if pol_meta.get("latency_frames"):
         params["pol_latency_frames"] = float(pol_meta["latency_frames"])
+    t3 = time.perf_counter()
+    boot = median_intervals(controllers, ci_draws, ci_seed, ci_level)
+    timings["bootstrap"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
     return ReplayResult(params=params, split=sp, target_frames=target_frames,
                         controllers=controllers, eof_info=eof_info, maps=maps,
                         map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
-                        warnings=_dedupe(notes), focal=focal_res, frames=tel.frames)
+                        warnings=_dedupe(notes), focal=focal_res, frames=tel.frames,
+                        bootstrap=boot)
+
+
+def median_intervals(controllers: dict[str, ControllerResult], draws: int = 1000,
+                     seed: int = 0, level: float = 0.95) -> dict[str, Any]:
+    """Set every controller's ``median_ci`` (each with the block length its own series asks
+    for); returns how, for the result's ``bootstrap``."""
+    from telemetry_tools.control import bootstrap as bs
+
+    draws, level = bs.check_draws(draws), bs.check_level(level)
+    if not draws:
+        return {"draws": 0, "note": "no confidence intervals (ci_draws = 0)"}
+    for c in controllers.values():
+        c.median_ci = bs.median_ci(c.rms_nm, level, draws, seed)
+    return {"method": bs.METHOD, "level": level, "draws": draws, "seed": seed,
+            "block_rule": bs.BLOCK_RULE,
+            "block_frames": {k: c.median_ci.block for k, c in controllers.items()}}
 
 
 def _ratio(a: float, b: float) -> float:

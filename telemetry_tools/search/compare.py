@@ -10,41 +10,17 @@ Pure numpy; no files.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+# One bootstrap for the whole package (the replay engine's intervals use it too); re-exported.
+from telemetry_tools.control.bootstrap import (  # noqa: F401
+    block_indices,
+    bootstrap_difference,
+)
 from telemetry_tools.errors import TTError
-
-
-def block_indices(length: int, block: int, draws: int, rng: np.random.Generator) -> np.ndarray:
-    """(draws, length) frame indices of moving-block bootstrap resamples of a series."""
-    if length < 1:
-        raise TTError("a bootstrap needs at least one evaluation frame")
-    block = max(1, min(int(block), length))
-    k = -(-length // block)  # blocks per resample (the last one cut)
-    starts = rng.integers(0, length - block + 1, size=(int(draws), k))
-    idx = (starts[:, :, None] + np.arange(block)[None, None, :]).reshape(int(draws), -1)
-    return idx[:, :length]
-
-
-def bootstrap_difference(a: np.ndarray, b: np.ndarray, stat: Callable[..., Any],
-                         paired: bool, block: int = 500, draws: int = 1000,
-                         seed: int = 0) -> tuple[float, float]:
-    """``stat(a) − stat(b)`` and its bootstrap standard error.
-
-    ``paired``: ``a`` and ``b`` are per-frame series on the same frames (resampled together);
-    otherwise they are resampled independently.
-    """
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
-    rng = np.random.default_rng(seed)
-    ia = block_indices(len(a), block, draws, rng)
-    ib = ia if paired and len(a) == len(b) else block_indices(len(b), block, draws, rng)
-    diff = stat(a[ia], axis=1) - stat(b[ib], axis=1)
-    return float(stat(a) - stat(b)), float(np.std(diff, ddof=1))
 
 
 @dataclass(frozen=True)
@@ -167,4 +143,62 @@ def ranking_disagreements(cells: list[Any], rms_series: dict[Any, np.ndarray],
                         "rms_difference_nm": r, "z_rms": r / rse if rse else float("inf"),
                         "metric_difference": m, "z_metric": m / mse if mse else float("inf"),
                         "paired": paired})
+    return out
+
+
+def cell_intervals(space: Any, cells: list[Any], series: list[np.ndarray], level: float = 0.95,
+                   draws: int = 1000, seed: int = 0) -> dict[str, np.ndarray]:
+    """Confidence intervals on every cell's median and its difference from the best cell.
+
+    Each cell's median gets a circular-block-bootstrap percentile interval with its own block
+    length (:func:`telemetry_tools.control.bootstrap.block_length`) and its own random stream
+    (``default_rng([seed, flat index of the cell in space])``, so a cell gets the same interval
+    in a grid and in a walk). The difference ``median(cell) − median(best)`` is bootstrapped
+    **paired** when the two cells share their evaluation frames (same ``l``: both resampled
+    with the same blocks, so the frames' common fluctuation cancels); cells of another ``l``
+    are scored on other frames, and their difference gets the normal interval ``d ± z σ``
+    with ``σ² = σ_cell² + σ_best²`` from the two cells' own intervals (``σ`` = half-width /
+    ``z``). A cell is *indistinguishable* from the best when its interval contains 0 (the best
+    cell itself is).
+
+    Returns
+    -------
+    dict of (len(cells),) arrays: ``median_lo_nm``, ``median_hi_nm``, ``ci_block``,
+    ``vs_best_lo_nm``, ``vs_best_hi_nm``, ``vs_best_paired``, ``indistinguishable``.
+    """
+    from statistics import NormalDist
+
+    from telemetry_tools.control.bootstrap import median_ci, median_difference
+
+    k = len(cells)
+    xs = [np.asarray(s, dtype=np.float64).ravel() for s in series]
+    flat = [int(np.ravel_multi_index(space.index_of(c), space.shape)) for c in cells]
+    cis = [median_ci(x, level, draws, [seed, f]) for x, f in zip(xs, flat, strict=True)]
+    med = np.array([c.median for c in cis])
+    j = int(np.argmin(med))  # the first in cell order on ties, as GridResult.optimum
+    z = NormalDist().inv_cdf(0.5 + level / 2.0)
+    sig = np.array([(c.high - c.low) / (2.0 * z) for c in cis])
+    out = {"median_lo_nm": np.array([c.low for c in cis]),
+           "median_hi_nm": np.array([c.high for c in cis]),
+           "ci_block": np.array([c.block for c in cis], dtype=np.int64),
+           "vs_best_lo_nm": np.zeros(k), "vs_best_hi_nm": np.zeros(k),
+           "vs_best_paired": np.zeros(k, dtype=bool),
+           "indistinguishable": np.zeros(k, dtype=bool)}
+    out["vs_best_paired"][j] = True
+    out["indistinguishable"][j] = True
+    for i in range(k):
+        if i == j:
+            continue
+        d = med[i] - med[j]
+        paired = int(cells[i].l) == int(cells[j].l) and xs[i].size == xs[j].size
+        if paired:
+            dc = median_difference(xs[i], xs[j], True, level, draws, [seed, flat[i], flat[j]],
+                                   max(cis[i].block, cis[j].block))
+            lo, hi = dc.low, dc.high
+        else:
+            h = z * float(np.hypot(sig[i], sig[j]))
+            lo, hi = d - h, d + h
+        out["vs_best_lo_nm"][i], out["vs_best_hi_nm"][i] = lo, hi
+        out["vs_best_paired"][i] = paired
+        out["indistinguishable"][i] = lo <= 0.0
     return out

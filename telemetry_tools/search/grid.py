@@ -28,6 +28,9 @@ from telemetry_tools.search.space import SearchSpace
 
 COLUMNS = ("l", "n", "alpha", "lag", "start", "eval", "median_nm", "mean_nm", "p90_nm",
            "hold_nm", "seconds")
+# Added when the cells' per-frame series are known (search.compare.cell_intervals).
+CI_COLUMNS = ("median_lo_nm", "median_hi_nm", "ci_block", "vs_best_lo_nm", "vs_best_hi_nm",
+              "vs_best_paired", "indistinguishable")
 
 
 def _number(text: str, integer: bool, flag: str) -> float:
@@ -135,7 +138,11 @@ class GridResult:
     ``frame`` columns: ``l, n, alpha, lag, start, eval, median_nm, mean_nm, p90_nm`` (the cell's
     per-frame residual RMS statistics), ``hold_nm`` (median RMS of no prediction on the same
     evaluation frames, NaN when the scorer has no data), ``seconds`` (the cell's share of the
-    wall time).
+    wall time); with the cells' per-frame series (EOF grids), the confidence interval of each
+    median ``median_lo_nm, median_hi_nm`` (block length ``ci_block`` frames), the interval of
+    the difference from the optimum ``vs_best_lo_nm, vs_best_hi_nm`` (``vs_best_paired``: on
+    the same frames) and ``indistinguishable`` (that interval contains 0); ``params
+    ["bootstrap"]`` says how (:func:`telemetry_tools.search.compare.cell_intervals`).
     """
 
     frame: Any
@@ -185,9 +192,18 @@ class GridResult:
         return self.frame[column].to_numpy(dtype=np.float64).reshape(self.space.shape)
 
 
-def run_grid(scorer: Scorer, space: SearchSpace | None = None) -> GridResult:
-    """Score every cell of ``space`` (default the scorer's) in one batch; see module docs."""
+def run_grid(scorer: Scorer, space: SearchSpace | None = None, ci_draws: int = 1000,
+             ci_seed: int = 0, ci_level: float = 0.95) -> GridResult:
+    """Score every cell of ``space`` (default the scorer's) in one batch; see module docs.
+
+    ``ci_draws`` bootstrap resamples (0: none) give each cell's median a confidence interval
+    and mark the cells indistinguishable from the optimum, when the scorer keeps the series.
+    """
     import pandas as pd
+
+    from telemetry_tools.control.bootstrap import check_draws, check_level
+
+    ci_draws, ci_level = check_draws(ci_draws), check_level(ci_level)
 
     space = scorer.space if space is None else space
     cells = space.cells()
@@ -207,8 +223,37 @@ def run_grid(scorer: Scorer, space: SearchSpace | None = None) -> GridResult:
                      "median_nm": s.median, "mean_nm": s.mean, "p90_nm": s.p90,
                      "hold_nm": hold.get(int(s.cell.l), np.nan), "seconds": s.seconds})
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
+    params["bootstrap"] = _intervals(frame, space, scores, ci_draws, ci_seed, ci_level)
     params.update({"grid_seconds": seconds, **{f"space_{k}": v for k, v in
                                                 space.as_dict().items()}})
     if getattr(scorer, "warnings_", None):
         params["warnings"] = list(scorer.warnings_)
     return GridResult(frame, space, scores, params, seconds)
+
+
+def _intervals(frame: Any, space: SearchSpace, scores: list[CellScore], draws: int, seed: int,
+               level: float) -> dict[str, Any]:
+    """Add the confidence-interval columns to ``frame``; what was done, for ``params``."""
+    from telemetry_tools.control import bootstrap as bs
+
+    if not draws:
+        return {"draws": 0, "note": "no confidence intervals (ci_draws = 0)"}
+    if any(s.rms is None for s in scores):
+        return {"draws": 0, "note": "no confidence intervals: the scorer keeps no per-frame "
+                "series"}
+    from telemetry_tools.search.compare import cell_intervals
+
+    t0 = time.perf_counter()
+    got = cell_intervals(space, [s.cell for s in scores], [s.rms for s in scores], level,
+                         draws, seed)
+    for c in CI_COLUMNS:
+        frame[c] = got[c]
+    return {"method": bs.METHOD, "level": level, "draws": draws, "seed": seed,
+            "block_rule": bs.BLOCK_RULE + " (per cell: column ci_block)",
+            "streams": "default_rng([seed, flat cell index]) per cell",
+            "vs_best": "median(cell) - median(optimum): paired block bootstrap (both resampled "
+                       "with the same blocks) when the cell shares the optimum's evaluation "
+                       "frames (same l); other l: normal interval from the two cells' own "
+                       "intervals (independent frames); indistinguishable when the interval "
+                       "contains 0",
+            "seconds": round(time.perf_counter() - t0, 3)}

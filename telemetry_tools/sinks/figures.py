@@ -60,10 +60,12 @@ def _fmt(v: float) -> str:
 def _draw_heatmap(ax: Any, values: np.ndarray, l_values: Sequence[int],
                   n_values: Sequence[int], optimum: tuple[int, int] | None,
                   annotate: bool = True, colorbar: bool = True, units: str = "nm",
-                  label: str | None = None, log: bool | None = None) -> Any:
+                  label: str | None = None, log: bool | None = None,
+                  marks: np.ndarray | None = None) -> Any:
     """Draw the heat map (rows = l, columns = n) on ``ax``; return the image.
 
-    ``label`` names the values (default: median residual RMS in ``units``).
+    ``label`` names the values (default: median residual RMS in ``units``); ``marks`` (bool,
+    the shape of ``values``) outlines cells dashed (those indistinguishable from the optimum).
     """
     label = label or f"median residual RMS ({units})"
     from matplotlib.colors import LogNorm, Normalize
@@ -93,6 +95,11 @@ def _draw_heatmap(ax: Any, values: np.ndarray, l_values: Sequence[int],
                 lum = 0.299 * rgba[0] + 0.587 * rgba[1] + 0.114 * rgba[2]
                 ax.text(j, i, text(v[i, j]), ha="center", va="center", fontsize=fs,
                         color="black" if lum > 0.5 else "white")
+    if marks is not None:
+        for i, j in zip(*np.nonzero(np.asarray(marks, dtype=bool)), strict=True):
+            if optimum is None or (i, j) != tuple(optimum):
+                ax.add_patch(Rectangle((j - 0.42, i - 0.42), 0.84, 0.84, fill=False,
+                                       edgecolor="red", linewidth=1.3, linestyle="--"))
     if optimum is not None:
         i, j = optimum
         ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="red",
@@ -107,12 +114,14 @@ def heatmap_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[
                 path: str | Path, force: bool = False, title: str | None = None,
                 optimum: tuple[int, int] | None = None, size: tuple[float, float] = (8.0, 6.0),
                 dpi: int = DPI, units: str = "nm", label: str | None = None,
-                log: bool | None = None) -> Path:
+                log: bool | None = None, marks: np.ndarray | None = None,
+                marks_label: str | None = None) -> Path:
     """Heat map of ``values`` (``len(l_values)`` × ``len(n_values)``, in ``units``) to a PNG.
 
     ``optimum`` is the ``(i_l, i_n)`` to box; default the lowest finite value. ``label`` names
     the values and their unit (colour bar); ``log`` forces a log colour scale (default: when the
-    values span more than a factor 20).
+    values span more than a factor 20). ``marks``: cells outlined dashed, explained by
+    ``marks_label`` under the title.
     """
     plt = _pyplot()
     v = np.asarray(values, dtype=np.float64)
@@ -120,11 +129,14 @@ def heatmap_png(values: np.ndarray, l_values: Sequence[int], n_values: Sequence[
         optimum = tuple(int(x) for x in np.unravel_index(np.nanargmin(v), v.shape))
     fig, ax = plt.subplots(figsize=size, layout="constrained")
     label = label or f"median residual RMS ({units})"
-    _draw_heatmap(ax, v, l_values, n_values, optimum, units=units, label=label, log=log)
+    _draw_heatmap(ax, v, l_values, n_values, optimum, units=units, label=label, log=log,
+                  marks=marks)
     if optimum is not None:
         i, j = optimum
         value = f"{_fmt(v[i, j])} {units}" if "RMS" in label else f"{v[i, j]:.4g}"
         best = f"best: l = {int(l_values[i]):,}, n = {n_values[j]}, {value}"
+        if marks_label:
+            best += f"\n{marks_label}"
         ax.set_title(f"{title}\n{best}" if title else best, fontsize=11)
     elif title:
         ax.set_title(title)
@@ -145,7 +157,22 @@ def grid_heatmap_png(result: Any, path: str | Path, force: bool = False,
         title = f"EOF median residual RMS ({units})"
         if len(space.alpha) > 1 or alpha is not None:
             title += f", alpha = {space.alpha[k]:g}"
+    marks, text = grid_marks(result, k)
+    kw.setdefault("marks", marks)
+    kw.setdefault("marks_label", text)
     return heatmap_png(v, space.l, space.n, path, force, title, **kw)
+
+
+def grid_marks(result: Any, k: int) -> tuple[np.ndarray | None, str | None]:
+    """The cells of alpha ``k`` indistinguishable from the grid's optimum, and what the
+    dashed outline means (None when the grid has no confidence intervals)."""
+    if "indistinguishable" not in result.frame:
+        return None, None
+    b = result.params.get("bootstrap") or {}
+    marks = result.array("indistinguishable")[:, :, k] > 0.5
+    lvl = f"{100 * b.get('level', 0.95):g} %"
+    return marks, (f"dashed: indistinguishable from the grid's best ({lvl} block bootstrap "
+                   "of the difference in medians: paired at the same l, independent intervals across l)")
 
 
 def draw_grid_heatmap(result: Any, ax: Any = None, alpha: float | None = None) -> Any:
@@ -162,12 +189,13 @@ def draw_grid_heatmap(result: Any, ax: Any = None, alpha: float | None = None) -
         _fig, ax = plt.subplots(figsize=(8.0, 6.0), layout="constrained")
     optimum = (tuple(int(x) for x in np.unravel_index(np.nanargmin(v), v.shape))
                if np.isfinite(v).any() else None)
-    _draw_heatmap(ax, v, space.l, space.n, optimum, units=units)
+    marks, text = grid_marks(result, k)
+    _draw_heatmap(ax, v, space.l, space.n, optimum, units=units, marks=marks)
     if optimum is not None:
         i, j = optimum
         ax.set_title(f"EOF median residual RMS ({units}), alpha = {space.alpha[k]:g}\n"
                      f"best: l = {int(space.l[i]):,}, n = {space.n[j]}, "
-                     f"{_fmt(v[i, j])} {units}", fontsize=11)
+                     f"{_fmt(v[i, j])} {units}" + (f"\n{text}" if text else ""), fontsize=11)
     return ax
 
 

@@ -61,19 +61,30 @@ def format_table(res: ReplayResult) -> str:
     names = list(res.controllers)
     base = [b for b in ("no_prediction", "integrator") if b in res.controllers]
     u = p["units"]
-    head = f"{'controller':<30}{'median ' + u:>11}{'mean ' + u:>10}{'p90 ' + u:>10}"
+    cis = all(c.median_ci is not None for c in res.controllers.values())
+    lvl = f"{100 * res.bootstrap.get('level', 0.95):g} % CI"
+    head = f"{'controller':<30}{'median ' + u:>11}" + (f"{lvl:>18}" if cis else "")
+    head += f"{'mean ' + u:>10}{'p90 ' + u:>10}"
     head += "".join(f"{'gain vs ' + ('hold' if b == 'no_prediction' else 'integ.'):>16}"
                     for b in base)
     lines += ["", head, "-" * len(head)]
     for name in names:
         c = res.controllers[name]
         s = c.summary
-        row = (f"{c.label:<30}{s['median_rms_nm']:>11.2f}{s['mean_rms_nm']:>10.2f}"
-               f"{s['p90_rms_nm']:>10.2f}")
+        row = f"{c.label:<30}{s['median_rms_nm']:>11.2f}"
+        if cis:
+            row += f"{f'{c.median_ci.low:.2f} – {c.median_ci.high:.2f}':>18}"
+        row += f"{s['mean_rms_nm']:>10.2f}{s['p90_rms_nm']:>10.2f}"
         for b in base:
             row += (f"{'—':>16}" if b == name else
                     f"{_ratio(res.controllers[b].summary['median_rms_nm'], s['median_rms_nm']):>15.2f}×")
         lines.append(row)
+    if cis:
+        b = res.bootstrap
+        blocks = ", ".join(f"{k} {v}" for k, v in b["block_frames"].items())
+        lines.append(f"CI: circular block bootstrap of each controller's per-frame RMS over "
+                     f"the evaluation frames ({b['draws']} resamples, seed {b['seed']}; block "
+                     f"length by the Politis–White rule on each series: {blocks} frames)")
     lines.append(f"\n(train {res.timings['train']:.2f} s, total {res.timings['total']:.2f} s)")
     for w in res.warnings:
         lines.append(f"warning: {w}")
