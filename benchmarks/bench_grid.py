@@ -32,6 +32,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -120,6 +121,35 @@ def grid_counts(m: int, ls: tuple[int, ...], ns: tuple[int, ...], lag: int,
             **score_counts(m, ns, E, len(ls))}
 
 
+def ci_overhead(res: Any, space: Any, t_grid: float, draws: int = 1000) -> None:
+    """Time the grid's confidence intervals (what ``tt grid`` adds by default) against the
+    naive bootstrap: sort every resample of every cell (the same resamples' count)."""
+    from telemetry_tools.control.bootstrap import block_length, resampled_medians
+    from telemetry_tools.search.compare import cell_intervals
+
+    cells = [s.cell for s in res.scores]
+    series = [s.rms for s in res.scores]
+    t0 = time.perf_counter()
+    got = cell_intervals(space, cells, series, draws=draws, seed=0)
+    t_ci = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for k, x in enumerate(series):
+        resampled_medians(x, block_length(x), draws, np.random.default_rng([0, k]))
+    t_naive = time.perf_counter() - t0
+    E = len(series[0])
+    print(f"\nconfidence intervals ({draws} circular-block resamples per cell, {E} frames, "
+          f"blocks {int(got['ci_block'].min())}…{int(got['ci_block'].max())} frames):")
+    print(f"{'what':<58}{'time s':>10}{'vs grid':>10}")
+    print("-" * 78)
+    print(f"{f'grid without intervals ({space.size} cells)':<58}{t_grid:>10.1f}{1:>9.2f}×")
+    print(f"{'intervals + indistinguishable marks (tt: counting)':<58}{t_ci:>10.2f}"
+          f"{t_ci / t_grid:>9.1%} ")
+    print(f"{'naive: sort every resample of every cell (no marks)':<58}{t_naive:>10.2f}"
+          f"{t_naive / t_grid:>9.1%} ")
+    print(f"{'speed-up of the intervals over naive':<58}{t_naive / t_ci:>9.1f}×")
+    print(f"cells indistinguishable from the optimum: {int(got['indistinguishable'].sum()) - 1}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--log", default=None, help="log to use (default: ingest the default scenario)")
@@ -161,13 +191,13 @@ def main() -> None:
           f"{time.perf_counter() - t0:.1f} s; lag {lag}, alpha {alpha:.1f} nm²")
 
     space = SearchSpace(L_VALUES, N_VALUES, (alpha,))
-    sc = EOFScorer(X, space, lag=lag, keep_series=False)
+    sc = EOFScorer(X, space, lag=lag, keep_series=True)  # the series: for the CI table
     start, E = sc.split.start, sc.split.eval
     print(f"grid {len(L_VALUES)} l × {len(N_VALUES)} n = {space.size} cells; start {start}, "
           f"{E} evaluation frames per cell\n")
 
     t0 = time.perf_counter()
-    res = run_grid(sc)
+    res = run_grid(sc, ci_draws=0)  # the confidence intervals are timed on their own below
     t_grid = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -244,6 +274,7 @@ def main() -> None:
           f"(load average now {os.getloadavg()[0]:.1f})")
     o = res.optimum
     print(f"\noptimum: l = {o['l']}, n = {o['n']}: median {o['median_nm']:.3f} nm")
+    ci_overhead(res, space, t_grid)
     if args.save:
         from telemetry_tools.sinks.tables import write_csv
 

@@ -58,6 +58,23 @@ def naive(X: np.ndarray, l: int, n: int, lag: int, alpha: float) -> tuple[float,
     return time.perf_counter() - t, med
 
 
+def naive_ci(X: np.ndarray, l: int, n: int, lag: int, res: dict) -> float:  # noqa: E741
+    """Seconds of the naive bootstrap of the hold's and the EOF's medians: sort every one of
+    the same number of resamples with the same blocks (the EOF series stands in for the
+    integrator's: the same length and block)."""
+    from telemetry_tools.control.bootstrap import resampled_medians
+    from telemetry_tools.control.metrics import rms
+
+    a, b = res["eval_frames"][0] - lag, res["eval_frames"][1] - lag
+    hold = rms(np.asarray(X[a + lag:b + lag], np.float64) - X[a:b])
+    draws, blocks = res["bootstrap"]["draws"], res["bootstrap"]["block_frames"]
+    t = time.perf_counter()
+    rng = np.random.default_rng(0)
+    for name in blocks:
+        resampled_medians(hold, blocks[name], draws, rng)
+    return time.perf_counter() - t
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="default scenario only")
@@ -89,10 +106,13 @@ def main() -> None:
                    "ingest_s": t_ing, "replay_s": t_rep, "replay_peak_GB": rss_rep,
                    "eof_nm": med["eof"], "hold_nm": med["no_prediction"],
                    "integ_nm": med["integrator"]}
+            row["ci_s"] = res["timings_s"]["bootstrap"]
+            row["ci_blocks"] = res["bootstrap"]["block_frames"]
             if not args.no_naive:
                 tel = load(LogReader(log))
                 t_naive, med_naive = naive(tel.X, l, n, 2, RAD2_500NM_IN_NM2)
                 row.update(naive_s=t_naive, naive_eof_nm=med_naive)
+                row.update(ci_naive_s=naive_ci(tel.X, l, n, 2, res))
             rows.append(row)
             print(f"done: {label}", file=sys.stderr)
 
@@ -113,6 +133,16 @@ def main() -> None:
         if "naive_eof_nm" in r:
             print(f"check ({r['case']}): naive EOF median {r['naive_eof_nm']:.3f} nm vs tt "
                   f"{r['eof_nm']:.3f} nm")
+    print("\nConfidence intervals of the medians (in the replay above; tt replay --ci-draws 0 "
+          "skips them)\n")
+    head = f"{'case':<42}{'CIs s':>8}{'of replay':>10}{'naive CIs s':>12}{'naive/tt':>9}  blocks"
+    print(head)
+    print("-" * (len(head) + 30))
+    for r in rows:
+        nv = (f"{r['ci_naive_s']:>12.2f}{r['ci_naive_s'] / max(r['ci_s'], 1e-9):>8.1f}×"
+              if "ci_naive_s" in r else f"{'—':>12}{'—':>9}")
+        print(f"{r['case']:<42}{r['ci_s']:>8.2f}{r['ci_s'] / r['replay_s']:>10.1%}" + nv
+              + f"  {r['ci_blocks']}")
     print(f"(self peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f} GB)")
 
 

@@ -174,12 +174,18 @@ class GridResult:
 
     @property
     def optimum(self) -> dict[str, Any]:
-        """The row with the lowest median RMS (the first in grid order if several tie)."""
+        """The row with the lowest median RMS (the first in grid order if several tie), with
+        its confidence interval and the count of other cells indistinguishable from it when
+        the grid has them."""
         k = int(np.argmin(self.frame["median_nm"].to_numpy()))
         row = self.frame.iloc[k]
-        return {"l": int(row["l"]), "n": int(row["n"]), "alpha": float(row["alpha"]),
-                "median_nm": float(row["median_nm"]), "mean_nm": float(row["mean_nm"]),
-                "p90_nm": float(row["p90_nm"])}
+        out = {"l": int(row["l"]), "n": int(row["n"]), "alpha": float(row["alpha"]),
+               "median_nm": float(row["median_nm"]), "mean_nm": float(row["mean_nm"]),
+               "p90_nm": float(row["p90_nm"])}
+        if "median_lo_nm" in self.frame:  # its confidence interval (params["bootstrap"])
+            out["median_ci_nm"] = [float(row["median_lo_nm"]), float(row["median_hi_nm"])]
+            out["indistinguishable_cells"] = int(self.frame["indistinguishable"].sum()) - 1
+        return out
 
     def median_table(self, alpha: float | None = None) -> Any:
         """``l`` rows × ``n`` columns of median RMS (nm) for one alpha (default the optimum's)."""
