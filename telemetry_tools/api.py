@@ -142,6 +142,9 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
         alpha = alpha if relative else value
     if map_every < 1:
         raise TTError(f"map_every must be at least 1 (got {map_every})", params=("map_every",))
+    from telemetry_tools.control.bootstrap import check_draws
+
+    check_draws(ci_draws)
     if metric not in ("rms", "strehl", "contrast"):
         raise TTError(f"metric must be rms, strehl or contrast (got {metric!r})",
                       params=("metric",))

@@ -67,7 +67,7 @@ def test_block_length_follows_the_politis_white_rule():
 def test_order_statistic_quantiles_equal_sorting_every_resample():
     x = ar1_rms(1001, 4)
     probs = [0.025, 0.5, 0.975]
-    got = order_stat_quantiles(x, 37, 300, np.random.default_rng(1), probs, 500)
+    got = order_stat_quantiles(x, 37, 300, np.random.default_rng(1), probs, [500])[0]
     idx = block_indices(x.size, 37, 300, np.random.default_rng(1), circular=True)
     want = np.quantile(np.median(x[idx], axis=1), probs, method="inverted_cdf")
     np.testing.assert_array_equal(got, want)
@@ -166,12 +166,63 @@ def test_grid_reports_intervals_and_marks_cells(tmp_path):
         assert c in df
     assert (df["median_lo_nm"] <= df["median_nm"]).all()
     assert (df["median_nm"] <= df["median_hi_nm"]).all()
-    assert df["indistinguishable"].sum() >= 1
+    assert df["indistinguishable"].sum() >= 2  # the optimum and others within the noise
     back, params = read_table(tmp_path / "g.csv")
     assert params["bootstrap"]["seed"] == 0 and params["bootstrap"]["draws"] == 1000
     np.testing.assert_allclose(back["median_hi_nm"], df["median_hi_nm"])
     assert json.loads(json.dumps(res.to_dict()))["cells"][0]["ci_block"] >= 1
     assert (tmp_path / "g.png").stat().st_size > 0
+    # the heat map outlines (dashed) every indistinguishable cell but the boxed optimum
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    ax = res.plot()
+    dashed = [p for p in ax.patches if p.get_linestyle() in ("--", "dashed")]
+    assert len(dashed) == int(df["indistinguishable"].sum()) - 1
+    assert "indistinguishable" in ax.get_title()
     off = api.grid(tel, l="2000,6000", n="1,2,3", ci_draws=0)
     assert "median_lo_nm" not in off.to_pandas()
     assert off.params["bootstrap"]["draws"] == 0
+
+
+def frozen_line(frames: int = 6000, seed: int = 0) -> np.ndarray:
+    """Frozen flow of a smooth random field over 24 points (EOF predicts it well)."""
+    rng = np.random.default_rng(seed)
+    f = np.convolve(rng.standard_normal(frames + 64), np.hanning(15), "same")
+    return np.stack([f[t: t + 24] for t in range(frames)])[:, ::-1].astype(np.float32) * 100
+
+
+def test_replay_reports_an_interval_on_every_controller_median(tmp_path):
+    from telemetry_tools import api
+    from telemetry_tools.playback.telemetry import Telemetry
+    from telemetry_tools.sinks.text import format_table
+
+    tel = Telemetry.from_array(frozen_line(), units="nm", rate=1000.0)
+    res = api.replay(tel, l=4000, n=2, focal=False)
+    out = json.loads(json.dumps(res.to_dict()))
+    assert out["bootstrap"]["seed"] == 0 and out["bootstrap"]["draws"] == 1000
+    for name, c in res.controllers.items():
+        ci = c.median_ci
+        assert ci.low <= c.summary["median_rms_nm"] <= ci.high
+        assert out["controllers"][name]["median_ci_nm"] == [ci.low, ci.high]
+        assert out["controllers"][name]["ci_block_frames"] == ci.block
+        # the interval of the integrator covers its own (settled) frames
+        assert ci == median_ci(c.rms_nm, seed=0)
+    assert "95 % CI" in format_table(res) and "seed 0" in format_table(res)
+    off = api.replay(tel, l=4000, n=2, focal=False, ci_draws=0)
+    assert all(c.median_ci is None for c in off.controllers.values())
+    assert "median_ci_nm" not in off.to_dict()["controllers"]["eof"]
+    assert "95 % CI" not in format_table(off)
+
+
+def test_cli_refuses_too_few_draws_in_one_line_before_reading(tmp_path):
+    import subprocess
+    import sys
+
+    x = tmp_path / "x.npy"
+    np.save(x, frozen_line(3000))
+    p = subprocess.run([sys.executable, "-m", "telemetry_tools", "replay", str(x), "--l", "2000",
+                        "--n", "2", "--ci-draws", "10", "--rrd", "", "--quiet"],
+                       capture_output=True, text=True)
+    assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
+    assert p.stderr.startswith("tt replay: error: --ci-draws") and "at least 100" in p.stderr

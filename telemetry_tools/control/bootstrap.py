@@ -163,48 +163,54 @@ def _quantiles(values: np.ndarray, level: float) -> tuple[float, float]:
 
 def order_stat_quantiles(series: np.ndarray, block: int, draws: int,
                          rng: np.random.Generator, probs: Sequence[float],
-                         j: int) -> np.ndarray:
-    """Quantiles ``probs`` of the ``j``-th smallest value (0-based) of circular block-bootstrap
-    resamples of ``series``, exactly as ``np.quantile(values, probs, method="inverted_cdf")``
-    of the resamples' order statistics, without sorting any resample.
+                         js: Sequence[int]) -> np.ndarray:
+    """Quantiles ``probs`` of the ``j``-th smallest value (0-based, each ``j`` of ``js``) of
+    circular block-bootstrap resamples of ``series``: ``(len(js), len(probs))``, exactly
+    ``np.quantile(values, probs, method="inverted_cdf")`` of the resamples' order statistics,
+    without sorting any resample.
 
     The ``j``-th smallest of a resample is below the ``q``-th smallest of the series exactly
-    when the resample holds at least ``j + 1`` frames of rank ``< q``; a block's count is a
-    difference of one prefix sum over the series wrapped once. So each candidate ``q`` costs
-    ``O(E + draws · blocks)``, and a bisection over ``q`` finds each quantile: about
-    ``log2 E`` such steps instead of sorting ``draws`` resamples of ``E`` frames.
+    when the resample holds at least ``j + 1`` frames of rank ``< q``, and a block's count is a
+    difference of one prefix sum over the series wrapped once: with ``A`` the sparse
+    ``(draws, 2E + 1)`` matrix of +1 at each block's end and −1 at its start, the counts of
+    every resample are ``A @ prefix``. A bisection over ``q`` finds each quantile, all of them
+    side by side: about ``log2 E`` products instead of sorting ``draws`` resamples of ``E``.
     """
+    from scipy import sparse
+
     x = np.asarray(series, dtype=np.float64).ravel()
     E = x.size
     block = max(1, min(int(block), E))
     k = -(-E // block)
-    starts = rng.integers(0, E, size=(int(draws), k))
+    d = int(draws)
+    starts = rng.integers(0, E, size=(d, k))
     lengths = np.full(k, block, dtype=np.int64)
     lengths[-1] = E - (k - 1) * block
     ends = starts + lengths  # < 2E: positions in the series wrapped once
+    # Built from its CSR arrays directly: row r holds its 2k entries in draw order (unsorted,
+    # repeated columns add up in the product), so nothing is sorted.
+    cols = np.stack([ends, starts], axis=2).ravel().astype(np.int32)
+    vals = np.tile(np.array([1.0, -1.0]), d * k)
+    A = sparse.csr_matrix((vals, cols, np.arange(0, 2 * k * d + 1, 2 * k, dtype=np.int64)),
+                          shape=(d, 2 * E + 1))
     order = np.argsort(x, kind="stable")
     rank = np.empty(E, dtype=np.int64)
     rank[order] = np.arange(E)
     rank2 = np.concatenate([rank, rank])
-    prefix = np.zeros(2 * E + 1, dtype=np.int32)
-
-    def share_at_or_below(q: int) -> float:
-        """Fraction of resamples whose j-th smallest has rank <= q - 1."""
-        np.cumsum(rank2 < q, out=prefix[1:])
-        counts = (prefix[ends] - prefix[starts]).sum(axis=1)
-        return float(np.mean(counts >= j + 1))
-
-    out = np.empty(len(probs))
-    for i, p in enumerate(probs):
-        lo, hi = 1, E  # the smallest q with share >= p lies in [lo, hi]
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if share_at_or_below(mid) >= p:
-                hi = mid
-            else:
-                lo = mid + 1
-        out[i] = x[order[lo - 1]]
-    return out
+    need = np.array([j + 1 for j in js for _ in probs], dtype=np.float64)
+    target = np.array([p for _ in js for p in probs], dtype=np.float64)
+    lo = np.ones(need.size, dtype=np.int64)  # the smallest q with share >= p is in [lo, hi]
+    hi = np.full(need.size, E, dtype=np.int64)
+    prefix = np.zeros((2 * E + 1, need.size), dtype=np.float64)
+    while np.any(lo < hi):
+        mid = (lo + hi) // 2
+        np.cumsum(rank2[:, None] < mid[None, :], axis=0, out=prefix[1:])
+        share = np.mean(A @ prefix >= need[None, :], axis=0)
+        ok = share >= target
+        open_ = lo < hi
+        hi = np.where(open_ & ok, mid, hi)
+        lo = np.where(open_ & ~ok, mid + 1, lo)
+    return x[order[lo - 1]].reshape(len(js), len(probs))
 
 
 def check_level(level: float) -> float:
@@ -218,8 +224,8 @@ def check_draws(draws: int) -> int:
     """A number of bootstrap resamples: 0 (no intervals) or at least 100."""
     d = int(draws)
     if d != 0 and d < 100:
-        raise TTError(f"bootstrap draws must be 0 (no confidence intervals) or at least 100 "
-                      f"for a 95 % interval, got {draws}")
+        raise TTError(f"ci_draws (bootstrap resamples) must be 0 for no confidence intervals "
+                      f"or at least 100 for a 95 % interval, got {draws}", params=("ci_draws",))
     return d
 
 
@@ -265,8 +271,10 @@ def median_ci(series: np.ndarray, level: float = LEVEL, draws: int = DRAWS,
     level = check_level(level)
     b = block_length(x) if block is None else max(1, int(block))
     k = -(-x.size // b)
-    if medians is None and 8 * math.log2(x.size + 1) * (x.size + draws * k) > 3 * draws * x.size:
-        # Short blocks (many per resample): sorting each resample is the cheaper way.
+    if medians is None and k > x.size / 8:
+        # Blocks under 8 frames (many per resample): sorting each resample is the cheaper way
+        # (measured, best of 3, E = 9 994, 1 000 resamples: 5-frame blocks sort 0.19 s, count
+        # 0.26 s; 14 frames 0.16 / 0.09 s; 80 frames 0.21 / 0.04 s).
         medians = resampled_medians(x, b, draws, np.random.default_rng(seed))
     if medians is not None:
         lo, hi = _quantiles(medians, level)
@@ -275,9 +283,9 @@ def median_ci(series: np.ndarray, level: float = LEVEL, draws: int = DRAWS,
         # for an even count, as np.median averages them: the two differ by one gap between
         # neighbouring values of the series, far inside the interval).
         probs = [(1.0 - level) / 2.0, (1.0 + level) / 2.0]
-        qs = [order_stat_quantiles(x, b, draws, np.random.default_rng(seed), probs, j)
-              for j in sorted({(x.size - 1) // 2, x.size // 2})]
-        lo, hi = (float(v) for v in np.mean(qs, axis=0))
+        qs = order_stat_quantiles(x, b, draws, np.random.default_rng(seed), probs,
+                                  sorted({(x.size - 1) // 2, x.size // 2}))
+        lo, hi = (float(v) for v in qs.mean(axis=0))
     med = float(np.median(x))
     # A percentile bound can sit a float32 rounding away from the median of a series whose
     # resamples all agree; the interval always contains its median.

@@ -171,8 +171,8 @@ def grid_marks(result: Any, k: int) -> tuple[np.ndarray | None, str | None]:
     b = result.params.get("bootstrap") or {}
     marks = result.array("indistinguishable")[:, :, k] > 0.5
     lvl = f"{100 * b.get('level', 0.95):g} %"
-    return marks, (f"dashed: indistinguishable from the grid's best ({lvl} block bootstrap "
-                   "of the difference in medians: paired at the same l, independent intervals across l)")
+    return marks, (f"dashed: indistinguishable from the best ({lvl} bootstrap of the "
+                   "difference, paired at the same l)")
 
 
 def draw_grid_heatmap(result: Any, ax: Any = None, alpha: float | None = None) -> Any:
