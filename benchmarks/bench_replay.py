@@ -108,11 +108,11 @@ def main() -> None:
                    "integ_nm": med["integrator"]}
             row["ci_s"] = res["timings_s"]["bootstrap"]
             row["ci_blocks"] = res["bootstrap"]["block_frames"]
+            tel = load(LogReader(log))
+            row.update(ci_naive_s=naive_ci(tel.X, l, n, 2, res))
             if not args.no_naive:
-                tel = load(LogReader(log))
                 t_naive, med_naive = naive(tel.X, l, n, 2, RAD2_500NM_IN_NM2)
                 row.update(naive_s=t_naive, naive_eof_nm=med_naive)
-                row.update(ci_naive_s=naive_ci(tel.X, l, n, 2, res))
             rows.append(row)
             print(f"done: {label}", file=sys.stderr)
 
