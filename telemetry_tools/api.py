@@ -450,7 +450,8 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
     # Only an absent axis takes the default: an empty l "" is an error, as in grid().
     sc = scorer(source, l=DEFAULT_L if l is None else l, n=DEFAULT_N if n is None else n,
                 alpha=alpha, lag=lag, eval_frames=eval_frames, start=start, channel=channel,
-                space=space, keep_series=False, metric=metric, focal=focal, progress=progress)
+                space=space, keep_series=metric == "rms", metric=metric, focal=focal,
+                progress=progress)  # the series: the best cell's confidence interval
     return metric_scorer(sc, metric), False, None
 
 
@@ -462,7 +463,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
            wavelength_nm: float = 1650.0, pad: float = 4.0,
            dark_zone: str | tuple[float, float] | None = None, out: PathLike | None = None,
            png: PathLike | None = None, rrd: PathLike | None = None, force: bool = False,
-           progress: Any = None) -> AnnealResult:
+           progress: Any = None, ci_draws: int = 1000, ci_seed: int = 0) -> AnnealResult:
     """Simulated annealing over the grid (the paper's Appendix A).
 
     Parameters
@@ -482,8 +483,13 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
         log10(1 - Strehl) / log10(contrast), each cell scored as ``grid(metric=...)`` does
         (``wavelength_nm``, ``pad``, ``dark_zone`` as there).
     out : prefix of the walk / convergence tables, PNGs and recording (None: nothing).
+    ci_draws, ci_seed : the best cell's 95 % confidence interval (median RMS walks on a log;
+        the same resamples as that cell's in ``grid``), 0 for none.
     """
+    from telemetry_tools.control.bootstrap import check_draws
     from telemetry_tools.search.anneal import AnnealResult, anneal_runs, check_anneal_params
+
+    check_draws(ci_draws)
     from telemetry_tools.search.objectives import objective, objective_defaults
     from telemetry_tools.search.scorers import CachingScorer
     from telemetry_tools.sinks import outputs as sink
@@ -516,6 +522,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
               "space": sspace.as_dict(), "grid_table": grid_table}
     conv = multi.convergence(tol=tol) if runs > 1 else None
     res = AnnealResult(multi, cache, params, tol, conv, known=known)
+    res.set_best_interval(ci_draws, ci_seed)
     if outs:
         sink.write_anneal_outputs(res, outs, force)
     return res

@@ -226,3 +226,19 @@ def test_cli_refuses_too_few_draws_in_one_line_before_reading(tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
     assert p.stderr.startswith("tt replay: error: --ci-draws") and "at least 100" in p.stderr
+
+
+def test_anneal_best_cell_has_the_interval_the_grid_gives_it():
+    from telemetry_tools import api
+    from telemetry_tools.playback.telemetry import Telemetry
+
+    tel = Telemetry.from_array(frozen_line(), units="nm", rate=1000.0)
+    g = api.grid(tel, l="2000,4000", n="1,2,3").to_pandas()
+    res = api.anneal(tel, l="2000,4000", n="1,2,3", steps=15, seed=1)
+    b = res.best
+    row = g[(g["l"] == b["l"]) & (g["n"] == b["n"])].iloc[0]
+    assert b["median_ci_nm"] == pytest.approx([row["median_lo_nm"], row["median_hi_nm"]],
+                                              rel=1e-9)
+    assert res.params["bootstrap"]["seed"] == 0
+    assert "median_ci_nm" not in api.anneal(tel, l="2000,4000", n="1,2,3", steps=15, seed=1,
+                                            ci_draws=0).best

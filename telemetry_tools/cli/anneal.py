@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
+from telemetry_tools.cli import HelpFormatter, add_ci_options, add_common, progress_bar
 from telemetry_tools.cli.grid import add_search_data_options
 
 
@@ -40,6 +40,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tol", type=float, default=None,
                    help="tolerance of the convergence statistics (default 0.1 nm; 0.01 decade "
                    "for --metric strehl / contrast)")
+    add_ci_options(p)
     add_walk_outputs(p, "anneal")
     p.set_defaults(run=run)
 
@@ -70,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
                  runs=args.runs, start_cell=args.start_cell, tol=args.tol, lag=args.lag,
                  eval_frames=args.eval, start=args.start, channel=args.channel,
                  space=args.space, **_focal(args), out=args.output, png=args.png, rrd=args.rrd,
-                 force=args.force, progress=progress_bar(args))
+                 force=args.force, progress=progress_bar(args), ci_draws=args.ci_draws,
+                 ci_seed=args.ci_seed)
     if args.json:
         json.dump(res.to_dict(), sys.stdout, indent=1)
         sys.stdout.write("\n")
@@ -118,8 +120,8 @@ def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv:
              f"{args.step_size}, over {space.size} cells ({len(space.l)} l × {len(space.n)} n"
              f" × {len(space.alpha)} alpha)",
              f"run seed {first.seed}: best l = {b['l']}, n = {b['n']}, alpha = {b['alpha']:g}: "
-             f"{_what(column)} {b[column]:.4g} {units}{_also(b)}, {first.builds} distinct filter "
-             "builds"]
+             f"{_what(column)} {b[column]:.4g} {units}{_also(b)}{_ci(b, units)}, "
+             f"{first.builds} distinct filter builds"]
     o = summary["optimum"]
     what = "grid optimum" if o["known"] else "best cell any run sampled"
     lines.append(f"{what}: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: "
@@ -142,6 +144,12 @@ def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv:
 
 def _what(column: str) -> str:
     return "median" if column == "median_nm" else column
+
+
+def _ci(scored: dict[str, Any], units: str) -> str:
+    """The 95 % confidence interval of a median, when there is one."""
+    ci = scored.get("median_ci_nm")
+    return f" (95 % CI {ci[0]:.4g} – {ci[1]:.4g} {units})" if ci else ""
 
 
 def _also(scored: dict[str, Any]) -> str:

@@ -407,10 +407,33 @@ class AnnealResult:
     known: bool = False
     """Whether the whole grid is known (annealing on a table)."""
     outputs: dict[str, Any] = field(default_factory=dict)
+    best_ci: Any = None
+    """:class:`~telemetry_tools.control.bootstrap.MedianCI` of the first run's best cell, when
+    its per-frame series is known (median RMS walks on a log)."""
 
     @property
     def runs(self) -> list[Any]:
         return self.multi.runs
+
+    def set_best_interval(self, draws: int = 1000, seed: int = 0) -> None:
+        """The best cell's confidence interval from its per-frame series (the stream of that
+        cell in a grid, so both report the same interval); recorded in ``params``."""
+        if not draws or self.objective.metric != "rms":
+            return
+        from telemetry_tools.control import bootstrap as bs
+
+        cell = self.multi.runs[0].best
+        key = self.cache._key(cell) if hasattr(self.cache, "_key") else cell
+        got = getattr(self.cache, "cache", {}).get(key)
+        if got is None or got.rms is None:
+            return
+        space = self.multi.runs[0].space
+        flat = int(np.ravel_multi_index(space.index_of(cell), space.shape))
+        self.best_ci = bs.median_ci(got.rms, draws=draws, seed=[seed, flat])
+        self.params["bootstrap"] = {"method": bs.METHOD, "level": self.best_ci.level,
+                                    "draws": draws, "seed": seed, "block_rule": bs.BLOCK_RULE,
+                                    "block_frames": self.best_ci.block,
+                                    "streams": "default_rng([seed, flat cell index])"}
 
     @property
     def objective(self) -> Objective:
@@ -426,7 +449,10 @@ class AnnealResult:
     def best(self) -> dict[str, Any]:
         """The best cell of the first run and its score."""
         first = self.multi.runs[0]
-        return first.best.as_dict() | self.scored(first.best_score)
+        out = first.best.as_dict() | self.scored(first.best_score)
+        if self.best_ci is not None:
+            out["median_ci_nm"] = [self.best_ci.low, self.best_ci.high]
+        return out
 
     def walk(self) -> Any:
         """The first run's walk as a DataFrame."""
