@@ -162,8 +162,9 @@ def test_grid_reports_intervals_and_marks_cells(tmp_path):
     tel = Telemetry.from_array(X, units="nm", rate=1000.0)
     res = api.grid(tel, l="2000,6000", n="1,2,3", out=tmp_path / "g", rrd="")
     df = res.to_pandas()
-    for c in ("median_lo_nm", "median_hi_nm", "ci_block", "indistinguishable"):
+    for c in ("median_lo_nm", "median_hi_nm", "ci_block", "indistinguishable", "hold_lo_nm"):
         assert c in df
+    assert (df["hold_lo_nm"] <= df["hold_nm"]).all() and (df["hold_nm"] <= df["hold_hi_nm"]).all()
     assert (df["median_lo_nm"] <= df["median_nm"]).all()
     assert (df["median_nm"] <= df["median_hi_nm"]).all()
     assert df["indistinguishable"].sum() >= 2  # the optimum and others within the noise

@@ -141,8 +141,9 @@ class GridResult:
     wall time); with the cells' per-frame series (EOF grids), the confidence interval of each
     median ``median_lo_nm, median_hi_nm`` (block length ``ci_block`` frames), the interval of
     the difference from the optimum ``vs_best_lo_nm, vs_best_hi_nm`` (``vs_best_paired``: on
-    the same frames) and ``indistinguishable`` (that interval contains 0); ``params
-    ["bootstrap"]`` says how (:func:`telemetry_tools.search.compare.cell_intervals`).
+    the same frames), ``indistinguishable`` (that interval contains 0) and the hold's
+    ``hold_lo_nm, hold_hi_nm``; ``params["bootstrap"]`` says how
+    (:func:`telemetry_tools.search.compare.cell_intervals`).
     """
 
     frame: Any
@@ -219,8 +220,10 @@ def run_grid(scorer: Scorer, space: SearchSpace | None = None, ci_draws: int = 1
     params = dict(scorer.describe())
     # The baseline each cell must beat: no prediction on the same evaluation frames.
     hold: dict[int, float] = {}
+    hold_series: dict[int, np.ndarray] = {}
     if hasattr(scorer, "hold_rms"):
-        hold = {int(v): float(np.median(scorer.hold_rms(v))) for v in space.l}
+        hold_series = {int(v): scorer.hold_rms(v) for v in space.l}
+        hold = {v: float(np.median(r)) for v, r in hold_series.items()}
     rows = []
     for s in scores:
         rows.append({"l": s.cell.l, "n": s.cell.n, "alpha": s.cell.alpha,
@@ -230,6 +233,14 @@ def run_grid(scorer: Scorer, space: SearchSpace | None = None, ci_draws: int = 1
                      "hold_nm": hold.get(int(s.cell.l), np.nan), "seconds": s.seconds})
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
     params["bootstrap"] = _intervals(frame, space, scores, ci_draws, ci_seed, ci_level)
+    if hold_series and "median_lo_nm" in frame:
+        from telemetry_tools.control.bootstrap import median_ci
+
+        # The baseline's median gets its interval too (its own stream per l).
+        hci = {v: median_ci(r, ci_level, ci_draws, [ci_seed, 2**31, v])
+               for v, r in hold_series.items()}
+        frame["hold_lo_nm"] = [hci[int(v)].low for v in frame["l"]]
+        frame["hold_hi_nm"] = [hci[int(v)].high for v in frame["l"]]
     params.update({"grid_seconds": seconds, **{f"space_{k}": v for k, v in
                                                 space.as_dict().items()}})
     if getattr(scorer, "warnings_", None):
