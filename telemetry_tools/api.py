@@ -41,7 +41,7 @@ DEFAULT_N = "1:10"
 
 
 def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
-         stop: int | None = None, progress: Any = None) -> Telemetry:
+         stop: int | None = None, truth: bool = False, progress: Any = None) -> Telemetry:
     """Read one stream of an MCAP log into memory for replay and search.
 
     Parameters
@@ -50,6 +50,8 @@ def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
     channel : the stream (default ``/wfs/phase``, else ``/pol/commands``).
     space : ``"actuator"`` or ``"modal"`` for DM vectors (both scored in nm on the pupil).
     stop : read only the first ``stop`` frames.
+    truth : also read what was there (``/truth/phase`` of a noisy simulated log,
+        ``/truth/dm_projection`` of a bench log) into ``.truth``, for ``score="truth"``.
     progress : None (silent), a callable ``f(k)`` of frames done, or a Reporter (e.g.
         :class:`telemetry_tools.progress.Bar`, a tqdm bar on stderr).
 
@@ -63,7 +65,22 @@ def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
     from telemetry_tools.playback.telemetry import load as _load
 
     _check_log(path)
-    return _load(LogReader(path), channel, stop=stop, progress=progress, space=space)
+    reader = LogReader(path)
+    if truth:  # fail before reading the frames
+        from telemetry_tools.playback.telemetry import default_channel, require_truth_channel
+
+        require_truth_channel(reader, channel or default_channel(reader))
+    tel = _load(reader, channel, stop=stop, progress=progress, space=space)
+    if truth:
+        from telemetry_tools.playback.telemetry import load_truth
+
+        load_truth(reader, tel, progress=progress)
+    return tel
+
+
+def _check_score(score: str) -> None:
+    if score not in ("measured", "truth"):
+        raise TTError(f"score must be measured or truth (got {score!r})", params=("score",))
 
 
 def _check_log(path: PathLike) -> None:
@@ -71,13 +88,14 @@ def _check_log(path: PathLike) -> None:
         raise TTError(f"log {path} does not exist; create one with tt ingest or give a path")
 
 
-def _telemetry(obj: Any, channel: str | None, space: str, progress: Any) -> Telemetry:
+def _telemetry(obj: Any, channel: str | None, space: str, progress: Any,
+               truth: bool = False) -> Telemetry:
     from telemetry_tools.playback.telemetry import Telemetry
 
     if isinstance(obj, Telemetry):
         return obj
     if isinstance(obj, (str, os.PathLike)):
-        return load(obj, channel=channel, space=space, progress=progress)
+        return load(obj, channel=channel, space=space, truth=truth, progress=progress)
     raise TTError(f"telemetry must be a Telemetry (tt.load, tt.Telemetry.from_array) or a log "
                   f"path, got {type(obj).__name__}", params=("telemetry",))
 
@@ -100,7 +118,9 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
            focal: bool = True, metric: str = "rms", wavelength_nm: float = 1650.0,
            pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
            closed_loop: str = "auto", closed_loop_eval: int = 10000,
-           channel: str | None = None, space: str = "actuator",
+           channel: str | None = None, space: str = "actuator", score: str = "measured",
+           retrain_every: int | None = None, blend: float | None = None,
+           window: int | None = None,
            rrd: PathLike | None = None, figures: PathLike | None = None, force: bool = False,
            progress: Any = None) -> ReplayResult:
     """Train one EOF filter on the first ``l`` histories and score it next to the baselines.
@@ -122,6 +142,13 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
         data are not pupil maps or DM vectors. ``metric`` ranks the controllers.
     closed_loop : ``"auto"`` (bench logs), ``"on"`` or ``"off"``: EOF inside the emulated loop
         on ``closed_loop_eval`` frames.
+    score : ``"measured"`` (default): residual = measured frame ``t + lag`` − prediction;
+        ``"truth"``: every controller trained on and driven by the measurement, its prediction
+        scored against what was there (the log's ``/truth/phase`` or ``/truth/dm_projection``,
+        a Telemetry's ``truth``).
+    retrain_every, blend, window : also run a rolling EOF (controller ``rolling_eof``)
+        retrained every ``retrain_every`` frames on the latest ``window`` histories (default
+        ``l``), blended ``F ← blend·F_old + (1 − blend)·F_new`` (default 0).
     rrd, figures : a rerun recording and a folder of PNG figures to write (never overwriting
         without ``force``).
 
@@ -155,7 +182,13 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
     if cfg is None and metric != "rms":
         raise TTError(f"metric {metric} needs the focal-plane metrics; drop focal=False "
                       "(--no-focal)", params=("metric",))
-    tel = _telemetry(telemetry, channel, space, progress)
+    _check_score(score)
+    if retrain_every is None and (blend is not None or window is not None):
+        raise TTError("blend and window set the rolling EOF: give retrain_every too",
+                      params=("blend", "window", "retrain_every"))
+    rolling = None if retrain_every is None else \
+        {"every": retrain_every, "blend": blend, "window": window}
+    tel = _telemetry(telemetry, channel, space, progress, truth=score == "truth")
     lag = _lag(tel, lag)
     bench_log = tel.metadata.get("telemetry_tools", {}).get("source") == "bench"
     if closed_loop == "on" and not bench_log:
@@ -176,7 +209,8 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
             cfg, focal_skipped = None, f"no focal-plane metrics: {exc}"
     res = _replay(tel, l=l, n=n, alpha=alpha, lag=lag, start=start, eval_frames=eval_frames,
                   target=target, baselines=tuple(baselines), gain=gain, leak=leak,
-                  gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg)
+                  gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg,
+                  score=score, rolling=rolling)
     res.metric = metric
     if tel.warnings:  # what from_array assumed comes first
         res.warnings[:0] = [w for w in tel.warnings if w not in res.warnings]
@@ -249,9 +283,11 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
            n: Any = DEFAULT_N, alpha: Any = None, lag: int | None = None,
            eval_frames: int | None = None, start: int | None = None,
            channel: str | None = None, space: str = "actuator", keep_series: bool = True,
-           metric: str = "rms", focal: Any = None, progress: Any = None) -> Any:
+           metric: str = "rms", focal: Any = None, score: str = "measured",
+           progress: Any = None) -> Any:
     """The :class:`~telemetry_tools.search.scorers.EOFScorer` that :func:`grid` and
-    :func:`anneal` use: every cell scored as :func:`replay` scores it with ``start = n_max-1``.
+    :func:`anneal` use: every cell scored as :func:`replay` scores it with ``start = n_max-1``
+    (``score="truth"``: against what was there, as ``replay(score="truth")``).
 
     A log path is read only as far as the largest cell needs (its split is checked on the
     frame count first). ``metric`` ``strehl`` / ``contrast`` scores each frame in the focal
@@ -262,6 +298,7 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     from telemetry_tools.search.scorers import EOFScorer
     from telemetry_tools.search.space import SearchSpace
 
+    _check_score(score)
     ls, ns = _axis(l, "l"), _axis(n, "n")
     if isinstance(telemetry, Telemetry):
         tel = telemetry
@@ -287,7 +324,15 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         sspace = SearchSpace(ls, ns, grid_alpha(alpha, units))
         # Check the fit on the frame count before reading any frame.
         sp = grid_split(int(reader.channels[ch].count), sspace, lag, eval_frames, start)
+        if score == "truth":  # fail before reading the frames
+            from telemetry_tools.playback.telemetry import require_truth_channel
+
+            require_truth_channel(reader, ch)
         tel = _load(reader, ch, stop=sp.last_frame(max(sspace.l)), progress=progress, space=space)
+        if score == "truth":
+            from telemetry_tools.playback.telemetry import load_truth
+
+            load_truth(reader, tel, progress=progress)
         where = "log"
     else:
         raise TTError(f"telemetry must be a Telemetry, a log path or a grid result, got "
@@ -297,8 +342,17 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     if len(runs) > 1:
         raise TTError(f"the {where} has {len(runs) - 1} gap(s) inside the grid's frames; search "
                       "a gap-free stretch (see tt info) or record the log again")
+    targets = None
+    if score == "truth":
+        if tel.truth is None:
+            raise TTError(f"score truth needs what was there: {tel.path} was loaded without a "
+                          "truth channel (tt.load(..., truth=True), Telemetry.from_array(..., "
+                          "truth=...))", params=("score",))
+        targets = tel.truth
     info = {"log": str(telemetry) if where == "log" else tel.path, "channel": tel.channel,
-            "units": tel.units, "rate_hz": tel.rate, "space": tel.space}
+            "units": tel.units, "rate_hz": tel.rate, "space": tel.space, "score": score}
+    if score == "truth":
+        info["truth_channel"] = tel.truth_channel
     rms_fn = tel.rms_fn
     if metric != "rms":
         # Each frame scored by its focal-plane metric (lower is better); the mean over the
@@ -308,7 +362,8 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         rms_fn, minfo = frame_metric(tel, metric, focal or focal_config())
         info.update(minfo)
     sc = EOFScorer(tel.X, sspace, lag=lag, eval_frames=sp.eval, start=sp.start,
-                   keep_series=keep_series, progress=progress, info=info, rms_fn=rms_fn)
+                   keep_series=keep_series, progress=progress, info=info, rms_fn=rms_fn,
+                   targets=targets)
     sc.telemetry_warnings = list(tel.warnings)
     return sc
 
@@ -318,6 +373,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
          eval_frames: int | None = None, start: int | None = None, channel: str | None = None,
          space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
          pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
+         score: str = "measured",
          out: PathLike | None = None, png: PathLike | None = None, rrd: PathLike | None = None,
          series: bool = True, force: bool = False, progress: Any = None) -> GridResult:
     """Score every cell of an ``l × n (× alpha)`` grid in one streaming pass.
@@ -330,6 +386,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     lag, eval_frames, start : as :func:`replay`; one split shared by every cell.
     metric : ``rms`` (default), or ``strehl`` / ``contrast`` per frame in the focal plane
         (then a :class:`~telemetry_tools.playback.focal.MetricGrid` is returned).
+    score : ``"measured"`` or ``"truth"`` (as :func:`replay`; recorded in the params).
     out : prefix of ``PREFIX.csv``, ``.parquet``, ``.png``, ``.rrd`` to write (None: nothing);
         ``png`` / ``rrd`` replace one path (``""`` for none); ``series`` keeps the per-frame RMS
         of every cell in the recording.
@@ -346,6 +403,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     if metric not in ("rms", "strehl", "contrast"):
         raise TTError(f"metric must be rms, strehl or contrast (got {metric!r})",
                       params=("metric",))
+    _check_score(score)
     l, n = _axis(l, "l"), _axis(n, "n")  # noqa: E741  (cheap checks before the outputs')
     if alpha is not None:
         alpha = grid_alpha(alpha)
@@ -358,7 +416,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         cfg = focal_config(wavelength_nm=wavelength_nm, pad=pad, dark_zone=dark_zone)
         sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                     start=start, channel=channel, space=space, keep_series=False,
-                    metric=metric, focal=cfg, progress=progress)
+                    metric=metric, focal=cfg, score=score, progress=progress)
         mg = metric_grid(run_grid(sc), sc, metric)
         _add_warnings(mg.params, sc)
         if outs:
@@ -366,7 +424,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         return mg
     sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                 start=start, channel=channel, space=space,
-                keep_series=series and "rrd" in outs, progress=progress)
+                keep_series=series and "rrd" in outs, score=score, progress=progress)
     result = run_grid(sc)
     _add_warnings(result.params, sc)
     if outs:
@@ -403,7 +461,7 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
                   start: int | None = None, channel: str | None = None,
                   space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
                   pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
-                  progress: Any = None) -> tuple[Any, bool, str | None]:
+                  score: str = "measured", progress: Any = None) -> tuple[Any, bool, str | None]:
     """The scorer a search walks, whether it knows the whole grid, and the grid table's name.
 
     ``source``: a :class:`~telemetry_tools.search.grid.GridResult` or a grid table path
@@ -415,6 +473,7 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
     from telemetry_tools.search.objectives import metric_scorer, objective
 
     objective(metric)  # an unknown metric fails before any work
+    _check_score(score)
 
     table = None
     if isinstance(source, GridResult):
@@ -428,6 +487,11 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
         if any(v is not None for v in (l, n, alpha)):
             raise TTError("a grid gives the l, n and alpha axes; drop l / n / alpha (or search "
                           "the log instead)", params=("l", "n", "alpha"))
+        scored = table[1].get("score", "measured")
+        if score != "measured" and scored != score:
+            raise TTError(f"the grid was scored against the {scored} frames; score {score} "
+                          "needs a grid computed with it (tt grid --score truth), or search "
+                          "the log", params=("score",))
         name = "<GridResult>" if isinstance(source, GridResult) else str(source)
         return metric_scorer(None, metric, (table[0], {"grid_params": table[1]})), True, name
     focal = None if metric == "rms" else focal_config(wavelength_nm=wavelength_nm, pad=pad,
@@ -435,7 +499,8 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
     # Only an absent axis takes the default: an empty l "" is an error, as in grid().
     sc = scorer(source, l=DEFAULT_L if l is None else l, n=DEFAULT_N if n is None else n,
                 alpha=alpha, lag=lag, eval_frames=eval_frames, start=start, channel=channel,
-                space=space, keep_series=False, metric=metric, focal=focal, progress=progress)
+                space=space, keep_series=False, metric=metric, focal=focal, score=score,
+                progress=progress)
     return metric_scorer(sc, metric), False, None
 
 
@@ -445,7 +510,8 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
            lag: int | None = None, eval_frames: int | None = None, start: int | None = None,
            channel: str | None = None, space: str = "actuator", metric: str = "rms",
            wavelength_nm: float = 1650.0, pad: float = 4.0,
-           dark_zone: str | tuple[float, float] | None = None, out: PathLike | None = None,
+           dark_zone: str | tuple[float, float] | None = None, score: str = "measured",
+           out: PathLike | None = None,
            png: PathLike | None = None, rrd: PathLike | None = None, force: bool = False,
            progress: Any = None) -> AnnealResult:
     """Simulated annealing over the grid (the paper's Appendix A).
@@ -466,6 +532,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
     metric : ``rms`` (median residual RMS), or ``strehl`` / ``contrast``: the walk minimises
         log10(1 - Strehl) / log10(contrast), each cell scored as ``grid(metric=...)`` does
         (``wavelength_nm``, ``pad``, ``dark_zone`` as there).
+    score : ``"measured"`` or ``"truth"`` (as :func:`replay`).
     out : prefix of the walk / convergence tables, PNGs and recording (None: nothing).
     """
     from telemetry_tools.search.anneal import AnnealResult, anneal_runs, check_anneal_params
@@ -488,7 +555,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
     inner, known, grid_table = search_scorer(
         source, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
         channel=channel, space=space, metric=metric, wavelength_nm=wavelength_nm, pad=pad,
-        dark_zone=dark_zone, progress=progress)
+        dark_zone=dark_zone, score=score, progress=progress)
     sspace = inner.space
     cell = _start_cell(start_cell, sspace) if start_cell is not None else None
     cache = CachingScorer(inner)

@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
                  steps=args.steps, temp=args.temp, step_size=args.step_size, seed=args.seed,
                  runs=args.runs, start_cell=args.start_cell, tol=args.tol, lag=args.lag,
                  eval_frames=args.eval, start=args.start, channel=args.channel,
-                 space=args.space, **_focal(args), out=args.output, png=args.png, rrd=args.rrd,
+                 space=args.space, **_focal(args), score=args.score, out=args.output, png=args.png, rrd=args.rrd,
                  force=args.force, progress=progress_bar(args))
     if args.json:
         json.dump(res.to_dict(), sys.stdout, indent=1)
@@ -100,7 +100,7 @@ def _scorer(args: argparse.Namespace) -> tuple[Any, bool]:
     sc, known, _name = search_scorer(
         args.grid or args.log, l=args.l_range, n=args.n_range, alpha=args.alpha_range,
         lag=args.lag, eval_frames=args.eval, start=args.start, channel=args.channel,
-        space=args.space, **_focal(args), progress=progress_bar(args))
+        space=args.space, **_focal(args), score=args.score, progress=progress_bar(args))
     return sc, known
 
 

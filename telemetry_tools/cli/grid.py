@@ -37,6 +37,15 @@ def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
     p.add_argument("--space", choices=["actuator", "modal"], default="actuator",
                    help="DM vectors: fit actuator commands or orthonormal DM modes; either way "
                    "scored in nm on the pupil through the influence functions, as tt replay")
+    add_score_option(p)
+
+
+def add_score_option(p: argparse.ArgumentParser) -> None:
+    """``--score measured|truth`` (replay, grid, anneal, tune)."""
+    p.add_argument("--score", choices=["measured", "truth"], default="measured",
+                   help="what residuals are taken against: measured (the recorded frame t + lag) or truth (what "
+                   "was there: /truth/phase of a noisy simulated log, /truth/dm_projection of a "
+                   "bench log); either way the filters are trained on the measurement")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -72,7 +81,9 @@ def format_grid(result: Any) -> str:
     lines = [f"EOF grid on {p.get('log', '?')} {p.get('channel', '')}: m = {p.get('points', '?')} "
              f"points, lag {p.get('lag')}, start {p.get('start')}, {p.get('eval')} evaluation "
              "frames per cell",
-             f"median residual RMS ({p.get('units') or 'nm'}), piston removed"]
+             f"median residual RMS ({p.get('units') or 'nm'}), piston removed, scored against "
+             + ("the truth (" + str(p.get("truth_channel")) + ")" if p.get("score") == "truth"
+                else "the measurement")]
     for k, a in enumerate(space.alpha):
         lines.append("")
         lines.append(f"alpha = {a:g} {p.get('units', 'nm')}²" if p.get("units") else
@@ -105,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
     result = grid(args.log, l=args.l_range, n=args.n_range, alpha=args.alpha_range,
                   lag=args.lag, eval_frames=args.eval, start=args.start, channel=args.channel,
                   space=args.space, metric=args.metric, wavelength_nm=args.wavelength,
-                  pad=args.pad, dark_zone=args.dark_zone, out=args.output, png=args.png,
+                  pad=args.pad, dark_zone=args.dark_zone, score=args.score,
+                  out=args.output, png=args.png,
                   rrd=args.rrd, series=not args.no_series, force=args.force, progress=progress_bar(args))
     if args.json:
         json.dump(result.to_dict(), sys.stdout, indent=1)

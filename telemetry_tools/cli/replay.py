@@ -48,6 +48,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "the integrator in the loop): auto runs it on bench logs")
     p.add_argument("--closed-loop-eval", type=int, default=10000,
                    help="frames compared in the closed-loop check")
+    from telemetry_tools.cli.grid import add_score_option
+
+    add_score_option(p)
+    p.add_argument("--retrain-every", type=int, default=None, metavar="K",
+                   help="also replay a rolling EOF retrained every K frames on the latest "
+                   "--window histories (its row: rolling EOF); off by default")
+    p.add_argument("--blend", type=float, default=None, metavar="B",
+                   help="rolling EOF: F <- B F_old + (1 - B) F_new at each retrain, B in [0, 1) "
+                   "(default 0: the fresh filter)")
+    p.add_argument("--window", type=int, default=None, metavar="L",
+                   help="rolling EOF: histories per retraining window (default: --l)")
     p.add_argument("--rrd", default="replay.rrd", help="rerun recording to write ('' for none)")
     p.add_argument("--map-every", type=int, default=100,
                    help="log input / prediction / residual maps of every k-th evaluation frame")
@@ -69,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
                  map_every=args.map_every, focal=not args.no_focal, metric=args.metric,
                  wavelength_nm=args.wavelength, pad=args.pad, dark_zone=args.dark_zone,
                  closed_loop=args.closed_loop, closed_loop_eval=args.closed_loop_eval,
-                 channel=args.channel, space=args.space, rrd=args.rrd or None,
+                 channel=args.channel, space=args.space, score=args.score,
+                 retrain_every=args.retrain_every, blend=args.blend, window=args.window,
+                 rrd=args.rrd or None,
                  figures=args.figures, force=args.force, progress=progress_bar(args))
     out = res.to_dict()
     if args.json:

@@ -96,6 +96,17 @@ def _eval_window(frames: np.ndarray, t0: int, E: int | None, n: int,
     return x, E
 
 
+def _targets(x: np.ndarray, targets: np.ndarray | None) -> np.ndarray:
+    """What residuals are taken against: ``targets`` (checked against ``x``), else ``x``."""
+    if targets is None:
+        return x
+    y = check_points(targets)
+    if y.shape != x.shape:
+        raise TTError(f"targets have shape {y.shape}, the frames {x.shape}; give one target row "
+                      "per frame")
+    return y
+
+
 def _rms(R: np.ndarray) -> np.ndarray:
     from telemetry_tools.control.metrics import rms_lastaxis
 
@@ -192,13 +203,16 @@ class FactoredFilters:
 
     def residual_rms(self, frames: np.ndarray, t0: int, E: int | None = None,
                      ns: Sequence[int] | None = None, chunk: int = _SCORE_CHUNK,
-                     scheme: str = "auto") -> dict[int, np.ndarray]:
+                     scheme: str = "auto", targets: np.ndarray | None = None
+                     ) -> dict[int, np.ndarray]:
         """Per-frame residual RMS (piston removed) for prediction times ``[t0, t0 + E)``.
 
         ``frames`` is the whole array (absolute indexing); targets are ``t + lag``. Returns
         ``{n: (E,)}`` for every ``n`` in ``ns`` (default ``1 … n_max``). ``scheme`` is
         ``"running"``, ``"filters"`` or ``"auto"`` (the cheaper by :func:`score_costs`); both
-        give the same numbers to rounding.
+        give the same numbers to rounding. ``targets`` (same shape as ``frames``): score the
+        predictions, made from ``frames``, against ``targets[t + lag]`` instead (the noise-free
+        truth of a noisy measurement).
         """
         if scheme not in ("auto", "running", "filters"):
             raise TTError(f"scheme must be 'auto', 'running' or 'filters', got {scheme!r}")
@@ -211,16 +225,17 @@ class FactoredFilters:
             self._check_n(n)
         if self.method_ == "eigh":
             return {n: EigenFilters(self._eq.leading(n), rms_fn=self.rms_fn).residual_rms(
-                frames, t0, E, [self.alpha_], chunk)[self.alpha_] for n in ns}
+                frames, t0, E, [self.alpha_], chunk, targets=targets)[self.alpha_] for n in ns}
         nmax, m, lag = ns[-1], self.m, self.lag
         x, E = _eval_window(frames, t0, E, self.n_max, lag)
+        y = _targets(x, targets)
         k = m * nmax
         out = {n: np.empty(E) for n in ns}
         if scheme == "auto":
             cost = score_costs(m, ns, E)
             scheme = "filters" if cost["filters"] < cost["running"] else "running"
         if scheme == "filters":
-            self._score_with_filters(x, t0, E, ns, out, chunk)
+            self._score_with_filters(x, t0, E, ns, out, chunk, y)
             return out
         L = self.L if nmax == self.n_max else self.L[:k, :k]
         if nmax != self.n_max:
@@ -232,7 +247,7 @@ class FactoredFilters:
             with blas_guard(k):
                 # Zᵀ rows: z_t = L⁻¹ h_t, solved in place on Hᵀ (an F array)
                 blas.dtrsm(1.0, L, H.T, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
-            R = np.array(x[c0 + lag:c1 + lag], dtype=np.float64)
+            R = np.array(y[c0 + lag:c1 + lag], dtype=np.float64)
             if self.target == "increment":
                 R -= x[c0:c1]
             if tmp is None or tmp.shape[0] != c1 - c0:
@@ -246,8 +261,10 @@ class FactoredFilters:
 
 
     def _score_with_filters(self, x: np.ndarray, t0: int, E: int, ns: list[int],
-                            out: dict[int, np.ndarray], chunk: int) -> None:
-        """Explicit filters, one GEMM per ``n`` over the shared history rows of a chunk."""
+                            out: dict[int, np.ndarray], chunk: int,
+                            y: np.ndarray | None = None) -> None:
+        """Explicit filters, one GEMM per ``n`` over the shared history rows of a chunk;
+        residuals against ``y[t + lag]`` (default ``x``)."""
         from telemetry_tools.control.linalg import blas_guard
 
         m, lag = self.m, self.lag
@@ -256,7 +273,7 @@ class FactoredFilters:
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, ns[-1])
-            Y = np.asarray(x[c0 + lag:c1 + lag], dtype=np.float64)
+            Y = np.asarray((x if y is None else y)[c0 + lag:c1 + lag], dtype=np.float64)
             if self.target == "increment":
                 Y = Y - x[c0:c1]
             R = tmp[:c1 - c0]
@@ -309,18 +326,21 @@ class EigenFilters:
 
     def residual_rms(self, frames: np.ndarray, t0: int, E: int | None = None,
                      alphas: Sequence[float | str] = (1.0,),
-                     chunk: int = _SCORE_CHUNK) -> dict[Any, np.ndarray]:
+                     chunk: int = _SCORE_CHUNK,
+                     targets: np.ndarray | None = None) -> dict[Any, np.ndarray]:
         """Per-frame residual RMS (piston removed) for each α (keys as given), ``(E,)`` each.
 
         ``Vᵀ h_t`` is computed once per frame, then each α costs ``2·m·N`` flops per frame.
+        ``targets``: as :meth:`FactoredFilters.residual_rms`.
         """
         x, E = _eval_window(frames, t0, E, self.n, self.lag)
+        y = _targets(x, targets)
         inv = {a: self._inverse(a) for a in alphas}
         out = {a: np.empty(E) for a in alphas}
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             Q = _histories(x, c0, c1, self.n) @ self.V  # rows (Vᵀ h_t)ᵀ
-            Y = np.array(x[c0 + self.lag:c1 + self.lag], dtype=np.float64)
+            Y = np.array(y[c0 + self.lag:c1 + self.lag], dtype=np.float64)
             if self.target == "increment":
                 Y -= x[c0:c1]
             for a in alphas:

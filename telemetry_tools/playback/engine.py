@@ -32,6 +32,9 @@ class ControllerResult:
     frames: np.ndarray | None = None
     """Target frames of ``rms_nm`` when they are not the result's ``target_frames`` (the
     integrator, scored only where it has settled)."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Parameters of the controller beyond its label (the rolling EOF's ``every``, ``blend``,
+    ``window``, ``retrains``)."""
 
 
 @dataclass
@@ -81,7 +84,8 @@ class ReplayResult:
     def to_json(self) -> dict[str, Any]:
         """The machine-readable summary (``tt replay --json``)."""
         ctrl = {k: {kk: (float(vv) if kk != "frames" else int(vv)) for kk, vv in c.summary.items()}
-                | {"label": c.label} for k, c in self.controllers.items()}
+                | {"label": c.label} | ({"params": dict(c.extra)} if c.extra else {})
+                for k, c in self.controllers.items()}
         out = dict(self.params)
         out.update({
             "train_frames": list(map(int, self.frame_range(self.split.train_frames))),
@@ -115,7 +119,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
            start: int | None = None, eval_frames: int | None = None, target: str = "state",
            baselines: tuple[str, ...] = ("no_prediction", "integrator"), gain: float = 0.2,
            leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
-           max_maps: int = 200, progress: ProgressArg = None, focal: Any = None) -> ReplayResult:
+           max_maps: int = 200, progress: ProgressArg = None, focal: Any = None,
+           score: str = "measured", rolling: dict[str, Any] | None = None) -> ReplayResult:
     """Train EOF on the training window of ``tel`` and score it and the baselines after it.
 
     Parameters
@@ -133,12 +138,26 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     focal : FocalConfig, optional
         Also compute the focal-plane and temporal metrics
         (:func:`telemetry_tools.playback.focal.focal_metrics`) of every controller.
+    score : str
+        ``"measured"``: residual = measured frame ``t + lag`` − prediction; ``"truth"``: the
+        same predictions (every controller trained on and driven by the measurement) scored
+        against ``tel.truth`` at ``t + lag``, what was there.
+    rolling : dict, optional
+        Also run a rolling EOF (:class:`~telemetry_tools.control.rolling.RollingEOF`) with
+        ``every`` (K), ``blend`` (b, default 0) and ``window`` (histories, default ``l``):
+        controller ``rolling_eof``; its first filter is the static one when ``window = l``.
     """
     from telemetry_tools.control import metrics
     from telemetry_tools.control.baselines import Hold, Integrator
     from telemetry_tools.control.baselines import gain_scan as run_gain_scan
     from telemetry_tools.control.eof import EOF
 
+    if score not in ("measured", "truth"):
+        raise TTError(f"score must be measured or truth (got {score!r})", params=("score",))
+    if score == "truth" and tel.truth is None:
+        raise TTError(f"score truth needs what was there: {tel.path} was loaded without a truth "
+                      "channel (tt.load(..., truth=True), Telemetry.from_array(..., truth=...))",
+                      params=("score",))
     sp = split(len(tel.X), l, n, lag, start, eval_frames)
     notes: list[str] = []
     runs = contiguous_runs(tel.frames)
@@ -179,7 +198,11 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     t1 = time.perf_counter()
     Xe = tel.X[ea - n + 1: eb + lag]
     pred = model.predict(Xe)[: eb - ea]  # predictions made at t = ea … eb-1 for t + lag
-    truth = tel.X[ea + lag: eb + lag]
+    # What the residuals are taken against: the measured targets, or what was there. Every
+    # controller's truth residual is its measured one minus (measured − truth) at the target.
+    truth = (tel.X if score == "measured" else tel.truth)[ea + lag: eb + lag]
+    offset = None if score == "measured" else \
+        np.asarray(tel.X[ea + lag: eb + lag], np.float64) - truth
     resid_eof = truth.astype(np.float64) - pred
     controllers: dict[str, ControllerResult] = {}
     rms = tel.rms(resid_eof)
@@ -190,6 +213,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     resid: dict[str, np.ndarray] = {"eof": resid_eof}
     if "no_prediction" in baselines:
         r = Hold(lag=lag).residuals(tel.X, ea, eb)
+        if offset is not None:
+            r -= offset
         rr_ = tel.rms(r)
         controllers["no_prediction"] = ControllerResult(
             "no_prediction", "no prediction (hold)", rr_, metrics.summary(rr_))
@@ -203,11 +228,15 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                                              rms_fn=tel.rms_fn, frames=tel.frames)
             g = float(best)
             notes.append(f"integrator gain scan: best gain {g:.3f} "
-                         f"({min(med):.2f} nm median) over {len(gains)} gains")
+                         f"({min(med):.2f} nm median"
+                         f"{', against the measurement' if offset is not None else ''}) over "
+                         f"{len(gains)} gains")
         integ = Integrator(gain=g, leak=leak, lag=lag)
         # The loop cannot run through dropped frames: it is closed again (flat mirror) at each
         # gap-free stretch and scored only once settled (baselines.settle_frames).
         r = integ.residuals(tel.X, ea, eb, frames=tel.frames)
+        if offset is not None:  # the loop runs on the measurement; scored on what was there
+            r -= offset
         settle = integ.settle_frames()
         if settle is None:
             notes.append(f"the integrator (gain {g:g}, lag {lag}) is unstable or marginal and "
@@ -233,6 +262,17 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
             rr_, metrics.summary(rr_[settled]))
         resid["integrator"] = r
         timings["integrator"] = time.perf_counter() - t2
+
+    if rolling is not None:
+        t3 = time.perf_counter()
+        rc, r = _rolling(tel, rolling, l, n, alpha, lag, target, ea, eb, runs, progress)
+        if offset is not None:
+            r -= offset
+        rc.rms_nm = tel.rms(r)
+        rc.summary = metrics.summary(rc.rms_nm)
+        controllers["rolling_eof"] = rc
+        resid["rolling_eof"] = r
+        timings["rolling_eof"] = time.perf_counter() - t3
 
     target_frames = tel.frames[ea + lag: eb + lag]
     if settled is not None:
@@ -285,8 +325,12 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         "rms_units": tel.units,  # the unit of every *_rms_nm value (named for the usual case)
         "l": l, "n": n, "alpha": alpha if isinstance(alpha, str) else float(alpha), "lag": lag,
         "target": target, "start": sp.start, "eval": sp.eval, "gain": gain, "leak": leak,
-        "space": tel.space,
+        "space": tel.space, "score": score,
     }
+    if score == "truth":
+        params["truth_channel"] = tel.truth_channel
+    if rolling is not None:
+        params["rolling"] = dict(controllers["rolling_eof"].extra)
     if tel.pupil:
         params["pupil"] = dict(tel.pupil)
     pol_meta = tel.metadata.get("pol", {})
@@ -297,6 +341,47 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                         controllers=controllers, eof_info=eof_info, maps=maps,
                         map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
                         warnings=_dedupe(notes), focal=focal_res, frames=tel.frames)
+
+
+def _rolling(tel: Telemetry, opts: dict[str, Any], l: int, n: int, alpha: float | str,  # noqa: E741
+             lag: int, target: str, ea: int, eb: int, runs: list[tuple[int, int]],
+             progress: ProgressArg) -> tuple[ControllerResult, np.ndarray]:
+    """The rolling EOF's measured residuals on the evaluation frames and its result row."""
+    from telemetry_tools.control.rolling import RollingEOF
+
+    unknown = set(opts) - {"every", "blend", "window"}
+    if unknown:
+        raise TTError(f"rolling takes every, blend and window, not {', '.join(sorted(unknown))}",
+                      params=("rolling",))
+    if "every" not in opts or opts["every"] is None:
+        raise TTError("rolling needs every, the frames between retrains (--retrain-every K)",
+                      params=("retrain_every",))
+    every = opts["every"]
+    blend = 0.0 if opts.get("blend") is None else opts["blend"]
+    window = l if opts.get("window") is None else opts["window"]
+    if isinstance(window, bool) or int(window) != window or window < 1:
+        raise TTError(f"window must be a whole number of histories ≥ 1, got {window!r}",
+                      params=("window",))
+    window = int(window)
+    if window > ea - n + 1:
+        raise TTError(f"window {window} reaches before the log's first frame: the rolling "
+                      f"filter of the first evaluation frame trains on the {window} histories "
+                      f"before it; use window ≤ {ea - n + 1}", params=("window",))
+    if len(runs) > 1:
+        first, last = ea - window - n + 1, eb + lag
+        if len(contiguous_runs(tel.frames[first:last])) > 1:
+            raise TTError("rolling retraining needs gap-free frames from its first window to "
+                          "the last evaluation frame; this stretch has dropped frames (see tt "
+                          "info): choose --start / --l / --eval inside a gap-free stretch",
+                          params=("rolling",))
+    model = RollingEOF(n=n, alpha=alpha, lag=lag, l=window, every=every, blend=blend,
+                       target=target)
+    r = model.residuals(tel.X, ea, eb, progress=progress)
+    label = (f"rolling EOF (n={n}, l={window}, K={int(every)}"
+             f"{', b=' + format(float(blend), 'g') if blend else ''})")
+    extra = {"every": int(every), "blend": float(blend), "window": window,
+             "retrains": len(model.updates_)}
+    return ControllerResult("rolling_eof", label, np.empty(0), {}, extra=extra), r
 
 
 def _ratio(a: float, b: float) -> float:

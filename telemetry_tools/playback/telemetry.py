@@ -40,13 +40,18 @@ class Telemetry:
     :meth:`from_array`); replay and search use it unless given another."""
     warnings: list[str] = field(default_factory=list)
     """What was assumed because the input did not say (e.g. no mask: every pixel)."""
+    truth: np.ndarray | None = None
+    """``(T, m)`` what was there at each frame of ``X`` (a noisy log's ``/truth/phase``, a bench
+    log's ``/truth/dm_projection``), prepared as ``X`` is; None unless read (:func:`load_truth`,
+    ``from_array(truth=...)``). Scoring against it: ``replay(score="truth")``."""
+    truth_channel: str | None = None
 
     @classmethod
     def from_array(cls, frames: Any, *, mask: Any = None, rate: float | None = None,
                    units: str = "nm", lag: int = 2, influence_functions: Any = None,
                    pupil_mask: Any = None, space: str = "actuator",
                    channel: str | None = None, frame_numbers: Any = None,
-                   wavelength_nm: float | None = None) -> Telemetry:
+                   wavelength_nm: float | None = None, truth: Any = None) -> Telemetry:
         """Telemetry from an in-memory array, scored exactly as a log holding the same data.
 
         Parameters
@@ -63,6 +68,9 @@ class Telemetry:
             default the support of the influence functions), as a bench log's ``/pol/commands``.
         space : ``"actuator"`` or ``"modal"`` for DM vectors, as :func:`load`.
         frame_numbers : ``(T,)`` frame numbers (gaps are dropped frames); default ``0 … T-1``.
+        truth : what was there, the same shape and units as ``frames`` (e.g. the noise-free
+            frames of a noisy measurement), prepared the same way; scored against with
+            ``replay(score="truth")``.
         """
         from telemetry_tools.quantities import check_rate_hz, parse_units
 
@@ -122,6 +130,19 @@ class Telemetry:
         if not np.all(np.isfinite(X)):
             raise TTError("frames hold NaN or inf values inside the pupil; mask them out "
                           "(mask=...) or fill them")
+        Y = None  # noqa: N806
+        if truth is not None:
+            t_ = np.asarray(truth)
+            if t_.shape != a.shape or not np.issubdtype(t_.dtype, np.number):
+                raise TTError(f"truth must be numbers of the frames' shape {a.shape}, got "
+                              f"{t_.dtype} {t_.shape}", params=("truth",))
+            Y = np.ascontiguousarray(t_[:, m_mask] if a.ndim == 3 else t_,  # noqa: N806
+                                     dtype=np.float32)
+            if u.to_nm is not None and u.to_nm != 1.0:
+                Y *= np.float32(u.to_nm)  # noqa: N806
+            if not np.all(np.isfinite(Y)):
+                raise TTError("truth holds NaN or inf values inside the pupil",
+                              params=("truth",))
         rms_fn, kind, map_fn = None, "pupil", None
         if influence_functions is not None:
             IF = np.asarray(influence_functions)  # noqa: N806
@@ -131,16 +152,21 @@ class Telemetry:
             pm, pupil = dm_pupil_from(None if pupil_mask is None
                                       else np.asarray(pupil_mask).astype(bool), IF,
                                       "pupil_mask argument", "no pupil_mask given")
+            if Y is not None:
+                Y = dm_scoring(Y, IF, pm, space)[0]  # noqa: N806
             X, rms_fn, map_fn = dm_scoring(X, IF, pm, space)  # noqa: N806
             kind = space
         elif space == "modal":
             raise TTError("space='modal' needs DM vectors with influence_functions")
         if rms_fn is None:
             remove_piston_rows(X)  # as load(): see there
+            if Y is not None:
+                remove_piston_rows(Y)
         return cls(X=X, frames=fr, times_ns=times, mask=m_mask, rate=rate, units=u.label,
                    channel=channel or ("/wfs/phase" if a.ndim == 3 else "/pol/commands"),
                    path="<array>", metadata={}, rms_fn=rms_fn, space=kind, map_fn=map_fn,
-                   pupil=pupil, lag=int(lag), warnings=notes)
+                   pupil=pupil, lag=int(lag), warnings=notes, truth=Y,
+                   truth_channel=None if Y is None else "truth argument")
 
     def rms(self, rows: np.ndarray) -> np.ndarray:
         """Per-frame residual RMS in nm (through the influence functions for DM vectors)."""
@@ -253,6 +279,73 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
                      path=str(reader.path),
                      metadata=meta, rms_fn=rms_fn, space=kind, map_fn=map_fn, pupil=pupil,
                      lag=_recorded_lag(meta))
+
+
+#: The channel that holds what was there for each replayable channel.
+TRUTH_CHANNELS = {"/wfs/phase": "/truth/phase", "/pol/commands": "/truth/dm_projection"}
+
+
+def truth_channel(reader: Any, channel: str) -> str | None:
+    """The truth channel of ``channel`` in the log (:data:`TRUTH_CHANNELS`), or None."""
+    topic = TRUTH_CHANNELS.get(channel)
+    return topic if topic is not None and topic in reader.channels else None
+
+
+def require_truth_channel(reader: Any, channel: str) -> str:
+    """:func:`truth_channel`, or a TTError (naming ``score``) saying the log has none."""
+    topic = truth_channel(reader, channel)
+    if topic is None:
+        want = TRUTH_CHANNELS.get(channel)
+        raise TTError(f"{reader.path} has no truth channel for {channel} "
+                      f"({want + ' is missing' if want else 'only ' + ' and '.join(TRUTH_CHANNELS) + ' have one'})"
+                      " to score against: use score measured, or ingest a scenario with "
+                      "[noise] truth = true (or a bench log)", params=("score",))
+    return topic
+
+
+def load_truth(reader: Any, tel: Telemetry, progress: ProgressArg = None) -> Telemetry:
+    """Read the truth channel of ``tel.channel`` into ``tel.truth`` (prepared as ``tel.X``:
+    the same pupil points, piston removal or DM modes) at the frames of ``tel``; returns ``tel``.
+
+    Raises TTError (naming ``score``) when the log has none or it lacks some of the frames.
+    """
+    from telemetry_tools.progress import track
+
+    topic = require_truth_channel(reader, tel.channel)
+    info = reader.channels[topic]
+    keep = None if tel.mask is None else tel.mask.ravel()
+    width = int(np.prod(info.shape)) if keep is None else keep.size
+    if int(np.prod(info.shape)) != width:
+        raise TTError(f"{topic} has frames of shape {info.shape}, {tel.channel} of "
+                      f"{tel.mask.shape if tel.mask is not None else width}: they cannot be "
+                      "compared", params=("score",))
+    Y = np.empty((len(tel.frames), int(keep.sum()) if keep is not None else width),  # noqa: N806
+                 dtype=np.float32)
+    seen = np.zeros(len(tel.frames), dtype=bool)
+    first, last = int(tel.frames[0]), int(tel.frames[-1]) + 1
+    with track(progress, len(tel.frames), f"read {topic}") as bar:
+        for block in reader.iter_blocks(topic, start=first, stop=last):
+            pos = np.searchsorted(tel.frames, block.frames)
+            ok = (pos < len(tel.frames)) & (tel.frames[np.minimum(pos, len(tel.frames) - 1)]
+                                            == block.frames)
+            data = block.data[ok]
+            Y[pos[ok]] = data[:, keep] if keep is not None else data
+            seen[pos[ok]] = True
+            bar.update(int(ok.sum()))
+    if not seen.all():
+        miss = int(tel.frames[np.flatnonzero(~seen)[0]])
+        raise TTError(f"{topic} of {reader.path} lacks {int((~seen).sum())} of the frames of "
+                      f"{tel.channel} (first: frame {miss}); it cannot score them",
+                      params=("score",))
+    if not np.all(np.isfinite(Y)):
+        raise TTError(f"{topic} of {reader.path} holds NaN or inf values inside the pupil")
+    if tel.space == "modal":
+        IF = reader.array_attachment("influence_functions.npy")  # noqa: N806
+        Y = dm_scoring(Y, IF, dm_pupil(reader, IF)[0], "modal")[0]  # noqa: N806
+    elif tel.rms_fn is None:
+        remove_piston_rows(Y)  # as X (see load)
+    tel.truth, tel.truth_channel = Y, topic
+    return tel
 
 
 def _recorded_lag(meta: dict[str, dict[str, str]]) -> int | None:

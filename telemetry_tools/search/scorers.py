@@ -229,6 +229,9 @@ class EOFScorer:
         Per-frame score of residual rows ``(k, m) -> (k,)`` (default: RMS over the points,
         piston removed); replay's ``Telemetry.rms_fn`` for DM vectors (nm on the pupil through
         the influence functions), so cells score as ``tt replay`` does.
+    targets : array (T, m), optional
+        What the predictions are scored against at ``t + lag`` (``replay(score="truth")``:
+        trained on ``frames``, scored against what was there); default ``frames``.
 
     Attributes
     ----------
@@ -241,8 +244,14 @@ class EOFScorer:
     def __init__(self, frames: np.ndarray, space: SearchSpace, lag: int = 2,
                  eval_frames: int | None = None, start: int | None = None,
                  keep_series: bool = True, progress: ProgressArg = None,
-                 info: dict[str, Any] | None = None, rms_fn: Any = None) -> None:
+                 info: dict[str, Any] | None = None, rms_fn: Any = None,
+                 targets: np.ndarray | None = None) -> None:
         x = check_points(frames)
+        if targets is not None:
+            targets = check_points(targets, "targets")
+            if targets.shape != x.shape:
+                raise TTError(f"targets have shape {targets.shape}, the frames {x.shape}")
+        self.targets = targets
         self.frames = x
         self.space = space
         self.split = grid_split(x.shape[0], space, lag, eval_frames, start)
@@ -285,7 +294,8 @@ class EOFScorer:
             last = k == len(alphas) - 1
             e = eq.leading(max(ns)) if last else _copy_equations(eq.leading(max(ns)))
             ff = FactoredFilters(e, a, overwrite=True, rms_fn=self.rms_fn)
-            for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns).items():
+            for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns,
+                                        targets=self.targets).items():
                 out[(a, int(n))] = np.asarray(r, dtype=np.float64)
         return out
 
@@ -392,7 +402,8 @@ class EOFScorer:
         a = self.split.start + int(l)
         E, lag = self.split.eval, self.lag
         x = self.frames
-        held = np.asarray(x[a + lag:a + lag + E], np.float64) - x[a:a + E]
+        y = x if self.targets is None else self.targets
+        held = np.asarray(y[a + lag:a + lag + E], np.float64) - x[a:a + E]
         return rms(held) if self.rms_fn is None else self.rms_fn(held)
 
     def describe(self) -> dict[str, Any]:

@@ -45,6 +45,13 @@ def format_table(res: ReplayResult) -> str:
         + f", target {p['target']})",
         f"eval:  frames {ev[0]}–{ev[1]}  ({sp.eval} frames)",
     ]
+    if p.get("score") == "truth":
+        lines.append(f"scored against the truth ({p.get('truth_channel')}): residual = what was "
+                     "there at t + lag − the prediction from the measured history (trained on "
+                     "the measurement)")
+    elif p.get("score") == "measured":
+        lines.append("scored against the measurement (residual = measured frame t + lag − "
+                     "prediction)")
     if p.get("space") in ("actuator", "modal"):
         lat = p.get("pol_latency_frames")
         lines.append(f"DM vectors in {p['space']} space, scored in {p['units']} on the pupil "
@@ -61,14 +68,15 @@ def format_table(res: ReplayResult) -> str:
     names = list(res.controllers)
     base = [b for b in ("no_prediction", "integrator") if b in res.controllers]
     u = p["units"]
-    head = f"{'controller':<30}{'median ' + u:>11}{'mean ' + u:>10}{'p90 ' + u:>10}"
+    wl = max([30] + [len(c.label) + 2 for c in res.controllers.values()])
+    head = f"{'controller':<{wl}}{'median ' + u:>11}{'mean ' + u:>10}{'p90 ' + u:>10}"
     head += "".join(f"{'gain vs ' + ('hold' if b == 'no_prediction' else 'integ.'):>16}"
                     for b in base)
     lines += ["", head, "-" * len(head)]
     for name in names:
         c = res.controllers[name]
         s = c.summary
-        row = (f"{c.label:<30}{s['median_rms_nm']:>11.2f}{s['mean_rms_nm']:>10.2f}"
+        row = (f"{c.label:<{wl}}{s['median_rms_nm']:>11.2f}{s['mean_rms_nm']:>10.2f}"
                f"{s['p90_rms_nm']:>10.2f}")
         for b in base:
             row += (f"{'—':>16}" if b == name else
