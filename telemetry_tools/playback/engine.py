@@ -357,7 +357,13 @@ def _rolling(tel: Telemetry, opts: dict[str, Any], l: int, n: int, alpha: float 
         raise TTError("rolling needs every, the frames between retrains (--retrain-every K)",
                       params=("retrain_every",))
     every = opts["every"]
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise TTError(f"retrain_every must be a whole number of frames ≥ 1, got {every!r}",
+                      params=("retrain_every",))
     blend = 0.0 if opts.get("blend") is None else opts["blend"]
+    if not (isinstance(blend, (int, float, np.floating)) and 0.0 <= float(blend) < 1.0):
+        raise TTError(f"blend must be in [0, 1) (the weight of the old filter at each "
+                      f"retrain), got {blend!r}", params=("blend",))
     window = l if opts.get("window") is None else opts["window"]
     if isinstance(window, bool) or int(window) != window or window < 1:
         raise TTError(f"window must be a whole number of histories ≥ 1, got {window!r}",
