@@ -229,3 +229,44 @@ def test_score_truth_on_a_log_without_truth_is_one_line(tmp_path, capsys):
     assert not list(tmp_path.glob("g*")) and not list(tmp_path.glob("a*"))
     with pytest.raises(TTError, match="score must be measured or truth"):
         tt.replay(log, l=200, n=1, score="thruth", focal=False)
+
+
+BENCH = """
+type = "bench"
+name = "short-truth"
+seed = 5
+frames = 2600
+[[atmosphere.layers]]
+speed = 10.0
+[control]
+latency = 2.0
+"""
+
+
+def test_bench_log_scores_pol_against_the_dm_projection(tmp_path):
+    """On a bench log ``/pol/commands`` is scored against ``/truth/dm_projection`` (the
+    turbulence on the DM), through the influence functions; in modal space the same numbers."""
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.optics.dm import DMMetric
+
+    src = tmp_path / "bench.toml"
+    src.write_text(BENCH)
+    log = tmp_path / "bench.mcap"
+    tt.ingest(src, log)
+    kw = dict(l=1500, n=1, focal=False, closed_loop="off", baselines=("no_prediction",))
+    res = tt.replay(log, score="truth", **kw)
+    assert res.params["truth_channel"] == "/truth/dm_projection"
+    with LogReader(log) as r:
+        pol = r.read("/pol/commands")
+        truth = r.read("/truth/dm_projection")
+        IF = r.array_attachment("influence_functions.npy")
+        pm = r.array_attachment("pupil_mask.npy").astype(bool)
+    x = truth.data[np.searchsorted(truth.frames, pol.frames)].astype(np.float64)
+    y = pol.data.astype(np.float64)
+    ea, eb = res.split.eval_t
+    want = DMMetric(IF, pm).rms_nm(x[ea + LAG:eb + LAG] - y[ea:eb])
+    np.testing.assert_allclose(res.controllers["no_prediction"].rms_nm, want, rtol=1e-6)
+    modal = tt.replay(log, score="truth", space="modal", **kw)
+    np.testing.assert_allclose(modal.controllers["no_prediction"].rms_nm, want, rtol=1e-4)
+    meas = tt.replay(log, **kw)
+    assert not np.allclose(meas.controllers["no_prediction"].rms_nm, want, rtol=1e-3)
