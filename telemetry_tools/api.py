@@ -243,12 +243,13 @@ def focal_config(*, wavelength_nm: float = 1650.0, pad: float = 4.0,
     return FocalConfig(wavelength_nm=float(wavelength_nm), pad=float(pad), dark_zone=dz)
 
 
-def _axis(values: Any, name: str, integer: bool = True, minimum: float = 1) -> tuple:
+def _axis(values: Any, name: str, integer: bool = True, minimum: float = 1,
+          linear: bool = False) -> tuple:
     """An axis from a range string (``"5000:60000:12"``), a number or a sequence."""
     from telemetry_tools.search.grid import parse_range
 
     if isinstance(values, str):
-        return parse_range(values, integer, name, minimum=minimum)
+        return parse_range(values, integer, name, minimum=minimum, linear=linear)
     if isinstance(values, (int, float)):
         values = [values]
     try:
@@ -258,7 +259,24 @@ def _axis(values: Any, name: str, integer: bool = True, minimum: float = 1) -> t
                       f"(got {type(values).__name__})", params=(name,)) from None
     text = ",".join(repr(int(v)) if integer and float(v) == int(v) else repr(float(v))
                     for v in items)
-    return parse_range(text, integer, name, minimum=minimum)  # one set of rules for both
+    return parse_range(text, integer, name, minimum=minimum,  # one set of rules for both
+                       linear=linear)
+
+
+def rolling_axes(retrain_every: Any, blend: Any) -> tuple[tuple, tuple]:
+    """The ``every`` and ``blend`` axes of a rolling EOF search (``((), ())``: static EOF)."""
+    if retrain_every is None:
+        if blend is not None:
+            raise TTError("blend is an axis of a rolling EOF search: give retrain_every too",
+                          params=("blend", "retrain_every"))
+        return (), ()
+    ks = _axis(retrain_every, "retrain_every")
+    bs = (0.0,) if blend is None else _axis(blend, "blend", integer=False, minimum=0.0,
+                                            linear=True)
+    if bs[-1] > 1.0:
+        raise TTError(f"blend goes above 1 ({bs[-1]:g}); every value must lie in [0, 1]",
+                      params=("blend",))
+    return ks, bs
 
 
 def grid_alpha(alpha: Any, units: str = "nm") -> tuple[float, ...]:
@@ -284,10 +302,12 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
            eval_frames: int | None = None, start: int | None = None,
            channel: str | None = None, space: str = "actuator", keep_series: bool = True,
            metric: str = "rms", focal: Any = None, score: str = "measured",
-           progress: Any = None) -> Any:
+           retrain_every: Any = None, blend: Any = None, progress: Any = None) -> Any:
     """The :class:`~telemetry_tools.search.scorers.EOFScorer` that :func:`grid` and
     :func:`anneal` use: every cell scored as :func:`replay` scores it with ``start = n_max-1``
-    (``score="truth"``: against what was there, as ``replay(score="truth")``).
+    (``score="truth"``: against what was there, as ``replay(score="truth")``). With
+    ``retrain_every`` (and ``blend``) axes it is a
+    :class:`~telemetry_tools.search.scorers.RollingScorer`: every cell a rolling EOF.
 
     A log path is read only as far as the largest cell needs (its split is checked on the
     frame count first). ``metric`` ``strehl`` / ``contrast`` scores each frame in the focal
@@ -300,10 +320,14 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
 
     _check_score(score)
     ls, ns = _axis(l, "l"), _axis(n, "n")
+    ks, bs = rolling_axes(retrain_every, blend)
+    if ks and metric != "rms":
+        raise TTError(f"a rolling EOF search scores the RMS only; drop metric {metric} or "
+                      "retrain_every", params=("metric", "retrain_every"))
     if isinstance(telemetry, Telemetry):
         tel = telemetry
         lag = _lag(tel, lag)
-        sspace = SearchSpace(ls, ns, grid_alpha(alpha, tel.units))
+        sspace = SearchSpace(ls, ns, grid_alpha(alpha, tel.units), ks, bs)
         sp = grid_split(len(tel.X), sspace, lag, eval_frames, start)
         where = "telemetry"
     elif isinstance(telemetry, (str, os.PathLike)):
@@ -321,7 +345,7 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
                           f"(channels: {', '.join(sorted(reader.channels))})",
                           params=("channel",))
         units = reader.channels[ch].units or meta.get("units") or "nm"  # as load() does
-        sspace = SearchSpace(ls, ns, grid_alpha(alpha, units))
+        sspace = SearchSpace(ls, ns, grid_alpha(alpha, units), ks, bs)
         # Check the fit on the frame count before reading any frame.
         sp = grid_split(int(reader.channels[ch].count), sspace, lag, eval_frames, start)
         if score == "truth":  # fail before reading the frames
@@ -361,6 +385,8 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
 
         rms_fn, minfo = frame_metric(tel, metric, focal or focal_config())
         info.update(minfo)
+    if ks:
+        from telemetry_tools.search.scorers import RollingScorer as EOFScorer  # noqa: N814
     sc = EOFScorer(tel.X, sspace, lag=lag, eval_frames=sp.eval, start=sp.start,
                    keep_series=keep_series, progress=progress, info=info, rms_fn=rms_fn,
                    targets=targets)
@@ -373,7 +399,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
          eval_frames: int | None = None, start: int | None = None, channel: str | None = None,
          space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
          pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
-         score: str = "measured",
+         score: str = "measured", retrain_every: Any = None, blend: Any = None,
          out: PathLike | None = None, png: PathLike | None = None, rrd: PathLike | None = None,
          series: bool = True, force: bool = False, progress: Any = None) -> GridResult:
     """Score every cell of an ``l × n (× alpha)`` grid in one streaming pass.
@@ -387,6 +413,10 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     metric : ``rms`` (default), or ``strehl`` / ``contrast`` per frame in the focal plane
         (then a :class:`~telemetry_tools.playback.focal.MetricGrid` is returned).
     score : ``"measured"`` or ``"truth"`` (as :func:`replay`; recorded in the params).
+    retrain_every, blend : axes of rolling EOF filters (``"500,1000,2000"``, ``"0:1:3"``, evenly
+        spaced): every cell is then a rolling EOF retrained every ``K`` frames on its latest
+        ``l`` histories, blended by ``b`` (columns ``every``, ``blend``; the heat map is the
+        optimum's ``K``, ``b``).
     out : prefix of ``PREFIX.csv``, ``.parquet``, ``.png``, ``.rrd`` to write (None: nothing);
         ``png`` / ``rrd`` replace one path (``""`` for none); ``series`` keeps the per-frame RMS
         of every cell in the recording.
@@ -405,6 +435,10 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
                       params=("metric",))
     _check_score(score)
     l, n = _axis(l, "l"), _axis(n, "n")  # noqa: E741  (cheap checks before the outputs')
+    rolling_axes(retrain_every, blend)
+    if retrain_every is not None and metric != "rms":
+        raise TTError(f"a rolling EOF search scores the RMS only; drop metric {metric} or "
+                      "retrain_every", params=("metric", "retrain_every"))
     if alpha is not None:
         alpha = grid_alpha(alpha)
     outs: dict[str, Path] = {}
@@ -424,7 +458,8 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         return mg
     sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                 start=start, channel=channel, space=space,
-                keep_series=series and "rrd" in outs, score=score, progress=progress)
+                keep_series=series and "rrd" in outs, score=score,
+                retrain_every=retrain_every, blend=blend, progress=progress)
     result = run_grid(sc)
     _add_warnings(result.params, sc)
     if outs:
@@ -447,6 +482,9 @@ def _start_cell(value: Any, space: Any) -> Any:
             cell = Cell(int(parts[0]), int(parts[1]), space.alpha[0])
         elif len(parts) == 3:
             cell = Cell(int(parts[0]), int(parts[1]), float(parts[2]))
+        elif len(parts) == 5:  # a rolling search: L,N,ALPHA,K,B
+            cell = Cell(int(parts[0]), int(parts[1]), float(parts[2]), int(parts[3]),
+                        float(parts[4]))
         else:
             raise ValueError
     except (ValueError, TypeError):
@@ -461,7 +499,8 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
                   start: int | None = None, channel: str | None = None,
                   space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
                   pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
-                  score: str = "measured", progress: Any = None) -> tuple[Any, bool, str | None]:
+                  score: str = "measured", retrain_every: Any = None, blend: Any = None,
+                  progress: Any = None) -> tuple[Any, bool, str | None]:
     """The scorer a search walks, whether it knows the whole grid, and the grid table's name.
 
     ``source``: a :class:`~telemetry_tools.search.grid.GridResult` or a grid table path
@@ -484,9 +523,10 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
 
         table = read_table(source)
     if table is not None:
-        if any(v is not None for v in (l, n, alpha)):
-            raise TTError("a grid gives the l, n and alpha axes; drop l / n / alpha (or search "
-                          "the log instead)", params=("l", "n", "alpha"))
+        if any(v is not None for v in (l, n, alpha, retrain_every, blend)):
+            raise TTError("a grid gives the l, n and alpha (and every, blend) axes; drop l / n / "
+                          "alpha / retrain_every / blend (or search the log instead)",
+                          params=("l", "n", "alpha", "retrain_every", "blend"))
         scored = table[1].get("score", "measured")
         if score != "measured" and scored != score:
             raise TTError(f"the grid was scored against the {scored} frames; score {score} "
@@ -500,7 +540,7 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
     sc = scorer(source, l=DEFAULT_L if l is None else l, n=DEFAULT_N if n is None else n,
                 alpha=alpha, lag=lag, eval_frames=eval_frames, start=start, channel=channel,
                 space=space, keep_series=False, metric=metric, focal=focal, score=score,
-                progress=progress)
+                retrain_every=retrain_every, blend=blend, progress=progress)
     return metric_scorer(sc, metric), False, None
 
 
@@ -511,7 +551,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
            channel: str | None = None, space: str = "actuator", metric: str = "rms",
            wavelength_nm: float = 1650.0, pad: float = 4.0,
            dark_zone: str | tuple[float, float] | None = None, score: str = "measured",
-           out: PathLike | None = None,
+           retrain_every: Any = None, blend: Any = None, out: PathLike | None = None,
            png: PathLike | None = None, rrd: PathLike | None = None, force: bool = False,
            progress: Any = None) -> AnnealResult:
     """Simulated annealing over the grid (the paper's Appendix A).
@@ -533,6 +573,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
         log10(1 - Strehl) / log10(contrast), each cell scored as ``grid(metric=...)`` does
         (``wavelength_nm``, ``pad``, ``dark_zone`` as there).
     score : ``"measured"`` or ``"truth"`` (as :func:`replay`).
+    retrain_every, blend : rolling EOF axes, as :func:`grid` (the walk moves along them too).
     out : prefix of the walk / convergence tables, PNGs and recording (None: nothing).
     """
     from telemetry_tools.search.anneal import AnnealResult, anneal_runs, check_anneal_params
@@ -555,7 +596,8 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
     inner, known, grid_table = search_scorer(
         source, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
         channel=channel, space=space, metric=metric, wavelength_nm=wavelength_nm, pad=pad,
-        dark_zone=dark_zone, score=score, progress=progress)
+        dark_zone=dark_zone, score=score, retrain_every=retrain_every, blend=blend,
+        progress=progress)
     sspace = inner.space
     cell = _start_cell(start_cell, sspace) if start_cell is not None else None
     cache = CachingScorer(inner)

@@ -134,7 +134,7 @@ def test_rolling_follows_a_wind_reversal_a_fixed_filter_does_not():
     (dict(l=1000), 500, 900, "use t0 ≥ 1000"),
     (dict(l=1000), 1500, 1999, "use t1 ≤ 1998"),
     (dict(l=1000, every=0), 1500, 1600, "every"),
-    (dict(l=1000, blend=1.0), 1500, 1600, "blend"),
+    (dict(l=1000, blend=1.5), 1500, 1600, "blend"),
     (dict(l=0), 1500, 1600, "training length"),
     (dict(l=1000, n=0), 1500, 1600, "history length"),
     (dict(l=1000, alpha=-1), 1500, 1600, "alpha"),

@@ -109,7 +109,7 @@ def test_cli_table_json_and_recording_have_the_rolling_row(turn_log, tmp_path, c
 
 @pytest.mark.parametrize(("args", "needle"), [
     (["--blend", "0.5"], "give --retrain-every too"),
-    (["--retrain-every", "500", "--blend", "1"], "blend must be in [0, 1)"),
+    (["--retrain-every", "500", "--blend", "1.5"], "blend must be in [0, 1]"),
     (["--retrain-every", "0"], "--retrain-every must be a whole number of frames ≥ 1"),
     (["--retrain-every", "500", "--window", "4000"], "use --window ≤ 3000"),
 ])
@@ -129,3 +129,62 @@ def test_rolling_on_an_array_refuses_gaps():
     with pytest.raises(TTError, match="gap-free"):
         tt.replay(tel, l=2000, n=1, start=200, retrain_every=100, focal=False,
                   baselines=("no_prediction",))
+
+
+def test_grid_and_anneal_search_every_and_blend(turn_log, tmp_path, capsys):
+    """``retrain_every`` / ``blend`` are grid axes: every cell a rolling EOF scored as replay's
+    rolling row; K beyond the evaluation or b = 1 is the static cell."""
+    E = 9000 - (N - 1) - L - 2  # what the largest l leaves: the turn is in the middle
+    g = tt.grid(turn_log, l=[2000, L], n=[N], retrain_every=[1000, E], blend="0:1:2")
+    static = tt.grid(turn_log, l=[2000, L], n=[N])
+    assert int(g.frame["eval"].iloc[0]) == E
+    f = g.frame
+    assert list(f.columns[:5]) == ["l", "n", "alpha", "every", "blend"]
+    assert len(f) == 8 and g.params["scorer"] == "rolling_eof"
+    for _, row in f.iterrows():
+        ref = static.frame[static.frame["l"] == row["l"]].iloc[0]
+        if row["every"] >= E or row["blend"] == 1.0:
+            assert row["median_nm"] == pytest.approx(ref["median_nm"], rel=1e-7)
+        assert row["hold_nm"] == ref["hold_nm"]
+    # a cell equals tt replay's rolling row with the grid's split
+    res = tt.replay(turn_log, l=L, n=N, start=N - 1, eval_frames=E, retrain_every=1000,
+                    focal=False, closed_loop="off", baselines=())
+    cell = f[(f["l"] == L) & (f["every"] == 1000) & (f["blend"] == 0.0)].iloc[0]
+    assert cell["median_nm"] == pytest.approx(
+        res.controllers["rolling_eof"].summary["median_rms_nm"], rel=1e-9)
+    # the wind turns: the fresh rolling filter is the optimum, far below the static one
+    o = g.optimum
+    assert (o["every"], o["blend"]) == (1000, 0.0)
+    assert o["median_nm"] < 0.5 * static.optimum["median_nm"]
+    assert g.median_table().shape == (2, 1)
+    # annealing walks the same 5-axis space: a lookup of the grid, or cells built on the log
+    a = tt.anneal(g, steps=20, seed=1)
+    assert a.summary()["optimum"]["median_nm"] == pytest.approx(o["median_nm"])
+    b = tt.anneal(turn_log, l=[2000, L], n=[N], retrain_every=[1000, E], blend="0:1:2",
+                  steps=4, seed=0)
+    best = b.summary()["best"]
+    row = f[(f["l"] == best["l"]) & (f["every"] == best["every"])
+            & (f["blend"] == best["blend"])].iloc[0]
+    assert best["median_nm"] == pytest.approx(row["median_nm"], rel=1e-12)
+    assert {"every", "blend"} <= set(b.runs[0].frame().columns)
+    # the CLI: the table names K and b, the CSV has the columns, and a heat map is drawn
+    out = tmp_path / "rg"
+    assert main(["grid", str(turn_log), "--l", f"2000,{L}", "--n", str(N), "--retrain-every",
+                 f"1000,{E}", "--blend", "0:1:2", "-o", str(out), "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "optimum: l = 3000, n = 2" in text and "K = 1000, b = 0:" in text
+    assert "every,blend" in (tmp_path / "rg.csv").read_text().splitlines()[1]
+    assert (tmp_path / "rg.png").stat().st_size > 0 and (tmp_path / "rg.rrd").exists()
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--blend", "0,0.5"], "give --retrain-every too"),
+    (["--retrain-every", "500", "--blend", "0,1.5"], "blend goes above 1"),
+    (["--retrain-every", "500", "--metric", "contrast"], "scores the RMS only"),
+])
+def test_bad_rolling_axes_are_one_line(turn_log, tmp_path, capsys, args, needle):
+    assert main(["grid", str(turn_log), "--l", "2000", "--n", "1", "-q", "-o",
+                 str(tmp_path / "g"), *args]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not list(tmp_path.iterdir())

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.cli import HelpFormatter, add_common, progress_bar
-from telemetry_tools.cli.grid import add_search_data_options
+from telemetry_tools.cli.grid import add_rolling_axes, add_search_data_options
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "it, per step. With --grid TABLE every step is a lookup in a grid from tt grid.",
         formatter_class=HelpFormatter)
     add_search_data_options(p, None, None)
+    add_rolling_axes(p)
     p.add_argument("--grid", default=None, metavar="TABLE",
                    help="anneal over a precomputed grid (CSV or Parquet from tt grid) instead of "
                    "building filters from LOG")
@@ -36,7 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the first run")
     p.add_argument("--runs", type=int, default=1, help="runs from seeds S, S+1, …")
     p.add_argument("--start-cell", default=None, metavar="L,N[,ALPHA]",
-                   help="preset start cell (default: a random cell for each run)")
+                   help="preset start cell, L,N,ALPHA,K,B with --retrain-every (default: a "
+                   "random cell for each run)")
     p.add_argument("--tol", type=float, default=None,
                    help="tolerance of the convergence statistics (default 0.1 nm; 0.01 decade "
                    "for --metric strehl / contrast)")
@@ -69,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
                  steps=args.steps, temp=args.temp, step_size=args.step_size, seed=args.seed,
                  runs=args.runs, start_cell=args.start_cell, tol=args.tol, lag=args.lag,
                  eval_frames=args.eval, start=args.start, channel=args.channel,
-                 space=args.space, **_focal(args), score=args.score, out=args.output, png=args.png, rrd=args.rrd,
+                 space=args.space, **_focal(args), score=args.score,
+                 retrain_every=args.every_range, blend=args.blend_range, out=args.output, png=args.png, rrd=args.rrd,
                  force=args.force, progress=progress_bar(args))
     if args.json:
         json.dump(res.to_dict(), sys.stdout, indent=1)
@@ -117,12 +120,13 @@ def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv:
     lines = [f"simulated annealing: {args.steps} steps, T = {args.temp:g}, step size "
              f"{args.step_size}, over {space.size} cells ({len(space.l)} l × {len(space.n)} n"
              f" × {len(space.alpha)} alpha)",
-             f"run seed {first.seed}: best l = {b['l']}, n = {b['n']}, alpha = {b['alpha']:g}: "
+             f"run seed {first.seed}: best l = {b['l']}, n = {b['n']}, alpha = {b['alpha']:g}"
+             f"{_roll(b)}: "
              f"{_what(column)} {b[column]:.4g} {units}{_also(b)}, {first.builds} distinct filter "
              "builds"]
     o = summary["optimum"]
     what = "grid optimum" if o["known"] else "best cell any run sampled"
-    lines.append(f"{what}: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: "
+    lines.append(f"{what}: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}{_roll(o)}: "
                  f"{_what(column)} {o[column]:.4g} {units}{_also(o)}")
     if args.runs > 1:
         fw = multi.first_within(args.tol)
@@ -138,6 +142,11 @@ def _format(args: argparse.Namespace, multi: Any, summary: dict[str, Any], conv:
             lines.append(f"{r.step:>6d}{r.within_tol:>16.3f}{r.exact:>10.3f}"
                          f"{r.mean_builds:>13.1f}")
     return "\n".join(lines)
+
+
+def _roll(cell: dict[str, Any]) -> str:
+    """", K = 1000, b = 0.5" for a rolling EOF cell, else nothing."""
+    return f", K = {cell['every']}, b = {cell['blend']:g}" if "every" in cell else ""
 
 
 def _what(column: str) -> str:

@@ -40,6 +40,17 @@ def add_search_data_options(p: argparse.ArgumentParser, l_default: str | None,
     add_score_option(p)
 
 
+def add_rolling_axes(p: argparse.ArgumentParser) -> None:
+    """``--retrain-every`` and ``--blend`` as search axes (tt grid, tt anneal)."""
+    p.add_argument("--retrain-every", dest="every_range", default=None, metavar="RANGE",
+                   help="search rolling EOF filters: frames K between retrains (on the latest l "
+                   "histories), same syntax as --l, e.g. 500,1000,2000 (default: the static "
+                   "filter)")
+    p.add_argument("--blend", dest="blend_range", default=None, metavar="RANGE",
+                   help="rolling EOF: weights b in [0, 1] of the old filter at each retrain, "
+                   "start:stop:count evenly spaced or a,b,c (default 0; needs --retrain-every)")
+
+
 def add_score_option(p: argparse.ArgumentParser) -> None:
     """``--score measured|truth`` (replay, grid, anneal, tune)."""
     p.add_argument("--score", choices=["measured", "truth"], default="measured",
@@ -58,6 +69,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "map PREFIX.png and a rerun recording PREFIX.rrd.",
         formatter_class=HelpFormatter)
     add_search_data_options(p, "5000:60000:12", "1:10")
+    add_rolling_axes(p)
     p.add_argument("-o", "--output", default="grid", metavar="PREFIX",
                    help="prefix of the output files")
     p.add_argument("--png", default=None, metavar="PATH",
@@ -76,7 +88,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def format_grid(result: Any) -> str:
     """l rows × n columns of median RMS (nm), one block per alpha, then the optimum."""
     space = result.space
-    med = result.array("median_nm")
+    med = result.slice3("median_nm")  # a rolling grid: at the optimum's every and blend
     p = result.params
     lines = [f"EOF grid on {p.get('log', '?')} {p.get('channel', '')}: m = {p.get('points', '?')} "
              f"points, lag {p.get('lag')}, start {p.get('start')}, {p.get('eval')} evaluation "
@@ -84,6 +96,11 @@ def format_grid(result: Any) -> str:
              f"median residual RMS ({p.get('units') or 'nm'}), piston removed, scored against "
              + ("the truth (" + str(p.get("truth_channel")) + ")" if p.get("score") == "truth"
                 else "the measurement")]
+    o = result.optimum
+    if space.rolling:
+        lines.append(f"rolling EOF: every K in {list(space.every)}, blend b in "
+                     f"{[float(b) for b in space.blend]}; the table is at the optimum's K = "
+                     f"{o['every']}, b = {o['blend']:g} (all cells: --json, the CSV)")
     for k, a in enumerate(space.alpha):
         lines.append("")
         lines.append(f"alpha = {a:g} {p.get('units', 'nm')}²" if p.get("units") else
@@ -91,13 +108,13 @@ def format_grid(result: Any) -> str:
         corner = "l \\ n"
         head = f"{corner:>8}" + "".join(f"{n:>9d}" for n in space.n) + f"  | {'hold':>8}"
         lines.append(head)
-        hold = result.array("hold_nm")
+        hold = result.slice3("hold_nm")
         for i, l in enumerate(space.l):  # noqa: E741
             lines.append(f"{l:>8d}" + "".join(f"{med[i, j, k]:>9.3f}"
                                              for j in range(len(space.n)))
                          + f"  | {hold[i, 0, k]:>8.3f}")
-    o = result.optimum
-    lines += ["", f"optimum: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}: median "
+    roll = f", K = {o['every']}, b = {o['blend']:g}" if space.rolling else ""
+    lines += ["", f"optimum: l = {o['l']}, n = {o['n']}, alpha = {o['alpha']:g}{roll}: median "
               f"{o['median_nm']:.4g} {p.get('units') or 'nm'} (mean {o['mean_nm']:.4g}, p90 {o['p90_nm']:.4g})",
               f"{space.size} cells in {result.seconds:.1f} s (hold = no prediction on the same "
              "evaluation frames)"]
@@ -117,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
                   lag=args.lag, eval_frames=args.eval, start=args.start, channel=args.channel,
                   space=args.space, metric=args.metric, wavelength_nm=args.wavelength,
                   pad=args.pad, dark_zone=args.dark_zone, score=args.score,
+                  retrain_every=args.every_range, blend=args.blend_range,
                   out=args.output, png=args.png,
                   rrd=args.rrd, series=not args.no_series, force=args.force, progress=progress_bar(args))
     if args.json:

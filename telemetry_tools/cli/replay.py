@@ -55,8 +55,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="also replay a rolling EOF retrained every K frames on the latest "
                    "--window histories (its row: rolling EOF); off by default")
     p.add_argument("--blend", type=float, default=None, metavar="B",
-                   help="rolling EOF: F <- B F_old + (1 - B) F_new at each retrain, B in [0, 1) "
-                   "(default 0: the fresh filter)")
+                   help="rolling EOF: F <- B F_old + (1 - B) F_new at each retrain, B in [0, 1] "
+                   "(default 0: the fresh filter; 1: never replaced)")
     p.add_argument("--window", type=int, default=None, metavar="L",
                    help="rolling EOF: histories per retraining window (default: --l)")
     p.add_argument("--rrd", default="replay.rrd", help="rerun recording to write ('' for none)")

@@ -18,7 +18,8 @@ Blending (``blend = β``): at every retrain after the first,
     F ← β · F_old + (1 − β) · F_new,
 
 so ``β = 0`` (default) uses the fresh filter alone and ``β → 1`` changes the filter slowly (an
-exponential forgetting of past windows, as on-sky systems do to avoid jumps). With
+exponential forgetting of past windows, as on-sky systems do to avoid jumps); ``β = 1`` keeps
+the first filter for ever (the static filter, a search's end point). With
 ``target="increment"`` the same blend applies to the increment filter; as the state filter is the
 increment filter plus ``[I, 0, …]``, blending either one gives the same predictions.
 
@@ -74,7 +75,8 @@ class RollingEOF(ParamsMixin):
     every : int
         Frames between retrains, ``K`` (default ``l``: consecutive, non-overlapping windows).
     blend : float
-        ``β`` in ``F ← β F_old + (1 − β) F_new``, in [0, 1) (default 0: no blending).
+        ``β`` in ``F ← β F_old + (1 − β) F_new``, in [0, 1] (default 0: no blending; 1: the
+        first filter is never replaced).
     target : str
         ``"state"`` or ``"increment"`` (see :class:`~telemetry_tools.control.eof.EOF`).
     incremental : bool
@@ -126,8 +128,8 @@ class RollingEOF(ParamsMixin):
             raise TTError(f"retrain interval 'every' must be a whole number of frames ≥ 1, "
                           f"got {every!r}")
         blend = float(self.blend)
-        if not 0.0 <= blend < 1.0:
-            raise TTError(f"blend must be in [0, 1) (the weight of the old filter), got {blend}")
+        if not 0.0 <= blend <= 1.0:
+            raise TTError(f"blend must be in [0, 1] (the weight of the old filter), got {blend}")
         return n, lag, int(l), int(every), blend
 
     def _check_range(self, X: np.ndarray, t0: int, t1: int, n: int, lag: int,
@@ -206,10 +208,7 @@ class RollingEOF(ParamsMixin):
     # -- prediction ------------------------------------------------------------------------
     def _apply(self, x: np.ndarray, a: int, b: int, F: np.ndarray, n: int,
                out: np.ndarray) -> None:
-        m = x.shape[1]
-        out[...] = x[a:b] if self.target == "increment" else 0.0
-        for j in range(n):
-            out += x[a - j:b - j].astype(np.float64, copy=False) @ F[:, j * m:(j + 1) * m].T
+        apply_filter(x, a, b, F, n, self.target, out)
 
     def predict(self, X: np.ndarray, t0: int, t1: int, progress: ProgressArg = None) -> np.ndarray:
         """Predictions made at ``t ∈ [t0, t1)`` for frames ``t + lag``, ``(t1 − t0, m)`` float64."""
@@ -230,3 +229,13 @@ class RollingEOF(ParamsMixin):
         lag = int(self.lag)
         np.subtract(x[int(t0) + lag:int(t1) + lag], pred, out=pred)
         return pred
+
+
+def apply_filter(x: np.ndarray, a: int, b: int, F: np.ndarray, n: int, target: str,
+                 out: np.ndarray) -> None:
+    """Predictions ``F h_t`` (plus ``x_t`` for ``target="increment"``) made at ``t ∈ [a, b)``
+    into ``out`` ``(b − a, m)``."""
+    m = x.shape[1]
+    out[...] = x[a:b] if target == "increment" else 0.0
+    for j in range(n):
+        out += x[a - j:b - j].astype(np.float64, copy=False) @ F[:, j * m:(j + 1) * m].T

@@ -361,9 +361,9 @@ def _rolling(tel: Telemetry, opts: dict[str, Any], l: int, n: int, alpha: float 
         raise TTError(f"retrain_every must be a whole number of frames ≥ 1, got {every!r}",
                       params=("retrain_every",))
     blend = 0.0 if opts.get("blend") is None else opts["blend"]
-    if not (isinstance(blend, (int, float, np.floating)) and 0.0 <= float(blend) < 1.0):
-        raise TTError(f"blend must be in [0, 1) (the weight of the old filter at each "
-                      f"retrain), got {blend!r}", params=("blend",))
+    if not (isinstance(blend, (int, float, np.floating)) and 0.0 <= float(blend) <= 1.0):
+        raise TTError(f"blend must be in [0, 1] (the weight of the old filter at each "
+                      f"retrain; 1 keeps the first filter), got {blend!r}", params=("blend",))
     window = l if opts.get("window") is None else opts["window"]
     if isinstance(window, bool) or int(window) != window or window < 1:
         raise TTError(f"window must be a whole number of histories ≥ 1, got {window!r}",

@@ -175,7 +175,7 @@ class Annealer:
             cand = list(cur)
             for a, d in zip(free, move, strict=True):
                 cand[a] = min(max(cand[a] + d, 0), upper[a])
-            out = (cand[0], cand[1], cand[2])
+            out = tuple(cand)
             if out != cur:
                 return out
         raise RuntimeError("no admissible move found")  # pragma: no cover - needs a 1-cell grid
@@ -265,6 +265,8 @@ class AnnealRun:
             r: dict[str, Any] = {"step": w.step}
             for name, c in (("", w.cell), ("current_", w.current), ("best_", w.best)):
                 r.update({f"{name}{a}": v for a, v in zip(AXES, (c.l, c.n, c.alpha), strict=True)})
+                if c.every is not None:  # a rolling EOF search
+                    r.update({f"{name}every": c.every, f"{name}blend": c.blend})
                 if name == "":
                     r.update({"i_l": w.index[0], "i_n": w.index[1], "i_alpha": w.index[2],
                               score: w.score})

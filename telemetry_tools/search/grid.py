@@ -28,6 +28,8 @@ from telemetry_tools.search.space import SearchSpace
 
 COLUMNS = ("l", "n", "alpha", "lag", "start", "eval", "median_nm", "mean_nm", "p90_nm",
            "hold_nm", "seconds")
+#: The columns of a rolling EOF grid (``every`` = K frames between retrains, ``blend`` = b).
+ROLLING_COLUMNS = COLUMNS[:3] + ("every", "blend") + COLUMNS[3:]
 
 
 def _number(text: str, integer: bool, flag: str) -> float:
@@ -44,17 +46,18 @@ def _number(text: str, integer: bool, flag: str) -> float:
 
 
 def parse_range(text: str, integer: bool = True, name: str = "l",
-                minimum: float = 1) -> tuple:
+                minimum: float = 1, linear: bool = False) -> tuple:
     """Parse a range (``start:stop:count``, ``start:stop``, ``a,b,c``) into a strictly
-    increasing tuple; errors name the argument ``name`` (the command line shows its flag)."""
+    increasing tuple; errors name the argument ``name`` (the command line shows its flag).
+    ``linear``: a real axis spaced evenly (``blend``) rather than geometrically (``alpha``)."""
     try:
-        return _parse_range(text, integer, name, minimum)
+        return _parse_range(text, integer, name, minimum, linear)
     except TTError as exc:
         raise TTError(str(exc), params=(name,)) from None
 
 
 def _parse_range(text: str, integer: bool = True, name: str = "l",
-                 minimum: float = 1) -> tuple:
+                 minimum: float = 1, linear: bool = False) -> tuple:
     """Parse a range of the command line into a strictly increasing tuple.
 
     Parameters
@@ -99,6 +102,11 @@ def _parse_range(text: str, integer: bool = True, name: str = "l",
                 if len(set(values)) != len(values):
                     raise TTError(f"{flag} {t!r} repeats values after rounding to whole frames; "
                                   f"use a count of at most {int(b - a) + 1}")
+            elif linear:
+                values = [float(v) for v in np.linspace(a, b, cnt)]
+                if len(set(values)) != len(values):
+                    raise TTError(f"{flag} {t!r} repeats a value; give a count of 1 or "
+                                  "different ends")
             else:
                 if a <= 0 and cnt > 1:
                     raise TTError(f"{flag} {t!r} is spaced geometrically and needs start > 0; "
@@ -170,19 +178,36 @@ class GridResult:
         """The row with the lowest median RMS (the first in grid order if several tie)."""
         k = int(np.argmin(self.frame["median_nm"].to_numpy()))
         row = self.frame.iloc[k]
-        return {"l": int(row["l"]), "n": int(row["n"]), "alpha": float(row["alpha"]),
-                "median_nm": float(row["median_nm"]), "mean_nm": float(row["mean_nm"]),
-                "p90_nm": float(row["p90_nm"])}
+        out = {"l": int(row["l"]), "n": int(row["n"]), "alpha": float(row["alpha"])}
+        if self.space.rolling:
+            out.update(every=int(row["every"]), blend=float(row["blend"]))
+        return out | {"median_nm": float(row["median_nm"]), "mean_nm": float(row["mean_nm"]),
+                      "p90_nm": float(row["p90_nm"])}
 
     def median_table(self, alpha: float | None = None) -> Any:
-        """``l`` rows × ``n`` columns of median RMS (nm) for one alpha (default the optimum's)."""
+        """``l`` rows × ``n`` columns of median RMS (nm) for one alpha (default the optimum's;
+        a rolling grid: at the optimum's ``every`` and ``blend``)."""
         a = self.optimum["alpha"] if alpha is None else float(alpha)
-        sel = self.frame[np.isclose(self.frame["alpha"].to_numpy(), a, rtol=1e-12, atol=0)]
-        return sel.pivot(index="l", columns="n", values="median_nm")
+        keep = np.isclose(self.frame["alpha"].to_numpy(), a, rtol=1e-12, atol=0)
+        if self.space.rolling:
+            o = self.optimum
+            keep &= (self.frame["every"].to_numpy() == o["every"]) & \
+                (self.frame["blend"].to_numpy() == o["blend"])
+        return self.frame[keep].pivot(index="l", columns="n", values="median_nm")
 
     def array(self, column: str = "median_nm") -> np.ndarray:
         """A column as an array of ``space.shape`` (frame rows are in grid C order)."""
         return self.frame[column].to_numpy(dtype=np.float64).reshape(self.space.shape)
+
+    def slice3(self, column: str = "median_nm") -> np.ndarray:
+        """:meth:`array` as ``(l, n, alpha)``: a rolling grid's at the optimum's ``every`` and
+        ``blend`` (what the heat maps draw); a plain grid's whole array."""
+        v = self.array(column)
+        if not self.space.rolling:
+            return v
+        o = self.optimum
+        return v[:, :, :, self.space.every.index(o["every"]),
+                 self.space.blend.index(o["blend"])]
 
 
 def run_grid(scorer: Scorer, space: SearchSpace | None = None) -> GridResult:
@@ -202,11 +227,12 @@ def run_grid(scorer: Scorer, space: SearchSpace | None = None) -> GridResult:
     rows = []
     for s in scores:
         rows.append({"l": s.cell.l, "n": s.cell.n, "alpha": s.cell.alpha,
+                     "every": s.cell.every, "blend": s.cell.blend,
                      "lag": params.get("lag", np.nan), "start": params.get("start", np.nan),
                      "eval": s.extra.get("frames", params.get("eval", np.nan)),
                      "median_nm": s.median, "mean_nm": s.mean, "p90_nm": s.p90,
                      "hold_nm": hold.get(int(s.cell.l), np.nan), "seconds": s.seconds})
-    frame = pd.DataFrame(rows, columns=list(COLUMNS))
+    frame = pd.DataFrame(rows, columns=list(ROLLING_COLUMNS if space.rolling else COLUMNS))
     params.update({"grid_seconds": seconds, **{f"space_{k}": v for k, v in
                                                 space.as_dict().items()}})
     if getattr(scorer, "warnings_", None):

@@ -154,13 +154,18 @@ class TableScorer:
         df = df.copy()
         if "alpha" not in df.columns:
             df["alpha"] = 1.0
+        rolling = "every" in df.columns  # a rolling EOF grid (tt grid --retrain-every)
         space = SearchSpace(tuple(sorted(set(int(v) for v in df["l"]))),
                             tuple(sorted(set(int(v) for v in df["n"]))),
-                            tuple(sorted(set(float(v) for v in df["alpha"]))))
+                            tuple(sorted(set(float(v) for v in df["alpha"]))),
+                            tuple(sorted(set(int(v) for v in df["every"]))) if rolling else (),
+                            tuple(sorted(set(float(v) for v in df["blend"]))) if rolling
+                            else ())
         arrays = {c: np.full(space.shape, np.nan) for c in ("median_nm", "mean_nm", "p90_nm")}
         seen = np.zeros(space.shape, dtype=bool)
         for row in df.itertuples(index=False):
-            idx = space.index_of(Cell(int(row.l), int(row.n), float(row.alpha)))
+            idx = space.index_of(Cell(int(row.l), int(row.n), float(row.alpha),
+                                      *((int(row.every), float(row.blend)) if rolling else ())))
             if seen[idx]:
                 raise TTError(f"grid table has cell l={row.l}, n={row.n}, alpha={row.alpha} "
                               "twice; give one row per cell")
@@ -419,3 +424,76 @@ def _copy_equations(eq: Any) -> Any:
     out.gram = np.array(eq.gram, order="F", copy=True)
     out.cross = np.array(eq.cross, copy=True)
     return out
+
+
+class RollingScorer(EOFScorer):
+    """Rolling EOF filters (:class:`~telemetry_tools.control.rolling.RollingEOF`) on the grid
+    split: cell ``(l, n, alpha, every, blend)`` serves the evaluation prediction times
+    ``[start + l, start + l + eval)`` with filters retrained every ``every`` frames on the
+    latest ``l`` histories; its first filter is the :class:`EOFScorer` cell's (so with
+    ``every ≥ eval`` the two are equal). The space must have the rolling axes.
+
+    Every ``(l, n, alpha, every)`` runs one retraining schedule; all its ``blend`` values share
+    the fresh filters of that schedule (a blend is a recursion over them).
+    """
+
+    def __init__(self, frames: np.ndarray, space: SearchSpace, **kw: Any) -> None:
+        if not space.rolling:
+            raise TTError("a rolling search needs retrain_every values (the every axis)",
+                          params=("retrain_every",))
+        super().__init__(frames, space, **kw)
+
+    def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
+        import warnings
+
+        from telemetry_tools.control.rolling import RollingEOF, apply_filter
+        from telemetry_tools.progress import track
+
+        cells = list(cells)
+        for c in cells:
+            self.space.index_of(c)
+        groups: dict[tuple[int, int, float, int], list[float]] = {}
+        for c in cells:
+            groups.setdefault((int(c.l), int(c.n), float(c.alpha), int(c.every)), []).append(
+                float(c.blend))
+        x, y = self.frames, (self.frames if self.targets is None else self.targets)
+        E, lag = self.split.eval, self.lag
+        rms_fn = self.rms_fn
+        if rms_fn is None:
+            from telemetry_tools.control.metrics import rms as rms_fn
+        got: dict[tuple[int, int, float, int, float], tuple[np.ndarray, float]] = {}
+        with warnings.catch_warnings(record=True) as caught, \
+                track(self.progress, len(groups), "rolling grid", "schedules") as bar:
+            warnings.simplefilter("always")
+            for (l, n, a, K), blends in groups.items():  # noqa: E741
+                t_start = time.perf_counter()
+                bl = sorted(set(blends))
+                t0 = self.split.start + l
+                model = RollingEOF(n=n, alpha=a, lag=lag, l=l, every=K, blend=0.0)
+                cur: dict[float, np.ndarray] = {}
+                series = {b: np.empty(E) for b in bl}
+                for p, q, F_new in model.segments(x, t0, t0 + E):
+                    pred = np.empty((q - p, x.shape[1]))
+                    for b in bl:
+                        F = F_new if b not in cur or b == 0.0 else b * cur[b] + (1 - b) * F_new
+                        cur[b] = F
+                        apply_filter(x, p, q, F, n, "state", pred)
+                        r = np.asarray(y[p + lag:q + lag], np.float64) - pred
+                        series[b][p - t0:q - t0] = rms_fn(r)
+                dt = (time.perf_counter() - t_start) / len(bl)
+                self.timings_["score"] += dt * len(bl)
+                for b in bl:
+                    got[(l, n, a, K, b)] = (series[b], dt)
+                bar.update(1)
+        for w in caught:
+            text = str(w.message)
+            if text not in self.warnings_:
+                self.warnings_.append(text)
+        out = []
+        for c in cells:
+            r, dt = got[(int(c.l), int(c.n), float(c.alpha), int(c.every), float(c.blend))]
+            out.append(self._cell_score(c, r, dt))
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "scorer": "rolling_eof"}

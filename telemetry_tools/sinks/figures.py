@@ -138,13 +138,15 @@ def grid_heatmap_png(result: Any, path: str | Path, force: bool = False,
     opt = result.optimum
     a = opt["alpha"] if alpha is None else float(alpha)
     k = min(range(len(space.alpha)), key=lambda q: abs(space.alpha[q] - a))
-    v = result.array("median_nm")[:, :, k]
+    v = result.slice3("median_nm")[:, :, k]
     units = result.params.get("units") or "nm"  # the log's (V, counts, ...) when not OPD
     kw.setdefault("units", units)
     if title is None:
         title = f"EOF median residual RMS ({units})"
         if len(space.alpha) > 1 or alpha is not None:
             title += f", alpha = {space.alpha[k]:g}"
+        if space.rolling:
+            title += f", rolling K = {opt['every']}, b = {opt['blend']:g}"
     return heatmap_png(v, space.l, space.n, path, force, title, **kw)
 
 
@@ -156,7 +158,7 @@ def draw_grid_heatmap(result: Any, ax: Any = None, alpha: float | None = None) -
     space = result.space
     a = result.optimum["alpha"] if alpha is None else float(alpha)
     k = min(range(len(space.alpha)), key=lambda q: abs(space.alpha[q] - a))
-    v = result.array("median_nm")[:, :, k]
+    v = result.slice3("median_nm")[:, :, k]
     units = result.params.get("units") or "nm"
     if ax is None:
         _fig, ax = plt.subplots(figsize=(8.0, 6.0), layout="constrained")

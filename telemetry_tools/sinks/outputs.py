@@ -124,11 +124,19 @@ def anneal_values(scorer: Any, cache: Any, alpha_index: int) -> np.ndarray:
 
     space = scorer.space
     if isinstance(scorer, TableScorer):
-        return scorer.median[:, :, alpha_index]
-    v = np.full(space.shape, np.nan)
-    for cell, s in cache.cache.items():
-        v[space.index_of(cell)] = s.median
-    return v[:, :, alpha_index]
+        v = scorer.median
+    else:
+        v = np.full(space.shape, np.nan)
+        for cell, s in cache.cache.items():
+            v[space.index_of(cell)] = s.median
+    v = v[:, :, alpha_index]
+    if v.ndim > 2:  # a rolling search: the best over every and blend at each (l, n)
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN (unvisited) cells
+            v = np.nanmin(v.reshape(v.shape[0], v.shape[1], -1), axis=2)
+    return v
 
 
 def write_anneal_outputs(result: Any, outs: dict[str, Path], force: bool) -> None:

@@ -124,12 +124,14 @@ def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
     space = result.space
     opt = result.optimum
     k_opt = space.alpha.index(opt["alpha"]) if opt["alpha"] in space.alpha else 0
-    med = result.array("median_nm")
+    med = result.slice3("median_nm")  # a rolling grid: at the optimum's every and blend
     units = result.params.get("units") or "nm"
+    roll = f" every={opt['every']} blend={opt['blend']:g}" if space.rolling else ""
     log_params(rec, "tt grid", {**(params or result.params),
-                                "optimum": f"l={opt['l']} n={opt['n']} alpha={opt['alpha']:g} "
-                                           f"median {opt['median_nm']:.4g} {units}"})
-    oi = space.index_of(Cell(opt["l"], opt["n"], opt["alpha"]))
+                                "optimum": f"l={opt['l']} n={opt['n']} alpha={opt['alpha']:g}"
+                                           f"{roll} median {opt['median_nm']:.4g} {units}"})
+    oi = space.index_of(Cell(opt["l"], opt["n"], opt["alpha"], opt.get("every"),
+                             opt.get("blend")))
     log_heatmap(rec, med[:, :, k_opt], space.l, space.n, (oi[0], oi[1]), units=units)
     l_seq = np.asarray(space.l, dtype=np.int64)
     for k, a in enumerate(space.alpha):
@@ -145,6 +147,8 @@ def log_grid(rec: Any, result: Any, params: dict[str, Any] | None = None,
             c = s.cell
             ent = f"/cells/l{c.l}/n{c.n}" + (f"/{_alpha_part(c.alpha)}"
                                              if len(space.alpha) > 1 else "")
+            if c.every is not None:  # a rolling grid: one series per retrain schedule
+                ent += f"/K{c.every}/b{c.blend:g}".replace(".", "p")
             r = np.asarray(s.rms, dtype=np.float64)
             rec.send_columns(ent, indexes=[rr.TimeColumn("eval_frame",
                                                          sequence=np.arange(r.size))],
