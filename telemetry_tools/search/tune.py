@@ -247,6 +247,9 @@ def run_tune(scorer: Any, sampler: str = "tpe", trials: int = 100, seed: int = 0
         raise TTError(f"--trials must be a positive integer (got {trials})")
     cache = scorer if isinstance(scorer, CachingScorer) else CachingScorer(scorer)
     space = cache.space
+    if space.rolling:
+        raise TTError("tt tune searches l, n and alpha; a rolling EOF grid (every, blend) is "
+                      "searched with tt grid or tt anneal")
     if space.size < 2:
         raise TTError("the grid has a single cell; give --l or --n ranges with several values")
     from telemetry_tools.serialize import jsonable
