@@ -41,7 +41,7 @@ DEFAULT_N = "1:10"
 
 
 def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
-         stop: int | None = None, progress: Any = None) -> Telemetry:
+         stop: int | None = None, truth: bool = False, progress: Any = None) -> Telemetry:
     """Read one stream of an MCAP log into memory for replay and search.
 
     Parameters
@@ -50,6 +50,8 @@ def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
     channel : the stream (default ``/wfs/phase``, else ``/pol/commands``).
     space : ``"actuator"`` or ``"modal"`` for DM vectors (both scored in nm on the pupil).
     stop : read only the first ``stop`` frames.
+    truth : also read what was there (``/truth/phase`` of a noisy simulated log,
+        ``/truth/dm_projection`` of a bench log) into ``.truth``, for ``score="truth"``.
     progress : None (silent), a callable ``f(k)`` of frames done, or a Reporter (e.g.
         :class:`telemetry_tools.progress.Bar`, a tqdm bar on stderr).
 
@@ -63,7 +65,22 @@ def load(path: PathLike, *, channel: str | None = None, space: str = "actuator",
     from telemetry_tools.playback.telemetry import load as _load
 
     _check_log(path)
-    return _load(LogReader(path), channel, stop=stop, progress=progress, space=space)
+    reader = LogReader(path)
+    if truth:  # fail before reading the frames
+        from telemetry_tools.playback.telemetry import default_channel, require_truth_channel
+
+        require_truth_channel(reader, channel or default_channel(reader))
+    tel = _load(reader, channel, stop=stop, progress=progress, space=space)
+    if truth:
+        from telemetry_tools.playback.telemetry import load_truth
+
+        load_truth(reader, tel, progress=progress)
+    return tel
+
+
+def _check_score(score: str) -> None:
+    if score not in ("measured", "truth"):
+        raise TTError(f"score must be measured or truth (got {score!r})", params=("score",))
 
 
 def _check_log(path: PathLike) -> None:
@@ -71,13 +88,14 @@ def _check_log(path: PathLike) -> None:
         raise TTError(f"log {path} does not exist; create one with tt ingest or give a path")
 
 
-def _telemetry(obj: Any, channel: str | None, space: str, progress: Any) -> Telemetry:
+def _telemetry(obj: Any, channel: str | None, space: str, progress: Any,
+               truth: bool = False) -> Telemetry:
     from telemetry_tools.playback.telemetry import Telemetry
 
     if isinstance(obj, Telemetry):
         return obj
     if isinstance(obj, (str, os.PathLike)):
-        return load(obj, channel=channel, space=space, progress=progress)
+        return load(obj, channel=channel, space=space, truth=truth, progress=progress)
     raise TTError(f"telemetry must be a Telemetry (tt.load, tt.Telemetry.from_array) or a log "
                   f"path, got {type(obj).__name__}", params=("telemetry",))
 
@@ -100,7 +118,9 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
            focal: bool = True, metric: str = "rms", wavelength_nm: float = 1650.0,
            pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
            closed_loop: str = "auto", closed_loop_eval: int = 10000,
-           channel: str | None = None, space: str = "actuator",
+           channel: str | None = None, space: str = "actuator", score: str = "measured",
+           retrain_every: int | None = None, blend: float | None = None,
+           window: int | None = None,
            rrd: PathLike | None = None, figures: PathLike | None = None, force: bool = False,
            progress: Any = None, ci_draws: int = 1000, ci_seed: int = 0) -> ReplayResult:
     """Train one EOF filter on the first ``l`` histories and score it next to the baselines.
@@ -122,6 +142,13 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
         data are not pupil maps or DM vectors. ``metric`` ranks the controllers.
     closed_loop : ``"auto"`` (bench logs), ``"on"`` or ``"off"``: EOF inside the emulated loop
         on ``closed_loop_eval`` frames.
+    score : ``"measured"`` (default): residual = measured frame ``t + lag`` − prediction;
+        ``"truth"``: every controller trained on and driven by the measurement, its prediction
+        scored against what was there (the log's ``/truth/phase`` or ``/truth/dm_projection``,
+        a Telemetry's ``truth``).
+    retrain_every, blend, window : also run a rolling EOF (controller ``rolling_eof``)
+        retrained every ``retrain_every`` frames on the latest ``window`` histories (default
+        ``l``), blended ``F ← blend·F_old + (1 − blend)·F_new`` (default 0).
     rrd, figures : a rerun recording and a folder of PNG figures to write (never overwriting
         without ``force``).
     ci_draws, ci_seed : a 95 % confidence interval on every controller's median from a
@@ -160,7 +187,13 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
     if cfg is None and metric != "rms":
         raise TTError(f"metric {metric} needs the focal-plane metrics; drop focal=False "
                       "(--no-focal)", params=("metric",))
-    tel = _telemetry(telemetry, channel, space, progress)
+    _check_score(score)
+    if retrain_every is None and (blend is not None or window is not None):
+        raise TTError("blend and window set the rolling EOF: give retrain_every too",
+                      params=("blend", "window", "retrain_every"))
+    rolling = None if retrain_every is None else \
+        {"every": retrain_every, "blend": blend, "window": window}
+    tel = _telemetry(telemetry, channel, space, progress, truth=score == "truth")
     lag = _lag(tel, lag)
     bench_log = tel.metadata.get("telemetry_tools", {}).get("source") == "bench"
     if closed_loop == "on" and not bench_log:
@@ -182,7 +215,7 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
     res = _replay(tel, l=l, n=n, alpha=alpha, lag=lag, start=start, eval_frames=eval_frames,
                   target=target, baselines=tuple(baselines), gain=gain, leak=leak,
                   gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg,
-                  ci_draws=ci_draws, ci_seed=ci_seed)
+                  ci_draws=ci_draws, ci_seed=ci_seed, score=score, rolling=rolling)
     res.metric = metric
     if tel.warnings:  # what from_array assumed comes first
         res.warnings[:0] = [w for w in tel.warnings if w not in res.warnings]
@@ -215,12 +248,13 @@ def focal_config(*, wavelength_nm: float = 1650.0, pad: float = 4.0,
     return FocalConfig(wavelength_nm=float(wavelength_nm), pad=float(pad), dark_zone=dz)
 
 
-def _axis(values: Any, name: str, integer: bool = True, minimum: float = 1) -> tuple:
+def _axis(values: Any, name: str, integer: bool = True, minimum: float = 1,
+          linear: bool = False) -> tuple:
     """An axis from a range string (``"5000:60000:12"``), a number or a sequence."""
     from telemetry_tools.search.grid import parse_range
 
     if isinstance(values, str):
-        return parse_range(values, integer, name, minimum=minimum)
+        return parse_range(values, integer, name, minimum=minimum, linear=linear)
     if isinstance(values, (int, float)):
         values = [values]
     try:
@@ -230,7 +264,24 @@ def _axis(values: Any, name: str, integer: bool = True, minimum: float = 1) -> t
                       f"(got {type(values).__name__})", params=(name,)) from None
     text = ",".join(repr(int(v)) if integer and float(v) == int(v) else repr(float(v))
                     for v in items)
-    return parse_range(text, integer, name, minimum=minimum)  # one set of rules for both
+    return parse_range(text, integer, name, minimum=minimum,  # one set of rules for both
+                       linear=linear)
+
+
+def rolling_axes(retrain_every: Any, blend: Any) -> tuple[tuple, tuple]:
+    """The ``every`` and ``blend`` axes of a rolling EOF search (``((), ())``: static EOF)."""
+    if retrain_every is None:
+        if blend is not None:
+            raise TTError("blend is an axis of a rolling EOF search: give retrain_every too",
+                          params=("blend", "retrain_every"))
+        return (), ()
+    ks = _axis(retrain_every, "retrain_every")
+    bs = (0.0,) if blend is None else _axis(blend, "blend", integer=False, minimum=0.0,
+                                            linear=True)
+    if bs[-1] > 1.0:
+        raise TTError(f"blend goes above 1 ({bs[-1]:g}); every value must lie in [0, 1]",
+                      params=("blend",))
+    return ks, bs
 
 
 def grid_alpha(alpha: Any, units: str = "nm") -> tuple[float, ...]:
@@ -255,9 +306,13 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
            n: Any = DEFAULT_N, alpha: Any = None, lag: int | None = None,
            eval_frames: int | None = None, start: int | None = None,
            channel: str | None = None, space: str = "actuator", keep_series: bool = True,
-           metric: str = "rms", focal: Any = None, progress: Any = None) -> Any:
+           metric: str = "rms", focal: Any = None, score: str = "measured",
+           retrain_every: Any = None, blend: Any = None, progress: Any = None) -> Any:
     """The :class:`~telemetry_tools.search.scorers.EOFScorer` that :func:`grid` and
-    :func:`anneal` use: every cell scored as :func:`replay` scores it with ``start = n_max-1``.
+    :func:`anneal` use: every cell scored as :func:`replay` scores it with ``start = n_max-1``
+    (``score="truth"``: against what was there, as ``replay(score="truth")``). With
+    ``retrain_every`` (and ``blend``) axes it is a
+    :class:`~telemetry_tools.search.scorers.RollingScorer`: every cell a rolling EOF.
 
     A log path is read only as far as the largest cell needs (its split is checked on the
     frame count first). ``metric`` ``strehl`` / ``contrast`` scores each frame in the focal
@@ -268,11 +323,16 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     from telemetry_tools.search.scorers import EOFScorer
     from telemetry_tools.search.space import SearchSpace
 
+    _check_score(score)
     ls, ns = _axis(l, "l"), _axis(n, "n")
+    ks, bs = rolling_axes(retrain_every, blend)
+    if ks and metric != "rms":
+        raise TTError(f"a rolling EOF search scores the RMS only; drop metric {metric} or "
+                      "retrain_every", params=("metric", "retrain_every"))
     if isinstance(telemetry, Telemetry):
         tel = telemetry
         lag = _lag(tel, lag)
-        sspace = SearchSpace(ls, ns, grid_alpha(alpha, tel.units))
+        sspace = SearchSpace(ls, ns, grid_alpha(alpha, tel.units), ks, bs)
         sp = grid_split(len(tel.X), sspace, lag, eval_frames, start)
         where = "telemetry"
     elif isinstance(telemetry, (str, os.PathLike)):
@@ -290,10 +350,18 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
                           f"(channels: {', '.join(sorted(reader.channels))})",
                           params=("channel",))
         units = reader.channels[ch].units or meta.get("units") or "nm"  # as load() does
-        sspace = SearchSpace(ls, ns, grid_alpha(alpha, units))
+        sspace = SearchSpace(ls, ns, grid_alpha(alpha, units), ks, bs)
         # Check the fit on the frame count before reading any frame.
         sp = grid_split(int(reader.channels[ch].count), sspace, lag, eval_frames, start)
+        if score == "truth":  # fail before reading the frames
+            from telemetry_tools.playback.telemetry import require_truth_channel
+
+            require_truth_channel(reader, ch)
         tel = _load(reader, ch, stop=sp.last_frame(max(sspace.l)), progress=progress, space=space)
+        if score == "truth":
+            from telemetry_tools.playback.telemetry import load_truth
+
+            load_truth(reader, tel, progress=progress)
         where = "log"
     else:
         raise TTError(f"telemetry must be a Telemetry, a log path or a grid result, got "
@@ -303,8 +371,17 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     if len(runs) > 1:
         raise TTError(f"the {where} has {len(runs) - 1} gap(s) inside the grid's frames; search "
                       "a gap-free stretch (see tt info) or record the log again")
+    targets = None
+    if score == "truth":
+        if tel.truth is None:
+            raise TTError(f"score truth needs what was there: {tel.path} was loaded without a "
+                          "truth channel (tt.load(..., truth=True), Telemetry.from_array(..., "
+                          "truth=...))", params=("score",))
+        targets = tel.truth
     info = {"log": str(telemetry) if where == "log" else tel.path, "channel": tel.channel,
-            "units": tel.units, "rate_hz": tel.rate, "space": tel.space}
+            "units": tel.units, "rate_hz": tel.rate, "space": tel.space, "score": score}
+    if score == "truth":
+        info["truth_channel"] = tel.truth_channel
     rms_fn = tel.rms_fn
     if metric != "rms":
         # Each frame scored by its focal-plane metric (lower is better); the mean over the
@@ -313,8 +390,11 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
 
         rms_fn, minfo = frame_metric(tel, metric, focal or focal_config())
         info.update(minfo)
+    if ks:
+        from telemetry_tools.search.scorers import RollingScorer as EOFScorer  # noqa: N814
     sc = EOFScorer(tel.X, sspace, lag=lag, eval_frames=sp.eval, start=sp.start,
-                   keep_series=keep_series, progress=progress, info=info, rms_fn=rms_fn)
+                   keep_series=keep_series, progress=progress, info=info, rms_fn=rms_fn,
+                   targets=targets)
     sc.telemetry_warnings = list(tel.warnings)
     return sc
 
@@ -324,6 +404,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
          eval_frames: int | None = None, start: int | None = None, channel: str | None = None,
          space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
          pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
+         score: str = "measured", retrain_every: Any = None, blend: Any = None,
          out: PathLike | None = None, png: PathLike | None = None, rrd: PathLike | None = None,
          series: bool = True, force: bool = False, progress: Any = None,
          ci_draws: int = 1000, ci_seed: int = 0) -> GridResult:
@@ -337,6 +418,11 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     lag, eval_frames, start : as :func:`replay`; one split shared by every cell.
     metric : ``rms`` (default), or ``strehl`` / ``contrast`` per frame in the focal plane
         (then a :class:`~telemetry_tools.playback.focal.MetricGrid` is returned).
+    score : ``"measured"`` or ``"truth"`` (as :func:`replay`; recorded in the params).
+    retrain_every, blend : axes of rolling EOF filters (``"500,1000,2000"``, ``"0:1:3"``, evenly
+        spaced): every cell is then a rolling EOF retrained every ``K`` frames on its latest
+        ``l`` histories, blended by ``b`` (columns ``every``, ``blend``; the heat map is the
+        optimum's ``K``, ``b``).
     out : prefix of ``PREFIX.csv``, ``.parquet``, ``.png``, ``.rrd`` to write (None: nothing);
         ``png`` / ``rrd`` replace one path (``""`` for none); ``series`` keeps the per-frame RMS
         of every cell in the recording.
@@ -356,7 +442,12 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     if metric not in ("rms", "strehl", "contrast"):
         raise TTError(f"metric must be rms, strehl or contrast (got {metric!r})",
                       params=("metric",))
+    _check_score(score)
     l, n = _axis(l, "l"), _axis(n, "n")  # noqa: E741  (cheap checks before the outputs')
+    rolling_axes(retrain_every, blend)
+    if retrain_every is not None and metric != "rms":
+        raise TTError(f"a rolling EOF search scores the RMS only; drop metric {metric} or "
+                      "retrain_every", params=("metric", "retrain_every"))
     if alpha is not None:
         alpha = grid_alpha(alpha)
     outs: dict[str, Path] = {}
@@ -368,7 +459,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         cfg = focal_config(wavelength_nm=wavelength_nm, pad=pad, dark_zone=dark_zone)
         sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                     start=start, channel=channel, space=space, keep_series=False,
-                    metric=metric, focal=cfg, progress=progress)
+                    metric=metric, focal=cfg, score=score, progress=progress)
         mg = metric_grid(run_grid(sc), sc, metric)
         _add_warnings(mg.params, sc)
         if outs:
@@ -381,7 +472,8 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     # frames); ``series`` only decides whether the recording shows them.
     sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                 start=start, channel=channel, space=space,
-                keep_series=bool(ci_draws) or (series and "rrd" in outs), progress=progress)
+                keep_series=bool(ci_draws) or (series and "rrd" in outs), score=score,
+                retrain_every=retrain_every, blend=blend, progress=progress)
     result = run_grid(sc, ci_draws=ci_draws, ci_seed=ci_seed)
     _add_warnings(result.params, sc)
     if outs:
@@ -404,6 +496,9 @@ def _start_cell(value: Any, space: Any) -> Any:
             cell = Cell(int(parts[0]), int(parts[1]), space.alpha[0])
         elif len(parts) == 3:
             cell = Cell(int(parts[0]), int(parts[1]), float(parts[2]))
+        elif len(parts) == 5:  # a rolling search: L,N,ALPHA,K,B
+            cell = Cell(int(parts[0]), int(parts[1]), float(parts[2]), int(parts[3]),
+                        float(parts[4]))
         else:
             raise ValueError
     except (ValueError, TypeError):
@@ -418,6 +513,7 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
                   start: int | None = None, channel: str | None = None,
                   space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
                   pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
+                  score: str = "measured", retrain_every: Any = None, blend: Any = None,
                   progress: Any = None) -> tuple[Any, bool, str | None]:
     """The scorer a search walks, whether it knows the whole grid, and the grid table's name.
 
@@ -430,6 +526,7 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
     from telemetry_tools.search.objectives import metric_scorer, objective
 
     objective(metric)  # an unknown metric fails before any work
+    _check_score(score)
 
     table = None
     if isinstance(source, GridResult):
@@ -440,9 +537,15 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
 
         table = read_table(source)
     if table is not None:
-        if any(v is not None for v in (l, n, alpha)):
-            raise TTError("a grid gives the l, n and alpha axes; drop l / n / alpha (or search "
-                          "the log instead)", params=("l", "n", "alpha"))
+        if any(v is not None for v in (l, n, alpha, retrain_every, blend)):
+            raise TTError("a grid gives the l, n and alpha (and every, blend) axes; drop l / n / "
+                          "alpha / retrain_every / blend (or search the log instead)",
+                          params=("l", "n", "alpha", "retrain_every", "blend"))
+        scored = table[1].get("score", "measured")
+        if score != "measured" and scored != score:
+            raise TTError(f"the grid was scored against the {scored} frames; score {score} "
+                          "needs a grid computed with it (tt grid --score truth), or search "
+                          "the log", params=("score",))
         name = "<GridResult>" if isinstance(source, GridResult) else str(source)
         return metric_scorer(None, metric, (table[0], {"grid_params": table[1]})), True, name
     focal = None if metric == "rms" else focal_config(wavelength_nm=wavelength_nm, pad=pad,
@@ -451,6 +554,7 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
     sc = scorer(source, l=DEFAULT_L if l is None else l, n=DEFAULT_N if n is None else n,
                 alpha=alpha, lag=lag, eval_frames=eval_frames, start=start, channel=channel,
                 space=space, keep_series=metric == "rms", metric=metric, focal=focal,
+                score=score, retrain_every=retrain_every, blend=blend,
                 progress=progress)  # the series: the best cell's confidence interval
     return metric_scorer(sc, metric), False, None
 
@@ -461,7 +565,8 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
            lag: int | None = None, eval_frames: int | None = None, start: int | None = None,
            channel: str | None = None, space: str = "actuator", metric: str = "rms",
            wavelength_nm: float = 1650.0, pad: float = 4.0,
-           dark_zone: str | tuple[float, float] | None = None, out: PathLike | None = None,
+           dark_zone: str | tuple[float, float] | None = None, score: str = "measured",
+           retrain_every: Any = None, blend: Any = None, out: PathLike | None = None,
            png: PathLike | None = None, rrd: PathLike | None = None, force: bool = False,
            progress: Any = None, ci_draws: int = 1000, ci_seed: int = 0) -> AnnealResult:
     """Simulated annealing over the grid (the paper's Appendix A).
@@ -482,6 +587,8 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
     metric : ``rms`` (median residual RMS), or ``strehl`` / ``contrast``: the walk minimises
         log10(1 - Strehl) / log10(contrast), each cell scored as ``grid(metric=...)`` does
         (``wavelength_nm``, ``pad``, ``dark_zone`` as there).
+    score : ``"measured"`` or ``"truth"`` (as :func:`replay`).
+    retrain_every, blend : rolling EOF axes, as :func:`grid` (the walk moves along them too).
     out : prefix of the walk / convergence tables, PNGs and recording (None: nothing).
     ci_draws, ci_seed : the best cell's 95 % confidence interval (median RMS walks on a log;
         the same resamples as that cell's in ``grid``), 0 for none.
@@ -509,7 +616,8 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
     inner, known, grid_table = search_scorer(
         source, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
         channel=channel, space=space, metric=metric, wavelength_nm=wavelength_nm, pad=pad,
-        dark_zone=dark_zone, progress=progress)
+        dark_zone=dark_zone, score=score, retrain_every=retrain_every, blend=blend,
+        progress=progress)
     sspace = inner.space
     cell = _start_cell(start_cell, sspace) if start_cell is not None else None
     cache = CachingScorer(inner)

@@ -150,13 +150,15 @@ def grid_heatmap_png(result: Any, path: str | Path, force: bool = False,
     opt = result.optimum
     a = opt["alpha"] if alpha is None else float(alpha)
     k = min(range(len(space.alpha)), key=lambda q: abs(space.alpha[q] - a))
-    v = result.array("median_nm")[:, :, k]
+    v = result.slice3("median_nm")[:, :, k]
     units = result.params.get("units") or "nm"  # the log's (V, counts, ...) when not OPD
     kw.setdefault("units", units)
     if title is None:
         title = f"EOF median residual RMS ({units})"
         if len(space.alpha) > 1 or alpha is not None:
             title += f", alpha = {space.alpha[k]:g}"
+        if space.rolling:
+            title += f", rolling K = {opt['every']}, b = {opt['blend']:g}"
     marks, text = grid_marks(result, k)
     kw.setdefault("marks", marks)
     kw.setdefault("marks_label", text)
@@ -169,7 +171,7 @@ def grid_marks(result: Any, k: int) -> tuple[np.ndarray | None, str | None]:
     if "indistinguishable" not in result.frame:
         return None, None
     b = result.params.get("bootstrap") or {}
-    marks = result.array("indistinguishable")[:, :, k] > 0.5
+    marks = result.slice3("indistinguishable")[:, :, k] > 0.5
     lvl = f"{100 * b.get('level', 0.95):g} %"
     return marks, (f"dashed: indistinguishable from the best ({lvl} bootstrap of the "
                    "difference, paired at the same l)")
@@ -183,7 +185,7 @@ def draw_grid_heatmap(result: Any, ax: Any = None, alpha: float | None = None) -
     space = result.space
     a = result.optimum["alpha"] if alpha is None else float(alpha)
     k = min(range(len(space.alpha)), key=lambda q: abs(space.alpha[q] - a))
-    v = result.array("median_nm")[:, :, k]
+    v = result.slice3("median_nm")[:, :, k]
     units = result.params.get("units") or "nm"
     if ax is None:
         _fig, ax = plt.subplots(figsize=(8.0, 6.0), layout="constrained")

@@ -45,6 +45,13 @@ def format_table(res: ReplayResult) -> str:
         + f", target {p['target']})",
         f"eval:  frames {ev[0]}–{ev[1]}  ({sp.eval} frames)",
     ]
+    if p.get("score") == "truth":
+        lines.append(f"scored against the truth ({p.get('truth_channel')}): residual = what was "
+                     "there at t + lag − the prediction from the measured history (trained on "
+                     "the measurement)")
+    elif p.get("score") == "measured":
+        lines.append("scored against the measurement (residual = measured frame t + lag − "
+                     "prediction)")
     if p.get("space") in ("actuator", "modal"):
         lat = p.get("pol_latency_frames")
         lines.append(f"DM vectors in {p['space']} space, scored in {p['units']} on the pupil "
@@ -63,7 +70,8 @@ def format_table(res: ReplayResult) -> str:
     u = p["units"]
     cis = all(c.median_ci is not None for c in res.controllers.values())
     lvl = f"{100 * res.bootstrap.get('level', 0.95):g} % CI"
-    head = f"{'controller':<30}{'median ' + u:>11}" + (f"{lvl:>18}" if cis else "")
+    wl = max([30] + [len(c.label) + 2 for c in res.controllers.values()])
+    head = f"{'controller':<{wl}}{'median ' + u:>11}" + (f"{lvl:>18}" if cis else "")
     head += f"{'mean ' + u:>10}{'p90 ' + u:>10}"
     head += "".join(f"{'gain vs ' + ('hold' if b == 'no_prediction' else 'integ.'):>16}"
                     for b in base)
@@ -71,7 +79,7 @@ def format_table(res: ReplayResult) -> str:
     for name in names:
         c = res.controllers[name]
         s = c.summary
-        row = f"{c.label:<30}{s['median_rms_nm']:>11.2f}"
+        row = f"{c.label:<{wl}}{s['median_rms_nm']:>11.2f}"
         if cis:
             row += f"{f'{c.median_ci.low:.2f} – {c.median_ci.high:.2f}':>18}"
         row += f"{s['mean_rms_nm']:>10.2f}{s['p90_rms_nm']:>10.2f}"
