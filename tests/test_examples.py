@@ -18,6 +18,7 @@ EXAMPLES = REPO / "examples"
 QUICK = {
     "api_notebook.py": ["--quick"],
     "paper_grids.py": ["--quick"],
+    "open_questions.py": ["--quick"],
     # run by tests/test_anneal_metric.py::test_contrast_vs_rms_example_quick_runs_and_reports_both_optima
     "contrast_vs_rms.py": ["--quick"],
 }
@@ -89,3 +90,26 @@ def test_rrd_screenshot(tmp_path):
                        text=True, env=_env(), timeout=300)
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_open_questions_quick(tmp_path):
+    out = tmp_path / "oq"
+    doc = tmp_path / "results.md"
+    doc.write_text("# R\n\n<!-- open-questions:begin -->\nold\n<!-- open-questions:end -->\ntail\n")
+    p = subprocess.run([sys.executable, str(EXAMPLES / "open_questions.py"), "--quick",
+                        "--out", str(out), "--docs", str(doc)], capture_output=True, text=True,
+                       env=_env(), timeout=900)
+    assert p.returncode == 0, p.stderr
+    rec = json.loads((out / "open_questions.json").read_text())
+    assert set("ABCDE") <= set(rec)
+    # More noise, or a faster-boiling screen, leaves EOF less to predict: worse against the truth.
+    a = {float(k): v["best"]["median_nm"] for k, v in rec["A"].items()}
+    assert a[0.0] < a[10.0]
+    b = {k: v["best"]["median_nm"] for k, v in rec["B"].items()}
+    assert b["None"] < b["0.2"]
+    # Every median carries its interval, and the docs section was replaced between the markers.
+    best = rec["A"]["2.0"]["best"]
+    assert best["median_lo_nm"] <= best["median_nm"] <= best["median_hi_nm"]
+    text = doc.read_text()
+    assert "old" not in text and text.endswith("tail\n") and "### E." in text
+    assert "rolling EOF" in text
