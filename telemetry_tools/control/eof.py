@@ -219,10 +219,11 @@ class EOF(ParamsMixin):
         return self
 
     def _solve(self, eq: NormalEquations, stacklevel: int = 3) -> dict[str, Any]:
-        from scipy.linalg import eigvalsh, lapack
+        from scipy.linalg import eigvalsh
+        from threadpoolctl import threadpool_limits
 
         from telemetry_tools.control.linalg import (
-            blas_guard,
+            cho_solve_blocked,
             largest_eigenvalue,
             ridge_df,
             ridge_df_from_factor,
@@ -231,20 +232,25 @@ class EOF(ParamsMixin):
 
         m, n, N = eq.m, eq.n, eq.N
         alpha = resolve_alpha(self.alpha, eq.alpha_unit)
-        spectrum = eigvalsh(np.array(eq.gram[:m, :m]), overwrite_a=True,
-                            check_finite=False)[::-1].copy()
+        # Tridiagonalisation is memory-bound level-2 BLAS: a second thread barely helps when
+        # idle and, with the other core busy, made it 4-20x slower (m = 1 804: 0.7 s on one
+        # thread, 3-15 s on two, measured under load).
+        with threadpool_limits(limits=1, user_api="blas"):
+            spectrum = eigvalsh(np.array(eq.gram[:m, :m]), overwrite_a=True,
+                                check_finite=False)[::-1].copy()
         s_tol = m * np.finfo(float).eps * max(float(spectrum[0]), 0.0)
         full_rank = n * int(np.count_nonzero(spectrum > s_tol))
         lam = None
         if N <= SPECTRUM_EXACT_MAX:
-            lam = eigvalsh(np.array(eq.gram), overwrite_a=True, check_finite=False)
+            with threadpool_limits(limits=1, user_api="blas"):
+                lam = eigvalsh(np.array(eq.gram), overwrite_a=True, check_finite=False)
             ev = (float(lam[0]), float(lam[-1]))
         else:
             gram = eq.gram
             # The range is reported to 3 digits: a dozen block iterations (each reads the whole
-            # matrix) give that; 30 cost 2 s more at N = 9 020 for digits nobody reads.
-            with blas_guard(N):
-                ev_max = largest_eigenvalue(lambda V: gram @ V, N, iters=12)
+            # matrix) give that; 30 cost 2 s more at N = 9 020 for digits nobody reads. The
+            # products are GEMMs (no thread guard needed: only dsyrk / dpotrf crashed).
+            ev_max = largest_eigenvalue(lambda V: gram @ V, N, iters=12)
         sol = solve_ridge(eq.gram, eq.cross, alpha, overwrite=True)
         if sol.method == "eigh":
             lam = sol.eigenvalues
@@ -256,11 +262,9 @@ class EOF(ParamsMixin):
             df = ridge_df_from_factor(L, alpha)[0]
 
             def apply_inv(V: np.ndarray) -> np.ndarray:
-                out, _ = lapack.dpotrs(L, np.asfortranarray(V), lower=1, overwrite_b=1)
-                return out
+                return cho_solve_blocked(L, np.array(V, order="F"))
 
-            with blas_guard(N):
-                mu = largest_eigenvalue(apply_inv, N, iters=8)
+            mu = largest_eigenvalue(apply_inv, N, iters=8)
             ev = (max(1.0 / mu - alpha, 0.0), ev_max)
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,

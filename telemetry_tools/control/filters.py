@@ -128,9 +128,7 @@ class FactoredFilters:
 
     def __init__(self, equations: NormalEquations, alpha: float | str = 1.0,
                  overwrite: bool = False, rms_fn: Any = None) -> None:
-        from scipy.linalg import blas
-
-        from telemetry_tools.control.linalg import as_fortran, blas_guard, cholesky_inplace
+        from telemetry_tools.control.linalg import as_fortran, cholesky_inplace, trsm_blocked
 
         eq = equations
         self.rms_fn = rms_fn or _rms
@@ -139,7 +137,6 @@ class FactoredFilters:
         self.alpha_ = resolve_alpha(alpha, eq.alpha_unit)
         A = as_fortran(eq.gram) if overwrite else np.array(eq.gram, dtype=np.float64, order="F")
         C = eq.cross if overwrite and eq.cross.flags.c_contiguous else np.array(eq.cross)
-        N = A.shape[0]
         L = cholesky_inplace(A, self.alpha_)
         if L is None:
             warnings.warn(f"EOF: D Dᵀ + αI is not positive definite at α = {self.alpha_:.4g} "
@@ -150,26 +147,22 @@ class FactoredFilters:
             self.L = self.G = None
             return
         self.method_ = "cholesky"
-        with blas_guard(N):
-            # Gᵀ = L⁻¹ crossᵀ (crossᵀ of a C array is an F array: solved in place)
-            Gt = blas.dtrsm(1.0, L, C.T, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
+        # Gᵀ = L⁻¹ crossᵀ (crossᵀ of a C array is an F array: solved in place)
+        Gt = trsm_blocked(L, C.T)
         self.L = L
         self.G = Gt.T  # (m, N)
         self._eq = None
 
     def filter(self, n: int) -> np.ndarray:
         """``F_n = G_n L_n⁻¹`` (``(m, m·n)``), equal to a separate fit with history length ``n``."""
-        from scipy.linalg import blas
-
-        from telemetry_tools.control.linalg import blas_guard
+        from telemetry_tools.control.linalg import trsm_blocked
 
         self._check_n(n)
         if self.method_ == "eigh":
             return EigenFilters(self._eq.leading(n)).filter(self.alpha_)
         k = self.m * n
-        with blas_guard(k):
-            Ft = blas.dtrsm(1.0, self.L[:k, :k], np.array(self.G[:, :k].T, order="F"), side=0,
-                            lower=1, trans_a=1, diag=0, overwrite_b=1)
+        # Fᵀ = L_n⁻ᵀ G_nᵀ; the leading block of L is a view (its columns stay contiguous)
+        Ft = trsm_blocked(self.L[:k, :k], np.array(self.G[:, :k].T, order="F"), trans=True)
         return Ft.T
 
     def rank(self, ns: Sequence[int]) -> dict[int, float]:
@@ -202,9 +195,7 @@ class FactoredFilters:
         """
         if scheme not in ("auto", "running", "filters"):
             raise TTError(f"scheme must be 'auto', 'running' or 'filters', got {scheme!r}")
-        from scipy.linalg import blas
-
-        from telemetry_tools.control.linalg import blas_guard
+        from telemetry_tools.control.linalg import trsm_blocked
 
         ns = sorted({int(v) for v in (ns if ns is not None else range(1, self.n_max + 1))})
         for n in ns:
@@ -222,16 +213,13 @@ class FactoredFilters:
         if scheme == "filters":
             self._score_with_filters(x, t0, E, ns, out, chunk)
             return out
-        L = self.L if nmax == self.n_max else self.L[:k, :k]
-        if nmax != self.n_max:
-            L = np.array(L, order="F")  # trsm needs a contiguous factor
+        L = self.L[:k, :k]  # a view: the blocked solve takes a leading dimension
         tmp = None
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, nmax)
-            with blas_guard(k):
-                # Zᵀ rows: z_t = L⁻¹ h_t, solved in place on Hᵀ (an F array)
-                blas.dtrsm(1.0, L, H.T, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
+            # Zᵀ rows: z_t = L⁻¹ h_t, solved in place on Hᵀ (an F array)
+            trsm_blocked(L, H.T)
             R = np.array(x[c0 + lag:c1 + lag], dtype=np.float64)
             if self.target == "increment":
                 R -= x[c0:c1]
@@ -248,8 +236,6 @@ class FactoredFilters:
     def _score_with_filters(self, x: np.ndarray, t0: int, E: int, ns: list[int],
                             out: dict[int, np.ndarray], chunk: int) -> None:
         """Explicit filters, one GEMM per ``n`` over the shared history rows of a chunk."""
-        from telemetry_tools.control.linalg import blas_guard
-
         m, lag = self.m, self.lag
         Fts = {n: self.filter(n).T for n in ns}  # (m·n, m) F-ordered: GEMM reads it in place
         tmp = np.empty((min(chunk, E), m))
@@ -262,8 +248,9 @@ class FactoredFilters:
             R = tmp[:c1 - c0]
             for n in ns:
                 k = m * n
-                with blas_guard(k):
-                    np.matmul(H[:, :k], Fts[n], out=R)  # a strided view: BLAS uses its lda
+                # a strided view: BLAS uses its lda. GEMM did not crash with 2 threads at
+                # k = 18 040 (only dsyrk / dpotrf did), so it needs no guard.
+                np.matmul(H[:, :k], Fts[n], out=R)
                 R -= Y  # the sign does not change the RMS
                 out[n][c0 - t0:c1 - t0] = self.rms_fn(R)
 

@@ -4,9 +4,16 @@ Pure numpy/scipy. Matrices are float64 and Fortran-ordered so LAPACK works in pl
 float64 matrix is 651 MB at ``N = 9 020``: no extra copies).
 
 - :func:`blas_guard` ``(N)``: limits BLAS to one thread for ``N > 12 000`` (OpenBLAS 0.3.31 with
-  two threads segfaulted in ``dsyrk`` / ``dpotrf`` above ``N ≈ 15 000``).
-- :func:`cholesky_inplace` ``(A, alpha)``: ``A + αI = L Lᵀ`` in place (lower); on failure restores
-  ``A`` and returns ``None``.
+  two threads segfaulted in ``dsyrk`` / ``dpotrf`` above ``N ≈ 15 000``). Only the calls that
+  cannot be blocked still need it (``eigh`` of a large matrix, a large GEMM against few columns).
+- :func:`cholesky_blocked` ``(A)``, :func:`trsm_blocked` ``(L, B, trans)``: right-looking blocked
+  Cholesky and blocked triangular solves, in place, on every thread: LAPACK ``dpotrf`` / BLAS
+  ``dtrsm`` on diagonal blocks of ``BLOCK`` and ``dgemm`` / ``dsyrk`` updates, every call's
+  dimensions at most ``CALL_MAX`` (below the size that crashed). They call scipy's own
+  BLAS/LAPACK through its Cython function pointers, with a leading dimension, so sub-blocks are
+  worked on where they lie (the f2py wrappers would copy a non-contiguous block).
+- :func:`cholesky_inplace` ``(A, alpha)``: ``A + αI = L Lᵀ`` in place (lower, blocked); on
+  failure restores ``A`` and returns ``None``.
 - :func:`solve_ridge` ``(gram, cross, alpha)``: ``F = cross (gram + αI)⁻¹`` by Cholesky, or by an
   eigen-decomposition (with a warning giving the eigenvalue range) when the matrix is not
   positive definite.
@@ -18,14 +25,25 @@ float64 matrix is 651 MB at ``N = 9 020``: no extra copies).
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import functools
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-#: Above this matrix size BLAS/LAPACK calls run on one thread.
+#: Above this matrix size the calls that are not blocked (``eigh``) run on one thread.
 SINGLE_THREAD_ABOVE = 12_000
+#: Diagonal block of the blocked Cholesky. Fewer, larger calls won on the shared 2-core
+#: machine (N = 9 020 under load: 4 000 → 24 GF/s, 2 048 → 13, 1 024 → 10; one thread: the
+#: same rate for all); idle, 4 000-blocks gave 66 GF/s at N = 16 000 (issue 10).
+BLOCK = 4_000
+#: Diagonal block of the blocked triangular solves and of the Cholesky's panel (the rest GEMM).
+TRSM_BLOCK = 1_024
+#: No dimension of one blocked BLAS/LAPACK call exceeds this (OpenBLAS 0.3.31 with 2 threads
+#: crashed in ``dsyrk`` / ``dpotrf`` above ``N ≈ 15 000``; 8 192 leaves a margin).
+CALL_MAX = 8_192
 #: Up to this size the effective rank is exact (an ``N³/3`` triangular inverse); above, estimated.
 EXACT_RANK_MAX = 4_000
 _EPS = np.finfo(np.float64).eps
@@ -52,6 +70,164 @@ def as_fortran(A: np.ndarray) -> np.ndarray:
     return np.asfortranarray(A, dtype=np.float64)
 
 
+class _Raw:
+    """scipy's BLAS/LAPACK (``cython_blas`` / ``cython_lapack``) called through ctypes.
+
+    Fortran calling convention: every argument by address. Matrices are addresses of an element
+    of a Fortran-ordered array plus its leading dimension, so a call works on a sub-block in
+    place. ctypes releases the GIL during each call.
+    """
+
+    def __init__(self) -> None:
+        import scipy.linalg.cython_blas as cb
+        import scipy.linalg.cython_lapack as cl
+
+        get = ctypes.pythonapi.PyCapsule_GetPointer
+        get.restype, get.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+        name = ctypes.pythonapi.PyCapsule_GetName
+        name.restype, name.argtypes = ctypes.c_char_p, [ctypes.py_object]
+
+        def fn(mod: object, sym: str, nargs: int) -> Callable[..., None]:
+            cap = mod.__pyx_capi__[sym]  # type: ignore[attr-defined]
+            return ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * nargs)(get(cap, name(cap)))
+
+        self.dgemm = fn(cb, "dgemm", 13)
+        self.dsyrk = fn(cb, "dsyrk", 10)
+        self.dtrsm = fn(cb, "dtrsm", 11)
+        self.dpotrf = fn(cl, "dpotrf", 5)
+        self._chars = {c: ctypes.c_char(c.encode()) for c in "LRNTU"}
+
+    def c(self, ch: str) -> ctypes._Pointer:  # type: ignore[type-arg]
+        return ctypes.byref(self._chars[ch])
+
+
+@functools.lru_cache(maxsize=1)
+def _raw() -> _Raw:
+    return _Raw()
+
+
+def _i(v: int) -> ctypes._Pointer:  # type: ignore[type-arg]
+    return ctypes.byref(ctypes.c_int(int(v)))
+
+
+def _d(v: float) -> ctypes._Pointer:  # type: ignore[type-arg]
+    return ctypes.byref(ctypes.c_double(float(v)))
+
+
+def _ld(A: np.ndarray) -> int:
+    """Leading dimension of a float64 array whose columns are contiguous (F order, or a view)."""
+    if A.dtype != np.float64 or A.ndim != 2 or (A.shape[0] > 1 and A.strides[0] != 8) \
+            or A.strides[1] % 8 or A.strides[1] < 8 * A.shape[0]:
+        raise ValueError("blocked BLAS needs a float64 array with contiguous columns")
+    return max(A.strides[1] // 8, 1)
+
+
+def _at(A: np.ndarray, i: int, j: int, ld: int) -> int:
+    """Address of ``A[i, j]`` (F layout with leading dimension ``ld``)."""
+    return A.ctypes.data + 8 * (i + j * ld)
+
+
+def _gemm(ta: str, tb: str, M: int, Nc: int, K: int, alpha: float, a: int, lda: int, b: int,
+          ldb: int, beta: float, c: int, ldc: int) -> None:
+    """``C ← α op(A) op(B) + β C`` with ``M`` and ``Nc`` tiled to at most ``CALL_MAX``."""
+    r = _raw()
+    for i0 in range(0, M, CALL_MAX):
+        mi = min(CALL_MAX, M - i0)
+        for j0 in range(0, Nc, CALL_MAX):
+            nj = min(CALL_MAX, Nc - j0)
+            ai = a + 8 * (i0 if ta == "N" else i0 * lda)
+            bj = b + 8 * (j0 * ldb if tb == "N" else j0)
+            r.dgemm(r.c(ta), r.c(tb), _i(mi), _i(nj), _i(K), _d(alpha), ai, _i(lda), bj,
+                    _i(ldb), _d(beta), c + 8 * (i0 + j0 * ldc), _i(ldc))
+
+
+def cholesky_blocked(A: np.ndarray, block: int = BLOCK) -> int:
+    """Lower Cholesky factor of ``A`` in place (right-looking, blocked); returns LAPACK's info.
+
+    ``A`` is float64 with contiguous columns (F order or a leading-block view); only its lower
+    triangle is read and written, the strict upper triangle is left as it was. ``info > 0``:
+    the leading minor of that order is not positive definite (the lower triangle is then
+    partly overwritten). Every call's dimensions stay at or below ``CALL_MAX``, so it runs on
+    every thread at any ``N``. Flops: ``N³/3``, nearly all in ``dgemm`` / ``dsyrk``.
+    """
+    N = A.shape[0]
+    if A.shape != (N, N):
+        raise ValueError("cholesky_blocked needs a square matrix")
+    ld = _ld(A)
+    r = _raw()
+    nb = max(1, min(int(block), CALL_MAX))
+    info = ctypes.c_int(0)
+    for k0 in range(0, N, nb):
+        k1 = min(k0 + nb, N)
+        b = k1 - k0
+        r.dpotrf(r.c("L"), _i(b), _at(A, k0, k0, ld), _i(ld), ctypes.byref(info))
+        if info.value:
+            return k0 + info.value
+        if k1 == N:
+            break
+        # panel: A[k1:, k0:k1] ← A[k1:, k0:k1] L_kk⁻ᵀ, itself blocked by columns of L_kk so
+        # that dtrsm (slower than GEMM in OpenBLAS) only does a TRSM_BLOCK-wide part of it
+        for i0 in range(k1, N, CALL_MAX):
+            rows = min(CALL_MAX, N - i0)
+            for s0 in range(k0, k1, TRSM_BLOCK):
+                s1 = min(s0 + TRSM_BLOCK, k1)
+                r.dtrsm(r.c("R"), r.c("L"), r.c("T"), r.c("N"), _i(rows), _i(s1 - s0),
+                        _d(1.0), _at(A, s0, s0, ld), _i(ld), _at(A, i0, s0, ld), _i(ld))
+                if s1 < k1:  # later columns: P[:, s1:k1] -= X[:, s0:s1] L[s1:k1, s0:s1]ᵀ
+                    _gemm("N", "T", rows, k1 - s1, s1 - s0, -1.0, _at(A, i0, s0, ld), ld,
+                          _at(A, s1, s0, ld), ld, 1.0, _at(A, i0, s1, ld), ld)
+        # trailing update, one block column at a time: A[j0:, j0:j1] -= P[j0:] P[j0:j1]ᵀ
+        for j0 in range(k1, N, nb):
+            j1 = min(j0 + nb, N)
+            r.dsyrk(r.c("L"), r.c("N"), _i(j1 - j0), _i(b), _d(-1.0), _at(A, j0, k0, ld),
+                    _i(ld), _d(1.0), _at(A, j0, j0, ld), _i(ld))
+            if j1 < N:
+                _gemm("N", "T", N - j1, j1 - j0, b, -1.0, _at(A, j1, k0, ld), ld,
+                      _at(A, j0, k0, ld), ld, 1.0, _at(A, j1, j0, ld), ld)
+    return 0
+
+
+def trsm_blocked(L: np.ndarray, B: np.ndarray, trans: bool = False,
+                 block: int = TRSM_BLOCK) -> np.ndarray:
+    """Solve ``L X = B`` (or ``Lᵀ X = B`` with ``trans``) in place on ``B`` and return it.
+
+    ``L`` (N, N) lower triangular (its strict upper triangle is not read), ``B`` (N, r); both
+    float64 with contiguous columns (``B`` may be the transpose of a C-ordered array). Blocked:
+    ``dtrsm`` on ``block`` rows, ``dgemm`` for the rest (``N²·r`` flops at the GEMM rate), every
+    call at most ``CALL_MAX`` in each dimension. Leading rows nest: rows ``[:s]`` of the
+    forward solution are the solution with ``L[:s, :s]``.
+    """
+    N = L.shape[0]
+    if L.shape != (N, N) or B.shape[0] != N:
+        raise ValueError(f"trsm_blocked: L {L.shape} and B {B.shape} do not match")
+    ldl, ldb = _ld(L), _ld(B)
+    nr = B.shape[1]
+    if N == 0 or nr == 0:
+        return B
+    r = _raw()
+    nb = max(1, min(int(block), CALL_MAX))
+    starts = list(range(0, N, nb))
+    for k0 in (reversed(starts) if trans else starts):
+        k1 = min(k0 + nb, N)
+        b = k1 - k0
+        for j0 in range(0, nr, CALL_MAX):
+            nj = min(CALL_MAX, nr - j0)
+            r.dtrsm(r.c("L"), r.c("L"), r.c("T" if trans else "N"), r.c("N"), _i(b), _i(nj),
+                    _d(1.0), _at(L, k0, k0, ldl), _i(ldl), _at(B, k0, j0, ldb), _i(ldb))
+        if not trans and k1 < N:  # B[k1:] -= L[k1:, k0:k1] X[k0:k1]
+            _gemm("N", "N", N - k1, nr, b, -1.0, _at(L, k1, k0, ldl), ldl,
+                  _at(B, k0, 0, ldb), ldb, 1.0, _at(B, k1, 0, ldb), ldb)
+        elif trans and k0 > 0:  # B[:k0] -= L[k0:k1, :k0]ᵀ X[k0:k1]
+            _gemm("T", "N", k0, nr, b, -1.0, _at(L, k0, 0, ldl), ldl,
+                  _at(B, k0, 0, ldb), ldb, 1.0, _at(B, 0, 0, ldb), ldb)
+    return B
+
+
+def cho_solve_blocked(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``(L Lᵀ)⁻¹ B`` in place on ``B`` (two blocked triangular solves)."""
+    return trsm_blocked(L, trsm_blocked(L, B), trans=True)
+
+
 def _add_diagonal(A: np.ndarray, value: float) -> None:
     if value:
         i = np.arange(A.shape[0])
@@ -62,22 +238,17 @@ def cholesky_inplace(A: np.ndarray, alpha: float = 0.0) -> np.ndarray | None:
     """Factor ``A + αI = L Lᵀ`` in place (``A`` F-ordered, symmetric; only its lower part is used).
 
     Returns ``L`` (the same memory as ``A``; its strict upper triangle is left as it was), or
-    ``None`` when the matrix is not positive definite, in which case ``A`` is restored.
+    ``None`` when the matrix is not positive definite, in which case ``A`` is restored. Blocked
+    (:func:`cholesky_blocked`): every thread at any ``N``.
     """
-    from scipy.linalg import lapack
-
     if not A.flags.f_contiguous:
         raise ValueError("cholesky_inplace needs a Fortran-ordered matrix")
-    N = A.shape[0]
     diag = A.diagonal().copy()
     _add_diagonal(A, alpha)
-    with blas_guard(N):
-        L, info = lapack.dpotrf(A, lower=1, clean=0, overwrite_a=1)
-    if info == 0:
-        if not np.shares_memory(L, A):  # pragma: no cover  (a LAPACK wrapper that copied)
-            A[...] = L
+    if cholesky_blocked(A) == 0:
         return A
-    # potrf overwrote the lower triangle and the diagonal only: the upper triangle still holds A.
+    # The factorisation overwrote the lower triangle and the diagonal only: the upper triangle
+    # still holds A.
     _restore_from_upper(A, diag)
     return None
 
@@ -133,9 +304,6 @@ def solve_ridge(gram: np.ndarray, cross: np.ndarray, alpha: float,
         Factor ``gram`` and solve into ``cross`` in place (no ``N × N`` copy). Both are then
         destroyed (``gram`` holds the factor, ``cross`` the filter, when their layouts allow).
     """
-    from scipy.linalg import lapack
-
-    N = gram.shape[0]
     A = as_fortran(gram) if overwrite else np.array(gram, dtype=np.float64, order="F")
     # Fᵀ = A⁻¹ crossᵀ: crossᵀ of a C-ordered (m, N) array is an F-ordered (N, m) one.
     Bt = np.asarray(cross, dtype=np.float64).T
@@ -143,10 +311,7 @@ def solve_ridge(gram: np.ndarray, cross: np.ndarray, alpha: float,
         Bt = np.array(Bt, order="F")
     L = cholesky_inplace(A, alpha)
     if L is not None:
-        with blas_guard(N):
-            X, info = lapack.dpotrs(L, Bt, lower=1, overwrite_b=1)
-        if info != 0:  # pragma: no cover  (only for malformed arguments)
-            raise RuntimeError(f"dpotrs failed (info = {info})")
+        X = cho_solve_blocked(L, Bt)
         return Solution(X.T, "cholesky", L, None)
     w, V = _eigh_inplace(A)
     warnings.warn(
@@ -200,25 +365,24 @@ def ridge_df_from_factor(L: np.ndarray, alpha: float, sizes: list[int] | None = 
     ``N ≤ exact_max`` (default ``EXACT_RANK_MAX``); above, a Hutchinson estimate with ``probes`` Rademacher vectors
     (``N²·probes`` flops; standard deviation ≈ ``√(2·(N − df)/probes)``). ``L`` is not modified.
     """
-    from scipy.linalg import blas, lapack
+    from scipy.linalg import lapack
 
     N = L.shape[0]
     sizes = [N] if sizes is None else [int(s) for s in sizes]
     if alpha <= 0:
         return [float(s) for s in sizes]
-    with blas_guard(N):
-        if N <= exact_max:
-            Linv, info = lapack.dtrtri(np.array(L, order="F"), lower=1, overwrite_c=1)
-            if info != 0:  # pragma: no cover
-                raise RuntimeError(f"dtrtri failed (info = {info})")
-            Linv = np.tril(Linv)  # the strict upper part held leftovers of the input
-            # ‖L_s⁻¹‖²_F: row i of a lower-triangular matrix lies inside every leading block
-            # that contains row i, so cumulated row sums give every leading size at once.
-            sq = np.cumsum(np.einsum("ij,ij->i", Linv, Linv))
-            return [float(s - alpha * sq[s - 1]) for s in sizes]
-        rng = np.random.default_rng(seed)
-        Om = np.asfortranarray(rng.choice([-1.0, 1.0], size=(N, probes)))
-        Z = blas.dtrsm(1.0, L, Om, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
+    if N <= exact_max:
+        Linv, info = lapack.dtrtri(np.array(L, order="F"), lower=1, overwrite_c=1)
+        if info != 0:  # pragma: no cover
+            raise RuntimeError(f"dtrtri failed (info = {info})")
+        Linv = np.tril(Linv)  # the strict upper part held leftovers of the input
+        # ‖L_s⁻¹‖²_F: row i of a lower-triangular matrix lies inside every leading block
+        # that contains row i, so cumulated row sums give every leading size at once.
+        sq = np.cumsum(np.einsum("ij,ij->i", Linv, Linv))
+        return [float(s - alpha * sq[s - 1]) for s in sizes]
+    rng = np.random.default_rng(seed)
+    Om = np.asfortranarray(rng.choice([-1.0, 1.0], size=(N, probes)))
+    Z = trsm_blocked(L, Om)
     sq = np.cumsum(np.einsum("ij,ij->i", Z, Z))  # lower-triangular solve: leading rows nest
     return [float(s - alpha * sq[s - 1] / probes) for s in sizes]
 

@@ -1,0 +1,109 @@
+"""Blocked Cholesky and triangular solves (control/linalg.py) against LAPACK, and at N = 16 000."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg as sl
+from threadpoolctl import threadpool_limits
+
+from telemetry_tools.control import linalg as la
+
+
+def _spd(N: int, seed: int, rank: int | None = None) -> np.ndarray:
+    """A Fortran-ordered SPD matrix (condition ≈ 10⁴: factors agree to ~κ·ε, so 1e-12 holds)."""
+    rng = np.random.default_rng(seed)
+    Y = rng.standard_normal((N, rank or N + 20)) * np.geomspace(1.0, 1e-2, rank or N + 20)
+    A = np.asfortranarray(Y @ Y.T)
+    A[np.arange(N), np.arange(N)] += 1e-6
+    return A
+
+
+@pytest.fixture
+def small_tiles(monkeypatch):
+    """Tiny blocks and call limits, so every tiling path runs on small matrices."""
+    monkeypatch.setattr(la, "TRSM_BLOCK", 37)
+    monkeypatch.setattr(la, "CALL_MAX", 150)
+
+
+@pytest.mark.parametrize("N, block", [(1, 4), (9, 4), (400, 64), (701, 128), (701, 1000)])
+def test_blocked_cholesky_equals_lapack(small_tiles, N, block):
+    A = _spd(N, N)
+    ref = sl.cholesky(A, lower=True)
+    upper = np.triu(A, 1).copy()
+    assert la.cholesky_blocked(A, block=block) == 0
+    L = np.tril(A)
+    assert np.abs(L - ref).max() <= 1e-12 * np.abs(ref).max()
+    assert np.array_equal(np.triu(A, 1), upper)  # the upper triangle is untouched
+
+
+def test_blocked_cholesky_reports_the_failing_minor(small_tiles):
+    A = _spd(300, 3)
+    A[250, 250] = -1.0  # leading minors of order ≤ 250 stay positive definite
+    _, info = sl.lapack.dpotrf(A.copy(order="F"), lower=1)
+    assert info == 251
+    assert la.cholesky_blocked(A.copy(order="F"), block=64) == info
+    # cholesky_inplace gives None and puts A back as it was
+    B = A.copy(order="F")
+    assert la.cholesky_inplace(B, 0.0) is None
+    assert np.array_equal(B, A)
+
+
+@pytest.mark.parametrize("trans", [False, True])
+def test_blocked_triangular_solves(small_tiles, trans):
+    N, k, r = 500, 333, 170
+    L = la.as_fortran(_spd(N, 5))
+    assert la.cholesky_blocked(L) == 0
+    rng = np.random.default_rng(1)
+    C = rng.standard_normal((r, k))  # C-ordered: Cᵀ is an F array, solved in place
+    ref = sl.solve_triangular(np.tril(L[:k, :k]), C.T, lower=True, trans=1 if trans else 0)
+    Lk = L[:k, :k]  # a leading block is a view with leading dimension N
+    X = la.trsm_blocked(Lk, C.T, trans=trans, block=64)
+    assert np.shares_memory(X, C)
+    assert np.abs(X - ref).max() <= 1e-11 * np.abs(ref).max()
+    # (L Lᵀ)⁻¹ B by the two blocked solves equals LAPACK's dpotrs
+    B = np.asfortranarray(rng.standard_normal((N, 9)))
+    want, _ = sl.lapack.dpotrs(L, B, lower=1)
+    got = la.cho_solve_blocked(L, B.copy(order="F"))
+    assert np.abs(got - want).max() <= 1e-11 * np.abs(want).max()
+
+
+def test_blocked_calls_refuse_rows_that_are_not_contiguous():
+    A = np.ones((6, 6))  # C order: rows, not columns, are contiguous
+    with pytest.raises(ValueError, match="contiguous columns"):
+        la.cholesky_blocked(A[::2, ::2])
+
+
+@pytest.mark.slow
+def test_factor_at_n_16000_on_two_threads():
+    """OpenBLAS 0.3.31's dpotrf segfaulted here with 2 threads; the blocked factor does not.
+
+    The residual ``‖A v − L Lᵀ v‖ / (‖A‖ ‖v‖)`` on random vectors (``N²`` each, not ``N³``) and
+    the leading block against scipy's factor of the leading block (they are equal in exact
+    arithmetic). About 20-30 s on two idle cores; 2 GB.
+    """
+    N, r = 16_000, 48
+    rng = np.random.default_rng(16)
+    U = rng.standard_normal((N, r))
+    A = np.empty((N, N), order="F")
+    np.matmul(U, U.T, out=A)  # symmetric: the F-ordered result is the same matrix
+    d = 1.0 + rng.random(N)
+    A[np.arange(N), np.arange(N)] += d
+    V = rng.standard_normal((N, 4))
+    AV = A @ V
+    lead = sl.cholesky(A[:1500, :1500], lower=True)
+    with threadpool_limits(limits=2, user_api="blas"):
+        assert la.cholesky_inplace(A, 0.0) is A
+    L = A  # strict upper triangle still holds A: use only the lower one
+    LtV = np.empty_like(V)
+    for j0 in range(0, N, 2000):  # Lᵀ V by block columns of L (lower triangle only)
+        j1 = min(j0 + 2000, N)
+        LtV[j0:j1] = np.tril(L[j0:j1, j0:j1]).T @ V[j0:j1] + L[j1:, j0:j1].T @ V[j1:]
+    LLtV = np.empty_like(V)
+    for i0 in range(0, N, 2000):
+        i1 = min(i0 + 2000, N)
+        LLtV[i0:i1] = L[i0:i1, :i0] @ LtV[:i0] + np.tril(L[i0:i1, i0:i1]) @ LtV[i0:i1]
+    norm_a = float(np.linalg.norm(AV, axis=0).max() / np.linalg.norm(V, axis=0).min())
+    res = np.linalg.norm(AV - LLtV, axis=0) / (norm_a * np.linalg.norm(V, axis=0))
+    assert res.max() < 1e-13
+    assert np.abs(np.tril(L[:1500, :1500]) - lead).max() <= 1e-12 * np.abs(lead).max()
