@@ -124,10 +124,15 @@ class FactoredFilters:
     method_ : str
         ``"cholesky"``, or ``"eigh"`` when ``D Dᵀ + αI`` was not positive definite (then every
         ``n`` falls back to its own eigen-decomposition, with a warning).
+    timings_ : dict
+        Seconds per stage: ``factor`` (``N³/3`` flops), ``project`` (``G``, ``m·N²``) and, added
+        by each :meth:`residual_rms`, ``score`` (the flops of :func:`score_costs`).
     """
 
     def __init__(self, equations: NormalEquations, alpha: float | str = 1.0,
                  overwrite: bool = False, rms_fn: Any = None) -> None:
+        import time
+
         from telemetry_tools.control.linalg import as_fortran, cholesky_inplace, trsm_blocked
 
         eq = equations
@@ -137,7 +142,9 @@ class FactoredFilters:
         self.alpha_ = resolve_alpha(alpha, eq.alpha_unit)
         A = as_fortran(eq.gram) if overwrite else np.array(eq.gram, dtype=np.float64, order="F")
         C = eq.cross if overwrite and eq.cross.flags.c_contiguous else np.array(eq.cross)
+        t0 = time.perf_counter()
         L = cholesky_inplace(A, self.alpha_)
+        self.timings_ = {"factor": time.perf_counter() - t0, "project": 0.0, "score": 0.0}
         if L is None:
             warnings.warn(f"EOF: D Dᵀ + αI is not positive definite at α = {self.alpha_:.4g} "
                           f"(l = {eq.l}, n = {eq.n}); each n falls back to an eigen-"
@@ -148,7 +155,9 @@ class FactoredFilters:
             return
         self.method_ = "cholesky"
         # Gᵀ = L⁻¹ crossᵀ (crossᵀ of a C array is an F array: solved in place)
+        t0 = time.perf_counter()
         Gt = trsm_blocked(L, C.T)
+        self.timings_["project"] = time.perf_counter() - t0
         self.L = L
         self.G = Gt.T  # (m, N)
         self._eq = None
@@ -195,6 +204,17 @@ class FactoredFilters:
         """
         if scheme not in ("auto", "running", "filters"):
             raise TTError(f"scheme must be 'auto', 'running' or 'filters', got {scheme!r}")
+        import time
+
+        t_start = time.perf_counter()
+        try:
+            return self._residual_rms(frames, t0, E, ns, chunk, scheme)
+        finally:
+            self.timings_["score"] += time.perf_counter() - t_start
+
+    def _residual_rms(self, frames: np.ndarray, t0: int, E: int | None,
+                      ns: Sequence[int] | None, chunk: int,
+                      scheme: str) -> dict[int, np.ndarray]:
         from telemetry_tools.control.linalg import trsm_blocked
 
         ns = sorted({int(v) for v in (ns if ns is not None else range(1, self.n_max + 1))})

@@ -211,4 +211,6 @@ def run_grid(scorer: Scorer, space: SearchSpace | None = None) -> GridResult:
                                                 space.as_dict().items()}})
     if getattr(scorer, "warnings_", None):
         params["warnings"] = list(scorer.warnings_)
+    if getattr(scorer, "timings_", None):  # seconds per stage (EOFScorer: see its docstring)
+        params["timings_s"] = {k: round(float(v), 4) for k, v in scorer.timings_.items()}
     return GridResult(frame, space, scores, params, seconds)

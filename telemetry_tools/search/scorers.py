@@ -233,7 +233,10 @@ class EOFScorer:
     Attributes
     ----------
     timings_ : dict
-        Seconds spent accumulating covariances and scoring.
+        Seconds spent accumulating covariances (``accumulate``) and scoring (``score``), the
+        latter split into ``assemble`` (normal equations from lag sums), ``factor``
+        (Cholesky), ``project`` (``G = P Dᵀ L⁻ᵀ``) and ``evaluate`` (scoring the evaluation
+        frames for every ``n``).
     warnings_ : list of str
         Distinct numerical warnings raised while scoring (e.g. an eigen-decomposition fallback).
     """
@@ -277,7 +280,10 @@ class EOFScorer:
 
         out: dict[tuple[float, int], np.ndarray] = {}
         n_top = max(max(v) for v in ns_by_alpha.values())
+        t_asm = time.perf_counter()
         eq = sums.equations(n_top)
+        tm = self.timings_
+        tm["assemble"] = tm.get("assemble", 0.0) + time.perf_counter() - t_asm
         t0 = self.split.start + l
         for k, a in enumerate(alphas):
             ns = ns_by_alpha[a]
@@ -287,6 +293,9 @@ class EOFScorer:
             ff = FactoredFilters(e, a, overwrite=True, rms_fn=self.rms_fn)
             for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns).items():
                 out[(a, int(n))] = np.asarray(r, dtype=np.float64)
+            for stage, sec in ff.timings_.items():  # factor, project, score (per-stage rates)
+                tm[stage if stage != "score" else "evaluate"] = \
+                    tm.get(stage if stage != "score" else "evaluate", 0.0) + sec
         return out
 
     def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:

@@ -1,0 +1,134 @@
+"""Benchmark: the paper-size grid (48 px, m = 1 804, l = 6 000…60 000 × n = 1…10, E = 10 000).
+
+    python benchmarks/bench_paper_grid.py            # one l-slice (l = 60 000, n = 1…10), extrapolated
+    python benchmarks/bench_paper_grid.py --full     # the whole 10 × 10 grid, measured
+    python benchmarks/bench_paper_grid.py --quick    # small sizes (a smoke run of the script)
+
+Frames of the paper scenario ``sample_data/paper_r0-15cm_v11.toml`` are simulated in memory (no
+log: the grid's own stages are timed, not the reader). The grid runs through
+:class:`telemetry_tools.search.scorers.EOFScorer` and :func:`telemetry_tools.search.grid.run_grid`,
+exactly what ``tt grid LOG --l 6000:60000:10 --n 1:10 --eval 10000`` runs, and prints each stage's
+seconds next to its flop count (``benchmarks/bench_grid.py``'s counts) and its rate against a
+float64 GEMM measured in the same run. A slice's per-``l`` stages (assemble, factor, project,
+evaluate) cost the same for every ``l``, so the full grid is extrapolated as one pass to the
+largest ``l`` plus ten times the per-``l`` stages (labelled EXTRAPOLATED). The naive baseline is
+the per-cell formula (form ``D``, ``D Dᵀ``, ``P Dᵀ``, Cholesky, solve, predict) counted for all
+100 cells at the GEMM rate of this run (a model: one naive cell at l = 60 000, n = 10 would form an
+8.7 GB ``D``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_grid import grid_counts, naive_counts  # noqa: E402
+
+RAD2_NM2 = (500.0 / (2 * np.pi)) ** 2
+PAPER_L = tuple(range(6000, 60001, 6000))
+PAPER_N = tuple(range(1, 11))
+
+
+def gemm_rate(size: int) -> float:
+    rng = np.random.default_rng(0)
+    a, b = rng.standard_normal((size, size)), rng.standard_normal((size, size))
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * size ** 3 / best
+
+
+def frames(n_pix: int | None, count: int) -> np.ndarray:
+    from importlib.resources import files
+
+    from telemetry_tools.optics.pupil import circular_mask
+    from telemetry_tools.scenarios.frozen_flow import load_scenario
+    from telemetry_tools.sim.frozen_flow import simulate
+
+    sc = load_scenario(files("telemetry_tools.sample_data") / "paper_r0-15cm_v11.toml")
+    sc = sc.replace(frames=count) if n_pix is None else sc.replace(frames=count, n_pix=n_pix)
+    mask = circular_mask(sc.n_pix, sc.obstruction)
+    return np.concatenate([blk[:, mask] for blk in simulate(sc)])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--full", action="store_true", help="run the whole 10 × 10 grid")
+    ap.add_argument("--l", type=int, default=60_000, help="the l of the slice (default 60 000)")
+    ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
+    a = ap.parse_args()
+
+    from telemetry_tools.control.filters import score_costs
+    from telemetry_tools.search.grid import run_grid
+    from telemetry_tools.search.scorers import EOFScorer
+    from telemetry_tools.search.space import SearchSpace
+
+    ls_full, ns, E, n_pix, lag = PAPER_L, PAPER_N, 10_000, None, 2
+    if a.quick:
+        ls_full, ns, E, n_pix = (1000, 2000), (1, 2, 3), 1000, 12
+    ls = ls_full if a.full else ((min(a.l, ls_full[-1]),) if not a.quick else (ls_full[-1],))
+    T = max(ns) - 1 + max(ls) + lag + E
+    print(f"# paper-size grid benchmark: {'full grid' if a.full else 'one l-slice'}, "
+          f"l = {ls}, n = {ns[0]}…{ns[-1]}, E = {E}, lag {lag}, α = 1 rad²")
+    print(f"# machine: {os.cpu_count()} cores; other work may be running at the same time "
+          f"(load average {os.getloadavg()[0]:.1f})")
+    t0 = time.perf_counter()
+    X = frames(n_pix, T)
+    m = X.shape[1]
+    print(f"# simulated {T} frames of m = {m} points in {time.perf_counter() - t0:.0f} s")
+    rate = gemm_rate(800 if a.quick else 4000)
+    print(f"# float64 GEMM (square, this run): {rate / 1e9:.1f} GFLOP/s", flush=True)
+
+    space = SearchSpace(ls, ns, (RAD2_NM2,))
+    sc = EOFScorer(X, space, lag=lag, eval_frames=E)
+    t0 = time.perf_counter()
+    res = run_grid(sc)
+    wall = time.perf_counter() - t0
+    tm = sc.timings_
+    cnt = grid_counts(m, ls, ns, lag, E)
+    per_l_score = sum(v for k, v in cnt.items() if "eval" in k or "Σ_b" in k or "F_n" in k)
+    stages = [  # (name, seconds, flops, scales with the number of l)
+        ("stream lag covariances", tm["accumulate"], cnt["stream lag covariances"], False),
+        ("assemble D Dᵀ, P Dᵀ", tm.get("assemble", 0.0), cnt["assemble D Dᵀ (per l)"], True),
+        ("Cholesky (blocked)", tm.get("factor", 0.0), cnt["Cholesky (per l)"], True),
+        ("G = P Dᵀ L⁻ᵀ", tm.get("project", 0.0), cnt["G = P Dᵀ L⁻ᵀ (per l)"], True),
+        ("evaluate every n", tm.get("evaluate", 0.0), per_l_score, True),
+    ]
+    scheme = "filters" if (lambda c: c["filters"] < c["running"])(score_costs(m, ns, E)) \
+        else "running"
+    print(f"\n{'stage':<24}{'seconds':>9}{'flop':>10}{'GFLOP/s':>9}{'of GEMM':>9}")
+    for name, s, f, _ in stages:
+        print(f"{name:<24}{s:>9.1f}{f:>10.2g}{f / max(s, 1e-9) / 1e9:>9.1f}"
+              f"{f / max(s, 1e-9) / rate:>9.0%}")
+    other = wall - sum(s for _, s, _, _ in stages)
+    print(f"{'other (hold, tables)':<24}{other:>9.1f}")
+    print(f"{'grid wall':<24}{wall:>9.1f}   (scoring scheme: {scheme})")
+    if not a.full:
+        k = len(ls_full) / len(ls)
+        stream_full = tm["accumulate"] * (max(ls_full) + max(ns) + lag) / (max(ls) + max(ns)
+                                                                          + lag)
+        est = stream_full + k * sum(s for _, s, _, per in stages if per) + k * other
+        print(f"\nfull {len(ls_full)} × {len(ns)} grid EXTRAPOLATED from this slice: "
+              f"{est:.0f} s = {est / 60:.1f} min (target ≤ 10 min on 2 idle cores)")
+    else:
+        est = wall
+    naive = sum(sum(v for k_, v in naive_counts(m, l_, n_, E).items() if k_ != "form D")
+                for l_ in ls_full for n_ in ns) / rate
+    print(f"naive per-cell formula, all {len(ls_full) * len(ns)} cells at this run's GEMM rate "
+          f"(MODEL): {naive:.0f} s = {naive / 3600:.2f} h; ratio {naive / est:.1f}×")
+    opt = res.optimum
+    print(f"optimum of the cells run: l = {opt['l']}, n = {opt['n']}, "
+          f"median {opt['median_nm']:.3f} nm")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
