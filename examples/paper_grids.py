@@ -2,7 +2,11 @@
 
     python examples/paper_grids.py [--out paper_grids] [--l 20000,40000,60000] [--n 1:6]
                                    [--logs DIR] [--reuse]
-                                   [--eval 10000] [--only r0-15cm_v11,...] [--quick]
+                                   [--eval 10000] [--only r0-15cm_v11,...] [--quick] [--full]
+
+``--full`` is the paper-size grid: ``--l 6000:60000:10 --n 1:10 --eval 10000`` (to time one
+scenario: ``--full --only r0-15cm_v11``). Every grid prints its time per stage (stream, assemble,
+factor, project, evaluate) next to its flop count and rate.
 
 ``--quick`` (as CI runs it, ``tests/test_examples.py``) shrinks every scenario to 8 px and
 6 000 frames and the grid to l = 2 000 / 4 000, n = 1…2, 1 000 evaluation frames: the same
@@ -71,33 +75,56 @@ def quick_scenario(toml: Path, out: Path) -> Path:
     return path
 
 
-def grid_flops(m: int, ls: list[int], ns: list[int], E: int, lag: int = 2) -> float:
-    """Expected flops of one ``tt grid`` run (the same counts as ``benchmarks/bench_grid.py``)."""
+def stage_flops(m: int, ls: list[int], ns: list[int], E: int,
+                lag: int = 2) -> dict[str, float]:
+    """Flops of each stage of one ``tt grid`` run (the keys of ``EOFScorer.timings_``)."""
     from telemetry_tools.control.filters import score_costs
 
     n_max = max(ns)
     K, N = n_max - 1 + lag, m * n_max
-    stream = (max(ls) + K) * 2.0 * m * m * (K + 0.5)
     c = score_costs(m, ns, E)
     if c["filters"] < c["running"]:
         score = sum(m * (m * n) ** 2 + 2.0 * m * m * n * E for n in ns)
     else:
         score = N * N * E + 2.0 * m * N * E
-    return stream + len(ls) * (N ** 3 / 3.0 + m * N * N + score)
+    return {"accumulate": (max(ls) + K) * 2.0 * m * m * (K + 0.5),
+            "factor": len(ls) * N ** 3 / 3.0, "project": len(ls) * float(m) * N * N,
+            "evaluate": len(ls) * score}
+
+
+def grid_flops(m: int, ls: list[int], ns: list[int], E: int, lag: int = 2) -> float:
+    """Expected flops of one ``tt grid`` run (the same counts as ``benchmarks/bench_grid.py``)."""
+    return sum(stage_flops(m, ls, ns, E, lag).values())
+
+
+#: GFLOP/s per stage measured with ``benchmarks/bench_paper_grid.py`` (one l-slice, n = 1…10,
+#: 48 px, E = 10 000) on the shared 2-core machine UNDER LOAD (Dec 2026; an idle machine is
+#: faster): the estimate below is an upper bound of the time.
+STAGE_RATES = {"accumulate": 30.0, "factor": 25.0, "project": 25.0, "evaluate": 25.0}
 
 
 def estimate(ls: list[int], ns: list[int], E: int, scenarios: int) -> None:
-    """Print the flop count and a time at 35 GF/s (2 threads) or 18 GF/s (1 thread, N > 12 000)."""
-    from telemetry_tools.control.linalg import SINGLE_THREAD_ABOVE
-
+    """Print the flop count and a time from the measured per-stage rates (``STAGE_RATES``)."""
     m = 1804
     for what, a, b in (("this run", ls, ns),
                        ("paper-size grid", list(range(6000, 60001, 6000)), list(range(1, 11)))):
-        f = grid_flops(m, a, b, E)
-        rate = 18e9 if m * max(b) > SINGLE_THREAD_ABOVE else 35e9
+        st = stage_flops(m, a, b, E)
+        f = sum(st.values())
+        sec = sum(v / (STAGE_RATES[k] * 1e9) for k, v in st.items())
         print(f"cost estimate, {what}: {len(a)} l × {len(b)} n: {f:.2g} flop per scenario, "
-              f"≈ {f / rate / 60:.0f} min each at {rate / 1e9:.0f} GF/s, "
-              f"≈ {scenarios * f / rate / 60:.0f} min for {scenarios} logs", flush=True)
+              f"≈ {sec / 60:.0f} min each at the measured stage rates "
+              f"({f / sec / 1e9:.0f} GF/s overall), ≈ {scenarios * sec / 60:.0f} min for "
+              f"{scenarios} logs", flush=True)
+
+
+def print_stages(timings: dict[str, float], ls: list[int], ns: list[int], E: int) -> None:
+    """Seconds, flops and rate of each stage of one grid (``timings_s`` of its params)."""
+    st = stage_flops(1804, ls, ns, E)
+    for k in ("accumulate", "assemble", "factor", "project", "evaluate"):
+        if k in timings:
+            f = st.get(k)
+            rate = f"{f:9.2g} flop {f / max(timings[k], 1e-9) / 1e9:6.1f} GF/s" if f else ""
+            print(f"    {k:<11}{timings[k]:8.1f} s  {rate}", flush=True)
 
 
 def main() -> None:
@@ -111,12 +138,16 @@ def main() -> None:
     ap.add_argument("--only", default=None, help="comma list of scenarios (e.g. r0-15cm_v11)")
     ap.add_argument("--quick", action="store_true",
                     help="small scenarios and grid (seconds; as CI runs it)")
+    ap.add_argument("--full", action="store_true",
+                    help="the paper-size grid: --l 6000:60000:10 --n 1:10 --eval 10000")
     ap.add_argument("--reuse", action="store_true",
                     help="use OUT/paper_NAME.json from an earlier run with the same grid instead "
                     "of recomputing (to run the scenarios one at a time, then assemble)")
     args = ap.parse_args()
     if args.quick:
         args.l, args.n, args.eval = "2000,4000", "1:2", "1000"
+    elif args.full:
+        args.l, args.n, args.eval = "6000:60000:10", "1:10", "10000"
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -155,6 +186,9 @@ def main() -> None:
             saved.write_text(json.dumps(res))
         else:
             print(f"  reusing {saved}", flush=True)
+        if not args.quick and "timings_s" in res.get("params", {}):
+            print_stages(res["params"]["timings_s"], list(parse_range(args.l, True, "l")),
+                         list(parse_range(args.n, True, "n")), int(args.eval))
         t_grid = res["wall_seconds"]
         o = res["optimum"]
         cells = res["cells"]

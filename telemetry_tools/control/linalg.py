@@ -41,6 +41,8 @@ SINGLE_THREAD_ABOVE = 12_000
 BLOCK = 4_000
 #: Diagonal block of the blocked triangular solves and of the Cholesky's panel (the rest GEMM).
 TRSM_BLOCK = 1_024
+#: Up to this many right-hand sides a triangular solve uses the largest blocks (CALL_MAX).
+FEW_RHS = 64
 #: No dimension of one blocked BLAS/LAPACK call exceeds this (OpenBLAS 0.3.31 with 2 threads
 #: crashed in ``dsyrk`` / ``dpotrf`` above ``N ≈ 15 000``; 8 192 leaves a margin).
 CALL_MAX = 8_192
@@ -205,7 +207,9 @@ def trsm_blocked(L: np.ndarray, B: np.ndarray, trans: bool = False,
     if N == 0 or nr == 0:
         return B
     r = _raw()
-    nb = max(1, min(int(block), CALL_MAX))
+    # Few right-hand sides: reading L is the cost (memory-bound), so fewer, larger calls (each
+    # call's threads must meet; on a busy machine that dominated: 4.2 s vs 0.8 s, N = 2 000).
+    nb = max(1, min(int(block) if nr > FEW_RHS else CALL_MAX, CALL_MAX))
     starts = list(range(0, N, nb))
     for k0 in (reversed(starts) if trans else starts):
         k1 = min(k0 + nb, N)
