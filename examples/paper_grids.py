@@ -30,9 +30,11 @@ Cost (printed before the run for the chosen grid and for the paper-size one): 48
 m = 1 804 points, so n = 10 is N = m·n = 18 040 unknowns per output. Per l the grid needs one
 Cholesky (N³/3 = 2·10¹² flop at n = 10), ``P Dᵀ L⁻ᵀ`` (m·N², 6·10¹¹) and the scoring of 10 000
 evaluation frames for every n (N²·E + 2·m·N·E ≈ 4·10¹² flop), plus one streaming pass of lag
-covariances per scenario (≈ 4·10¹² flop); above N = 12 000 BLAS runs on one thread (an OpenBLAS
-fault guard). The paper-size grid (10 l × n = 1…10) is ≈ 7·10¹³ flop per scenario, ≈ 1 h of two
-idle cores each, ≈ 5 h for the five logs: it does not fit in half an hour. The default here is a
+covariances per scenario (≈ 4·10¹² flop). Every stage runs on both cores at any N (the blocked
+Cholesky and triangular solves of ``control.linalg``; before, BLAS ran on one thread above
+N = 12 000). The paper-size grid (10 l × n = 1…10) is ≈ 7·10¹³ flop per scenario; the estimate
+printed uses per-stage rates measured by ``benchmarks/bench_paper_grid.py`` (``STAGE_RATES``).
+The default here is a
 reduced grid that still answers both questions — l = 20 000 / 40 000 / 60 000 (is the largest
 l always best?) and n = 1…6 (where is the best n, and does it move with r0 and wind speed?):
 ≈ 10¹³ flop per scenario, about 5 minutes each on two idle cores. Logs are ≈ 0.5 GB each.

@@ -201,11 +201,15 @@ class LagSums:
         out = blas.dgemm(1.0, v.T, u.T, beta=1.0, c=out, trans_b=1, overwrite_c=1)
         return out.T  # C-ordered view of S_k + uᵀ v
 
-    def equations(self, n: int | None = None, target: str = "state") -> NormalEquations:
+    def equations(self, n: int | None = None, target: str = "state",
+                  out: np.ndarray | None = None) -> NormalEquations:
         """Assemble ``D Dᵀ`` and ``P Dᵀ`` for history length ``n ≤ self.n`` (default ``self.n``).
 
         Exact: the same numbers (to rounding) as forming ``D`` and ``P`` for this window with
         prediction times ``[start, start + l)`` where ``start`` was fixed by ``self.n``.
+        ``out``: an F-ordered float64 ``(N, N)`` array to assemble ``gram`` into (a grid reuses
+        one buffer for every ``l``: first touching 2.6 GB of fresh pages at ``N = 18 040`` cost
+        2-14 s on the shared machine, more than the assembly itself).
         """
         _check_target(target)
         n = self.n if n is None else int(n)
@@ -213,7 +217,12 @@ class LagSums:
             raise TTError(f"n = {n} is outside 1 … {self.n} served by these lag sums")
         m, lag = self.m, self.lag
         N = m * n
-        gram = np.empty((N, N), order="F")
+        if out is not None:
+            if out.shape != (N, N) or out.dtype != np.float64 or not out.flags.f_contiguous:
+                raise ValueError(f"out must be an F-ordered float64 ({N}, {N}) array")
+            gram = out
+        else:
+            gram = np.empty((N, N), order="F")
         for k in range(n):
             for i in range(n - k):
                 j = i + k

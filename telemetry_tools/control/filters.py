@@ -73,10 +73,19 @@ def resolve_alpha(value: float | int | str, alpha_unit: float) -> float:
     return v * float(alpha_unit) if rel else v
 
 
-def _histories(x: np.ndarray, t0: int, t1: int, n: int) -> np.ndarray:
-    """Rows ``h_tᵀ`` for ``t ∈ [t0, t1)``, C-ordered ``(t1 - t0, m·n)`` float64."""
+def _histories(x: np.ndarray, t0: int, t1: int, n: int,
+               buf: np.ndarray | None = None) -> np.ndarray:
+    """Rows ``h_tᵀ`` for ``t ∈ [t0, t1)``, C-ordered ``(t1 - t0, m·n)`` float64.
+
+    ``buf``: a C-ordered float64 array of at least that many rows and exactly ``m·n`` columns
+    to fill (its leading rows are returned). Scoring reuses one per call: a chunk is 148 MB at
+    ``N = 18 040``, above malloc's mmap threshold, so a fresh one faults in new pages each time.
+    """
     m = x.shape[1]
-    H = np.empty((t1 - t0, m * n))
+    if buf is not None and buf.shape[0] >= t1 - t0 and buf.shape[1] == m * n:
+        H = buf[:t1 - t0]
+    else:
+        H = np.empty((t1 - t0, m * n))
     for b in range(n):
         H[:, b * m:(b + 1) * m] = x[t0 - b:t1 - b]
     return H
@@ -235,9 +244,10 @@ class FactoredFilters:
             return out
         L = self.L[:k, :k]  # a view: the blocked solve takes a leading dimension
         tmp = None
+        buf = np.empty((min(chunk, E), k))
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
-            H = _histories(x, c0, c1, nmax)
+            H = _histories(x, c0, c1, nmax, buf)
             # Zᵀ rows: z_t = L⁻¹ h_t, solved in place on Hᵀ (an F array)
             trsm_blocked(L, H.T)
             R = np.array(x[c0 + lag:c1 + lag], dtype=np.float64)
@@ -259,9 +269,10 @@ class FactoredFilters:
         m, lag = self.m, self.lag
         Fts = {n: self.filter(n).T for n in ns}  # (m·n, m) F-ordered: GEMM reads it in place
         tmp = np.empty((min(chunk, E), m))
+        buf = np.empty((min(chunk, E), m * ns[-1]))
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
-            H = _histories(x, c0, c1, ns[-1])
+            H = _histories(x, c0, c1, ns[-1], buf)
             Y = np.asarray(x[c0 + lag:c1 + lag], dtype=np.float64)
             if self.target == "increment":
                 Y = Y - x[c0:c1]

@@ -257,6 +257,7 @@ class EOFScorer:
         self.timings_: dict[str, float] = {"accumulate": 0.0, "score": 0.0}
         self.warnings_: list[str] = []
         self.rms_fn = rms_fn
+        self._gram_buffer: np.ndarray | None = None
 
     @property
     def n_max(self) -> int:
@@ -281,7 +282,15 @@ class EOFScorer:
         out: dict[tuple[float, int], np.ndarray] = {}
         n_top = max(max(v) for v in ns_by_alpha.values())
         t_asm = time.perf_counter()
-        eq = sums.equations(n_top)
+        # One gram buffer for every l (the factor overwrites it and nothing keeps it after
+        # scoring): fresh pages of an N × N array cost seconds to fault in at the paper's size.
+        N = sums.m * n_top
+        buf = self._gram_buffer
+        if buf is None or buf.shape != (N, N):
+            self._gram_buffer = None  # free the old one first
+            buf = np.empty((N, N), order="F")
+        eq = sums.equations(n_top, out=buf)
+        self._gram_buffer = buf
         tm = self.timings_
         tm["assemble"] = tm.get("assemble", 0.0) + time.perf_counter() - t_asm
         t0 = self.split.start + l
@@ -391,6 +400,7 @@ class EOFScorer:
         other.info = {**self.info, **(info or {})}
         other.timings_ = {"accumulate": 0.0, "score": 0.0}
         other.warnings_ = []
+        other._gram_buffer = None  # its own: the two may score at the same time
         return other
 
     def hold_rms(self, l: int) -> np.ndarray:  # noqa: E741
