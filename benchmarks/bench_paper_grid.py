@@ -1,6 +1,6 @@
 """Benchmark: the paper-size grid (48 px, m = 1 804, l = 6 000…60 000 × n = 1…10, E = 10 000).
 
-    python benchmarks/bench_paper_grid.py            # one l-slice (l = 60 000, n = 1…10), extrapolated
+    python benchmarks/bench_paper_grid.py            # two l-slices (l = 54 000, 60 000), extrapolated
     python benchmarks/bench_paper_grid.py --full     # the whole 10 × 10 grid, measured
     python benchmarks/bench_paper_grid.py --quick    # small sizes (a smoke run of the script)
 
@@ -11,7 +11,8 @@ exactly what ``tt grid LOG --l 6000:60000:10 --n 1:10 --eval 10000`` runs, and p
 seconds next to its flop count (``benchmarks/bench_grid.py``'s counts) and its rate against a
 float64 GEMM measured in the same run. A slice's per-``l`` stages (assemble, factor, project,
 evaluate) cost the same for every ``l``, so the full grid is extrapolated as one pass to the
-largest ``l`` plus ten times the per-``l`` stages (labelled EXTRAPOLATED). The naive baseline is
+largest ``l``, the first slice's stages once (it faults in the reused buffers) and the second
+slice's nine times (labelled EXTRAPOLATED). The naive baseline is
 the per-cell formula (form ``D``, ``D Dᵀ``, ``P Dᵀ``, Cholesky, solve, predict) counted for all
 100 cells at the GEMM rate of this run (a model: one naive cell at l = 60 000, n = 10 would form an
 8.7 GB ``D``).
@@ -62,7 +63,9 @@ def frames(n_pix: int | None, count: int) -> np.ndarray:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="run the whole 10 × 10 grid")
-    ap.add_argument("--l", type=int, default=60_000, help="the l of the slice (default 60 000)")
+    ap.add_argument("--l", default="54000,60000",
+                    help="the l of the slices (default 54000,60000: the second shows the "
+                    "steady per-l cost)")
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
     a = ap.parse_args()
 
@@ -74,7 +77,8 @@ def main() -> int:
     ls_full, ns, E, n_pix, lag = PAPER_L, PAPER_N, 10_000, None, 2
     if a.quick:
         ls_full, ns, E, n_pix = (1000, 2000), (1, 2, 3), 1000, 12
-    ls = ls_full if a.full else ((min(a.l, ls_full[-1]),) if not a.quick else (ls_full[-1],))
+    ls = ls_full if a.full else (tuple(int(v) for v in a.l.split(",")) if not a.quick
+                                 else ls_full)
     T = max(ns) - 1 + max(ls) + lag + E
     print(f"# paper-size grid benchmark: {'full grid' if a.full else 'one l-slice'}, "
           f"l = {ls}, n = {ns[0]}…{ns[-1]}, E = {E}, lag {lag}, α = 1 rad²")
@@ -111,12 +115,17 @@ def main() -> int:
     other = wall - sum(s for _, s, _, _ in stages)
     print(f"{'other (hold, tables)':<24}{other:>9.1f}")
     print(f"{'grid wall':<24}{wall:>9.1f}   (scoring scheme: {scheme})")
+    by_l = sc.timings_by_l_
+    print("\nper l: " + "; ".join(f"l = {l_}: " + ", ".join(f"{k_} {v:.1f} s" for k_, v in
+                                                           t_.items())
+                                  for l_, t_ in sorted(by_l.items())))
     if not a.full:
-        k = len(ls_full) / len(ls)
+        first, steady = by_l[min(by_l)], by_l[max(by_l)]
         stream_full = tm["accumulate"] * (max(ls_full) + max(ns) + lag) / (max(ls) + max(ns)
                                                                           + lag)
-        est = stream_full + k * sum(s for _, s, _, per in stages if per) + k * other
-        print(f"\nfull {len(ls_full)} × {len(ns)} grid EXTRAPOLATED from this slice: "
+        est = (stream_full + sum(first.values()) + (len(ls_full) - 1) * sum(steady.values())
+               + len(ls_full) / len(ls) * other)
+        print(f"full {len(ls_full)} × {len(ns)} grid EXTRAPOLATED from these slices: "
               f"{est:.0f} s = {est / 60:.1f} min (target ≤ 10 min on 2 idle cores)")
     else:
         est = wall

@@ -236,7 +236,7 @@ class EOFScorer:
         Seconds spent accumulating covariances (``accumulate``) and scoring (``score``), the
         latter split into ``assemble`` (normal equations from lag sums), ``factor``
         (Cholesky), ``project`` (``G = P Dᵀ L⁻ᵀ``) and ``evaluate`` (scoring the evaluation
-        frames for every ``n``).
+        frames for every ``n``). ``timings_by_l_`` holds those four per ``l``.
     warnings_ : list of str
         Distinct numerical warnings raised while scoring (e.g. an eigen-decomposition fallback).
     """
@@ -258,6 +258,7 @@ class EOFScorer:
         self.warnings_: list[str] = []
         self.rms_fn = rms_fn
         self._gram_buffer: np.ndarray | None = None
+        self.timings_by_l_: dict[int, dict[str, float]] = {}
 
     @property
     def n_max(self) -> int:
@@ -291,8 +292,8 @@ class EOFScorer:
             buf = np.empty((N, N), order="F")
         eq = sums.equations(n_top, out=buf)
         self._gram_buffer = buf
-        tm = self.timings_
-        tm["assemble"] = tm.get("assemble", 0.0) + time.perf_counter() - t_asm
+        per_l = self.timings_by_l_.setdefault(int(l), {})
+        per_l["assemble"] = per_l.get("assemble", 0.0) + time.perf_counter() - t_asm
         t0 = self.split.start + l
         for k, a in enumerate(alphas):
             ns = ns_by_alpha[a]
@@ -303,8 +304,10 @@ class EOFScorer:
             for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns).items():
                 out[(a, int(n))] = np.asarray(r, dtype=np.float64)
             for stage, sec in ff.timings_.items():  # factor, project, score (per-stage rates)
-                tm[stage if stage != "score" else "evaluate"] = \
-                    tm.get(stage if stage != "score" else "evaluate", 0.0) + sec
+                key = "evaluate" if stage == "score" else stage
+                per_l[key] = per_l.get(key, 0.0) + sec
+        for key in ("assemble", "factor", "project", "evaluate"):
+            self.timings_[key] = sum(t.get(key, 0.0) for t in self.timings_by_l_.values())
         return out
 
     def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
@@ -399,6 +402,7 @@ class EOFScorer:
         other.rms_fn = rms_fn
         other.info = {**self.info, **(info or {})}
         other.timings_ = {"accumulate": 0.0, "score": 0.0}
+        other.timings_by_l_ = {}
         other.warnings_ = []
         other._gram_buffer = None  # its own: the two may score at the same time
         return other
