@@ -37,16 +37,22 @@ def test_blocked_cholesky_equals_lapack(small_tiles, N, block):
     assert np.array_equal(np.triu(A, 1), upper)  # the upper triangle is untouched
 
 
-def test_blocked_cholesky_reports_the_failing_minor(small_tiles):
+@pytest.mark.parametrize("one_call_max", [0, 12_000])  # cholesky_inplace: blocked / one dpotrf
+def test_blocked_cholesky_reports_the_failing_minor(small_tiles, monkeypatch, one_call_max):
+    monkeypatch.setattr(la, "SINGLE_THREAD_ABOVE", one_call_max)
     A = _spd(300, 3)
     A[250, 250] = -1.0  # leading minors of order ≤ 250 stay positive definite
     _, info = sl.lapack.dpotrf(A.copy(order="F"), lower=1)
     assert info == 251
     assert la.cholesky_blocked(A.copy(order="F"), block=64) == info
-    # cholesky_inplace gives None and puts A back as it was
+    # cholesky_inplace gives None and puts A back as it was; with α it factors like scipy
     B = A.copy(order="F")
     assert la.cholesky_inplace(B, 0.0) is None
     assert np.array_equal(B, A)
+    B = _spd(300, 3)
+    ref = sl.cholesky(B + 3.0 * np.eye(300), lower=True)
+    assert la.cholesky_inplace(B, 3.0) is B
+    assert np.abs(np.tril(B) - ref).max() <= 1e-12 * np.abs(ref).max()
 
 
 @pytest.mark.parametrize("trans", [False, True])

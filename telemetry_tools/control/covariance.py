@@ -223,13 +223,24 @@ class LagSums:
             gram = out
         else:
             gram = np.empty((N, N), order="F")
+        from telemetry_tools.control.linalg import _gemm
+
         for k in range(n):
             for i in range(n - k):
                 j = i + k
-                blk = self._gram_block(i, j)
-                gram[i * m:(i + 1) * m, j * m:(j + 1) * m] = blk
+                # Block (j, i) = S_kᵀ + vᵀ u (the transpose of _gram_block(i, j), the same
+                # operations) built where it lies: S_k's C memory is S_kᵀ in F order, and the
+                # edge product goes straight into it (no m × m temporaries: at n = 10, m = 1 804
+                # the copies and small GEMMs of the temporaries took 14 of the 23 s of assembly
+                # on the busy machine).
+                u, v = self._edge(i, k)
+                u, v = np.ascontiguousarray(u), np.ascontiguousarray(v)
+                low = gram[j * m:(j + 1) * m, i * m:(i + 1) * m]
+                low[...] = self.S[k].T
+                _gemm("N", "T", m, m, u.shape[0], 1.0, v.ctypes.data, m, u.ctypes.data, m,
+                      1.0, low.ctypes.data, N)
                 if k:
-                    gram[j * m:(j + 1) * m, i * m:(i + 1) * m] = blk.T
+                    gram[i * m:(i + 1) * m, j * m:(j + 1) * m] = low.T
         # The lag-0 blocks came from dsyrk (one triangle) plus exact symmetric edge terms:
         # symmetrise them so gram is exactly symmetric.
         for i in range(n):

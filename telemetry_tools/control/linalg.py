@@ -12,8 +12,8 @@ float64 matrix is 651 MB at ``N = 9 020``: no extra copies).
   dimensions at most ``CALL_MAX`` (below the size that crashed). They call scipy's own
   BLAS/LAPACK through its Cython function pointers, with a leading dimension, so sub-blocks are
   worked on where they lie (the f2py wrappers would copy a non-contiguous block).
-- :func:`cholesky_inplace` ``(A, alpha)``: ``A + αI = L Lᵀ`` in place (lower, blocked); on
-  failure restores ``A`` and returns ``None``.
+- :func:`cholesky_inplace` ``(A, alpha)``: ``A + αI = L Lᵀ`` in place (lower; blocked above
+  ``N = 12 000``); on failure restores ``A`` and returns ``None``.
 - :func:`solve_ridge` ``(gram, cross, alpha)``: ``F = cross (gram + αI)⁻¹`` by Cholesky, or by an
   eigen-decomposition (with a warning giving the eigenvalue range) when the matrix is not
   positive definite.
@@ -33,7 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Above this matrix size the calls that are not blocked (``eigh``) run on one thread.
+#: Above this matrix size the calls that are not blocked (``eigh``) run on one thread, and
+#: :func:`cholesky_inplace` uses the blocked factor instead of one ``dpotrf``.
 SINGLE_THREAD_ABOVE = 12_000
 #: Diagonal block of the blocked Cholesky. Fewer, larger calls won on the shared 2-core
 #: machine (N = 9 020 under load: 4 000 → 24 GF/s, 2 048 → 13, 1 024 → 10; one thread: the
@@ -242,14 +243,26 @@ def cholesky_inplace(A: np.ndarray, alpha: float = 0.0) -> np.ndarray | None:
     """Factor ``A + αI = L Lᵀ`` in place (``A`` F-ordered, symmetric; only its lower part is used).
 
     Returns ``L`` (the same memory as ``A``; its strict upper triangle is left as it was), or
-    ``None`` when the matrix is not positive definite, in which case ``A`` is restored. Blocked
-    (:func:`cholesky_blocked`): every thread at any ``N``.
+    ``None`` when the matrix is not positive definite, in which case ``A`` is restored. Every
+    thread at any ``N``: one ``dpotrf`` up to ``SINGLE_THREAD_ABOVE``, blocked
+    (:func:`cholesky_blocked`) above, where one call crashed with two threads.
     """
     if not A.flags.f_contiguous:
         raise ValueError("cholesky_inplace needs a Fortran-ordered matrix")
     diag = A.diagonal().copy()
     _add_diagonal(A, alpha)
-    if cholesky_blocked(A) == 0:
+    N = A.shape[0]
+    if N <= SINGLE_THREAD_ABOVE:
+        # One LAPACK call on every thread: safe at this size (the guard's threshold) and, on
+        # the busy machine, faster than the blocked loop (N = 9 020: 8.4 vs 10.4 s).
+        from scipy.linalg import lapack
+
+        L, info = lapack.dpotrf(A, lower=1, clean=0, overwrite_a=1)
+        if info == 0 and not np.shares_memory(L, A):  # pragma: no cover  (a wrapper copied)
+            A[...] = L
+    else:
+        info = cholesky_blocked(A)
+    if info == 0:
         return A
     # The factorisation overwrote the lower triangle and the diagonal only: the upper triangle
     # still holds A.
