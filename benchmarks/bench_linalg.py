@@ -132,7 +132,7 @@ def child_solve(m: int, n: int, l: int) -> dict:  # noqa: E741
     A = g0.copy(order="F")
     x = c()
     la.cholesky_inplace(A, RAD2_NM2)
-    t["new blocked Cholesky"] = c() - x
+    t["new cholesky_inplace (dpotrf ≤ 12 000, else blocked)"] = c() - x
     x = c()
     F_new = la.cho_solve_blocked(A, np.array(c0.T, order="F"))
     t["new blocked solves (filter)"] = c() - x

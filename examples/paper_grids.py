@@ -99,10 +99,12 @@ def grid_flops(m: int, ls: list[int], ns: list[int], E: int, lag: int = 2) -> fl
     return sum(stage_flops(m, ls, ns, E, lag).values())
 
 
-#: GFLOP/s per stage measured with ``benchmarks/bench_paper_grid.py`` (one l-slice, n = 1…10,
-#: 48 px, E = 10 000) on the shared 2-core machine UNDER LOAD (Dec 2026; an idle machine is
-#: faster): the estimate below is an upper bound of the time.
-STAGE_RATES = {"accumulate": 30.0, "factor": 25.0, "project": 25.0, "evaluate": 25.0}
+#: GFLOP/s per stage measured with ``benchmarks/bench_paper_grid.py`` (l = 54 000 and 60 000,
+#: n = 1…10, 48 px, E = 10 000) on the shared 2-core machine UNDER LOAD (Dec 2026, load
+#: average ≈ 10, a square float64 GEMM at 32 GF/s in the same run; an idle machine is several
+#: times faster: the accumulation ran at 138 GF/s there): the estimate is an upper bound.
+#: The rest (assembling the equations, about 20 s per l under load) is not counted.
+STAGE_RATES = {"accumulate": 29.9, "factor": 23.8, "project": 30.8, "evaluate": 22.6}
 
 
 def estimate(ls: list[int], ns: list[int], E: int, scenarios: int) -> None:
