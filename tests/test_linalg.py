@@ -24,6 +24,7 @@ def small_tiles(monkeypatch):
     """Tiny blocks and call limits, so every tiling path runs on small matrices."""
     monkeypatch.setattr(la, "TRSM_BLOCK", 37)
     monkeypatch.setattr(la, "CALL_MAX", 150)
+    monkeypatch.setattr(la, "SINGLE_THREAD_ABOVE", 100)  # few-RHS solves tiled too
 
 
 @pytest.mark.parametrize("N, block", [(1, 4), (9, 4), (400, 64), (701, 128), (701, 1000)])

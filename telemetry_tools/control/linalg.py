@@ -209,8 +209,12 @@ def trsm_blocked(L: np.ndarray, B: np.ndarray, trans: bool = False,
         return B
     r = _raw()
     # Few right-hand sides: reading L is the cost (memory-bound), so fewer, larger calls (each
-    # call's threads must meet; on a busy machine that dominated: 4.2 s vs 0.8 s, N = 2 000).
-    nb = max(1, min(int(block) if nr > FEW_RHS else CALL_MAX, CALL_MAX))
+    # call's threads must meet; on a busy machine that dominated: 4.2 s vs 0.8 s, N = 2 000),
+    # and up to SINGLE_THREAD_ABOVE one call, as before (safe there with two threads).
+    if nr > FEW_RHS:
+        nb = max(1, min(int(block), CALL_MAX))
+    else:
+        nb = N if N <= SINGLE_THREAD_ABOVE else CALL_MAX
     starts = list(range(0, N, nb))
     for k0 in (reversed(starts) if trans else starts):
         k1 = min(k0 + nb, N)
