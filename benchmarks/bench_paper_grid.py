@@ -80,7 +80,7 @@ def main() -> int:
     ls = ls_full if a.full else (tuple(int(v) for v in a.l.split(",")) if not a.quick
                                  else ls_full)
     T = max(ns) - 1 + max(ls) + lag + E
-    print(f"# paper-size grid benchmark: {'full grid' if a.full else 'one l-slice'}, "
+    print(f"# paper-size grid benchmark: {'full grid' if a.full else 'l-slices'}, "
           f"l = {ls}, n = {ns[0]}…{ns[-1]}, E = {E}, lag {lag}, α = 1 rad²")
     print(f"# machine: {os.cpu_count()} cores; other work may be running at the same time "
           f"(load average {os.getloadavg()[0]:.1f})")
