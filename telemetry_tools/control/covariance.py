@@ -201,11 +201,15 @@ class LagSums:
         out = blas.dgemm(1.0, v.T, u.T, beta=1.0, c=out, trans_b=1, overwrite_c=1)
         return out.T  # C-ordered view of S_k + uᵀ v
 
-    def equations(self, n: int | None = None, target: str = "state") -> NormalEquations:
+    def equations(self, n: int | None = None, target: str = "state",
+                  out: np.ndarray | None = None) -> NormalEquations:
         """Assemble ``D Dᵀ`` and ``P Dᵀ`` for history length ``n ≤ self.n`` (default ``self.n``).
 
         Exact: the same numbers (to rounding) as forming ``D`` and ``P`` for this window with
         prediction times ``[start, start + l)`` where ``start`` was fixed by ``self.n``.
+        ``out``: an F-ordered float64 ``(N, N)`` array to assemble ``gram`` into (a grid reuses
+        one buffer for every ``l``: first touching 2.6 GB of fresh pages at ``N = 18 040`` cost
+        2-14 s on the shared machine, more than the assembly itself).
         """
         _check_target(target)
         n = self.n if n is None else int(n)
@@ -213,14 +217,30 @@ class LagSums:
             raise TTError(f"n = {n} is outside 1 … {self.n} served by these lag sums")
         m, lag = self.m, self.lag
         N = m * n
-        gram = np.empty((N, N), order="F")
+        if out is not None:
+            if out.shape != (N, N) or out.dtype != np.float64 or not out.flags.f_contiguous:
+                raise ValueError(f"out must be an F-ordered float64 ({N}, {N}) array")
+            gram = out
+        else:
+            gram = np.empty((N, N), order="F")
+        from telemetry_tools.control.linalg import _gemm
+
         for k in range(n):
             for i in range(n - k):
                 j = i + k
-                blk = self._gram_block(i, j)
-                gram[i * m:(i + 1) * m, j * m:(j + 1) * m] = blk
+                # Block (j, i) = S_kᵀ + vᵀ u (the transpose of _gram_block(i, j), the same
+                # operations) built where it lies: S_k's C memory is S_kᵀ in F order, and the
+                # edge product goes straight into it (no m × m temporaries: at n = 10, m = 1 804
+                # the copies and small GEMMs of the temporaries took 14 of the 23 s of assembly
+                # on the busy machine).
+                u, v = self._edge(i, k)
+                u, v = np.ascontiguousarray(u), np.ascontiguousarray(v)
+                low = gram[j * m:(j + 1) * m, i * m:(i + 1) * m]
+                low[...] = self.S[k].T
+                _gemm("N", "T", m, m, u.shape[0], 1.0, v.ctypes.data, m, u.ctypes.data, m,
+                      1.0, low.ctypes.data, N)
                 if k:
-                    gram[j * m:(j + 1) * m, i * m:(i + 1) * m] = blk.T
+                    gram[i * m:(i + 1) * m, j * m:(j + 1) * m] = low.T
         # The lag-0 blocks came from dsyrk (one triangle) plus exact symmetric edge terms:
         # symmetrise them so gram is exactly symmetric.
         for i in range(n):

@@ -73,10 +73,19 @@ def resolve_alpha(value: float | int | str, alpha_unit: float) -> float:
     return v * float(alpha_unit) if rel else v
 
 
-def _histories(x: np.ndarray, t0: int, t1: int, n: int) -> np.ndarray:
-    """Rows ``h_tᵀ`` for ``t ∈ [t0, t1)``, C-ordered ``(t1 - t0, m·n)`` float64."""
+def _histories(x: np.ndarray, t0: int, t1: int, n: int,
+               buf: np.ndarray | None = None) -> np.ndarray:
+    """Rows ``h_tᵀ`` for ``t ∈ [t0, t1)``, C-ordered ``(t1 - t0, m·n)`` float64.
+
+    ``buf``: a C-ordered float64 array of at least that many rows and exactly ``m·n`` columns
+    to fill (its leading rows are returned). Scoring reuses one per call: a chunk is 148 MB at
+    ``N = 18 040``, above malloc's mmap threshold, so a fresh one faults in new pages each time.
+    """
     m = x.shape[1]
-    H = np.empty((t1 - t0, m * n))
+    if buf is not None and buf.shape[0] >= t1 - t0 and buf.shape[1] == m * n:
+        H = buf[:t1 - t0]
+    else:
+        H = np.empty((t1 - t0, m * n))
     for b in range(n):
         H[:, b * m:(b + 1) * m] = x[t0 - b:t1 - b]
     return H
@@ -135,13 +144,16 @@ class FactoredFilters:
     method_ : str
         ``"cholesky"``, or ``"eigh"`` when ``D Dᵀ + αI`` was not positive definite (then every
         ``n`` falls back to its own eigen-decomposition, with a warning).
+    timings_ : dict
+        Seconds per stage: ``factor`` (``N³/3`` flops), ``project`` (``G``, ``m·N²``) and, added
+        by each :meth:`residual_rms`, ``score`` (the flops of :func:`score_costs`).
     """
 
     def __init__(self, equations: NormalEquations, alpha: float | str = 1.0,
                  overwrite: bool = False, rms_fn: Any = None) -> None:
-        from scipy.linalg import blas
+        import time
 
-        from telemetry_tools.control.linalg import as_fortran, blas_guard, cholesky_inplace
+        from telemetry_tools.control.linalg import as_fortran, cholesky_inplace, trsm_blocked
 
         eq = equations
         self.rms_fn = rms_fn or _rms
@@ -150,8 +162,9 @@ class FactoredFilters:
         self.alpha_ = resolve_alpha(alpha, eq.alpha_unit)
         A = as_fortran(eq.gram) if overwrite else np.array(eq.gram, dtype=np.float64, order="F")
         C = eq.cross if overwrite and eq.cross.flags.c_contiguous else np.array(eq.cross)
-        N = A.shape[0]
+        t0 = time.perf_counter()
         L = cholesky_inplace(A, self.alpha_)
+        self.timings_ = {"factor": time.perf_counter() - t0, "project": 0.0, "score": 0.0}
         if L is None:
             warnings.warn(f"EOF: D Dᵀ + αI is not positive definite at α = {self.alpha_:.4g} "
                           f"(l = {eq.l}, n = {eq.n}); each n falls back to an eigen-"
@@ -161,26 +174,24 @@ class FactoredFilters:
             self.L = self.G = None
             return
         self.method_ = "cholesky"
-        with blas_guard(N):
-            # Gᵀ = L⁻¹ crossᵀ (crossᵀ of a C array is an F array: solved in place)
-            Gt = blas.dtrsm(1.0, L, C.T, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
+        # Gᵀ = L⁻¹ crossᵀ (crossᵀ of a C array is an F array: solved in place)
+        t0 = time.perf_counter()
+        Gt = trsm_blocked(L, C.T)
+        self.timings_["project"] = time.perf_counter() - t0
         self.L = L
         self.G = Gt.T  # (m, N)
         self._eq = None
 
     def filter(self, n: int) -> np.ndarray:
         """``F_n = G_n L_n⁻¹`` (``(m, m·n)``), equal to a separate fit with history length ``n``."""
-        from scipy.linalg import blas
-
-        from telemetry_tools.control.linalg import blas_guard
+        from telemetry_tools.control.linalg import trsm_blocked
 
         self._check_n(n)
         if self.method_ == "eigh":
             return EigenFilters(self._eq.leading(n)).filter(self.alpha_)
         k = self.m * n
-        with blas_guard(k):
-            Ft = blas.dtrsm(1.0, self.L[:k, :k], np.array(self.G[:, :k].T, order="F"), side=0,
-                            lower=1, trans_a=1, diag=0, overwrite_b=1)
+        # Fᵀ = L_n⁻ᵀ G_nᵀ; the leading block of L is a view (its columns stay contiguous)
+        Ft = trsm_blocked(self.L[:k, :k], np.array(self.G[:, :k].T, order="F"), trans=True)
         return Ft.T
 
     def rank(self, ns: Sequence[int]) -> dict[int, float]:
@@ -216,9 +227,18 @@ class FactoredFilters:
         """
         if scheme not in ("auto", "running", "filters"):
             raise TTError(f"scheme must be 'auto', 'running' or 'filters', got {scheme!r}")
-        from scipy.linalg import blas
+        import time
 
-        from telemetry_tools.control.linalg import blas_guard
+        t_start = time.perf_counter()
+        try:
+            return self._residual_rms(frames, t0, E, ns, chunk, scheme, targets)
+        finally:
+            self.timings_["score"] += time.perf_counter() - t_start
+
+    def _residual_rms(self, frames: np.ndarray, t0: int, E: int | None,
+                      ns: Sequence[int] | None, chunk: int, scheme: str,
+                      targets: np.ndarray | None = None) -> dict[int, np.ndarray]:
+        from telemetry_tools.control.linalg import trsm_blocked
 
         ns = sorted({int(v) for v in (ns if ns is not None else range(1, self.n_max + 1))})
         for n in ns:
@@ -237,16 +257,14 @@ class FactoredFilters:
         if scheme == "filters":
             self._score_with_filters(x, t0, E, ns, out, chunk, y)
             return out
-        L = self.L if nmax == self.n_max else self.L[:k, :k]
-        if nmax != self.n_max:
-            L = np.array(L, order="F")  # trsm needs a contiguous factor
+        L = self.L[:k, :k]  # a view: the blocked solve takes a leading dimension
         tmp = None
+        buf = np.empty((min(chunk, E), k))
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
-            H = _histories(x, c0, c1, nmax)
-            with blas_guard(k):
-                # Zᵀ rows: z_t = L⁻¹ h_t, solved in place on Hᵀ (an F array)
-                blas.dtrsm(1.0, L, H.T, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
+            H = _histories(x, c0, c1, nmax, buf)
+            # Zᵀ rows: z_t = L⁻¹ h_t, solved in place on Hᵀ (an F array)
+            trsm_blocked(L, H.T)
             R = np.array(y[c0 + lag:c1 + lag], dtype=np.float64)
             if self.target == "increment":
                 R -= x[c0:c1]
@@ -259,28 +277,27 @@ class FactoredFilters:
                     out[b + 1][c0 - t0:c1 - t0] = self.rms_fn(R)
         return out
 
-
     def _score_with_filters(self, x: np.ndarray, t0: int, E: int, ns: list[int],
                             out: dict[int, np.ndarray], chunk: int,
                             y: np.ndarray | None = None) -> None:
         """Explicit filters, one GEMM per ``n`` over the shared history rows of a chunk;
         residuals against ``y[t + lag]`` (default ``x``)."""
-        from telemetry_tools.control.linalg import blas_guard
-
         m, lag = self.m, self.lag
         Fts = {n: self.filter(n).T for n in ns}  # (m·n, m) F-ordered: GEMM reads it in place
         tmp = np.empty((min(chunk, E), m))
+        buf = np.empty((min(chunk, E), m * ns[-1]))
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
-            H = _histories(x, c0, c1, ns[-1])
+            H = _histories(x, c0, c1, ns[-1], buf)
             Y = np.asarray((x if y is None else y)[c0 + lag:c1 + lag], dtype=np.float64)
             if self.target == "increment":
                 Y = Y - x[c0:c1]
             R = tmp[:c1 - c0]
             for n in ns:
                 k = m * n
-                with blas_guard(k):
-                    np.matmul(H[:, :k], Fts[n], out=R)  # a strided view: BLAS uses its lda
+                # a strided view: BLAS uses its lda. GEMM did not crash with 2 threads at
+                # k = 18 040 (only dsyrk / dpotrf did), so it needs no guard.
+                np.matmul(H[:, :k], Fts[n], out=R)
                 R -= Y  # the sign does not change the RMS
                 out[n][c0 - t0:c1 - t0] = self.rms_fn(R)
 

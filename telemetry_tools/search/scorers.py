@@ -241,7 +241,10 @@ class EOFScorer:
     Attributes
     ----------
     timings_ : dict
-        Seconds spent accumulating covariances and scoring.
+        Seconds spent accumulating covariances (``accumulate``) and scoring (``score``), the
+        latter split into ``assemble`` (normal equations from lag sums), ``factor``
+        (Cholesky), ``project`` (``G = P Dᵀ L⁻ᵀ``) and ``evaluate`` (scoring the evaluation
+        frames for every ``n``). ``timings_by_l_`` holds those four per ``l``.
     warnings_ : list of str
         Distinct numerical warnings raised while scoring (e.g. an eigen-decomposition fallback).
     """
@@ -268,6 +271,8 @@ class EOFScorer:
         self.timings_: dict[str, float] = {"accumulate": 0.0, "score": 0.0}
         self.warnings_: list[str] = []
         self.rms_fn = rms_fn
+        self._gram_buffer: np.ndarray | None = None
+        self.timings_by_l_: dict[int, dict[str, float]] = {}
 
     @property
     def n_max(self) -> int:
@@ -291,7 +296,18 @@ class EOFScorer:
 
         out: dict[tuple[float, int], np.ndarray] = {}
         n_top = max(max(v) for v in ns_by_alpha.values())
-        eq = sums.equations(n_top)
+        t_asm = time.perf_counter()
+        # One gram buffer for every l (the factor overwrites it and nothing keeps it after
+        # scoring): fresh pages of an N × N array cost seconds to fault in at the paper's size.
+        N = sums.m * n_top
+        buf = self._gram_buffer
+        if buf is None or buf.shape != (N, N):
+            self._gram_buffer = None  # free the old one first
+            buf = np.empty((N, N), order="F")
+        eq = sums.equations(n_top, out=buf)
+        self._gram_buffer = buf
+        per_l = self.timings_by_l_.setdefault(int(l), {})
+        per_l["assemble"] = per_l.get("assemble", 0.0) + time.perf_counter() - t_asm
         t0 = self.split.start + l
         for k, a in enumerate(alphas):
             ns = ns_by_alpha[a]
@@ -302,6 +318,11 @@ class EOFScorer:
             for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns,
                                         targets=self.targets).items():
                 out[(a, int(n))] = np.asarray(r, dtype=np.float64)
+            for stage, sec in ff.timings_.items():  # factor, project, score (per-stage rates)
+                key = "evaluate" if stage == "score" else stage
+                per_l[key] = per_l.get(key, 0.0) + sec
+        for key in ("assemble", "factor", "project", "evaluate"):
+            self.timings_[key] = sum(t.get(key, 0.0) for t in self.timings_by_l_.values())
         return out
 
     def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
@@ -396,7 +417,9 @@ class EOFScorer:
         other.rms_fn = rms_fn
         other.info = {**self.info, **(info or {})}
         other.timings_ = {"accumulate": 0.0, "score": 0.0}
+        other.timings_by_l_ = {}
         other.warnings_ = []
+        other._gram_buffer = None  # its own: the two may score at the same time
         return other
 
     def hold_rms(self, l: int) -> np.ndarray:  # noqa: E741
