@@ -82,6 +82,37 @@ def _telemetry(obj: Any, channel: str | None, space: str, progress: Any) -> Tele
                   f"path, got {type(obj).__name__}", params=("telemetry",))
 
 
+def _load_for_replay(path: PathLike, channel: str | None, space: str, progress: Any,
+                     l: int, n: int, lag: int | None, start: int | None,  # noqa: E741
+                     eval_frames: int | None) -> Telemetry:
+    """Read only the leading frames a replay uses: positions ``[0, start + l + eval + lag)``.
+
+    Why a prefix and not the window alone: the integrator baseline runs its loop from the
+    first frame (a flat mirror at position 0), so its residuals depend on every earlier frame;
+    a prefix keeps every number bit-equal to a full read. With ``eval_frames`` None the
+    evaluation takes all that remain, and everything is read.
+    """
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.playback.split import split
+    from telemetry_tools.playback.telemetry import default_channel, log_lag
+    from telemetry_tools.playback.telemetry import load as _load
+
+    _check_log(path)
+    reader = LogReader(path)
+    stop = None
+    ch = channel or default_channel(reader)
+    if eval_frames is not None and ch in reader.channels:
+        count = int(reader.channels[ch].count)
+        lag_ = log_lag(reader.metadata) if lag is None else int(lag)
+        try:
+            sp = split(count, l, n, lag_, start, eval_frames)
+        except TTError:
+            sp = None  # the replay raises the same error on the frames read in full
+        if sp is not None:
+            stop = sp.eval_t[1] + lag_
+    return _load(reader, channel, stop=stop, progress=progress, space=space)
+
+
 def _lag(tel: Telemetry, lag: int | None) -> int:
     if lag is not None:
         return int(lag)
@@ -155,7 +186,11 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
     if cfg is None and metric != "rms":
         raise TTError(f"metric {metric} needs the focal-plane metrics; drop focal=False "
                       "(--no-focal)", params=("metric",))
-    tel = _telemetry(telemetry, channel, space, progress)
+    if isinstance(telemetry, (str, os.PathLike)):
+        tel = _load_for_replay(telemetry, channel, space, progress, l, n, lag, start,
+                               eval_frames)
+    else:
+        tel = _telemetry(telemetry, channel, space, progress)
     lag = _lag(tel, lag)
     bench_log = tel.metadata.get("telemetry_tools", {}).get("source") == "bench"
     if closed_loop == "on" and not bench_log:

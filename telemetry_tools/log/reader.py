@@ -134,6 +134,9 @@ class LogReader:
         self.path = Path(path)
         self.validate_crcs = bool(validate_crcs)
         self.unchecked_chunks: set[int] = set()  # offsets of chunks nothing checks (no CRC)
+        #: bytes read from the file so far (summary, metadata, attachments, chunks): what a
+        #: range read costs, measured rather than assumed
+        self.bytes_read = 0
         self._attachments: dict[str, bytes] | None = None
         try:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
@@ -156,6 +159,7 @@ class LogReader:
         self.path = Path(path)
         self.validate_crcs = False
         self.unchecked_chunks = set()
+        self.bytes_read = 0
         try:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError:
@@ -190,6 +194,7 @@ class LogReader:
     def _pread(self, offset: int, n: int) -> bytes:
         self._f.seek(offset)
         data = self._f.read(n)
+        self.bytes_read += len(data)
         if len(data) != n:
             raise self._damaged(f"truncated at byte {self.size} (needed bytes {offset}-"
                                 f"{offset + n})", self.size)
@@ -200,6 +205,7 @@ class LogReader:
     def _load_summary(self) -> None:
         size = self.size
         head = self._f.read(8)
+        self.bytes_read += len(head)
         if head != MAGIC:
             same = sum(a == b for a, b in zip(head, MAGIC, strict=False))
             if len(head) == 8 and same >= 6:
@@ -549,21 +555,31 @@ class LogReader:
         return codec
 
     def iter_blocks(self, topic: str, start: int | None = None, stop: int | None = None,
-                    block: int = 4096) -> Iterator[Block]:
+                    block: int = 4096, count: int | None = None) -> Iterator[Block]:
         """Yield the frames of ``topic`` in ``[start, stop)`` as blocks of up to ``block`` rows.
 
         ``data`` is float32 ``(k, m)`` (maps flattened row-major); ``frames`` and ``times_ns`` are
-        int64. Only the chunks that hold the range are read.
+        int64. Only the chunks that hold the range are read; with ``count``, only the first
+        ``count`` frames of it (a number of messages, not a frame number: with dropped frames
+        the two differ), so no chunk after the one holding the last of them is read.
         """
         codec = self._require_frames(topic)
         if block < 1:
             raise ValueError("block must be >= 1")
+        if count is not None and count < 1:
+            return
         m = codec.length
         buf = np.empty((block, m), np.float32)
         fbuf = np.empty(block, np.int64)
         tbuf = np.empty(block, np.int64)
         j = 0
+        left = -1 if count is None else int(count)  # frames still wanted (-1: all)
         for ci, data, seq, logt, dstart, offs in self._iter_chunk_messages(topic, start, stop):
+            if 0 <= left < seq.size:
+                seq, logt, offs = seq[:left], logt[:left], offs[:left]
+                dstart = None if dstart is None else dstart[:left]
+            if left >= 0:
+                left -= seq.size
             i = 0
             while i < seq.size:
                 n = min(block - j, seq.size - i)
@@ -580,6 +596,8 @@ class LogReader:
                     fbuf = np.empty(block, np.int64)
                     tbuf = np.empty(block, np.int64)
                     j = 0
+            if left == 0:
+                break  # the generator stops here: the next chunk is never read
         if j:
             yield Block(fbuf[:j].copy(), tbuf[:j].copy(), buf[:j].copy())
 

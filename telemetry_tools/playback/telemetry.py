@@ -208,10 +208,9 @@ def load(reader: Any, channel: str | None = None, stop: int | None = None,
     times = np.empty(total, dtype=np.int64)
     pos = 0
     with track(progress, total, f"read {channel}") as bar:
-        for block in reader.iter_blocks(channel):
+        # count=: the chunks after the one holding frame `total` are never read
+        for block in reader.iter_blocks(channel, count=total):
             k = min(len(block.frames), total - pos)
-            if k <= 0:
-                break
             data = block.data[:k]
             X[pos:pos + k] = data[:, keep] if keep is not None else data
             frames[pos:pos + k] = block.frames[:k]
