@@ -220,13 +220,27 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
 
         res.closed_loop = closed_loop_check_for_log(
             tel.metadata, l=l, n=n, alpha=float(res.eof_info["alpha_abs"]), lag=lag,
-            eval_frames=closed_loop_eval, progress=progress)
+            eval_frames=closed_loop_eval, progress=progress, **_handover(tel, res, target))
     from telemetry_tools.sinks.outputs import write_replay_outputs
 
     write_replay_outputs(res, rrd=rrd, figures=figures, force=force)
     if focal_skipped:
         res.warnings.append(focal_skipped)
     return res
+
+
+def _handover(tel: Telemetry, res: Any, target: str) -> dict[str, Any]:
+    """What the closed-loop check can reuse from a replay of a bench log: the filter just
+    trained and the POL latency it was trained at, when that filter is one the loop can run
+    (state target, actuator-space ``/pol/commands``); else nothing (the check trains its own)."""
+    latency = tel.metadata.get("pol", {}).get("latency_frames", "")
+    if (tel.channel != "/pol/commands" or tel.space != "actuator" or target != "state"
+            or res.model is None or not latency):
+        return {}
+    try:
+        return {"model": res.model, "latency": float(latency)}
+    except ValueError:
+        return {}
 
 
 def focal_config(*, wavelength_nm: float = 1650.0, pad: float = 4.0,

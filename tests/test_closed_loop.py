@@ -206,3 +206,35 @@ def test_closed_loop_on_a_non_bench_log_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("tt replay: error: --closed-loop on needs a bench log")
     assert err.count("\n") == 1
+
+
+def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log):
+    """The check runs the filter the replay reported (no second training, no second latency
+    scan); given that filter by hand it gives the same numbers, and it agrees with a check that
+    trains its own on the emulator's POL (a window 6 frames later, float64 POL)."""
+    import telemetry_tools as tt
+    from telemetry_tools.errors import TTError
+    from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
+
+    kw = dict(l=20000, n=3, lag=2, eval_frames=1000)
+    res = tt.replay(bench_log, l=20000, n=3, eval_frames=1000, closed_loop_eval=1000,
+                    focal=False, rrd=None)
+    chk = res.closed_loop
+    assert chk.extra["filter"] == "handed over by the replay"
+    assert chk.latency_frames == res.params["pol_latency_frames"]
+    meta = tt.load(bench_log, stop=10).metadata
+    alpha = res.eof_info["alpha_abs"]
+    again = closed_loop_check_for_log(meta, alpha=alpha, model=res.model,
+                                      latency=chk.latency_frames, **kw)
+    assert again.as_dict() == chk.as_dict()
+    own = closed_loop_check_for_log(meta, alpha=alpha, **kw)
+    assert own.extra["filter"] == "trained by the check"
+    for name in ("eof_closed_loop_nm", "eof_replay_nm", "eof_closed_loop_true_nm"):
+        assert getattr(chk, name) == pytest.approx(getattr(own, name), rel=0.03), name
+    # the loop and the replay of the integrator do not depend on the filter
+    assert chk.integrator_closed_loop_nm == pytest.approx(own.integrator_closed_loop_nm,
+                                                          rel=1e-9)
+    assert chk.eof_closed_loop_nm < chk.integrator_closed_loop_nm
+    with pytest.raises(TTError, match="not a state filter of n=2"):
+        closed_loop_check_for_log(meta, alpha=alpha, model=res.model, latency=2.0,
+                                  **(kw | {"n": 2}))

@@ -28,14 +28,17 @@ from telemetry_tools.sim.bench import Bench
 def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[str], *,
                                    l: int = 60_000, n: int = 5, alpha: float = 1.0,  # noqa: E741
                                    lag: int | None = None, eval_frames: int = 10_000,
-                                   mix: float = 1.0, progress: ProgressArg = None) -> ClosedLoopCheck:
-    """Run :func:`experiments.closed_loop.closed_loop_check` on a fresh bench of this scenario."""
+                                   mix: float = 1.0, latency: float | None = None,
+                                   model: Any = None, progress: ProgressArg = None
+                                   ) -> ClosedLoopCheck:
+    """Run :func:`experiments.closed_loop.closed_loop_check` on a fresh bench of this scenario
+    (``latency``, ``model``: the POL latency and a fitted filter to reuse, see there)."""
 
     sc = scenario if isinstance(scenario, BenchScenario) else load_bench_scenario(scenario)
     bench = Bench(sc)
     return closed_loop_check(bench, bench.metric().rms_nm, l=l, n=n, alpha=alpha, lag=lag,
                              eval_frames=eval_frames, gain=sc.gain, leak=sc.leak, mix=mix,
-                             progress=progress)
+                             latency=latency, model=model, progress=progress)
 
 
 def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], **kwargs: Any
@@ -116,7 +119,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                       l: int = 60_000, n: int = 5, alpha: float = 1.0, lag: int | None = None,  # noqa: E741
                       eval_frames: int = 10_000, gain: float = 0.2, leak: float = 0.0,
                       latency: float | None = None, mix: float = 1.0, block: int = 4096,
-                      progress: ProgressArg = None) -> ClosedLoopCheck:
+                      model: Any = None, progress: ProgressArg = None) -> ClosedLoopCheck:
     """Train EOF on POL from an integrator run, close the loop with it, compare with the replay.
 
     Timeline (frames of the plant): the integrator runs frames ``[0, T0)`` with
@@ -141,6 +144,11 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         Latency for the POL; default estimated from the training data (``pol.estimate_latency``).
     mix : float
         Prediction fraction of the EOF command (see :class:`PredictiveController`).
+    model : fitted EOF, optional
+        The filter to close the loop with (``tt replay`` hands over the one it just trained on
+        the log's POL, with the log's POL ``latency``): then no EOF is trained here, and the
+        check tests the very filter the replay reported. It must predict the state of
+        ``(n, lag)`` histories in actuator space (``filter_`` of shape ``(m, m*n)``).
     """
     from telemetry_tools.control.baselines import Hold, Integrator
     from telemetry_tools.control.eof import EOF
@@ -150,9 +158,16 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     from telemetry_tools.progress import track
 
     loop = plant.loop
+    own_model = model is None
     if lag is None:
         lag = max(1, int(round(loop.latency)))
     l, n, lag, E = int(l), int(n), int(lag), int(eval_frames)  # noqa: E741
+    if model is not None:
+        shape = np.shape(getattr(model, "filter_", None))
+        if (getattr(model, "target", "state") != "state" or getattr(model, "n", n) != n
+                or getattr(model, "lag", lag) != lag or shape != (loop.m, loop.m * n)):
+            raise TTError(f"closed-loop check: the filter handed over (shape {shape}) is not a "
+                          f"state filter of n={n}, lag={lag} on the {loop.m} actuators")
     if l < 1 or n < 1 or lag < 1 or E < 1:
         raise TTError(f"closed-loop check needs l, n, lag, eval_frames >= 1, got l={l} n={n} "
                       f"lag={lag} eval_frames={E}")
@@ -215,7 +230,8 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                           f"{off} frames; the check allows at most {_MAX_LATENCY:g}")
         r0 = margin - off                         # POL row of the split's frame 0
         a, b = sp.train_frames
-        model = EOF(n=n, alpha=alpha, lag=lag).fit(P[r0 + a:r0 + b])
+        if model is None:
+            model = EOF(n=n, alpha=alpha, lag=lag).fit(P[r0 + a:r0 + b])
 
         # Open-loop replay on the compared frames: prediction rows p0 … p1 − 1 whose targets
         # (lag rows later) are the frames [T0, T0 + E).
@@ -252,5 +268,6 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         hold_replay_nm=med(hold_rep), latency_frames=float(latency_used), l=l, n=n,
         alpha=float(alpha), lag=lag, eval_frames=E,
         extra={"eof_rank": int(getattr(model, "rank_", -1)),
+               "filter": "trained by the check" if own_model else "handed over by the replay",
                "loop_latency_frames": float(loop.latency),
                "pol_latency_split": [d, f], "first_compared_frame": T0})

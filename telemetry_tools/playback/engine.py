@@ -58,6 +58,8 @@ class ReplayResult:
     """The score the result is ranked by: ``rms``, ``strehl`` or ``contrast``."""
     outputs: dict[str, Any] = field(default_factory=dict)
     """Files written from this result: ``rrd`` (path or None), ``figures`` (list of paths)."""
+    model: Any = field(default=None, repr=False)
+    """The fitted :class:`~telemetry_tools.control.eof.EOF` (the closed-loop check reuses it)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Everything ``tt replay --json`` prints: :meth:`to_json`, the metric and its scores,
@@ -296,7 +298,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     return ReplayResult(params=params, split=sp, target_frames=target_frames,
                         controllers=controllers, eof_info=eof_info, maps=maps,
                         map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
-                        warnings=_dedupe(notes), focal=focal_res, frames=tel.frames)
+                        warnings=_dedupe(notes), focal=focal_res, frames=tel.frames,
+                        model=model)
 
 
 def _ratio(a: float, b: float) -> float:
