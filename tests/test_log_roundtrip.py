@@ -330,3 +330,48 @@ def test_timestamps_encode_like_protobuf():
         assert ts.seconds * 10**9 + ts.nanos == t
         ref = timestamp_pb2.Timestamp(seconds=t // 10**9, nanos=t % 10**9).SerializeToString()
         assert fields[2] == ref  # the same bytes as the protobuf runtime writes
+
+
+# varint length steps of the nanos and seconds fields, zeros (omitted by proto3), large times
+EDGE_TIMES = [0, 1, 127, 128, 16383, 16384, 2**21 - 1, 2**21, 2**28 - 1, 2**28, 999_999_999,
+              10**9, 10**9 + 1, 128 * 10**9, 2**40 + 12345, 2**62 + 7]
+
+
+@pytest.mark.parametrize("codec", [sch.ImageCodec(3, 4), sch.VectorCodec(7)],
+                         ids=["image", "vector"])
+def test_block_headers_equal_the_per_message_encoding(codec):
+    fr = np.arange(len(EDGE_TIMES), dtype=np.int64) * 1_000_003 + 5
+    t = np.array(EDGE_TIMES, dtype=np.int64)
+    mat, lens = sch.concat_fields(codec.header_fields(fr, t), len(fr))
+    for i in range(len(fr)):
+        assert bytes(mat[i, :lens[i]]) == codec.header(int(fr[i]), int(t[i])), EDGE_TIMES[i]
+
+
+def test_log_bytes_do_not_depend_on_how_frames_are_split_into_writes():
+    """The block encoder writes the same file whether frames come one at a time or in blocks
+    (chunks close after the same message), and mcap decodes every message to our codec's."""
+    from mcap.reader import make_reader
+
+    rng = np.random.default_rng(4)
+    fr = np.cumsum(rng.integers(1, 3, 900)).astype(np.int64)
+    t = np.sort(rng.choice(np.array(EDGE_TIMES[:13] + list(range(2 * 10**9, 3 * 10**9, 10**6))),
+                           900, replace=False))
+    X = rng.standard_normal((900, 4, 5)).astype(np.float32)
+    files = []
+    for cuts in ([900], [1] * 900, [7, 300, 1, 592]):
+        b = io.BytesIO()
+        w = LogWriter(b, compression="none", chunk_size=1 << 12, threads=1)
+        w.add_image_channel("/wfs/phase", 4, 5)
+        a = 0
+        for c in cuts:
+            w.write("/wfs/phase", fr[a:a + c], t[a:a + c], X[a:a + c])
+            a += c
+        w.finish()
+        files.append(b.getvalue())
+    assert files[0] == files[1] == files[2]
+    codec = sch.ImageCodec(4, 5)
+    msgs = list(make_reader(io.BytesIO(files[0])).iter_messages())
+    assert len(msgs) == 900
+    for i, (_, _, msg) in enumerate(msgs):
+        assert msg.sequence == fr[i] and msg.log_time == t[i]
+        assert msg.data == codec.encode(int(fr[i]), int(t[i]), X[i].tobytes())

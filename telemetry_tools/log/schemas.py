@@ -28,6 +28,8 @@ from functools import cache, lru_cache
 from importlib import resources
 from typing import Any
 
+import numpy as np
+
 IMAGE_SCHEMA = "foxglove.RawImage"
 VECTOR_SCHEMA = "tt.FrameVector"
 IMAGE_ENCODING = "32FC1"
@@ -155,6 +157,71 @@ class _Timestamps:
 
 _LEN_BYTES = [bytes([i]) for i in range(128)]
 
+# ---- the same bytes for a block of messages at once (numpy); the writer's fast path
+
+Fields = list[tuple[np.ndarray, np.ndarray | int]]
+"""Byte fields of ``k`` messages: ``(bytes (k, w) uint8, lengths (k,) or one int)``; row ``i``
+of a field holds its bytes left-aligned, the rest of the row is ignored."""
+
+
+def varints(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`varint` of each value: ``(bytes (k, 10) uint8, lengths (k,))``."""
+    v = np.asarray(values, dtype=np.uint64)
+    j = np.arange(10, dtype=np.uint64)
+    groups = (v[:, None] >> (np.uint64(7) * j)) & np.uint64(0x7F)
+    # length: 1 + the number of 7-bit groups above the lowest that are needed
+    n = np.ones(v.shape, np.int64)
+    for b in range(1, 10):
+        n += v >= (np.uint64(1) << np.uint64(7 * b))
+    more = j[None, :].astype(np.int64) < (n[:, None] - 1)
+    return (groups | (more.astype(np.uint64) << np.uint64(7))).astype(np.uint8), n
+
+
+def const_field(data: bytes, k: int) -> tuple[np.ndarray, int]:
+    """The same bytes in each of ``k`` messages."""
+    return np.broadcast_to(np.frombuffer(data, np.uint8), (k, len(data))), len(data)
+
+
+def u64_field(values: np.ndarray) -> tuple[np.ndarray, int]:
+    """Little-endian uint64 of each value."""
+    return np.ascontiguousarray(values, dtype="<u8").view(np.uint8).reshape(-1, 8), 8
+
+
+def concat_fields(fields: Fields, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fields one after the other in each message: ``(bytes (k, W) uint8, lengths (k,))``."""
+    lens = [np.broadcast_to(np.asarray(ln, np.int64), (k,)) for _, ln in fields]
+    total = np.sum(lens, axis=0) if lens else np.zeros(k, np.int64)
+    if k == 0:
+        return np.zeros((0, 0), np.uint8), total
+    out = np.zeros((k, int(total.max())), np.uint8)
+    pos = np.zeros(k, np.int64)
+    rows = np.arange(k)
+    for (mat, ln), n in zip(fields, lens, strict=True):
+        if np.ndim(ln) == 0 and not pos.any():
+            out[:, :int(ln)] = mat[:, :int(ln)]  # leading fixed field: one slice
+        else:
+            for j in range(mat.shape[1]):
+                sel = rows[n > j]
+                out[sel, pos[sel] + j] = mat[sel, j]
+        pos = pos + n
+    return out, total
+
+
+def timestamp_fields(field_no: int, times_ns: np.ndarray) -> Fields:
+    """``google.protobuf.Timestamp`` field ``field_no`` of each time (as :class:`_Timestamps`:
+    proto3 omits a zero ``seconds`` or ``nanos``)."""
+    t = np.asarray(times_ns, dtype=np.int64)
+    k = t.shape[0]
+    sec, nsec = np.divmod(t, 1_000_000_000)
+    sb, sn = varints(sec)
+    nb, nn = varints(nsec)
+    slen = np.where(sec != 0, 1 + sn, 0)
+    nlen = np.where(nsec != 0, 1 + nn, 0)
+    s = np.concatenate([np.full((k, 1), 0x08, np.uint8), sb], axis=1)
+    n = np.concatenate([np.full((k, 1), 0x10, np.uint8), nb], axis=1)
+    return [const_field(_tag(field_no, _LEN), k), ((slen + nlen).astype(np.uint8)[:, None], 1),
+            (s, slen), (n, nlen)]
+
 
 @dataclass(frozen=True)
 class Codec:
@@ -199,6 +266,11 @@ class ImageCodec(Codec):
     def header(self, frame: int, time_ns: int) -> bytes:
         return self._ts(time_ns) + self._const + _U64(frame)
 
+    def header_fields(self, frames: np.ndarray, times_ns: np.ndarray) -> Fields:
+        """:meth:`header` of a block of messages, as byte fields (see :func:`concat_fields`)."""
+        k = len(frames)
+        return [*timestamp_fields(1, times_ns), const_field(self._const, k), u64_field(frames)]
+
 
 class VectorCodec(Codec):
     """``tt.FrameVector``: frame counter, timestamp, length, packed float32 values."""
@@ -211,6 +283,12 @@ class VectorCodec(Codec):
 
     def header(self, frame: int, time_ns: int) -> bytes:
         return b"\x09" + _U64(frame) + self._ts(time_ns) + self._len
+
+    def header_fields(self, frames: np.ndarray, times_ns: np.ndarray) -> Fields:
+        """:meth:`header` of a block of messages, as byte fields (see :func:`concat_fields`)."""
+        k = len(frames)
+        return [const_field(b"\x09", k), u64_field(frames), *timestamp_fields(2, times_ns),
+                const_field(self._len, k)]
 
 
 def codec_for(schema: str, shape: tuple[int, ...]) -> Codec:

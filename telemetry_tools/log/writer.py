@@ -53,6 +53,30 @@ _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompress
 _MSG_INDEX_HEAD = struct.Struct("<BQHI")
 
 
+_MSG_DTYPE = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"),
+                       ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8")])
+assert _MSG_DTYPE.itemsize == _MSG_HEAD.size  # packed, as the struct
+
+
+def _assemble(pre: np.ndarray, plen: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Message records one after the other: ``pre[i, :plen[i]]`` then ``rows[i]``.
+
+    Consecutive messages of one prefix length form a regular 2-D block, filled with two
+    slice copies; the length changes only when a timestamp varint grows (a few times a second
+    of log time)."""
+    k, nb = rows.shape
+    out = np.empty(int(plen.sum()) + k * nb, np.uint8)
+    cuts = [0, *(np.flatnonzero(np.diff(plen)) + 1).tolist(), k]
+    pos = 0
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        n, w = b - a, int(plen[a])
+        blk = out[pos:pos + n * (w + nb)].reshape(n, w + nb)
+        blk[:, :w] = pre[a:b, :w]
+        blk[:, w:] = rows[a:b]
+        pos += n * (w + nb)
+    return out
+
+
 def compress(kind: str, data: bytes | bytearray, level: int | None = None) -> bytes:
     """Compress one chunk's records (with the format's own checksum)."""
     if kind == "zstd":
@@ -297,32 +321,38 @@ class LogWriter:
         fl = frames.astype(np.int64).tolist()
         tl = times_ns.astype(np.int64).tolist()
         self._check_order(ch, frames.astype(np.int64), times_ns.astype(np.int64))
-        mv = memoryview(arr).cast("B")
         nb = ch.codec.nbytes
-        prefix = ch.codec.data_prefix
-        header = ch.codec.header
-        fixed = 22 + len(prefix) + nb
-        pack = _MSG_HEAD.pack
         cid = ch.id
         limit = self.chunk_size
+        # Every message's bytes built at once (numpy) rather than one message at a time
+        # (6-13 us each): the record head, the protobuf header, the data prefix, then the row.
+        fr64, tr64 = np.asarray(fl, np.int64), np.asarray(tl, np.int64)
+        hmat, hlen = sch.concat_fields(ch.codec.header_fields(fr64, tr64), k)
+        head = np.empty(k, _MSG_DTYPE)
+        head["op"] = _OP_MESSAGE
+        head["length"] = 22 + len(ch.codec.data_prefix) + nb + hlen
+        head["channel"] = cid
+        head["sequence"] = fr64
+        head["log_time"] = tr64
+        head["publish_time"] = tr64
+        pre, plen = sch.concat_fields(
+            [(head.view(np.uint8).reshape(k, _MSG_HEAD.size), _MSG_HEAD.size), (hmat, hlen),
+             sch.const_field(ch.codec.data_prefix, k)], k)
+        rows = arr.view(np.uint8).reshape(k, nb)
+        ends = np.cumsum(plen + nb)  # end of each message, counted from the first
         i = 0
         while i < k:
             # one chunk's worth of messages per pass; the chunk may already hold some
             buf = self._buf
-            times, offs = self._chunk_lists(ch.id, fl[i])
-            while i < k:
-                f = fl[i]
-                t = tl[i]
-                hdr = header(f, t)
-                offs.append(len(buf))
-                times.append(t)
-                buf += pack(_OP_MESSAGE, fixed + len(hdr), cid, f, t, t)
-                buf += hdr
-                buf += prefix
-                buf += mv[i * nb:(i + 1) * nb]
-                i += 1
-                if len(buf) >= limit:
-                    break
+            times, offs = self._chunk_lists(cid, fl[i])
+            before = int(ends[i - 1]) if i else 0
+            base = len(buf) - before  # buffer offset = base + (message start from the first)
+            # the chunk closes after the first message that brings it to the limit
+            j = min(int(np.searchsorted(ends, limit - base, "left")), k - 1) + 1
+            offs.extend((base + np.concatenate(([before], ends[i:j - 1]))).tolist())
+            times.extend(tl[i:j])
+            buf += memoryview(_assemble(pre[i:j], plen[i:j], rows[i:j]))
+            i = j
             rng = self._idx[cid][2]
             rng[1] = fl[i - 1]
             rng[2] = len(offs)
