@@ -12,6 +12,11 @@ Prints three tables (the SEAL-like default: 24 actuators across, m = 448, 632 sl
    against a per-frame loop, checked equal.
 3. Latency scan: ``estimate_latency`` time (closed-form minimum over 1 … 6 frames) and the
    latency it finds, for a whole and a fractional simulated latency.
+4. ``--end-to-end``: ``tt ingest sample_data/bench_seal.toml`` (70 000 frames; wall time of the
+   fresh process and the SHA-256 of the log, which the writer's block encoding must not change)
+   and ``tt replay`` of it with the closed-loop check: the replay alone, then the check as it was
+   (it re-runs the latency scan and trains its own EOF: the baseline) against the check given the
+   replay's filter and POL latency (what ``tt replay`` does now), in the same run.
 """
 
 from __future__ import annotations
@@ -60,7 +65,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--naive-frames", type=int, default=2000)
+    ap.add_argument("--end-to-end", action="store_true",
+                    help="only table 4: bench ingest and tt replay with the closed-loop check")
     args = ap.parse_args()
+    if args.end_to_end:
+        end_to_end()
+        return
     sc = load_bench_scenario(default_bench_path())
     F, Fn = args.frames, args.naive_frames
 
@@ -117,6 +127,55 @@ def main() -> None:
         t_est, est = _timed(lambda run=run, b=b: estimate_latency(
             run.slopes, run.commands, b.control_matrix, interaction_matrix=b.interaction_matrix))
         print(f"{lat:>10g}{F:>8}{t_est:>10.3f}{est.latency:>11.4f}{est.contrast():>10.1f}")
+
+
+def end_to_end() -> None:
+    """Table 4: bench ingest and ``tt replay`` with the closed-loop check, check before / now."""
+    import hashlib
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    import telemetry_tools as tt
+    from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
+
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "bench.mcap"
+        env = dict(os.environ, RERUN_ANALYTICS="off")
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "telemetry_tools", "ingest", str(default_bench_path()),
+                        "-o", str(log), "-q"], check=True, env=env)
+        t_ing = time.perf_counter() - t
+        h = hashlib.sha256()
+        with open(log, "rb") as fh:
+            while piece := fh.read(1 << 24):
+                h.update(piece)
+        t = time.perf_counter()
+        res = tt.replay(log, closed_loop="off", rrd=None)
+        t_rep = time.perf_counter() - t
+        kw = dict(l=60000, n=5, alpha=res.eof_info["alpha_abs"], lag=2, eval_frames=10000)
+        meta = tt.load(log, stop=1).metadata
+        t_own, own = _timed(lambda: closed_loop_check_for_log(meta, **kw))
+        lat = float(meta["pol"]["latency_frames"])
+        t_new, new = _timed(lambda: closed_loop_check_for_log(meta, model=res.model, latency=lat,
+                                                              **kw))
+    print("\n4. end to end, default bench (70 000 frames; wall clock, shared machine)")
+    print(f"{'step':<58}{'seconds':>9}{'ratio':>7}")
+    print(f"{'tt ingest bench_seal.toml (fresh process)':<58}{t_ing:>9.1f}")
+    print(f"{'tt replay, closed-loop check off':<58}{t_rep:>9.1f}")
+    print(f"{'check as before (own latency scan + EOF training)':<58}{t_own:>9.1f}{1.0:>7.1f}")
+    print(f"{'check with the replay filter and POL latency (now)':<58}{t_new:>9.1f}"
+          f"{t_own / t_new:>7.1f}")
+    print(f"{'tt replay with the check, now (replay + check)':<58}{t_rep + t_new:>9.1f}")
+    worst = max(abs(getattr(new, k) / getattr(own, k) - 1) for k in (
+        "eof_closed_loop_nm", "eof_replay_nm", "eof_closed_loop_true_nm"))
+    same = all(getattr(new, k) == getattr(own, k) for k in (
+        "integrator_closed_loop_nm", "integrator_replay_nm", "hold_replay_nm"))
+    print(f"# log sha256 {h.hexdigest()}; EOF medians of the check differ by at most "
+          f"{worst:.1e} relative (another filter: trained on the log's float32 POL 6 frames "
+          f"earlier); integrator and hold numbers identical: {'yes' if same else 'NO'}")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,9 @@ Every figure is the best of 2 runs (the machine is shared; the first run warms c
   schema record), rows copied into the same float32 array, against ``LogReader`` in the same run,
   in CPU seconds (best of 5); the seek uses ``iter_messages(starting_at=, ending_before=)``, which
   selects by log_time (exact here only because this log has one frame per 1 ms and no gaps);
+- ``window``: ``tt.replay(path, l=10000, n=5, eval_frames=3000)`` on a 70 000-frame log reads
+  only the frames it uses (bytes counted by ``/proc/self/io`` rchar and ``LogReader.bytes_read``)
+  against reading the whole log first; both replays bit-equal;
 - ``tt ingest``: the console command in a fresh process, default scenario (70 000 frames of
   24 x 24), the ``<= 10 s`` target on 2 cores; with its parts (simulate alone, write alone).
 
@@ -338,9 +341,53 @@ def ingest_table(folder: Path) -> None:
           f"{'met' if max(walls) <= 10 else 'NOT met'} ({10 / min(walls):.1f}x margin)")
 
 
+def _rchar() -> int:
+    """Bytes this process has read through read() so far (Linux /proc/self/io; page cache too)."""
+    with open("/proc/self/io") as fh:
+        return next(int(v) for k, v in (line.split(":") for line in fh) if k == "rchar")
+
+
+def window_table(n_pix: int, count: int, l: int, e: int, folder: Path) -> None:  # noqa: E741
+    """``tt.replay`` of a ``l + e`` window of a ``count``-frame log: bytes read and time, against
+    reading the whole log first (``tt.replay(tt.load(path))``, the naive baseline); the two
+    replays must agree bit for bit."""
+    import telemetry_tools as tt
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.playback.telemetry import load
+
+    path = folder / "window.mcap"
+    write_mcap(path, frames_for(n_pix, count), "zstd")
+    size = path.stat().st_size
+    kw = dict(l=l, n=5, eval_frames=e, focal=False, rrd=None)
+    tt.replay(path, **(kw | {"l": 100, "eval_frames": 100}))  # imports done before counting
+    rows = []
+    for name, fn in (("whole log read first (naive)", lambda: tt.replay(tt.load(path), **kw)),
+                     ("tt.replay(path): frames used only", lambda: tt.replay(path, **kw))):
+        r0, t = _rchar(), time.perf_counter()
+        res = fn()
+        rows.append((name, len(res.frames), _rchar() - r0, time.perf_counter() - t, res))
+    same = all(np.array_equal(rows[0][4].controllers[k].rms_nm, c.rms_nm)
+               for k, c in rows[1][4].controllers.items())
+    with LogReader(path) as r:
+        load(r, stop=len(rows[1][4].frames))
+        own = r.bytes_read
+    print(f"\n## replay of a window (l = {l}, n = 5, eval = {e}) of a {count:,}-frame log of "
+          f"{n_pix} x {n_pix} (zstd, {size / 1e6:,.1f} MB); bytes = /proc/self/io rchar")
+    header = f"{'read':<36} {'frames':>8} {'MB read':>9} {'% of file':>10} {'s':>7} {'ratio':>6}"
+    print(header)
+    print("-" * len(header))
+    for name, frames, nbytes, secs, _ in rows:
+        print(f"{name:<36} {frames:>8,} {nbytes / 1e6:>9.1f} {100 * nbytes / size:>9.1f}% "
+              f"{secs:>7.2f} {rows[0][3] / secs:>5.1f}x")
+    print(f"# LogReader.bytes_read of that window: {own / 1e6:.1f} MB ({100 * own / size:.1f} % "
+          f"of the file; target <= 25 %); results bit-equal: {'yes' if same else 'NO'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames, no end-to-end ingest")
+    ap.add_argument("--window", action="store_true",
+                    help="only the window replay (13 000 of 70 000 frames; bytes read)")
     args = ap.parse_args()
     import mcap
 
@@ -350,14 +397,18 @@ def main() -> None:
           f"numpy {np.__version__}; MB/s of raw float32 frame bytes; warm page cache")
     folder = Path(tempfile.mkdtemp(prefix="tt-bench-log-"))
     try:
-        if args.quick:
+        if args.window:
+            window_table(24, 70_000, 10_000, 3_000, folder)
+        elif args.quick:
             table_for(24, 10_000, folder)
+            window_table(24, 20_000, 3_000, 1_000, folder)
             mcap_package_table(24, 10_000, folder)
         else:
             table_for(24, 70_000, folder)
             table_for(48, 20_000, folder)
             mcap_package_table(24, 70_000, folder)
             mcap_package_table(48, 20_000, folder)
+            window_table(24, 70_000, 10_000, 3_000, folder)
             ingest_table(folder)
     finally:
         shutil.rmtree(folder, ignore_errors=True)

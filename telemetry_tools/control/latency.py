@@ -153,12 +153,22 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     C = np.zeros((Dmax + 2, ks.size))
     for a in range(0, ok.size, _BLOCK):
         t = ok[a:a + _BLOCK]
-        U = [u[t - k] for k in ks]
-        A = ds[t]
+        if t[-1] - t[0] == t.size - 1:
+            # gap-free block: shifted row ranges are views, not gathered copies (the same
+            # contiguous bytes, so every dot product and its rounding are the same)
+            t0, t1 = int(t[0]), int(t[-1]) + 1
+
+            def rows(arr: np.ndarray, shift: int, t0: int = t0, t1: int = t1) -> np.ndarray:
+                return arr[t0 - shift:t1 - shift]
+        else:
+            def rows(arr: np.ndarray, shift: int, t: np.ndarray = t) -> np.ndarray:
+                return arr[t - shift]
+        U = [rows(u, int(k)) for k in ks]
+        A = rows(ds, 0)
         for i, Uk in enumerate(U):
             S[i] += np.vdot(A, Uk)
         for j in range(1, Dmax + 2):
-            A = dcs[t - j]
+            A = rows(dcs, j)
             for i, Uk in enumerate(U):
                 C[j, i] += np.vdot(A, Uk)
     n = float(ok.size)
