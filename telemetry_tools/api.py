@@ -238,7 +238,8 @@ def _handover(tel: Telemetry, res: Any, target: str) -> dict[str, Any]:
             or res.model is None or not latency):
         return {}
     try:
-        return {"model": res.model, "latency": float(latency)}
+        return {"model": res.model, "latency": float(latency),
+                "trained_on": res.frame_range(res.split.train_frames)}
     except ValueError:
         return {}
 

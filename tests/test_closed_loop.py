@@ -235,6 +235,10 @@ def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log)
     assert chk.integrator_closed_loop_nm == pytest.approx(own.integrator_closed_loop_nm,
                                                           rel=1e-9)
     assert chk.eof_closed_loop_nm < chk.integrator_closed_loop_nm
+    # a replay trained on frames the check compares (start later): never scored in-sample
+    late = tt.replay(bench_log, l=3000, n=1, start=1000, eval_frames=500, closed_loop_eval=1000,
+                     focal=False, rrd=None)
+    assert late.closed_loop.extra["filter"].startswith("trained by the check (the replay's")
     with pytest.raises(TTError, match="not a state filter of n=2"):
         closed_loop_check_for_log(meta, alpha=alpha, model=res.model, latency=2.0,
                                   **(kw | {"n": 2}))

@@ -29,8 +29,8 @@ def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[s
                                    l: int = 60_000, n: int = 5, alpha: float = 1.0,  # noqa: E741
                                    lag: int | None = None, eval_frames: int = 10_000,
                                    mix: float = 1.0, latency: float | None = None,
-                                   model: Any = None, progress: ProgressArg = None
-                                   ) -> ClosedLoopCheck:
+                                   model: Any = None, trained_on: tuple[int, int] | None = None,
+                                   progress: ProgressArg = None) -> ClosedLoopCheck:
     """Run :func:`experiments.closed_loop.closed_loop_check` on a fresh bench of this scenario
     (``latency``, ``model``: the POL latency and a fitted filter to reuse, see there)."""
 
@@ -38,7 +38,8 @@ def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[s
     bench = Bench(sc)
     return closed_loop_check(bench, bench.metric().rms_nm, l=l, n=n, alpha=alpha, lag=lag,
                              eval_frames=eval_frames, gain=sc.gain, leak=sc.leak, mix=mix,
-                             latency=latency, model=model, progress=progress)
+                             latency=latency, model=model, trained_on=trained_on,
+                             progress=progress)
 
 
 def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], **kwargs: Any
@@ -119,7 +120,8 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                       l: int = 60_000, n: int = 5, alpha: float = 1.0, lag: int | None = None,  # noqa: E741
                       eval_frames: int = 10_000, gain: float = 0.2, leak: float = 0.0,
                       latency: float | None = None, mix: float = 1.0, block: int = 4096,
-                      model: Any = None, progress: ProgressArg = None) -> ClosedLoopCheck:
+                      model: Any = None, trained_on: tuple[int, int] | None = None,
+                      progress: ProgressArg = None) -> ClosedLoopCheck:
     """Train EOF on POL from an integrator run, close the loop with it, compare with the replay.
 
     Timeline (frames of the plant): the integrator runs frames ``[0, T0)`` with
@@ -149,6 +151,9 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         the log's POL, with the log's POL ``latency``): then no EOF is trained here, and the
         check tests the very filter the replay reported. It must predict the state of
         ``(n, lag)`` histories in actuator space (``filter_`` of shape ``(m, m*n)``).
+    trained_on : (first, stop), optional
+        Frames ``model`` was trained on. If they overlap the compared frames (a replay with a
+        later ``start``), scoring it there would be in-sample: the check then trains its own.
     """
     from telemetry_tools.control.baselines import Hold, Integrator
     from telemetry_tools.control.eof import EOF
@@ -178,6 +183,11 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     # [0, n − 1 + l + lag), the compared (target) frames follow.
     sp = split(n - 1 + l + lag + E, l, n, lag, start=n - 1, eval_frames=E)
     T0 = margin + sp.eval_frames[0]               # first compared frame
+    in_sample = (model is not None and trained_on is not None
+                 and int(trained_on[1]) > T0 and int(trained_on[0]) < T0 + E)
+    if in_sample:
+        model = None
+        own_model = True
     m = loop.m
     R = loop.R
 
@@ -268,6 +278,8 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         hold_replay_nm=med(hold_rep), latency_frames=float(latency_used), l=l, n=n,
         alpha=float(alpha), lag=lag, eval_frames=E,
         extra={"eof_rank": int(getattr(model, "rank_", -1)),
-               "filter": "trained by the check" if own_model else "handed over by the replay",
+               "filter": ("handed over by the replay" if not own_model else
+                          "trained by the check (the replay's filter was trained on compared "
+                          "frames)" if in_sample else "trained by the check"),
                "loop_latency_frames": float(loop.latency),
                "pol_latency_split": [d, f], "first_compared_frame": T0})
