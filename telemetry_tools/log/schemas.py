@@ -188,23 +188,27 @@ def u64_field(values: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def concat_fields(fields: Fields, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Fields one after the other in each message: ``(bytes (k, W) uint8, lengths (k,))``."""
+    """Fields one after the other in each message: ``(bytes (k, W) uint8, lengths (k,))``.
+
+    Each field is copied whole (all ``w`` columns) at its row offsets; the columns past a row's
+    own length are overwritten by the fields after it, or lie past the row's total length.
+    """
     lens = [np.broadcast_to(np.asarray(ln, np.int64), (k,)) for _, ln in fields]
     total = np.sum(lens, axis=0) if lens else np.zeros(k, np.int64)
     if k == 0:
         return np.zeros((0, 0), np.uint8), total
-    out = np.zeros((k, int(total.max())), np.uint8)
+    out = np.zeros((k, int(total.max()) + max(m.shape[1] for m, _ in fields)), np.uint8)
     pos = np.zeros(k, np.int64)
-    rows = np.arange(k)
-    for (mat, ln), n in zip(fields, lens, strict=True):
-        if np.ndim(ln) == 0 and not pos.any():
-            out[:, :int(ln)] = mat[:, :int(ln)]  # leading fixed field: one slice
+    rows = np.arange(k)[:, None]
+    for (mat, _), n in zip(fields, lens, strict=True):
+        w = mat.shape[1]
+        p0 = int(pos[0])
+        if (pos == p0).all():
+            out[:, p0:p0 + w] = mat  # same offset in every row: one slice
         else:
-            for j in range(mat.shape[1]):
-                sel = rows[n > j]
-                out[sel, pos[sel] + j] = mat[sel, j]
+            out[rows, pos[:, None] + np.arange(w)] = mat
         pos = pos + n
-    return out, total
+    return out[:, :int(total.max())], total
 
 
 def timestamp_fields(field_no: int, times_ns: np.ndarray) -> Fields:
