@@ -10,7 +10,7 @@ measured in the same run at a short ``l`` and extrapolated linearly in ``l`` (it
 ``2·N²·l + 2·m·N·l`` for the products plus ``N³/3`` for the solve); at the full size it would
 need ``8·N·l`` bytes for ``D`` alone.
 
-    python benchmarks/bench_large.py             # 72 px (m = 4 072), n = 3, l = 60 000
+    python benchmarks/bench_large.py             # 72 px (m = 4 060), n = 3, l = 60 000
     python benchmarks/bench_large.py --quick     # 24 px (m = 448), l = 6 000: seconds (CI size)
 
 The machine is shared: timings are wall clock under whatever load there is.
@@ -52,7 +52,10 @@ def model(m: int, n: int, l: int, E: int, n_pix: int) -> dict[str, tuple[float, 
     return {
         "read": (0.0, 4.0 * T * n_pix ** 2),                    # float32 maps, whole grid
         "accumulate": (2.0 * m * m * (K + 0.5) * (l + K), 8.0 * (K + 1) * m * m),
-        "solve": (2.0 * N ** 3 / 3 + 2.0 * m * N ** 2, 8.0 * (N * N + 2 * m * N)),
+        # Cholesky, the rank (exact triangular inverse up to N = 4 000, else 64 probes), the
+        # filter's triangular solves, the eigenvalue range, the spectrum of one frame's block
+        "solve": (N ** 3 / 3 + (N ** 3 / 3 if N <= 4000 else 64.0 * N * N) + 2.0 * m * N ** 2
+                  + 320.0 * N * N + 4.0 / 3 * m ** 3, 8.0 * (N * N + 2 * m * N)),
         "predict+score": (2.0 * m * N * E, 8.0 * m * E * 3),
     }
 

@@ -208,7 +208,17 @@ def test_closed_loop_on_a_non_bench_log_is_one_line(tmp_path, capsys):
     assert err.count("\n") == 1
 
 
-def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log):
+@pytest.fixture(scope="module")
+def bench_log_no_drops(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cl_nodrop")
+    toml = d / "b.toml"
+    toml.write_text(default_bench_path().read_text().replace("frames = 70000", "frames = 21000"))
+    out = d / "b.mcap"
+    assert main(["ingest", str(toml), "-o", str(out), "-q"]) == 0
+    return out
+
+
+def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log_no_drops):
     """The check runs the filter the replay reported (no second training, no second latency
     scan); given that filter by hand it gives the same numbers, and it agrees with a check that
     trains its own on the emulator's POL (a window 6 frames later, float64 POL)."""
@@ -216,13 +226,13 @@ def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log)
     from telemetry_tools.errors import TTError
     from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
 
-    kw = dict(l=20000, n=3, lag=2, eval_frames=1000)
-    res = tt.replay(bench_log, l=20000, n=3, eval_frames=1000, closed_loop_eval=1000,
+    kw = dict(l=20000, n=3, lag=2, eval_frames=500)
+    res = tt.replay(bench_log_no_drops, l=20000, n=3, eval_frames=500, closed_loop_eval=500,
                     focal=False, rrd=None)
     chk = res.closed_loop
     assert chk.extra["filter"] == "handed over by the replay"
     assert chk.latency_frames == res.params["pol_latency_frames"]
-    meta = tt.load(bench_log, stop=10).metadata
+    meta = tt.load(bench_log_no_drops, stop=10).metadata
     alpha = res.eof_info["alpha_abs"]
     again = closed_loop_check_for_log(meta, alpha=alpha, model=res.model,
                                       latency=chk.latency_frames, **kw)
@@ -235,8 +245,9 @@ def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log)
     assert chk.integrator_closed_loop_nm == pytest.approx(own.integrator_closed_loop_nm,
                                                           rel=1e-9)
     assert chk.eof_closed_loop_nm < chk.integrator_closed_loop_nm
-    # a replay trained on frames the check compares (start later): never scored in-sample
-    late = tt.replay(bench_log, l=3000, n=1, start=1000, eval_frames=500, closed_loop_eval=1000,
+    # a replay trained on frames the check compares (a later start; dropped frames can also
+    # push the training window into them): never scored in-sample
+    late = tt.replay(bench_log_no_drops, l=3000, n=1, start=1000, eval_frames=500, closed_loop_eval=1000,
                      focal=False, rrd=None)
     assert late.closed_loop.extra["filter"].startswith("trained by the check (the replay's")
     with pytest.raises(TTError, match="not a state filter of n=2"):
