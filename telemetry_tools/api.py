@@ -100,6 +100,46 @@ def _telemetry(obj: Any, channel: str | None, space: str, progress: Any,
                   f"path, got {type(obj).__name__}", params=("telemetry",))
 
 
+def _load_for_replay(path: PathLike, channel: str | None, space: str, progress: Any,
+                     l: int, n: int, lag: int | None, start: int | None,  # noqa: E741
+                     eval_frames: int | None, truth: bool = False) -> Telemetry:
+    """Read only the leading frames a replay uses: positions ``[0, start + l + eval + lag)``.
+
+    Why a prefix and not the window alone: the integrator baseline runs its loop from the
+    first frame (a flat mirror at position 0), so its residuals depend on every earlier frame;
+    a prefix keeps every number bit-equal to a full read. With ``eval_frames`` None the
+    evaluation takes all that remain, and everything is read.
+    """
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.playback.split import split
+    from telemetry_tools.playback.telemetry import default_channel, log_lag
+    from telemetry_tools.playback.telemetry import load as _load
+
+    _check_log(path)
+    reader = LogReader(path)
+    stop = None
+    ch = channel or default_channel(reader)
+    if eval_frames is not None and ch in reader.channels:
+        count = int(reader.channels[ch].count)
+        lag_ = log_lag(reader.metadata) if lag is None else int(lag)
+        try:
+            sp = split(count, l, n, lag_, start, eval_frames)
+        except TTError:
+            sp = None  # the replay raises the same error on the frames read in full
+        if sp is not None:
+            stop = sp.eval_t[1] + lag_
+    if truth:  # fail before reading the frames
+        from telemetry_tools.playback.telemetry import require_truth_channel
+
+        require_truth_channel(reader, ch)
+    tel = _load(reader, channel, stop=stop, progress=progress, space=space)
+    if truth:
+        from telemetry_tools.playback.telemetry import load_truth
+
+        load_truth(reader, tel, progress=progress)
+    return tel
+
+
 def _lag(tel: Telemetry, lag: int | None) -> int:
     if lag is not None:
         return int(lag)
@@ -193,7 +233,11 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
                       params=("blend", "window", "retrain_every"))
     rolling = None if retrain_every is None else \
         {"every": retrain_every, "blend": blend, "window": window}
-    tel = _telemetry(telemetry, channel, space, progress, truth=score == "truth")
+    if isinstance(telemetry, (str, os.PathLike)):
+        tel = _load_for_replay(telemetry, channel, space, progress, l, n, lag, start,
+                               eval_frames, truth=score == "truth")
+    else:
+        tel = _telemetry(telemetry, channel, space, progress)
     lag = _lag(tel, lag)
     bench_log = tel.metadata.get("telemetry_tools", {}).get("source") == "bench"
     if closed_loop == "on" and not bench_log:
@@ -224,13 +268,28 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
 
         res.closed_loop = closed_loop_check_for_log(
             tel.metadata, l=l, n=n, alpha=float(res.eof_info["alpha_abs"]), lag=lag,
-            eval_frames=closed_loop_eval, progress=progress)
+            eval_frames=closed_loop_eval, progress=progress, **_handover(tel, res, target))
     from telemetry_tools.sinks.outputs import write_replay_outputs
 
     write_replay_outputs(res, rrd=rrd, figures=figures, force=force)
     if focal_skipped:
         res.warnings.append(focal_skipped)
     return res
+
+
+def _handover(tel: Telemetry, res: Any, target: str) -> dict[str, Any]:
+    """What the closed-loop check can reuse from a replay of a bench log: the filter just
+    trained and the POL latency it was trained at, when that filter is one the loop can run
+    (state target, actuator-space ``/pol/commands``); else nothing (the check trains its own)."""
+    latency = tel.metadata.get("pol", {}).get("latency_frames", "")
+    if (tel.channel != "/pol/commands" or tel.space != "actuator" or target != "state"
+            or res.model is None or not latency):
+        return {}
+    try:
+        return {"model": res.model, "latency": float(latency),
+                "trained_on": res.frame_range(res.split.train_frames)}
+    except ValueError:
+        return {}
 
 
 def focal_config(*, wavelength_nm: float = 1650.0, pad: float = 4.0,

@@ -66,6 +66,8 @@ class ReplayResult:
     """Files written from this result: ``rrd`` (path or None), ``figures`` (list of paths)."""
     bootstrap: dict[str, Any] = field(default_factory=dict)
     """How the controllers' ``median_ci`` were computed (method, rule, draws, seed, level)."""
+    model: Any = field(default=None, repr=False)
+    """The fitted :class:`~telemetry_tools.control.eof.EOF` (the closed-loop check reuses it)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Everything ``tt replay --json`` prints: :meth:`to_json`, the metric and its scores,
@@ -360,7 +362,7 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                         controllers=controllers, eof_info=eof_info, maps=maps,
                         map_frames=target_frames[idx], spectrum=spectrum, timings=timings,
                         warnings=_dedupe(notes), focal=focal_res, frames=tel.frames,
-                        bootstrap=boot)
+                        bootstrap=boot, model=model)
 
 
 def median_intervals(controllers: dict[str, ControllerResult], draws: int = 1000,
