@@ -95,7 +95,7 @@ def test_rrd_screenshot(tmp_path):
 def test_open_questions_quick(tmp_path):
     out = tmp_path / "oq"
     doc = tmp_path / "results.md"
-    doc.write_text("# R\n\n<!-- open-questions:begin -->\nold\n<!-- open-questions:end -->\ntail\n")
+    doc.write_text("# R\n\n<!-- open-questions:begin -->\nSTALE-TABLES\n<!-- open-questions:end -->\ntail\n")
     p = subprocess.run([sys.executable, str(EXAMPLES / "open_questions.py"), "--quick",
                         "--out", str(out), "--docs", str(doc)], capture_output=True, text=True,
                        env=_env(), timeout=900)
@@ -111,5 +111,5 @@ def test_open_questions_quick(tmp_path):
     best = rec["A"]["2.0"]["best"]
     assert best["median_lo_nm"] <= best["median_nm"] <= best["median_hi_nm"]
     text = doc.read_text()
-    assert "old" not in text and text.endswith("tail\n") and "### E." in text
+    assert "STALE-TABLES" not in text and text.endswith("tail\n") and "### E." in text
     assert "rolling EOF" in text

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -640,7 +641,7 @@ def test_units_convert_to_nm_or_label_every_output(tmp_path, capsys):
                         "--png", "", "--rrd", "", "-q")
     assert code == 0, err
     best = next(ln for ln in out.splitlines() if ln.startswith("run seed"))
-    assert " V," in best and " nm" not in best
+    assert re.search(r"\d V[ ,]", best) and " nm" not in best, best
 
 
 def test_a_log_that_records_its_own_units_is_labelled_with_them(tmp_path, capsys):
