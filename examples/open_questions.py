@@ -122,13 +122,22 @@ def main() -> None:
         rolling = {"l": 1000, "n": 1, "every": "200,800", "blend": "0,0.5", "E": 2000}
     else:
         ls, ns, E, lc, nc = "5000,10000,20000,40000", "1:4", 3000, "20000,40000", "1:6"
-        alphas = "1e1:1e7:7"
-        rolling = {"l": 10000, "n": 2, "every": "1000,3000", "blend": "0,0.5", "E": 12000}
+        alphas = "1e-2:1e7:10"
+        # EOF at 48 px needs tens of pupil crossings of training (see C): l = 40 000, n = 1.
+        rolling = {"l": 40000, "n": 1, "every": "2000,5000", "blend": "0,0.5", "E": 16000}
     l_max = max(int(v) for v in ls.split(","))
     l_max = max(l_max, max(int(v) for v in lc.split(",")))
     frames = l_max + E + 16
-    md: list[str] = []
-    record: dict[str, Any] = {"px": px, "grid": {"l": ls, "n": ns, "eval": E}}
+    # Parts run before (``--only``) are kept: each part records its own sizes in the JSON.
+    parts_md: dict[str, list[str]] = {}
+    record: dict[str, Any] = {}
+    if (out / "open_questions.json").exists():
+        record = json.loads((out / "open_questions.json").read_text())
+        for X in "ABCDE":
+            f = out / f"part_{X}.md"
+            if X in record and f.exists():
+                parts_md[X] = f.read_text(encoding="utf-8").splitlines()
+    record.update({"px": px, "grid": {"l": ls, "n": ns, "eval": E}})
     t_all = time.perf_counter()
 
     def grid(log: Path, eval_frames: int = E, **kw: Any) -> dict[str, Any]:
@@ -154,7 +163,7 @@ def main() -> None:
                          best_l_per_n(r["cells"]),
                          ", ".join(f"({c['l']}, {c['n']})" for c in r["same"]) or "none"])
         record["A"] = rec
-        md += ["### A. Best training length against measurement noise", "",
+        parts_md["A"] = ["### A. Best training length against measurement noise", "",
                table(rows, ["noise σ (nm)", "best l", "best n", "median (95 % CI) nm",
                             "no prediction nm", "best l for each n",
                             "cells indistinguishable from it"]), ""]
@@ -170,7 +179,7 @@ def main() -> None:
                          cell_text(b), hold_text(b), best_l_per_n(r["cells"]),
                          ", ".join(f"({c['l']}, {c['n']})" for c in r["same"]) or "none"])
         record["B"] = rec
-        md += ["### B. Best training length against the decorrelation time", "",
+        parts_md["B"] = ["### B. Best training length against the decorrelation time", "",
                table(rows, ["boil time τ (s)", "best l", "best n", "median (95 % CI) nm",
                             "no prediction nm", "best l for each n",
                             "cells indistinguishable from it"]), ""]
@@ -188,7 +197,7 @@ def main() -> None:
                              hold_text(b),
                              ", ".join(f"({c['l']}, {c['n']})" for c in r["same"]) or "none"])
         record["C"] = rec
-        md += ["### C. Best history length against r0 and wind speed (2 nm noise)", "",
+        parts_md["C"] = ["### C. Best history length against r0 and wind speed (2 nm noise)", "",
                table(rows, ["r0 (cm)", "wind (m/s)", "best l", "best n",
                             "median (95 % CI) nm", "no prediction nm",
                             "cells indistinguishable from it"]), ""]
@@ -204,7 +213,7 @@ def main() -> None:
                          f"{b['alpha'] / s ** 2:.3g}" if s > 0 else "–", cell_text(b),
                          ", ".join(f"{c['alpha']:.3g}" for c in r["same"]) or "none"])
         record["D"] = rec
-        md += ["### D. Best regularisation against measurement noise", "",
+        parts_md["D"] = ["### D. Best regularisation against measurement noise", "",
                table(rows, ["noise σ (nm)", "best α (nm²)", "α / σ²", "median (95 % CI) nm",
                             "α indistinguishable from it"]), ""]
     if "E" in parts:
@@ -217,33 +226,40 @@ def main() -> None:
                  eval_frames=R["E"])
         rec = {"grid": g}
         b = g["best"]
-        res = tt.replay(log, l=R["l"], n=R["n"], eval_frames=R["E"],
-                        retrain_every=int(b["every"]), blend=float(b["blend"]))
         import numpy as np
 
         turn_frame = int(turn * 1000)
-        halves = {}
-        for k, c in res.controllers.items():
-            f = np.asarray(c.frames if c.frames is not None else res.target_frames)
-            x = np.asarray(c.rms_nm)
-            halves[k] = (float(np.median(x[f < turn_frame])), float(np.median(x[f >= turn_frame])),
-                         c.summary["median_rms_nm"])
+        halves: dict[str, tuple[str, float, float, float]] = {}
+        # The best (K, b) with the window = l, then with half of it (adapts twice as fast).
+        for w in (R["l"], R["l"] // 2):
+            res = tt.replay(log, l=R["l"], n=R["n"], eval_frames=R["E"],
+                            retrain_every=int(b["every"]), blend=float(b["blend"]), window=w)
+            for k, c in res.controllers.items():
+                if k in halves and k != "rolling_eof":
+                    continue
+                f = np.asarray(c.frames if c.frames is not None else res.target_frames)
+                x = np.asarray(c.rms_nm)
+                key = k if k != "rolling_eof" else f"rolling_eof_w{w}"
+                halves[key] = (c.label, float(np.median(x[f < turn_frame])),
+                               float(np.median(x[f >= turn_frame])), c.summary["median_rms_nm"])
         rec["replay"] = halves
         record["E"] = rec
         rows = [[str(c["every"]), f"{c['blend']:g}", cell_text(c)] for c in g["cells"]]
-        md += ["### E. Static against rolling EOF under a 90° wind turn", "",
+        parts_md["E"] = ["### E. Static against rolling EOF under a 90° wind turn", "",
                f"Turn at frame {turn_frame:,}; static EOF trained on the first {R['l']:,} "
                f"histories, n = {R['n']}; {R['E']:,} evaluation frames.", "",
                table(rows, ["K (frames)", "blend b", "median (95 % CI) nm"]), "",
                f"Best rolling cell K = {b['every']}, b = {b['blend']:g} replayed next to the "
                "static filter (median per-frame RMS, nm):", "",
-               table([[res.controllers[k].label, f"{v[0]:.2f}", f"{v[1]:.2f}", f"{v[2]:.2f}"]
-                      for k, v in halves.items()],
+               table([[v[0], f"{v[1]:.2f}", f"{v[2]:.2f}", f"{v[3]:.2f}"]
+                      for v in halves.values()],
                      ["controller", "before the turn", "after the turn", "whole evaluation"]),
                ""]
     record["wall_s"] = time.perf_counter() - t_all
     (out / "open_questions.json").write_text(json.dumps(record, default=str, indent=1))
-    text = "\n".join(md)
+    for X, lines in parts_md.items():
+        (out / f"part_{X}.md").write_text("\n".join(lines), encoding="utf-8")
+    text = "\n".join(line for X in sorted(parts_md) for line in parts_md[X] + [""])
     (out / "open_questions.md").write_text(text, encoding="utf-8")
     print(text)
     if args.docs:
