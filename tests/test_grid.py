@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -357,3 +359,26 @@ def test_grid_cells_equal_replay(eof_grid):
         r = replay(tel, l=c.l, n=c.n, alpha=c.alpha, lag=2, start=sc.split.start,
                    eval_frames=sc.split.eval, baselines=())
         np.testing.assert_allclose(by_cell[c].rms, r.controllers["eof"].rms_nm, rtol=1e-6)
+
+
+def test_interrupted_recording_leaves_one_line_and_no_file(tmp_path):
+    """Ctrl-C inside a recording: no file, and rerun adds nothing to stderr (it warned about
+    dropping the unread stream under tt's one-line message)."""
+    code = f"""
+import numpy as np, rerun as rr
+from telemetry_tools.sinks.rerun import rrd_recording
+try:
+    with rrd_recording({str(tmp_path / 'x.rrd')!r}, "t", {{"a": 1}}) as rec:
+        for i in range(50):
+            rec.set_time("frame", sequence=i)
+            rec.log("m", rr.Image(np.zeros((64, 64), np.float32)))
+        raise KeyboardInterrupt
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "interrupted", r.stderr
+    assert r.stderr == "", r.stderr
+    assert list(tmp_path.iterdir()) == []

@@ -38,12 +38,18 @@ def rrd_recording(path: str | Path, app_id: str, params: dict[str, Any], force: 
     with atomic_output(path, force=force) as fh:
         rec = rr.RecordingStream(app_id, recording_id=recording_id(params))
         stream = rec.binary_stream()
+        data = None
         try:
             if blueprint is not None:  # what ``save(path, default_blueprint=...)`` sends
                 rec.send_blueprint(blueprint, make_active=False, make_default=True)
             yield rec
             data = stream.read(flush=True)
         finally:
+            if data is None:
+                # Interrupted or failed: drain the stream, or rerun warns on stderr ("Dropping
+                # data in BinaryStreamStorage") under tt's one-line message when it is dropped.
+                with contextlib.suppress(BaseException):
+                    stream.read(flush=True)
             rec.disconnect()
         fh.write(data or b"")
 
