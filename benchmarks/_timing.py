@@ -23,3 +23,13 @@ def timed(fn: Callable[[], Any], repeat: int = 1) -> tuple[float, Any]:
 def best(fn: Callable[[], Any], repeat: int = 3) -> float:
     """Best wall time of ``repeat`` calls of ``fn``."""
     return timed(fn, repeat)[0]
+
+
+def gemm_seconds(size: int, repeat: int = 3) -> float:
+    """Best time of one float64 ``size × size`` GEMM (the reference rate every stage is set
+    against: ``2·size³ / seconds`` flop/s)."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    a, b = rng.standard_normal((size, size)), rng.standard_normal((size, size))
+    return best(lambda: a @ b, repeat)

@@ -71,13 +71,9 @@ def child_factor(N: int, how: str) -> dict:
 
 
 def child_gemm(size: int) -> dict:
-    rng = np.random.default_rng(0)
-    a, b = rng.standard_normal((size, size)), rng.standard_normal((size, size))
-    best = np.inf
-    for _ in range(3):
-        t0 = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t0)
+    from _timing import gemm_seconds
+
+    best = gemm_seconds(size)
     return {"gflops": 2 * size ** 3 / best / 1e9}
 
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import gemm_seconds  # noqa: E402
 from bench_grid import grid_counts, naive_counts  # noqa: E402
 
 RAD2_NM2 = (500.0 / (2 * np.pi)) ** 2
@@ -37,14 +38,7 @@ PAPER_N = tuple(range(1, 11))
 
 
 def gemm_rate(size: int) -> float:
-    rng = np.random.default_rng(0)
-    a, b = rng.standard_normal((size, size)), rng.standard_normal((size, size))
-    best = np.inf
-    for _ in range(3):
-        t0 = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t0)
-    return 2.0 * size ** 3 / best
+    return 2.0 * size ** 3 / gemm_seconds(size)
 
 
 def frames(n_pix: int | None, count: int) -> np.ndarray:

@@ -98,6 +98,21 @@ def hold_text(c: dict[str, Any]) -> str:
     return f"{c['hold_nm']:.2f}" + (f" [{lo:.2f}, {hi:.2f}]" if lo is not None else "")
 
 
+def optimum_cols(r: dict[str, Any], per_n: bool = True) -> list[str]:
+    """The columns every l × n table shares: the optimum, its interval, the hold, (the best l of
+    each n) and the cells indistinguishable from it (headers: :func:`optimum_head`)."""
+    b = r["best"]
+    cols = [str(b["l"]), str(b["n"]), cell_text(b), hold_text(b)]
+    if per_n:
+        cols.append(best_l_per_n(r["cells"]))
+    return cols + [", ".join(f"({c['l']}, {c['n']})" for c in r["same"]) or "none"]
+
+
+def optimum_head(per_n: bool = True) -> list[str]:
+    return (["best l", "best n", "median (95 % CI) nm", "no prediction nm"]
+            + (["best l for each n"] if per_n else []) + ["cells indistinguishable from it"])
+
+
 def table(rows: list[list[str]], head: list[str]) -> str:
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     out += ["| " + " | ".join(r) + " |" for r in rows]
@@ -158,15 +173,10 @@ def main() -> None:
         for s, log in noise_logs.items():
             r = grid(log, l=ls, n=ns, score="truth" if s > 0 else "measured")
             rec[s] = r
-            b = r["best"]
-            rows.append([f"{s:g}", str(b["l"]), str(b["n"]), cell_text(b), hold_text(b),
-                         best_l_per_n(r["cells"]),
-                         ", ".join(f"({c['l']}, {c['n']})" for c in r["same"]) or "none"])
+            rows.append([f"{s:g}", *optimum_cols(r)])
         record["A"] = rec
         parts_md["A"] = ["### A. Best training length against measurement noise", "",
-               table(rows, ["noise σ (nm)", "best l", "best n", "median (95 % CI) nm",
-                            "no prediction nm", "best l for each n",
-                            "cells indistinguishable from it"]), ""]
+               table(rows, ["noise σ (nm)", *optimum_head()]), ""]
     if "B" in parts:
         print("B. best l against the decorrelation time", flush=True)
         rows, rec = [], {}
@@ -174,15 +184,10 @@ def main() -> None:
             log = make_log(out, f"boil{tau or 0:g}", px=px, frames=frames, boil=tau)
             r = grid(log, l=ls, n=ns)
             rec[str(tau)] = r
-            b = r["best"]
-            rows.append(["∞" if tau is None else f"{tau:g}", str(b["l"]), str(b["n"]),
-                         cell_text(b), hold_text(b), best_l_per_n(r["cells"]),
-                         ", ".join(f"({c['l']}, {c['n']})" for c in r["same"]) or "none"])
+            rows.append(["∞" if tau is None else f"{tau:g}", *optimum_cols(r)])
         record["B"] = rec
         parts_md["B"] = ["### B. Best training length against the decorrelation time", "",
-               table(rows, ["boil time τ (s)", "best l", "best n", "median (95 % CI) nm",
-                            "no prediction nm", "best l for each n",
-                            "cells indistinguishable from it"]), ""]
+               table(rows, ["boil time τ (s)", *optimum_head()]), ""]
     if "C" in parts:
         print("C. best n against r0 and wind speed (2 nm noise)", flush=True)
         rows, rec = [], {}
@@ -192,15 +197,10 @@ def main() -> None:
                                speed=v, noise=2.0)
                 r = grid(log, l=lc, n=nc, score="truth")
                 rec[f"{r0}_{v}"] = r
-                b = r["best"]
-                rows.append([f"{r0 * 100:g}", f"{v:g}", str(b["l"]), str(b["n"]), cell_text(b),
-                             hold_text(b),
-                             ", ".join(f"({c['l']}, {c['n']})" for c in r["same"]) or "none"])
+                rows.append([f"{r0 * 100:g}", f"{v:g}", *optimum_cols(r, per_n=False)])
         record["C"] = rec
         parts_md["C"] = ["### C. Best history length against r0 and wind speed (2 nm noise)", "",
-               table(rows, ["r0 (cm)", "wind (m/s)", "best l", "best n",
-                            "median (95 % CI) nm", "no prediction nm",
-                            "cells indistinguishable from it"]), ""]
+               table(rows, ["r0 (cm)", "wind (m/s)", *optimum_head(per_n=False)]), ""]
     if "D" in parts:
         print("D. best alpha against noise", flush=True)
         rows, rec = [], {}
