@@ -155,10 +155,12 @@ def grid_heatmap_png(result: Any, path: str | Path, force: bool = False,
     kw.setdefault("units", units)
     if title is None:
         title = f"EOF median residual RMS ({units})"
-        if len(space.alpha) > 1 or alpha is not None:
-            title += f", alpha = {space.alpha[k]:g}"
-        if space.rolling:
-            title += f", rolling K = {opt['every']}, b = {opt['blend']:g}"
+    # Which slice is drawn, whoever wrote the title: a rolling map without its K and b reads as
+    # the static filter's.
+    if len(space.alpha) > 1 or alpha is not None:
+        title += f", alpha = {space.alpha[k]:g}"
+    if space.rolling:
+        title += f", rolling K = {opt['every']}, b = {opt['blend']:g}"
     marks, text = grid_marks(result, k)
     kw.setdefault("marks", marks)
     kw.setdefault("marks_label", text)
