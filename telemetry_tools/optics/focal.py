@@ -18,11 +18,22 @@ Conventions (the ones HCIPy uses, so the two agree to rounding):
 Because the propagation is linear, ``FFT(E_c) = FFT(E) − c·FFT(A)``: one FFT per frame gives both
 the PSF and the coronagraphic image. The FFT is pruned: only the ``ny`` rows holding the pupil are
 transformed along x before the transform along y (``(ny + N) / 2N`` of a full 2-D FFT).
+
+:meth:`FocalPlane.analyse` (many frames, long exposures) goes further. ``|F|²`` is the transform of
+the field's autocorrelation, whose lags span ``2w − 1`` samples for a pupil ``w`` samples wide, so
+the intensity on a grid of ``M ≥ 2w − 1`` (96² instead of 192² for a 48-sample pupil at 4 samples
+per λ/D) holds all of it: the long exposure on the ``N`` grid follows from the ``M``-grid sum by
+one inverse and one forward transform, and a frame's mean over the dark zone is a weighted sum of
+its ``M``-grid intensity (weights computed once). The coronagraph's cross terms are linear in the
+field, so they are sums over the pupil points (no FFT at all).
 """
 
 from __future__ import annotations
 
+import os
+import threading
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -34,6 +45,10 @@ DEFAULT_WAVELENGTH_NM = 1650.0
 # Complex focal-plane samples per batch (16 bytes each): ~4 MB keeps a batch in cache (measured
 # fastest at 24 and 48 px among 1, 4, 16 and 64 MB).
 _BATCH_BYTES = 4 * 2**20
+# ``analyse``: frames per block (one block per thread at a time; the OPD of a block is one
+# GEMM) and frames per FFT batch on the intensity grid.
+_BLOCK_ROWS = 128
+_GRID_FRAMES = 8
 
 
 def parse_dark_zone(text: str) -> tuple[float, float]:
@@ -119,6 +134,25 @@ class FocalPlane:
         self._ny = int(self._rows[-1] - self._rows[0] + 1)
         self._sub = self.valid[self._r0:self._r0 + self._ny]
         self.a = amp[self.valid]  # (m,) amplitude at the valid points
+        # The intensity grid of ``analyse``: M ≥ 2w − 1 holds the autocorrelation of a field w
+        # samples wide without aliasing (N itself if no smaller fast size exists).
+        import scipy.fft as sfft
+
+        rr, cc = np.nonzero(self.valid)
+        cols = np.flatnonzero(self.valid.any(axis=0))
+        self._c0 = int(cols[0])
+        self._nx = int(cols[-1] - cols[0] + 1)
+        self._my = min(sfft.next_fast_len(2 * self._ny - 1), n)
+        self._mx = min(sfft.next_fast_len(2 * self._nx - 1), n)
+        self._pos = (rr - self._r0) * self._mx + (cc - self._c0)  # valid points in the M grid
+        # Lags −(w−1) … w−1 at their places on the M and N grids.
+        self._lag_m = (_lag_index(self._ny, self._my), _lag_index(self._nx, self._mx))
+        self._lag_n = (_lag_index(self._ny, n), _lag_index(self._nx, n))
+        self._dz_cache: dict[tuple[float, float], np.ndarray] = {}
+        self._a_col = self.a[:, None]
+        box = np.zeros((self._ny, self._nx))
+        box[rr - self._r0, cc - self._c0] = self.a
+        self._ga = sfft.fft2(box, s=(self._my, self._mx)).ravel()  # the aperture, M grid
         self.m = int(self.a.size)
         self._aa = float(self.a @ self.a)
         # Perfect field in the (unshifted) focal plane; its peak (on axis) is |Σ a|².
@@ -171,14 +205,28 @@ class FocalPlane:
         phase = (2 * np.pi / self.wavelength_nm) * np.asarray(opd_nm, dtype=np.float64)
         return self.a * np.exp(1j * phase)
 
-    def _check(self, opd_nm: np.ndarray) -> np.ndarray:
+    def _check(self, opd_nm: np.ndarray, basis: np.ndarray | None = None) -> np.ndarray:
         x = np.asarray(opd_nm)
         if x.ndim == 1:
             x = x[None, :]
+        if basis is not None:
+            if basis.ndim != 2 or basis.shape[1] != self.m or x.ndim != 2 \
+                    or x.shape[1] != basis.shape[0]:
+                raise TTError(f"rows of {x.shape[-1]} coefficients do not fit a basis of shape "
+                              f"{basis.shape} over the {self.m} valid pupil points")
+            return x
         if x.ndim != 2 or x.shape[1] != self.m:
             raise TTError(f"residual rows must be (frames, {self.m}) OPD values at the valid pupil "
                           f"points, got shape {x.shape}")
         return x
+
+    def _threads(self) -> int:
+        if self.workers > 0:
+            return self.workers
+        try:
+            return len(os.sched_getaffinity(0))  # the cores this process may use
+        except AttributeError:  # not on every platform
+            return os.cpu_count() or 1
 
     def batch_rows(self) -> int:
         """Frames per FFT batch (bounded memory)."""
@@ -213,72 +261,167 @@ class FocalPlane:
         return f
 
     def analyse(self, opd_nm: np.ndarray, dark_zone: tuple[float, float] | None = None,
-                progress: object | None = None) -> FocalFrames:
+                progress: object | None = None, basis: np.ndarray | None = None) -> FocalFrames:
         """Long-exposure PSF and coronagraphic image, per-frame Strehl and dark-zone contrast.
 
         Parameters
         ----------
         opd_nm : array (k, m)
-            Residual OPD (nm) at the valid pupil points, one row per frame.
+            Residual OPD (nm) at the valid pupil points, one row per frame; with ``basis``,
+            ``(k, p)`` coefficients on it.
         dark_zone : (inner, outer), optional
             Annulus in λ/D for the per-frame mean raw contrast.
         progress : object with ``update(k)``, optional
+        basis : array (p, m), optional
+            OPD (nm) per unit coefficient at the valid points (e.g. influence functions): the
+            OPD of a frame is ``row @ basis``, formed a block of frames at a time.
         """
         from threadpoolctl import threadpool_limits
 
-        # The matrix-vector products below are memory-bound: on a busy machine, waking BLAS
-        # threads for each of them cost more than the products (20 ms per batch measured).
+        b = None if basis is None else np.asarray(basis, dtype=np.float64)
+        # Blocks of frames run one per thread, so BLAS runs on one thread in each.
         with threadpool_limits(limits=1, user_api="blas"):
-            return self._analyse(opd_nm, dark_zone, progress)
+            return self._analyse(opd_nm, dark_zone, progress, b)
 
     def _analyse(self, opd_nm: np.ndarray, dark_zone: tuple[float, float] | None,
-                 progress: object | None) -> FocalFrames:
-        x = self._check(opd_nm)
+                 progress: object | None, basis: np.ndarray | None = None) -> FocalFrames:
+        from concurrent.futures import ThreadPoolExecutor
+
+        x = self._check(opd_nm, basis)
         k = x.shape[0]
         if k == 0:
             raise TTError("no frames to propagate to the focal plane")
-        P = self.n * self.n
-        fa = self._fa.ravel()
-        fa2 = np.abs(fa) ** 2
-        psf = np.zeros(P)
-        cross = np.zeros(P, dtype=np.complex128)  # Σ_k conj(c_k) F_k
-        c2 = 0.0  # Σ_k |c_k|²
+        v = self._dark_zone_weights(dark_zone) if dark_zone is not None else None
+        step = min(_BLOCK_ROWS, k)
+        starts = range(0, k, step)
+        threads = max(1, min(self._threads(), len(starts)))
+        local = threading.local()
+        basis_t = None if basis is None else np.ascontiguousarray(basis.T)
+
+        def one(s: int) -> tuple[Any, ...]:
+            return self._block(x[s:s + step], basis_t, v, local)
+
+        size = self._my * self._mx
+        s_psf = np.zeros(size)  # Σ_k |G_k|² on the M grid
+        s_coro = np.zeros(size)  # Σ_k |G_k − c_k G_A|²
         strehl = np.empty(k)
-        dz = None
-        if dark_zone is not None:
-            sel = self.dark_zone_mask(dark_zone, shifted=False).ravel()
-            dz = np.empty(k)
-            w_dz = sel / (sel.sum() * self.peak)
-            v_dz = w_dz * fa.conj()
-            a_dz = float(fa2 @ w_dz)
-        step = min(self.batch_rows(), k)
-        buf = np.empty((step, self.n, self.n), dtype=np.complex128)
-        inten = np.empty((step, P))
-        ones = np.ones(step)
-        # The coronagraphic field is F − c F_A (c: the field's projection on the aperture), so
-        # |F − c F_A|² = |F|² − 2 Re(conj(c) F conj(F_A)) + |c|² |F_A|²: its long exposure and
-        # dark-zone means come from |F|² and matrix-vector products, without a second image pass.
-        for s in range(0, k, step):
-            e = self.pupil_fields(x[s:s + step])
-            b = e.shape[0]
-            f = self._fft(e, buf).reshape(b, P)
-            c = (e @ self.a) / self._aa
-            i_psf = _abs2(f, inten[:b])
-            psf += ones[:b] @ i_psf
-            strehl[s:s + step] = i_psf[:, 0] / self.peak
-            cross += c.conj() @ f
-            cc = np.abs(c) ** 2
-            c2 += float(cc.sum())
-            if dz is not None:
-                dz[s:s + step] = (i_psf @ w_dz - 2 * (c.conj() * (f @ v_dz)).real + cc * a_dz)
-            if progress is not None:
-                progress.update(b)
-        coro = psf - 2 * (cross * fa.conj()).real + c2 * fa2
-        np.maximum(coro, 0.0, out=coro)  # rounding of the difference may dip below 0
+        dz = np.empty(k) if v is not None else None
+        # Blocks run on the threads (numpy, BLAS and the FFT release the GIL), but their sums
+        # are added here in block order, so the result does not depend on the thread count.
+        with ThreadPoolExecutor(threads) if threads > 1 else _Inline() as pool:
+            results = _in_order(pool, one, starts, 2 * threads)
+            for s, (p_b, c_b, st_b, dz_b) in zip(starts, results, strict=True):
+                s_psf += p_b
+                s_coro += c_b
+                strehl[s:s + step] = st_b
+                if dz is not None:
+                    dz[s:s + step] = dz_b
+                if progress is not None:
+                    progress.update(len(st_b))  # type: ignore[attr-defined]
         scale = 1.0 / (k * self.peak)
-        shape = (self.n, self.n)
-        return FocalFrames(np.fft.fftshift(psf.reshape(shape)) * scale,
-                           np.fft.fftshift(coro.reshape(shape)) * scale, strehl, dz, k)
+        return FocalFrames(self._long_exposure(s_psf) * scale,
+                           self._long_exposure(s_coro) * scale, strehl, dz, k)
+
+    def _block(self, rows: np.ndarray, basis_t: np.ndarray | None, v: np.ndarray | None,
+               local: threading.local) -> tuple[Any, ...]:
+        """One block of frames: its M-grid intensity sums and per-frame values.
+
+        Arrays are frames-last, ``(point, frame)``: placing the pupil points on the grid is
+        then a copy of contiguous rows (six times faster than a scatter into frames-first rows),
+        the FFTs run along the leading axes with the frames as contiguous lanes, and every
+        elementwise pass runs over one contiguous array.
+        """
+        import scipy.fft as sfft
+        from scipy.linalg import blas
+
+        k = rows.shape[0]
+        my, mx, wy, m = self._my, self._mx, self._ny, self.m
+        size = my * mx
+        if getattr(local, "grid", None) is None:  # buffers of this thread, reused
+            local.phase = np.empty(m * _BLOCK_ROWS)
+            local.e = np.empty(m * _BLOCK_ROWS, dtype=np.complex128)
+            local.grid = np.empty(size * _GRID_FRAMES, dtype=np.complex128)
+            local.coro = np.empty(size * _GRID_FRAMES, dtype=np.complex128)
+            local.ones = np.ones(2 * _GRID_FRAMES)
+        phase = local.phase[:m * k].reshape(m, k)
+        k2 = 2 * np.pi / self.wavelength_nm
+        if basis_t is not None:
+            np.matmul(basis_t, rows.T, out=phase)
+            phase *= k2
+        else:
+            np.multiply(rows.T, k2, out=phase, dtype=np.float64)  # float32 rows: in float64
+        e = local.e[:m * k].reshape(m, k)
+        np.cos(phase, out=e.real)
+        np.sin(phase, out=e.imag)
+        e *= self._a_col
+        c = (self.a @ e) / self._aa  # (k,) each field's projection on the aperture
+        s_psf = np.zeros(size)
+        s_coro = np.zeros(size)
+        strehl = np.empty(k)
+        dz = np.empty(k) if v is not None else None
+        for s in range(0, k, _GRID_FRAMES):
+            b = min(_GRID_FRAMES, k - s)
+            g = local.grid[:size * b].reshape(my, mx, b)
+            gc = local.coro[:size * b].reshape(size, b)
+            g.fill(0)
+            g[:wy].reshape(wy * mx, b)[self._pos] = e[:, s:s + b]
+            # Pruned, in place: along x on the pupil's rows only, then along y.
+            r = sfft.fft(g[:wy], axis=1, workers=1, overwrite_x=True)
+            if not np.shares_memory(r, g):  # scipy versions that do not transform in place
+                g[:wy] = r
+            r = sfft.fft(g, axis=0, workers=1, overwrite_x=True)
+            if not np.shares_memory(r, g):
+                g[...] = r
+            g = g.reshape(size, b)
+            # The perfect coronagraph, G − c G_A (the transform is linear): a rank-1 update.
+            np.copyto(gc, g)
+            r = blas.zgeru(x=c[s:s + b], y=self._ga, a=gc.T, alpha=-1.0, overwrite_a=1)
+            if not np.shares_memory(r, gc):
+                gc[...] = r.T
+            ip = g.view(np.float64)  # (point, re/im of each frame)
+            ic = gc.view(np.float64)
+            np.square(ip, out=ip)
+            np.square(ic, out=ic)
+            ones = local.ones[:2 * b]
+            s_psf += ip @ ones
+            s_coro += ic @ ones
+            strehl[s:s + b] = (ip[0, 0::2] + ip[0, 1::2]) / self.peak  # |G(0)|² = |Σ e|²
+            if dz is not None:
+                d = v @ ic
+                dz[s:s + b] = d[0::2] + d[1::2]
+        return s_psf, s_coro, strehl, dz
+
+    def _long_exposure(self, s: np.ndarray) -> np.ndarray:
+        """(N, N) shifted image from its M-grid intensity sum: the autocorrelation (inverse
+        M-grid transform) placed on the N grid's lags and transformed there."""
+        import scipy.fft as sfft
+
+        acorr = sfft.ifft2(s.reshape(self._my, self._mx), workers=self.workers)
+        full = np.zeros((self.n, self.n), dtype=np.complex128)
+        full[np.ix_(*self._lag_n)] = acorr[np.ix_(*self._lag_m)]
+        img = sfft.fft2(full, workers=self.workers, overwrite_x=True).real
+        np.maximum(img, 0.0, out=img)  # an intensity: rounding must not make it negative
+        return np.fft.fftshift(img)
+
+    def _dark_zone_weights(self, dark_zone: tuple[float, float]) -> np.ndarray:
+        """Weights ``V`` on the M grid with ``V · |G|²`` = the frame's mean
+        over the dark zone of its N-grid image (normalised to the perfect PSF's peak).
+
+        That mean is ``Σ_τ A(τ) Ŵ(τ)`` (``A``: the field's autocorrelation, ``Ŵ``: the
+        transform of the zone's weights), so ``V`` is the inverse M-grid transform of ``Ŵ`` on
+        the lags. Computed once per dark zone.
+        """
+        import scipy.fft as sfft
+
+        key = (float(dark_zone[0]), float(dark_zone[1]))
+        if key not in self._dz_cache:
+            sel = self.dark_zone_mask(dark_zone, shifted=False)
+            what = sfft.fft2(sel / (sel.sum() * self.peak))
+            wm = np.zeros((self._my, self._mx), dtype=np.complex128)
+            wm[np.ix_(*self._lag_m)] = what[np.ix_(*self._lag_n)]
+            v = sfft.ifft2(wm).real.ravel()  # real: the weights are real, so Ŵ is Hermitian
+            self._dz_cache[key] = v
+        return self._dz_cache[key]
 
     def dark_zone_frames(self, opd_nm: np.ndarray, dark_zone: tuple[float, float]) -> np.ndarray:
         """(k,) mean raw contrast in the annulus of each frame (its mean: the long exposure's)."""
@@ -303,11 +446,40 @@ class FocalPlane:
         return np.fft.fftshift(sel) if shifted else sel
 
 
-def _abs2(f: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """``|f|²`` into ``out`` without complex temporaries."""
-    out = out.reshape(f.shape)
-    np.abs(f, out=out)  # one pass, no complex temporaries (faster than re² + im² here)
-    return np.square(out, out=out)
+def _lag_index(w: int, size: int) -> np.ndarray:
+    """Indices of the lags 0 … w−1, −(w−1) … −1 on a periodic grid of ``size`` samples."""
+    return np.r_[0:w, size - w + 1:size].astype(np.int64)
+
+
+class _Inline:
+    """A stand-in for ``ThreadPoolExecutor`` that runs each call on the calling thread."""
+
+    def __enter__(self) -> _Inline:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def submit(self, fn: Any, *args: Any) -> Any:
+        from concurrent.futures import Future
+
+        f: Future = Future()
+        f.set_result(fn(*args))
+        return f
+
+
+def _in_order(pool: Any, fn: Any, items: Any, ahead: int) -> Any:
+    """``fn(item)`` of every item, in order, at most ``ahead`` submitted but not yet taken
+    (bounds the memory of results waiting to be summed)."""
+    from collections import deque
+
+    queue: deque = deque()
+    for item in items:
+        queue.append(pool.submit(fn, item))
+        if len(queue) >= ahead:
+            yield queue.popleft().result()
+    while queue:
+        yield queue.popleft().result()
 
 
 def contrast_curve(image: np.ndarray, radius: np.ndarray, bin_size: float = 0.5,

@@ -48,6 +48,9 @@ class PupilGeometry:
     control_radius: float  # λ/D
     control_note: str
     to_modes: Callable[[np.ndarray], np.ndarray] | None = None  # DM vectors -> modes (nm)
+    basis: np.ndarray | None = None
+    """(p, m_pupil) OPD per unit of a row's value when ``to_opd`` is ``rows @ basis`` (DM
+    vectors): the focal plane then forms the OPD block by block instead of for every frame."""
 
 
 def pupil_geometry(tel: Any) -> PupilGeometry:
@@ -74,7 +77,7 @@ def pupil_geometry(tel: Any) -> PupilGeometry:
         return PupilGeometry(amp, lambda r: np.asarray(r, np.float64) @ flat,
                              control_radius_from_actuators(n_act),
                              f"{flat.shape[0]} actuators ≈ {n_act} across (estimated from their "
-                             f"number): control radius {n_act / 2:g} λ/D", to_modes)
+                             f"number): control radius {n_act / 2:g} λ/D", to_modes, flat)
     raise TTError(f"focal-plane metrics need pupil maps or DM vectors with influence functions; "
                   f"{tel.channel} is in {tel.space} space (use --space actuator, or --metric rms)")
 
@@ -200,8 +203,10 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
     total = sum(len(r) for r in resid.values())
     with track(progress, total, "focal plane") as bar:
         for name, r in resid.items():
-            opd = geo.to_opd(r)
-            res = fp.analyse(opd, dz, progress=bar)
+            if geo.basis is not None:  # DM vectors: the OPD is formed block by block
+                res = fp.analyse(r, dz, progress=bar, basis=geo.basis)
+            else:
+                res = fp.analyse(geo.to_opd(r), dz, progress=bar)
             _, curve = contrast_curve(res.coronagraph, radius, 0.5, r_max=fp.extent)
             rm, w = modal(np.asarray(r))
             _, p = mean_psd(rm, rate, nperseg=seg)
@@ -213,8 +218,9 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
                 rejection=rejection(p, p_in),
                 mode_variance=mode_variance(rm) if geo.to_modes is not None else None)
             if idx.size:
-                c.short_psf = fp.images(opd[idx]).astype(np.float32)
-                c.short_coronagraph = fp.images(opd[idx], coronagraph=True).astype(np.float32)
+                opd = geo.to_opd(np.asarray(r)[idx])
+                c.short_psf = fp.images(opd).astype(np.float32)
+                c.short_coronagraph = fp.images(opd, coronagraph=True).astype(np.float32)
             out[name] = c
     centres, _ = contrast_curve(fp.perfect_psf(), radius, 0.5, r_max=fp.extent)
     return FocalResult(config.wavelength_nm, config.pad, fp.q, fp.n, dz, geo.control_radius,
