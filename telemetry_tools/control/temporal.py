@@ -33,8 +33,7 @@ def mean_psd(rows: np.ndarray, rate: float, nperseg: int | None = None
     freqs : array (f,) Hz
     power : array (f,) nm²/Hz
     """
-    import scipy.fft as sfft
-    from scipy.signal import get_window
+    import scipy.fft as sfft  # not scipy.signal: importing it took 0.5–1 s, the PSDs 0.1 s
 
     x = check_points(rows, "rows")
     k = x.shape[0]
@@ -48,7 +47,7 @@ def mean_psd(rows: np.ndarray, rate: float, nperseg: int | None = None
         raise TTError(f"nperseg={seg} must be between 2 and the series length {k}")
     step = seg - seg // 2
     n_seg = (k - seg) // step + 1
-    win = get_window("hann", seg)[:, None]
+    win = (0.5 - 0.5 * np.cos(2 * np.pi * np.arange(seg) / seg))[:, None]  # periodic Hann
     total = np.zeros(seg // 2 + 1)
     for c in range(0, x.shape[1], _COLS):
         for i in range(n_seg):

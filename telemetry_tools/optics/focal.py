@@ -252,6 +252,20 @@ class FocalPlane:
             out[s:s + step] = np.fft.fftshift(np.abs(f) ** 2, axes=(1, 2)) / self.peak
         return out
 
+    def image_pairs(self, opd_nm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`images` without and with the coronagraph, from one FFT per frame."""
+        x = self._check(opd_nm)
+        psf = np.empty((x.shape[0], self.n, self.n))
+        coro = np.empty_like(psf)
+        step = self.batch_rows()
+        for s in range(0, x.shape[0], step):
+            e = self.pupil_fields(x[s:s + step])
+            f = self._fft(e)
+            psf[s:s + step] = np.fft.fftshift(np.abs(f) ** 2, axes=(1, 2)) / self.peak
+            f -= ((e @ self.a) / self._aa)[:, None, None] * self._fa
+            coro[s:s + step] = np.fft.fftshift(np.abs(f) ** 2, axes=(1, 2)) / self.peak
+        return psf, coro
+
     def _focal(self, opd_nm: np.ndarray, coronagraph: bool) -> np.ndarray:
         e = self.pupil_fields(opd_nm)
         f = self._fft(e)
