@@ -142,3 +142,98 @@ def test_bad_input_is_one_line():
     assert parse_dark_zone("3:10") == (3.0, 10.0)
     with pytest.raises(TTError, match="valid pupil"):
         FocalPlane(mask, 1650.0).analyse(np.zeros((2, 5)))
+
+
+def exact_frames(amp: np.ndarray, opd: np.ndarray, lam: float, n: int, dz: np.ndarray):
+    """Per frame: the zero-padded 2-D FFT of the pupil field and of the perfect coronagraph's
+    field ``E − A ⟨A, E⟩ / ⟨A, A⟩`` (the definitions, no algebra), normalised to the perfect
+    PSF's peak; returns the long exposures, per-frame Strehl and dark-zone means."""
+    valid = amp != 0
+    a = amp[valid]
+    peak = abs(a.sum()) ** 2
+    psf, coro, strehl, dzm = np.zeros((n, n)), np.zeros((n, n)), [], []
+    for row in opd:
+        e = np.zeros(amp.shape, complex)
+        e[valid] = a * np.exp(2j * np.pi * row / lam)
+        i_psf = np.abs(np.fft.fft2(e, s=(n, n))) ** 2 / peak
+        ec = e - amp * (np.vdot(a, e[valid]) / (a @ a))
+        i_coro = np.fft.fftshift(np.abs(np.fft.fft2(ec, s=(n, n))) ** 2 / peak)
+        psf += np.fft.fftshift(i_psf)
+        coro += i_coro
+        strehl.append(i_psf[0, 0])
+        dzm.append(i_coro[dz].mean())
+    return psf / len(opd), coro / len(opd), np.array(strehl), np.array(dzm)
+
+
+def small_residuals(valid: np.ndarray, k: int, rms_nm: float, seed: int) -> np.ndarray:
+    """Frames of a small, mostly high-order residual: a deep coronagraphic image (contrast
+    ~1e-6 of the PSF peak), where rounding in the image shows first."""
+    rng = np.random.default_rng(seed)
+    ny, nx = valid.shape
+    fy, fx = np.meshgrid(np.fft.fftfreq(ny), np.fft.fftfreq(nx), indexing="ij")
+    filt = 1.0 / (0.05 + np.hypot(fy, fx))
+    out = [np.fft.ifft2(np.fft.fft2(rng.standard_normal((ny, nx))) * filt).real[valid]
+           for _ in range(k)]
+    out = np.array(out)
+    return out * rms_nm / out.std()
+
+
+def offset_apodised_pupil() -> np.ndarray:
+    """An obstructed, apodised, non-square pupil off-centre in a larger array."""
+    amp = np.zeros((30, 36))
+    yy, xx = np.mgrid[:23, :27]
+    r = np.hypot((yy - 11) / 11.5, (xx - 13) / 13.5)
+    amp[3:26, 5:32] = np.where((r <= 1) & (r > 0.3), 1.0 - 0.4 * r ** 2, 0.0)
+    return amp
+
+
+@pytest.mark.parametrize("which, pad, frames", [("circle", 4.0, 300), ("offset", 4.0, 150),
+                                                ("offset", 2.5, 61), ("circle", 2.0, 40)])
+def test_analyse_equals_the_per_frame_fft_of_each_field(which, pad, frames):
+    """Long exposures from the autocorrelation grid, the coronagraph as a rank-1 update there,
+    and the dark-zone weights: the same numbers as a zero-padded FFT per frame, to 1e-9 of every
+    pixel (also the faint ones of a deep coronagraphic image) and 1e-11 of each frame's value.
+    300 frames cross blocks and a partial FFT batch on more than one thread."""
+    amp = circular_mask(24).astype(float) if which == "circle" else offset_apodised_pupil()
+    lam = 1650.0
+    valid = amp != 0
+    opd = small_residuals(valid, frames, 3.0, seed=frames)
+    fp = FocalPlane(amp, lam, pad=pad, workers=2)
+    zone = (2.0, 0.9 * fp.extent)
+    mask = fp.dark_zone_mask(zone)
+    psf, coro, strehl, dzm = exact_frames(amp, opd, lam, fp.n, mask)
+    assert coro.max() < 1e-2 * psf.max() and coro.min() < 1e-7 * psf.max()  # a deep image
+    res = fp.analyse(opd, dark_zone=zone)
+    np.testing.assert_allclose(res.strehl, strehl, rtol=1e-12)
+    np.testing.assert_allclose(res.dark_zone, dzm, rtol=1e-11)
+    np.testing.assert_allclose(res.psf, psf, rtol=1e-9, atol=1e-15 * psf.max())
+    np.testing.assert_allclose(res.coronagraph, coro, rtol=1e-9, atol=1e-15 * coro.max())
+    _, c_exact = contrast_curve(coro, fp.radius, 0.5, r_max=fp.extent)
+    _, c_ours = contrast_curve(res.coronagraph, fp.radius, 0.5, r_max=fp.extent)
+    np.testing.assert_allclose(c_ours, c_exact, rtol=1e-9, atol=1e-15 * coro.max())
+
+
+def test_analyse_is_the_same_on_any_thread_count_and_with_a_basis():
+    """Blocks are summed in block order (bitwise the same on 1 or 2 threads); coefficients on a
+    basis (DM influence functions) give the OPD path's numbers."""
+    mask = circular_mask(20)
+    m = int(mask.sum())
+    rng = np.random.default_rng(5)
+    basis = rng.standard_normal((30, m)) * 5.0
+    coeffs = rng.standard_normal((270, 30))
+    one = FocalPlane(mask, 1650.0, pad=4, workers=1).analyse(coeffs @ basis, dark_zone=(2, 8))
+    two = FocalPlane(mask, 1650.0, pad=4, workers=2).analyse(coeffs @ basis, dark_zone=(2, 8))
+    for f in ("psf", "coronagraph", "strehl", "dark_zone"):
+        assert np.array_equal(getattr(one, f), getattr(two, f)), f
+    b = FocalPlane(mask, 1650.0, pad=4).analyse(coeffs, dark_zone=(2, 8), basis=basis)
+    for f in ("psf", "coronagraph", "strehl", "dark_zone"):
+        np.testing.assert_allclose(getattr(b, f), getattr(one, f), rtol=1e-10,
+                                   atol=1e-15 * getattr(one, f).max(), err_msg=f)
+    with pytest.raises(TTError, match="basis"):
+        FocalPlane(mask, 1650.0).analyse(coeffs[:, :29], basis=basis)
+    # Short exposures: both images from one FFT, as images() gives them one at a time.
+    psf, coro = FocalPlane(mask, 1650.0).image_pairs(coeffs[:3] @ basis)
+    fp = FocalPlane(mask, 1650.0)
+    np.testing.assert_allclose(psf, fp.images(coeffs[:3] @ basis), rtol=1e-12, atol=1e-16)
+    np.testing.assert_allclose(coro, fp.images(coeffs[:3] @ basis, coronagraph=True),
+                               rtol=1e-9, atol=1e-16)

@@ -242,3 +242,27 @@ def test_eof_darkens_the_dark_zone_of_a_bench_log(tmp_path, capsys):
     assert f["control_radius_lambda_d"] == 6.0  # 12 actuators across
     assert c["eof"] < c["no_prediction"] < c["integrator"], c
     assert s["eof"] > s["no_prediction"] > s["integrator"], s
+
+
+@pytest.mark.parametrize("frames, cols, seg, dtype", [(5000, 700, 1024, np.float64),
+                                                      (777, 3, 101, np.float32),
+                                                      (10, 2, 10, np.float64),
+                                                      (3000, 5, None, np.float32)])
+def test_mean_psd_is_scipys_welch_summed_over_the_columns(frames, cols, seg, dtype):
+    """The segment-by-segment Welch of ``mean_psd`` against scipy.signal.welch (Hann, half
+    overlap, each segment's mean removed, one-sided density), odd and even segments, float32
+    rows, more columns than one block, a drifting series (the detrend matters)."""
+    from scipy.signal import welch
+
+    from telemetry_tools.control.temporal import mean_psd
+    from telemetry_tools.errors import TTError
+
+    rng = np.random.default_rng(frames)
+    x = (rng.standard_normal((frames, cols)).cumsum(axis=0) + 5.0).astype(dtype)
+    f, p = mean_psd(x, 800.0, nperseg=seg)
+    f_ref, p_ref = welch(x.astype(np.float64), fs=800.0, nperseg=min(frames, 1024)
+                         if seg is None else seg, axis=0)
+    np.testing.assert_array_equal(f, f_ref)
+    np.testing.assert_allclose(p, p_ref.sum(axis=1) / cols, rtol=1e-12)
+    with pytest.raises(TTError, match="nperseg"):
+        mean_psd(x, 800.0, nperseg=frames + 1)
