@@ -150,6 +150,9 @@ class FocalPlane:
         self._lag_n = (_lag_index(self._ny, n), _lag_index(self._nx, n))
         self._dz_cache: dict[tuple[float, float], np.ndarray] = {}
         self._a_col = self.a[:, None]
+        self._a_c = self.a.astype(np.complex128)
+        self._ones_m = np.ones(self.a.size)
+        self._pos_box = (rr - self._r0) * self._nx + (cc - self._c0)  # valid points in the box
         box = np.zeros((self._ny, self._nx))
         box[rr - self._r0, cc - self._c0] = self.a
         self._ga = sfft.fft2(box, s=(self._my, self._mx)).ravel()  # the aperture, M grid
@@ -301,6 +304,8 @@ class FocalPlane:
                  progress: object | None, basis: np.ndarray | None = None) -> FocalFrames:
         from concurrent.futures import ThreadPoolExecutor
 
+        import scipy.fft as sfft
+
         x = self._check(opd_nm, basis)
         k = x.shape[0]
         if k == 0:
@@ -310,35 +315,45 @@ class FocalPlane:
         starts = range(0, k, step)
         threads = max(1, min(self._threads(), len(starts)))
         local = threading.local()
-        basis_t = None if basis is None else np.ascontiguousarray(basis.T)
+        basis_t = None if basis is None else basis.T  # a view: BLAS takes it transposed
 
         def one(s: int) -> tuple[Any, ...]:
             return self._block(x[s:s + step], basis_t, v, local)
 
         size = self._my * self._mx
-        s_psf = np.zeros(size)  # Σ_k |G_k|² on the M grid
-        s_coro = np.zeros(size)  # Σ_k |G_k − c_k G_A|²
+        s_coro = np.zeros(size)  # Σ_k |G_k − c_k G_A|² on the M grid
+        ce = np.zeros(self.m, dtype=np.complex128)  # Σ_k conj(c_k) (e_k − c_k a), pupil plane
+        c2 = 0.0  # Σ_k |c_k|²
         strehl = np.empty(k)
         dz = np.empty(k) if v is not None else None
         # Blocks run on the threads (numpy, BLAS and the FFT release the GIL), but their sums
         # are added here in block order, so the result does not depend on the thread count.
         with ThreadPoolExecutor(threads) if threads > 1 else _Inline() as pool:
             results = _in_order(pool, one, starts, 2 * threads)
-            for s, (p_b, c_b, st_b, dz_b) in zip(starts, results, strict=True):
-                s_psf += p_b
-                s_coro += c_b
+            for s, (sc_b, ce_b, c2_b, st_b, dz_b) in zip(starts, results, strict=True):
+                s_coro += sc_b
+                ce += ce_b
+                c2 += c2_b
                 strehl[s:s + step] = st_b
                 if dz is not None:
                     dz[s:s + step] = dz_b
                 if progress is not None:
                     progress.update(len(st_b))  # type: ignore[attr-defined]
+        # The field is the coronagraphic one plus its coherent part, G = G_c + c G_A, so
+        # Σ|G|² = Σ|G_c|² + Σ|c|² |G_A|² + 2 Re(conj(G_A) Σ conj(c) G_c), and the last sum is
+        # the transform of Σ conj(c) e_c (linear): the PSF needs no second intensity per frame.
+        box = np.zeros((self._ny, self._nx), dtype=np.complex128)
+        box.reshape(-1)[self._pos_box] = ce
+        cross = sfft.fft2(box, s=(self._my, self._mx)).ravel()
+        s_psf = s_coro + c2 * np.abs(self._ga) ** 2 + 2 * (self._ga.conj() * cross).real
         scale = 1.0 / (k * self.peak)
         return FocalFrames(self._long_exposure(s_psf) * scale,
                            self._long_exposure(s_coro) * scale, strehl, dz, k)
 
     def _block(self, rows: np.ndarray, basis_t: np.ndarray | None, v: np.ndarray | None,
                local: threading.local) -> tuple[Any, ...]:
-        """One block of frames: its M-grid intensity sums and per-frame values.
+        """One block of frames: its coronagraphic M-grid intensity sum, the sums the PSF needs,
+        and the per-frame values.
 
         Arrays are frames-last, ``(point, frame)``: placing the pupil points on the grid is
         then a copy of contiguous rows (six times faster than a scatter into frames-first rows),
@@ -355,7 +370,6 @@ class FocalPlane:
             local.phase = np.empty(m * _BLOCK_ROWS)
             local.e = np.empty(m * _BLOCK_ROWS, dtype=np.complex128)
             local.grid = np.empty(size * _GRID_FRAMES, dtype=np.complex128)
-            local.coro = np.empty(size * _GRID_FRAMES, dtype=np.complex128)
             local.ones = np.ones(2 * _GRID_FRAMES)
         phase = local.phase[:m * k].reshape(m, k)
         k2 = 2 * np.pi / self.wavelength_nm
@@ -368,15 +382,18 @@ class FocalPlane:
         np.cos(phase, out=e.real)
         np.sin(phase, out=e.imag)
         e *= self._a_col
+        strehl = np.abs(self._ones_m @ e) ** 2 / self.peak  # on axis: |Σ e|² / |Σ a|²
         c = (self.a @ e) / self._aa  # (k,) each field's projection on the aperture
-        s_psf = np.zeros(size)
+        # The perfect coronagraph in the pupil, e − a c (a rank-1 update, in place).
+        r = blas.zgeru(x=c, y=self._a_c, a=e.T, alpha=-1.0, overwrite_a=1)
+        if not np.shares_memory(r, e):
+            e[...] = r.T
+        ce = e @ c.conj()
         s_coro = np.zeros(size)
-        strehl = np.empty(k)
         dz = np.empty(k) if v is not None else None
         for s in range(0, k, _GRID_FRAMES):
             b = min(_GRID_FRAMES, k - s)
             g = local.grid[:size * b].reshape(my, mx, b)
-            gc = local.coro[:size * b].reshape(size, b)
             g.fill(0)
             g[:wy].reshape(wy * mx, b)[self._pos] = e[:, s:s + b]
             # Pruned, in place: along x on the pupil's rows only, then along y.
@@ -386,24 +403,13 @@ class FocalPlane:
             r = sfft.fft(g, axis=0, workers=1, overwrite_x=True)
             if not np.shares_memory(r, g):
                 g[...] = r
-            g = g.reshape(size, b)
-            # The perfect coronagraph, G − c G_A (the transform is linear): a rank-1 update.
-            np.copyto(gc, g)
-            r = blas.zgeru(x=c[s:s + b], y=self._ga, a=gc.T, alpha=-1.0, overwrite_a=1)
-            if not np.shares_memory(r, gc):
-                gc[...] = r.T
-            ip = g.view(np.float64)  # (point, re/im of each frame)
-            ic = gc.view(np.float64)
-            np.square(ip, out=ip)
+            ic = g.reshape(size, b).view(np.float64)  # (point, re/im of each frame)
             np.square(ic, out=ic)
-            ones = local.ones[:2 * b]
-            s_psf += ip @ ones
-            s_coro += ic @ ones
-            strehl[s:s + b] = (ip[0, 0::2] + ip[0, 1::2]) / self.peak  # |G(0)|² = |Σ e|²
+            s_coro += ic @ local.ones[:2 * b]
             if dz is not None:
                 d = v @ ic
                 dz[s:s + b] = d[0::2] + d[1::2]
-        return s_psf, s_coro, strehl, dz
+        return s_coro, ce, float(np.sum(np.abs(c) ** 2)), strehl, dz
 
     def _long_exposure(self, s: np.ndarray) -> np.ndarray:
         """(N, N) shifted image from its M-grid intensity sum: the autocorrelation (inverse
