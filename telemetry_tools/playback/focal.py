@@ -284,6 +284,8 @@ def frame_metric(tel: Any, metric: str, config: FocalConfig
             return 1.0 - fp.strehl_frames(geo.to_opd(rows))
     else:
         def fn(rows: np.ndarray) -> np.ndarray:
+            if geo.basis is not None:  # DM vectors: the OPD formed block by block
+                return fp.analyse(rows, dz, basis=geo.basis).dark_zone
             return fp.analyse(geo.to_opd(rows), dz).dark_zone
     return fn, info
 
