@@ -103,7 +103,7 @@ class FocalPlane:
     pad : float
         Samples per λ/D in the focal plane (zero padding of the pupil); at least 2 (Nyquist).
     workers : int, optional
-        Threads for ``scipy.fft``; default all cores (``-1``).
+        Threads for ``analyse`` (blocks of frames) and ``scipy.fft``; default all cores (``-1``).
     """
 
     def __init__(self, amplitude: np.ndarray, wavelength_nm: float = DEFAULT_WAVELENGTH_NM,
