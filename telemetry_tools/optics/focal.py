@@ -224,6 +224,7 @@ class FocalPlane:
         return x
 
     def _threads(self) -> int:
+        """Threads ``analyse`` runs on (``workers``, or the cores this process may use)."""
         if self.workers > 0:
             return self.workers
         try:
