@@ -12,7 +12,10 @@ seconds next to its flop count (``benchmarks/bench_grid.py``'s counts) and its r
 float64 GEMM measured in the same run. A slice's per-``l`` stages (assemble, factor, project,
 evaluate) cost the same for every ``l``, so the full grid is extrapolated as one pass to the
 largest ``l``, the first slice's stages once (it faults in the reused buffers) and the second
-slice's nine times (labelled EXTRAPOLATED). The naive baseline is
+slice's nine times (labelled EXTRAPOLATED). The grid keeps its large arrays (gram, ``P Dᵀ``,
+scoring and stream work arrays, the lag sums it scores) from one ``l`` to the next; the last
+table line times filling one ``l``'s former new arrays fresh against kept ones, in this run
+(fresh pages are slow to fault in on the 2-core VM). The naive baseline is
 the per-cell formula (form ``D``, ``D Dᵀ``, ``P Dᵀ``, Cholesky, solve, predict) counted for all
 100 cells at the GEMM rate of this run (a model: one naive cell at l = 60 000, n = 10 would form an
 8.7 GB ``D``).
@@ -52,6 +55,41 @@ def frames(n_pix: int | None, count: int) -> np.ndarray:
     sc = sc.replace(frames=count) if n_pix is None else sc.replace(frames=count, n_pix=n_pix)
     mask = circular_mask(sc.n_pix, sc.obstruction)
     return np.concatenate([blk[:, mask] for blk in simulate(sc)])
+
+
+def per_l_arrays(m: int, n_max: int, lag: int, chunk: int = 1024,
+                 step: int = 4096) -> list[tuple[int, int]]:
+    """Shapes of the float64 arrays that each ``l`` of the grid used to allocate afresh: the
+    copied lag sums, ``P Dᵀ``, the scoring's history / projection / residual arrays and the
+    stream's work array (about two flushes per 6 000-frame stretch)."""
+    K = n_max - 1 + lag
+    return [((K + 1) * m, m), (m, m * n_max), (chunk, m * n_max), (chunk, m), (chunk, m),
+            (step + K, m), (step + K, m)]
+
+
+def fresh_vs_reused(shapes: list[tuple[int, int]], rounds: int = 2,
+                    pause: float = 5.0) -> tuple[float, float, float]:
+    """Seconds to fill one ``l``'s arrays when each is new (the old way) and when they are
+    kept from the previous ``l`` (the new way), measured here; and their GB. Between rounds
+    the fresh arrays are freed and the run pauses, as a grid does between two ``l`` (on the
+    2-core VM freed memory goes back to the host and faulting it in again is what costs)."""
+    gb = sum(r * c for r, c in shapes) * 8 / 1e9
+    fresh = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        arrays = [np.empty(sh) for sh in shapes]
+        for a in arrays:
+            a.fill(1.0)
+        fresh.append(time.perf_counter() - t0)
+        del arrays
+        time.sleep(pause)
+    kept = [np.empty(sh) for sh in shapes]
+    for a in kept:
+        a.fill(1.0)
+    t0 = time.perf_counter()
+    for a in kept:
+        a.fill(2.0)
+    return min(fresh), time.perf_counter() - t0, gb
 
 
 def main() -> int:
@@ -130,6 +168,11 @@ def main() -> int:
     opt = res.optimum
     print(f"optimum of the cells run: l = {opt['l']}, n = {opt['n']}, "
           f"median {opt['median_nm']:.3f} nm")
+    fresh, kept, gb = fresh_vs_reused(per_l_arrays(m, max(ns), lag))
+    print(f"\nper-l arrays ({gb:.2f} GB: lag-sum copy, P Dᵀ, scoring and stream work arrays), "
+          f"this run: new each l (old way) {fresh:.2f} s, kept across l (new way) {kept:.2f} s "
+          f"per l; × {len(ls_full) - 1} later l: {(fresh - kept) * (len(ls_full) - 1):.0f} s "
+          f"saved ({fresh / max(kept, 1e-9):.0f}×)")
     return 0
 
 

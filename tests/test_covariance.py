@@ -124,3 +124,31 @@ def test_bad_input_is_one_clear_error():
         LagCovariances(3, 0, 1)
     with pytest.raises(TTError, match="largest l that fits is 7"):
         normal_equations(np.ones((10, 3)), 2, 2, l=8)
+
+
+def test_shared_snapshots_equal_copies_and_refuse_a_block_past_the_checkpoint():
+    # copy_snapshots=False (the grid's stream) hands out the accumulator's own sums: the same
+    # numbers as copies when every block ends at its checkpoint, and an error otherwise
+    # (a later frame would be added to the snapshot before the caller used it).
+    rng = np.random.default_rng(4)
+    m, n, lag = 6, 3, 2
+    X = rng.standard_normal((700, m))
+    cps = [40, 41, 300]
+    cuts = [0, 17, 44, 45, 46, 200, 304, 700]  # 44, 45, 304 = K + l: the checkpoints
+    shared = LagCovariances(m, n, lag, cps, chunk=32, copy_snapshots=False)
+    copied = LagCovariances(m, n, lag, cps, chunk=32)
+    got = 0
+    for s, e in zip(cuts[:-1], cuts[1:], strict=True):
+        a, b = shared.update(X[s:e]), copied.update(X[s:e])
+        assert len(a) == len(b) <= 1
+        for sa, sb in zip(a, b, strict=True):
+            assert sa.S is shared.S and sb.S is not copied.S
+            assert sa.l == sb.l and np.array_equal(sa.S, sb.S)
+            eq = sa.equations()
+            G0, C0 = dense(X, n, lag, n - 1, sa.l)
+            assert rel(eq.gram, G0) < 1e-12 and rel(eq.cross, C0) < 1e-12
+            got += 1
+    assert got == 3
+    acc = LagCovariances(m, n, lag, [40], copy_snapshots=False)
+    with pytest.raises(ValueError, match="must end at the checkpoint"):
+        acc.update(X[:50])

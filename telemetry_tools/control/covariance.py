@@ -202,14 +202,16 @@ class LagSums:
         return out.T  # C-ordered view of S_k + uᵀ v
 
     def equations(self, n: int | None = None, target: str = "state",
-                  out: np.ndarray | None = None) -> NormalEquations:
+                  out: np.ndarray | None = None,
+                  cross_out: np.ndarray | None = None) -> NormalEquations:
         """Assemble ``D Dᵀ`` and ``P Dᵀ`` for history length ``n ≤ self.n`` (default ``self.n``).
 
         Exact: the same numbers (to rounding) as forming ``D`` and ``P`` for this window with
         prediction times ``[start, start + l)`` where ``start`` was fixed by ``self.n``.
         ``out``: an F-ordered float64 ``(N, N)`` array to assemble ``gram`` into (a grid reuses
         one buffer for every ``l``: first touching 2.6 GB of fresh pages at ``N = 18 040`` cost
-        2-14 s on the shared machine, more than the assembly itself).
+        2-14 s on the shared machine, more than the assembly itself). ``cross_out``: a
+        C-ordered float64 ``(m, N)`` array to assemble ``cross`` into, for the same reason.
         """
         _check_target(target)
         n = self.n if n is None else int(n)
@@ -247,7 +249,13 @@ class LagSums:
             d = gram[i * m:(i + 1) * m, i * m:(i + 1) * m]
             d += d.T
             d *= 0.5
-        cross = np.empty((m, N))
+        if cross_out is not None:
+            if cross_out.shape != (m, N) or cross_out.dtype != np.float64 \
+                    or not cross_out.flags.c_contiguous:
+                raise ValueError(f"cross_out must be a C-ordered float64 ({m}, {N}) array")
+            cross = cross_out
+        else:
+            cross = np.empty((m, N))
         for j in range(n):
             cross[:, j * m:(j + 1) * m] = self.S[lag + j]
         if target == "increment":
@@ -275,10 +283,16 @@ class LagCovariances:
     chunk : int
         Frames per GEMM. Smaller blocks are buffered up to this size so the products stay
         efficient whatever block size the caller streams.
+    copy_snapshots : bool
+        The sums :meth:`update` returns at a checkpoint are copies (default). ``False`` shares
+        the accumulator's arrays (saves a ``(K+1)·m²`` copy per checkpoint: 312 MB at the
+        paper's size) for a caller that has finished with each snapshot before its next
+        :meth:`update`; every block must then end at the checkpoint it reaches (ValueError
+        otherwise), so that no later frame is added to a snapshot before it is used.
     """
 
     def __init__(self, m: int, n: int, lag: int, checkpoints: Sequence[int] | None = None,
-                 chunk: int = 2048) -> None:
+                 chunk: int = 2048, copy_snapshots: bool = True) -> None:
         n, lag = _check_lag_n(n, lag)
         if int(m) != m or m < 1:
             raise TTError(f"frames need at least one point (got m = {m})")
@@ -295,6 +309,11 @@ class LagCovariances:
         self._pending: list[np.ndarray] = []
         self._n_pending = 0
         self.frames_seen = 0  # frames received (processed + pending)
+        self.copy_snapshots = bool(copy_snapshots)
+        # One float64 work array for every flush: a fresh one (30 MB at m = 1 804) is new
+        # pages each time, and on the 2-core VM a fresh huge page costs far more to fault in
+        # than the GEMMs spend on it (1-25 s per GB measured, against 0.03 s to rewrite one).
+        self._work = np.empty((0, self.m))
 
     @property
     def l(self) -> int:  # noqa: E743
@@ -321,7 +340,10 @@ class LagCovariances:
             pos += take
             if self._checkpoints and self.frames_seen == self.K + self._checkpoints[0]:
                 self._flush()
-                out.append(self._snapshot(self._checkpoints.pop(0)))
+                out.append(self._snapshot(self._checkpoints.pop(0), self.copy_snapshots))
+                if not self.copy_snapshots and pos < k:
+                    raise ValueError("with copy_snapshots=False a block must end at the "
+                                     "checkpoint it reaches")
             elif self._n_pending >= self.chunk:
                 self._flush()
         return out
@@ -343,17 +365,23 @@ class LagCovariances:
             return
         from scipy.linalg import blas
 
-        new = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
+        pending, total = self._pending, self._n_pending
         self._pending, self._n_pending = [], 0
         K = self.K
         c = self._carry.shape[0]
-        W = np.empty((c + new.shape[0], self.m))  # float64 whatever the input (one copy)
+        rows = c + total
+        if self._work.shape[0] < rows:
+            self._work = np.empty((max(rows, K + self.chunk), self.m))
+        W = self._work[:rows]  # float64 whatever the input (one copy)
         W[:c] = self._carry
-        W[c:] = new
+        pos = c
+        for piece in pending:
+            W[pos:pos + piece.shape[0]] = piece
+            pos += piece.shape[0]
         if self._head.shape[0] < K:
             self._head = W[:K].copy()
         if W.shape[0] <= K:
-            self._carry = W
+            self._carry = W.copy()  # W is the shared work array
             return
         B = W.shape[0] - K
         Y = W[K:]
@@ -366,7 +394,7 @@ class LagCovariances:
         for k in range(1, K + 1):
             Xk = W[K - k:K - k + B]
             blas.dgemm(1.0, Xk.T, Y.T, beta=1.0, c=self.S[k].T, trans_b=1, overwrite_c=1)
-        self._carry = W[-K:].copy()
+        self._carry = W[-K:].copy()  # W is rewritten by the next flush
 
     def _snapshot(self, l: int, copy: bool = True) -> LagSums:  # noqa: E741
         S = self.S.copy() if copy else self.S

@@ -91,6 +91,24 @@ def _histories(x: np.ndarray, t0: int, t1: int, n: int,
     return H
 
 
+def _scratch(workspace: dict[str, np.ndarray] | None, name: str, rows: int,
+             cols: int) -> np.ndarray:
+    """A C-ordered float64 ``(rows, cols)`` work array, the leading rows of ``workspace[name]``
+    when that one is large enough (kept there for the next call), else a new one.
+
+    Scoring at the paper's size needs 180 MB of such arrays per call; a grid scores ten
+    ``l`` one after the other, and fresh pages of that size cost seconds to fault in on the
+    2-core VM (freed memory goes back to the host, whose huge-page faults are slow there).
+    """
+    if workspace is None:
+        return np.empty((rows, cols))
+    a = workspace.get(name)
+    if a is None or a.shape[0] < rows or a.shape[1] != cols:
+        workspace.pop(name, None)  # free the old one first
+        a = workspace[name] = np.empty((rows, cols))
+    return a[:rows]
+
+
 def _eval_window(frames: np.ndarray, t0: int, E: int | None, n: int,
                  lag: int) -> tuple[np.ndarray, int]:
     x = check_points(frames)
@@ -136,6 +154,9 @@ class FactoredFilters:
     rms_fn : callable, optional
         Per-frame score of residual rows ``(k, m) -> (k,)``; default the RMS over the points with
         piston removed. DM modal coefficients use their Euclidean norm (the pupil RMS in nm).
+    workspace : dict, optional
+        Work arrays that scoring reuses across calls and across filters (a grid passes one for
+        every ``l``); default new arrays per call. Not thread-safe: one user at a time.
 
     Attributes
     ----------
@@ -150,13 +171,15 @@ class FactoredFilters:
     """
 
     def __init__(self, equations: NormalEquations, alpha: float | str = 1.0,
-                 overwrite: bool = False, rms_fn: Any = None) -> None:
+                 overwrite: bool = False, rms_fn: Any = None,
+                 workspace: dict[str, np.ndarray] | None = None) -> None:
         import time
 
         from telemetry_tools.control.linalg import as_fortran, cholesky_inplace, trsm_blocked
 
         eq = equations
         self.rms_fn = rms_fn or _rms
+        self.workspace = workspace
         self.m, self.n_max, self.lag, self.target = eq.m, eq.n, eq.lag, eq.target
         self.l = eq.l
         self.alpha_ = resolve_alpha(alpha, eq.alpha_unit)
@@ -258,18 +281,19 @@ class FactoredFilters:
             self._score_with_filters(x, t0, E, ns, out, chunk, y)
             return out
         L = self.L[:k, :k]  # a view: the blocked solve takes a leading dimension
-        tmp = None
-        buf = np.empty((min(chunk, E), k))
+        rows, ws = min(chunk, E), self.workspace
+        buf = _scratch(ws, "histories", rows, k)
+        tmp_buf, res_buf = _scratch(ws, "projection", rows, m), _scratch(ws, "residual", rows, m)
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, nmax, buf)
             # Zᵀ rows: z_t = L⁻¹ h_t, solved in place on Hᵀ (an F array)
             trsm_blocked(L, H.T)
-            R = np.array(y[c0 + lag:c1 + lag], dtype=np.float64)
+            R = res_buf[:c1 - c0]
+            R[...] = y[c0 + lag:c1 + lag]  # float64 (the same numbers as a fresh copy)
             if self.target == "increment":
                 R -= x[c0:c1]
-            if tmp is None or tmp.shape[0] != c1 - c0:
-                tmp = np.empty((c1 - c0, m))
+            tmp = tmp_buf[:c1 - c0]
             for b in range(nmax):
                 np.matmul(H[:, b * m:(b + 1) * m], self.G[:, b * m:(b + 1) * m].T, out=tmp)
                 R -= tmp
@@ -284,8 +308,8 @@ class FactoredFilters:
         residuals against ``y[t + lag]`` (default ``x``)."""
         m, lag = self.m, self.lag
         Fts = {n: self.filter(n).T for n in ns}  # (m·n, m) F-ordered: GEMM reads it in place
-        tmp = np.empty((min(chunk, E), m))
-        buf = np.empty((min(chunk, E), m * ns[-1]))
+        tmp = _scratch(self.workspace, "projection", min(chunk, E), m)
+        buf = _scratch(self.workspace, "histories", min(chunk, E), m * ns[-1])
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, ns[-1], buf)

@@ -272,6 +272,8 @@ class EOFScorer:
         self.warnings_: list[str] = []
         self.rms_fn = rms_fn
         self._gram_buffer: np.ndarray | None = None
+        self._cross_buffer: np.ndarray | None = None
+        self._workspace: dict[str, np.ndarray] = {}
         self.timings_by_l_: dict[int, dict[str, float]] = {}
 
     @property
@@ -299,13 +301,17 @@ class EOFScorer:
         t_asm = time.perf_counter()
         # One gram buffer for every l (the factor overwrites it and nothing keeps it after
         # scoring): fresh pages of an N × N array cost seconds to fault in at the paper's size.
+        # The same for cross (m × N; the factor's projection G is solved into it) and for the
+        # scoring's work arrays: on the 2-core VM fresh pages cost 1-25 s per GB to fault in
+        # (freed memory goes back to the host), about 0.7 GB per l at the paper's size.
         N = sums.m * n_top
-        buf = self._gram_buffer
+        buf, cbuf = self._gram_buffer, self._cross_buffer
         if buf is None or buf.shape != (N, N):
-            self._gram_buffer = None  # free the old one first
+            self._gram_buffer = self._cross_buffer = None  # free the old ones first
             buf = np.empty((N, N), order="F")
-        eq = sums.equations(n_top, out=buf)
-        self._gram_buffer = buf
+            cbuf = np.empty((sums.m, N))
+        eq = sums.equations(n_top, out=buf, cross_out=cbuf)
+        self._gram_buffer, self._cross_buffer = buf, cbuf
         per_l = self.timings_by_l_.setdefault(int(l), {})
         per_l["assemble"] = per_l.get("assemble", 0.0) + time.perf_counter() - t_asm
         t0 = self.split.start + l
@@ -314,7 +320,8 @@ class EOFScorer:
             # The factorisation may overwrite the assembled equations only for the last alpha.
             last = k == len(alphas) - 1
             e = eq.leading(max(ns)) if last else _copy_equations(eq.leading(max(ns)))
-            ff = FactoredFilters(e, a, overwrite=True, rms_fn=self.rms_fn)
+            ff = FactoredFilters(e, a, overwrite=True, rms_fn=self.rms_fn,
+                                 workspace=self._workspace)
             for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns,
                                         targets=self.targets).items():
                 out[(a, int(n))] = np.asarray(r, dtype=np.float64)
@@ -374,14 +381,18 @@ class EOFScorer:
 
         x = self.frames
         ls = sorted(want)
-        acc = LagCovariances(x.shape[1], self.n_max, self.lag, checkpoints=ls)
+        # Each snapshot is scored (and dropped) before the next update: no copy of the sums.
+        acc = LagCovariances(x.shape[1], self.n_max, self.lag, checkpoints=ls,
+                             copy_snapshots=False)
         a = self.split.start - self.n_max + 1
         b = self.split.start + ls[-1] + self.lag
         step = 4096
+        # Blocks of `step` frames, split where a checkpoint falls (the accumulator's flushes
+        # are the same as without the split, so are its sums).
+        cuts = sorted(set(range(a, b, step)) | {a + acc.K + l_ for l_ in ls} | {b})
         t_seg = time.perf_counter()
         with track(self.progress, b - a, "grid") as bar:
-            for s in range(a, b, step):
-                e = min(s + step, b)
+            for s, e in zip(cuts[:-1], cuts[1:], strict=True):
                 for snap in acc.update(x[s:e]):
                     t1 = time.perf_counter()
                     self.timings_["accumulate"] += t1 - t_seg
@@ -420,6 +431,8 @@ class EOFScorer:
         other.timings_by_l_ = {}
         other.warnings_ = []
         other._gram_buffer = None  # its own: the two may score at the same time
+        other._cross_buffer = None
+        other._workspace = {}
         return other
 
     def hold_rms(self, l: int) -> np.ndarray:  # noqa: E741
