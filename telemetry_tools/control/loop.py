@@ -294,12 +294,15 @@ class ClosedLoop:
         return LoopBlock(commands=cmd, _applied=app)
 
     def run_disturbance(self, x: np.ndarray, noise: np.ndarray,
-                        controller: Controller) -> LoopBlock:
+                        controller: Controller, *, outputs: bool = True) -> LoopBlock | None:
         """Advance ``k`` frames with disturbance ``x (k, m)`` and slope noise ``noise (k, n_s)``.
 
         Returns commands, applied shapes and the slopes the WFS measured. An
         :class:`IntegratorController` on a loop with modes runs mode by mode (``lfilter``);
-        anything else runs :meth:`run`.
+        anything else runs :meth:`run`. ``outputs=False`` (modal integrator path only) only
+        advances the loop and returns None: the commands in flight are the same bits as with
+        ``outputs=True``, without the two products that form the block's slopes and commands
+        (half the work of a block; the closed-loop check runs its leading frames this way).
         """
         x = np.asarray(x, dtype=np.float64)
         noise = np.asarray(noise, dtype=np.float64)
@@ -308,7 +311,10 @@ class ClosedLoop:
                           f"{self.m}) and (frames, {self.D.shape[0]})")
         self._ready(controller, self.m)
         if isinstance(controller, IntegratorController) and self.has_modes:
-            return self._integrator_modal(x, noise, controller)
+            return self._integrator_modal(x, noise, controller, outputs)
+        if not outputs:
+            raise TTError("run_disturbance(outputs=False) needs the modal integrator path (an "
+                          "IntegratorController on a loop with modes)")
         s_dist = x @ self.D.T
         s_dist += noise
         blk = self.run(s_dist @ self.R.T, controller)
@@ -317,7 +323,7 @@ class ClosedLoop:
         return blk
 
     def _integrator_modal(self, x: np.ndarray, noise: np.ndarray,
-                          ctl: IntegratorController) -> LoopBlock:
+                          ctl: IntegratorController, outputs: bool = True) -> LoopBlock | None:
         """The integrator mode by mode: ``c̃_j(t) = a c̃_j(t−1) + g (ỹ_j(t) − μ_j c̃_{a,j}(t))``.
 
         Each mode is an IIR filter ``g / (1 − a z⁻¹ + gμ(1−f) z⁻ᵈ + gμf z⁻ᵈ⁻¹)`` run by
@@ -357,6 +363,12 @@ class ClosedLoop:
         for j in range(m):
             full[j, d + 1:], _ = lfilter(b, A[j], ytT[j], zi=zi[j])
         # Column d + 1 + i is c(t_i): c(t_i − d) is column i + 1, c(t_i − d − 1) column i.
+        if not outputs:
+            # Only the state: the same product as below, so the same bits in flight.
+            self.hist_ = full[:, -(d + 1):][:, ::-1].T @ V.T
+            if k:
+                ctl.c_ = self.hist_[0].copy()
+            return None
         if f:
             appT = (1.0 - f) * full[:, 1:k + 1]
             appT += f * full[:, 0:k]

@@ -30,16 +30,22 @@ def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[s
                                    lag: int | None = None, eval_frames: int = 10_000,
                                    mix: float = 1.0, latency: float | None = None,
                                    model: Any = None, trained_on: tuple[int, int] | None = None,
-                                   progress: ProgressArg = None) -> ClosedLoopCheck:
+                                   progress: ProgressArg = None,
+                                   reference: bool = False) -> ClosedLoopCheck:
     """Run :func:`experiments.closed_loop.closed_loop_check` on a fresh bench of this scenario
     (``latency``, ``model``: the POL latency and a fitted filter to reuse, see there)."""
+    from threadpoolctl import threadpool_limits
 
     sc = scenario if isinstance(scenario, BenchScenario) else load_bench_scenario(scenario)
     bench = Bench(sc)
-    return closed_loop_check(bench, bench.metric().rms_nm, l=l, n=n, alpha=alpha, lag=lag,
+    # The metric's m x m eigh: 2 BLAS threads on a busy 2-core machine took seconds (as
+    # blas.eigh_one_thread says), one thread ~0.1 s.
+    with threadpool_limits(limits=1, user_api="blas"):
+        metric = bench.metric()
+    return closed_loop_check(bench, metric.rms_nm, l=l, n=n, alpha=alpha, lag=lag,
                              eval_frames=eval_frames, gain=sc.gain, leak=sc.leak, mix=mix,
                              latency=latency, model=model, trained_on=trained_on,
-                             progress=progress)
+                             block=sc.block, progress=progress, reference=reference)
 
 
 def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], **kwargs: Any
@@ -121,7 +127,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                       eval_frames: int = 10_000, gain: float = 0.2, leak: float = 0.0,
                       latency: float | None = None, mix: float = 1.0, block: int = 4096,
                       model: Any = None, trained_on: tuple[int, int] | None = None,
-                      progress: ProgressArg = None) -> ClosedLoopCheck:
+                      progress: ProgressArg = None, reference: bool = False) -> ClosedLoopCheck:
     """Train EOF on POL from an integrator run, close the loop with it, compare with the replay.
 
     Timeline (frames of the plant): the integrator runs frames ``[0, T0)`` with
@@ -154,6 +160,26 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     trained_on : (first, stop), optional
         Frames ``model`` was trained on. If they overlap the compared frames (a replay with a
         later ``start``), scoring it there would be in-sample: the check then trains its own.
+    reference : bool
+        Run the straightforward way (the check before issue 10's last round, kept as the
+        reference the tests and ``benchmarks/bench_bench.py`` compare with): every frame's
+        slopes, commands and POL formed, the integrator replayed from the first frame, the EOF
+        branch re-simulated and run on the default BLAS threads.
+
+    Notes
+    -----
+    What the default (fast) way changes, every number equal to the reference to rounding
+    (``tests/test_closed_loop.py`` checks 1e-9 relative): with ``latency`` and ``model`` given
+    nothing reads the training frames, so the loop runs through them without forming their
+    slopes and commands (:meth:`ClosedLoop.run_disturbance` ``outputs=False``, the same state
+    bits), POL is formed only from the frames the comparison reads, and the replayed integrator
+    is closed :func:`~telemetry_tools.control.baselines.settle_frames` (tolerance 1e-18)
+    before the first compared frame instead of at the first frame (its start-up transient has
+    then decayed below 1e-18 of the signal: the same residuals to rounding); the EOF branch
+    reuses the integrator branch's turbulence and noise (the same draws) instead of drawing
+    them again, and its per-frame loop runs on one BLAS thread (each frame is an ``m × m·n``
+    matrix-vector product; waking a second BLAS thread every frame made it 5-10x slower on a
+    busy 2-core machine).
     """
     from telemetry_tools.control.baselines import Hold, Integrator
     from telemetry_tools.control.eof import EOF
@@ -190,37 +216,72 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         own_model = True
     m = loop.m
     R = loop.R
+    from threadpoolctl import threadpool_limits
+
+    from telemetry_tools.control.baselines import settle_frames
+
+    # Which frames are read later: every one when the check estimates the latency or trains
+    # (both read the whole run), else only the POL of the compared window and what it needs
+    # before it (the filter's history, the replayed integrator's settling).
+    need_all = reference or latency is None or model is None
+    warm = None if reference else settle_frames(gain, leak, lag, tol=1e-18)
+    first_stored = 0
+    if not need_all:
+        d_l, f_l = split_latency(float(latency))
+        t_eval = margin + sp.eval_t[0]            # frame of the first compared prediction
+        back = max(n, lag + n, (warm if warm is not None else t_eval) + 1)
+        first_pol = max(0, t_eval - back)
+        first_stored = max(0, first_pol - d_l - (1 if f_l else 0) - 1)
 
     integ = IntegratorController(gain, leak)
-    slopes = np.empty((T0 + E, R.shape[1]), dtype=np.float32)
-    cmds = np.empty((T0 + E, m), dtype=np.float32)
+    n_st = T0 + E
+    slopes = cmds = None
     int_true = np.empty((E, m))
     int_wfs = np.empty((E, m))
     eof_wfs = np.empty((E, m))
     eof_true = np.empty((E, m))
+    compared: list[tuple[np.ndarray, np.ndarray]] = []   # (x, noise) of each compared block
 
     def advance(p: LoopPlant, ctl: Controller, k: int):
         x, noise = p.disturbance(k)
         blk = p.loop.run_disturbance(x, noise, ctl)
         return x, blk
 
+    def store(t: int, blk: Any) -> None:
+        nonlocal slopes, cmds, s0
+        k = blk.commands.shape[0]
+        if slopes is None:
+            s0 = t
+            slopes = np.empty((n_st - t, R.shape[1]), dtype=np.float32)
+            cmds = np.empty((n_st - t, m), dtype=np.float32)
+        slopes[t - s0:t - s0 + k] = blk.slopes
+        cmds[t - s0:t - s0 + k] = blk.commands
+
+    s0 = 0
     with track(progress, T0 + 2 * E, "closed-loop check") as prog:
         t = 0
         while t < T0:
             k = min(block, T0 - t)
-            _, blk = advance(plant, integ, k)
-            slopes[t:t + k] = blk.slopes
-            cmds[t:t + k] = blk.commands
+            if t + k <= first_stored:
+                # Nothing of these frames is read: advance the loop state only (same bits).
+                x, noise = plant.disturbance(k)
+                plant.loop.run_disturbance(x, noise, integ, outputs=False)
+            else:
+                _, blk = advance(plant, integ, k)
+                store(t, blk)
             t += k
             prog.update(k)
         # Both branches see the same future turbulence and noise from the same loop state.
-        branch = plant.copy()
+        branch = plant.copy() if reference else None
+        branch_loop = plant.loop.copy()
         t = 0
         while t < E:
             k = min(block, E - t)
-            x, blk = advance(plant, integ, k)
-            slopes[T0 + t:T0 + t + k] = blk.slopes
-            cmds[T0 + t:T0 + t + k] = blk.commands
+            x, noise = plant.disturbance(k)
+            blk = plant.loop.run_disturbance(x, noise, integ)
+            if not reference:
+                compared.append((x, noise))
+            store(T0 + t, blk)
             int_true[t:t + k] = x - blk.applied
             int_wfs[t:t + k] = blk.slopes @ R.T
             t += k
@@ -233,11 +294,12 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
             latency_used = est.latency
         else:
             latency_used = float(latency)
-        pf, P = reconstruct(slopes, cmds, R, latency_used, dtype=np.float64)
+        pf, P = reconstruct(slopes, cmds, R, latency_used, dtype=np.float64,
+                            frames=np.arange(s0, n_st, dtype=np.int64))
         off = int(pf[0])                          # POL row i is frame off + i
-        if off > margin or pf.size != T0 + E - off:
+        if off - s0 > margin or pf.size != n_st - off:
             raise TTError(f"latency {latency_used:g} frames leaves no POL for the first "
-                          f"{off} frames; the check allows at most {_MAX_LATENCY:g}")
+                          f"{off - s0} frames; the check allows at most {_MAX_LATENCY:g}")
         r0 = margin - off                         # POL row of the split's frame 0
         a, b = sp.train_frames
         if model is None:
@@ -246,23 +308,36 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         # Open-loop replay on the compared frames: prediction rows p0 … p1 − 1 whose targets
         # (lag rows later) are the frames [T0, T0 + E).
         p0, p1 = (r0 + t for t in sp.eval_t)
+        if p0 - n + 1 < 0:
+            raise TTError(f"internal: POL starts {-(p0 - n + 1)} rows after the filter history")
         pred = model.predict(P[p0 - n + 1:p1])
         if pred.shape[0] < E:
             raise TTError(f"internal: EOF.predict returned {pred.shape[0]} rows, expected {E}")
         eof_rep = P[p0 + lag:p1 + lag] - pred[:E]
-        int_rep = Integrator(gain=gain, leak=leak, lag=lag).residuals(P, p0, p1)
+        int_rep = Integrator(gain=gain, leak=leak, lag=lag, warmup=warm).residuals(P, p0, p1)
         hold_rep = Hold(lag=lag).residuals(P, p0, p1)
 
         # EOF in the loop from the state at T0: same commands in flight, same POL history.
         ctl = PredictiveController(model.filter_, n, mix=mix, gain=gain)
         ctl.reset(m)
         ctl._tt_ready = True
-        ctl.prime(P[T0 - off - n:T0 - off], cmds[T0 - ctl.cmd_.shape[0]:T0])
+        ctl.prime(P[T0 - off - n:T0 - off], cmds[T0 - s0 - ctl.cmd_.shape[0]:T0 - s0])
         t = 0
         while t < E:
             k = min(block, E - t)
-            x, blk = advance(branch, ctl, k)
-            eof_wfs[t:t + k] = blk.slopes @ R.T
+            if reference:
+                x, blk = advance(branch, ctl, k)
+                slopes_k = blk.slopes
+            else:
+                # run_disturbance's general path, the per-frame loop on one BLAS thread
+                x, noise = compared.pop(0)
+                slopes_k = x @ loop.D.T
+                slopes_k += noise
+                y = slopes_k @ R.T
+                with threadpool_limits(limits=1, user_api="blas"):
+                    blk = branch_loop.run(y, ctl)
+                slopes_k -= blk.applied @ loop.D.T
+            eof_wfs[t:t + k] = slopes_k @ R.T
             eof_true[t:t + k] = x - blk.applied
             t += k
             prog.update(k)

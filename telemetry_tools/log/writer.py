@@ -22,7 +22,6 @@ import io
 import json
 import os
 import struct
-import zlib
 from collections import deque
 from collections.abc import Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -30,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any, BinaryIO
 
 import numpy as np
+from isal.isal_zlib import crc32  # zlib's CRC-32, ~8x faster (over every byte written)
 
 from telemetry_tools._version import __version__
 from telemetry_tools.errors import TTError
@@ -94,7 +94,7 @@ def compress(kind: str, data: bytes | bytearray, level: int | None = None) -> by
 
 
 def _compress_job(kind: str, data: bytearray, level: int | None) -> tuple[bytes, int]:
-    return compress(kind, data, level), zlib.crc32(data)
+    return compress(kind, data, level), crc32(data)
 
 
 @dataclass
@@ -258,7 +258,7 @@ class LogWriter:
 
         raw = self._emit_record(record, index)
         if name != CHECK_RECORD:
-            self._meta_crcs.append(f"{zlib.crc32(raw):08x}")
+            self._meta_crcs.append(f"{crc32(raw):08x}")
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
                        log_time: int = 0, create_time: int = 0) -> None:
@@ -528,7 +528,7 @@ class LogWriter:
 
     def _write(self, data: bytes | bytearray | memoryview) -> None:
         self._out.write(data)
-        self._crc = zlib.crc32(data, self._crc)
+        self._crc = crc32(data, self._crc)
         self._pos += len(data)
 
     # ------------------------------------------------------------------ finish
@@ -601,7 +601,7 @@ class LogWriter:
         summary = rb.end()
         footer_fields = struct.pack("<BQQQ", OPCODES["footer"], 20, summary_start,
                                     summary_offset_start)
-        summary_crc = zlib.crc32(footer_fields, zlib.crc32(summary))
+        summary_crc = crc32(footer_fields, crc32(summary))
         rb = RecordBuilder()
         Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
                summary_crc=summary_crc).write(rb)
