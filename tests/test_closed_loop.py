@@ -10,7 +10,7 @@ import pytest
 
 from telemetry_tools.cli import main
 from telemetry_tools.control.latency import split_latency
-from telemetry_tools.control.loop import ClosedLoop, IntegratorController
+from telemetry_tools.control.loop import ClosedLoop, IntegratorController, PredictiveController
 from telemetry_tools.experiments.closed_loop import closed_loop_check
 from telemetry_tools.scenarios.bench import default_bench_path, load_bench_scenario
 from telemetry_tools.sim.bench import Bench
@@ -253,3 +253,68 @@ def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log_
     with pytest.raises(TTError, match="not a state filter of n=2"):
         closed_loop_check_for_log(meta, alpha=alpha, model=res.model, latency=2.0,
                                   **(kw | {"n": 2}))
+
+
+def test_state_only_steps_leave_the_same_commands_in_flight(bench):
+    """``run_disturbance(outputs=False)`` (the check's leading frames) advances the modal
+    integrator to the very same bits as a full step, so every later block is identical."""
+    from telemetry_tools.errors import TTError
+
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((900, bench.m)).cumsum(axis=0)
+    nz = rng.standard_normal((900, bench.n_slopes))
+    full = ClosedLoop(bench.interaction_matrix, bench.control_matrix, 2.3)
+    lean = ClosedLoop(bench.interaction_matrix, bench.control_matrix, 2.3)
+    ca, cb = IntegratorController(0.2), IntegratorController(0.2)
+    for i, j in ((0, 300), (300, 600)):
+        assert full.run_disturbance(x[i:j], nz[i:j], ca) is not None
+        assert lean.run_disturbance(x[i:j], nz[i:j], cb, outputs=False) is None
+        assert np.array_equal(full.hist_, lean.hist_)
+    a = full.run_disturbance(x[600:], nz[600:], ca)
+    b = lean.run_disturbance(x[600:], nz[600:], cb)
+    assert np.array_equal(a.commands, b.commands) and np.array_equal(a.slopes, b.slopes)
+    assert np.array_equal(a.applied, b.applied)
+    with pytest.raises(TTError, match="outputs=False"):
+        lean.run_disturbance(x[:10], nz[:10], PredictiveController(np.zeros((bench.m, bench.m)),
+                                                                   1), outputs=False)
+
+
+@pytest.mark.filterwarnings("ignore:EOF")  # a short, under-determined filter is fine here
+@pytest.mark.parametrize("latency,handover", [(2.3, True), (2.0, False)])
+def test_fast_closed_loop_check_equals_the_reference_path(latency, handover, monkeypatch):
+    """The check's fast path (leading frames state-only, POL and the replayed integrator over
+    the compared window only, the EOF branch on the integrator branch's draws and one BLAS
+    thread) gives the numbers of the straightforward path to 1e-9 relative."""
+    from telemetry_tools.control.eof import EOF
+    from telemetry_tools.control.pol import reconstruct
+
+    sc = load_bench_scenario(default_bench_path()).replace(latency=latency, block=256)
+    bench = Bench(sc)
+    fresh = [bench.copy(), bench.copy()]
+    metric = bench.metric()
+    kw = dict(l=1500, n=1, alpha=6333.0, lag=2, eval_frames=300, gain=sc.gain, block=256)
+    if handover:
+        b = bench.step(1500)
+        _, P = reconstruct(b.slopes.astype(np.float32), b.commands.astype(np.float32),
+                           bench.control_matrix, latency, dtype=np.float64)
+        kw |= dict(model=EOF(n=1, alpha=6333.0, lag=2).fit(P), latency=latency)
+    lean_calls = []
+    real = ClosedLoop.run_disturbance
+
+    def spy(self, x, noise, controller, *, outputs=True):
+        lean_calls.append(not outputs)
+        return real(self, x, noise, controller, outputs=outputs)
+
+    monkeypatch.setattr(ClosedLoop, "run_disturbance", spy)
+    fast = closed_loop_check(fresh[0], metric.rms_nm, **kw).as_dict()
+    n_lean = sum(lean_calls)
+    ref = closed_loop_check(fresh[1], metric.rms_nm, reference=True, **kw).as_dict()
+    assert sum(lean_calls) == n_lean                  # the reference forms every frame
+    # with the latency and the filter given, nothing reads the training frames' slopes
+    assert n_lean == (5 if handover else 0)
+    assert fast.keys() == ref.keys()
+    for k, v in ref.items():
+        if isinstance(v, float):
+            assert fast[k] == pytest.approx(v, rel=1e-9, abs=0), k
+        else:
+            assert fast[k] == v, k
