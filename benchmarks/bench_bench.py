@@ -12,11 +12,14 @@ Prints three tables (the SEAL-like default: 24 actuators across, m = 448, 632 sl
    against a per-frame loop, checked equal.
 3. Latency scan: ``estimate_latency`` time (closed-form minimum over 1 … 6 frames) and the
    latency it finds, for a whole and a fractional simulated latency.
-4. ``--end-to-end``: ``tt ingest sample_data/bench_seal.toml`` (70 000 frames; wall time of the
-   fresh process and the SHA-256 of the log, which the writer's block encoding must not change)
-   and ``tt replay`` of it with the closed-loop check: the replay alone, then the check as it was
-   (it re-runs the latency scan and trains its own EOF: the baseline) against the check given the
-   replay's filter and POL latency (what ``tt replay`` does now), in the same run.
+4. ``--end-to-end [--baseline-rev REV]``: ``tt ingest sample_data/bench_seal.toml`` (70 000
+   frames; wall time of the fresh process and the SHA-256 of the log) and ``tt replay`` of it
+   without the check, with it, and with the focal metrics, each a fresh process; with
+   ``--baseline-rev`` the same commands run on the code of that git revision in the same run
+   (old/new ratios, and whether the old code wrote the same log bytes). Then, in process, the
+   closed-loop check alone on the replay's filter and POL latency: the straightforward way
+   (``reference=True``: every frame formed, the EOF branch re-simulated on the default BLAS
+   threads) against the fast one, with the largest relative difference of their numbers.
 """
 
 from __future__ import annotations
@@ -67,9 +70,12 @@ def main() -> None:
     ap.add_argument("--naive-frames", type=int, default=2000)
     ap.add_argument("--end-to-end", action="store_true",
                     help="only table 4: bench ingest and tt replay with the closed-loop check")
+    ap.add_argument("--baseline-rev", default=None, metavar="REV",
+                    help="with --end-to-end: also run the code of git revision REV (e.g. cc79ea2) "
+                         "in the same run: times, ratios and whether the logs are identical")
     args = ap.parse_args()
     if args.end_to_end:
-        end_to_end()
+        end_to_end(args.baseline_rev)
         return
     sc = load_bench_scenario(default_bench_path())
     F, Fn = args.frames, args.naive_frames
@@ -129,8 +135,29 @@ def main() -> None:
         print(f"{lat:>10g}{F:>8}{t_est:>10.3f}{est.latency:>11.4f}{est.contrast():>10.1f}")
 
 
-def end_to_end() -> None:
-    """Table 4: bench ingest and ``tt replay`` with the closed-loop check, check before / now."""
+def _old_tree(rev: str, tmp: str) -> str | None:
+    """``telemetry_tools`` of git revision ``rev`` extracted under ``tmp`` (for PYTHONPATH), or
+    None when git cannot give it (not a checkout, unknown revision)."""
+    import io
+    import subprocess
+    import tarfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        tar = subprocess.run(["git", "-C", str(root), "archive", rev, "telemetry_tools",
+                              "schemas"], check=True, capture_output=True).stdout
+    except (OSError, subprocess.CalledProcessError) as exc:
+        print(f"# --baseline-rev {rev}: git archive failed ({exc}); old code not run")
+        return None
+    dest = Path(tmp) / f"old-{rev}"
+    with tarfile.open(fileobj=io.BytesIO(tar)) as tf:
+        tf.extractall(dest, filter="data")
+    return str(dest)
+
+
+def end_to_end(baseline_rev: str | None = None) -> None:
+    """Table 4: bench ingest and ``tt replay`` with the closed-loop check, old way / new way."""
     import hashlib
     import os
     import subprocess
@@ -141,41 +168,77 @@ def end_to_end() -> None:
     import telemetry_tools as tt
     from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
 
-    with tempfile.TemporaryDirectory() as tmp:
-        log = Path(tmp) / "bench.mcap"
-        env = dict(os.environ, RERUN_ANALYTICS="off")
-        t = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "telemetry_tools", "ingest", str(default_bench_path()),
-                        "-o", str(log), "-q"], check=True, env=env)
-        t_ing = time.perf_counter() - t
+    def sha(path: Path) -> str:
         h = hashlib.sha256()
-        with open(log, "rb") as fh:
+        with open(path, "rb") as fh:
             while piece := fh.read(1 << 24):
                 h.update(piece)
-        t = time.perf_counter()
-        res = tt.replay(log, closed_loop="off", rrd=None)
-        t_rep = time.perf_counter() - t
-        kw = dict(l=60000, n=5, alpha=res.eof_info["alpha_abs"], lag=2, eval_frames=10000)
+        return h.hexdigest()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        here = str(Path(__file__).resolve().parent.parent)
+        trees = {"new": here}
+        if baseline_rev:
+            old = _old_tree(baseline_rev, tmp)
+            if old:
+                trees["old"] = old
+
+        def tt_cli(tree: str, *argv: str) -> float:
+            env = dict(os.environ, RERUN_ANALYTICS="off", PYTHONPATH=tree)
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "telemetry_tools", *argv], check=True, env=env,
+                           cwd=tmp, stdout=subprocess.DEVNULL)
+            return time.perf_counter() - t
+
+        src = str(default_bench_path())
+        logs, t_ing = {}, {}
+        for who, tree in trees.items():     # the same SOURCE string: the same metadata
+            logs[who] = Path(tmp) / f"bench-{who}.mcap"
+            t_ing[who] = tt_cli(tree, "ingest", src, "-o", str(logs[who]), "-q")
+        shas = {who: sha(p) for who, p in logs.items()}
+        log = logs["new"]
+        replays = {}
+        for label, extra in (("--no-focal --closed-loop off", ["--no-focal", "--closed-loop",
+                                                               "off"]),
+                             ("--no-focal (with the check)", ["--no-focal"]),
+                             ("(focal metrics and the check)", [])):
+            replays[label] = {who: tt_cli(tree, "replay", str(log), "-q", "--rrd", "", *extra)
+                              for who, tree in trees.items()}
+
+        # In process, the check alone on the replay's filter and POL latency: the old way
+        # (reference=True) against the new, in the same run.
+        res = tt.replay(log, closed_loop="off", rrd=None, focal=False)
         meta = tt.load(log, stop=1).metadata
-        t_own, own = _timed(lambda: closed_loop_check_for_log(meta, **kw))
-        lat = float(meta["pol"]["latency_frames"])
-        t_new, new = _timed(lambda: closed_loop_check_for_log(meta, model=res.model, latency=lat,
-                                                              **kw))
-    print("\n4. end to end, default bench (70 000 frames; wall clock, shared machine)")
-    print(f"{'step':<58}{'seconds':>9}{'ratio':>7}")
-    print(f"{'tt ingest bench_seal.toml (fresh process)':<58}{t_ing:>9.1f}")
-    print(f"{'tt replay, closed-loop check off':<58}{t_rep:>9.1f}")
-    print(f"{'check as before (own latency scan + EOF training)':<58}{t_own:>9.1f}{1.0:>7.1f}")
-    print(f"{'check with the replay filter and POL latency (now)':<58}{t_new:>9.1f}"
-          f"{t_own / t_new:>7.1f}")
-    print(f"{'tt replay with the check, now (replay + check)':<58}{t_rep + t_new:>9.1f}")
-    worst = max(abs(getattr(new, k) / getattr(own, k) - 1) for k in (
-        "eof_closed_loop_nm", "eof_replay_nm", "eof_closed_loop_true_nm"))
-    same = all(getattr(new, k) == getattr(own, k) for k in (
-        "integrator_closed_loop_nm", "integrator_replay_nm", "hold_replay_nm"))
-    print(f"# log sha256 {h.hexdigest()}; EOF medians of the check differ by at most "
-          f"{worst:.1e} relative (another filter: trained on the log's float32 POL 6 frames "
-          f"earlier); integrator and hold numbers identical: {'yes' if same else 'NO'}")
+        kw = dict(l=60000, n=5, alpha=res.eof_info["alpha_abs"], lag=2, eval_frames=10000,
+                  model=res.model, latency=float(meta["pol"]["latency_frames"]),
+                  trained_on=res.frame_range(res.split.train_frames))
+        t_ref, ref = _timed(lambda: closed_loop_check_for_log(meta, reference=True, **kw))
+        t_new, new = _timed(lambda: closed_loop_check_for_log(meta, **kw))
+
+    print("\n4. end to end, default bench (70 000 frames; wall clock of fresh processes on a "
+          "shared machine)")
+    old_col = "old" in trees
+    print(f"{'step':<52}{'new s':>8}" + (f"{'old s':>8}{'old/new':>8}" if old_col else ""))
+
+    def row(label: str, t: dict[str, float]) -> None:
+        line = f"{label:<52}{t['new']:>8.1f}"
+        if old_col:
+            line += f"{t['old']:>8.1f}{t['old'] / t['new']:>8.2f}"
+        print(line)
+
+    row("tt ingest bench_seal.toml", t_ing)
+    for label, t in replays.items():
+        row("tt replay " + label, t)
+    print(f"{'closed-loop check alone (replay filter), in process':<52}{t_new:>8.1f}"
+          f"{t_ref:>8.1f}{t_ref / t_new:>8.2f}   (old = reference=True, same run)")
+    rd, nd = ref.as_dict(), new.as_dict()
+    nums = [k for k, v in rd.items() if isinstance(v, float)]
+    worst = max(abs(nd[k] / rd[k] - 1) if rd[k] else abs(nd[k]) for k in nums)
+    same = {who: "yes" if shas[who] == shas["new"] else "NO" for who in shas}
+    print(f"# log sha256 {shas['new']}" + (f"; old code's log identical: {same['old']}"
+                                             if old_col else ""))
+    print(f"# the check's numbers, new against old: at most {worst:.1e} relative apart "
+          f"({len(nums)} values)")
 
 
 if __name__ == "__main__":

@@ -80,6 +80,11 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
 
     bar = contextlib.ExitStack()
     prog = bar.enter_context(track(progress, sc.frames, "bench"))
+    # The writer's calls run in one background thread, in the order made (the same calls on
+    # the same arrays: the same bytes), while this thread simulates the next block: message
+    # assembly and CRCs are single-threaded work that otherwise waits for the emulator.
+    writes = _Writes(writer)
+    bar.callback(writes.close, False)         # on an error: wait, but keep the first error
     held: list[BenchBlock] = []
     held_n = 0
     rec = None
@@ -100,11 +105,11 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
                 c32 = b.commands[keep].astype(np.float32)
             _refuse_non_finite(sc, fr, s32, c32)
             if fr.size:
-                writer.write("/wfs/slopes", fr, t_ns, s32)
-                writer.write("/dm/commands", fr, t_ns, c32)
-                writer.write("/truth/dm_projection", fr, t_ns, b.truth[keep].astype(np.float32))
+                writes.write("/wfs/slopes", fr, t_ns, s32)
+                writes.write("/dm/commands", fr, t_ns, c32)
+                writes.write("/truth/dm_projection", fr, t_ns, b.truth[keep].astype(np.float32))
                 if sc.truth_phase:
-                    writer.write("/truth/phase", fr, t_ns, surfaces(b.truth[keep]))
+                    writes.write("/truth/phase", fr, t_ns, surfaces(b.truth[keep]))
             blk = BenchBlock(fr, s32, c32, None, None)  # type: ignore[arg-type]
             if rec is None:
                 held.append(blk)
@@ -124,9 +129,10 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
             for h in todo:
                 pf, P = rec.step(h.frames, h.slopes, h.commands)
                 if pf.size:
-                    writer.write("/pol/commands", pf, np.round(pf * dt_ns).astype(np.int64), P)
+                    writes.write("/pol/commands", pf, np.round(pf * dt_ns).astype(np.int64), P)
                     pol_frames += pf.size
             prog.update(k)
+        writes.close()                            # every write done (its error raised here)
     finally:
         bar.close()
     assert est is not None
@@ -154,3 +160,44 @@ def _refuse_non_finite(sc: BenchScenario, frames: np.ndarray, slopes: np.ndarray
                       f"from frame {first} on (control gain {sc.gain:g}, leak {sc.leak:g}, "
                       f"latency {sc.latency:g} frames is unstable); lower [control] gain "
                       "(0.2 is usual) or raise leak; nothing was written")
+
+
+class _Writes:
+    """``writer.write`` calls run in order on one background thread, at most ``depth`` behind.
+
+    The arrays handed over are never touched again by the caller. The first error of a write
+    is raised by the next :meth:`write` or by :meth:`close`, which waits for every write.
+    """
+
+    def __init__(self, writer: Any, depth: int = 8) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._writer = writer
+        self._pool: Any = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tt-bench-write")
+        self._pending: list[Any] = []
+        self._depth = depth
+
+    def write(self, *args: Any) -> None:
+        if self._pool is None:
+            raise RuntimeError("the background writes are closed")
+        self._pending.append(self._pool.submit(self._writer.write, *args))
+        while len(self._pending) > self._depth or (self._pending and self._pending[0].done()):
+            self._pending.pop(0).result()
+
+    def close(self, raise_errors: bool = True) -> None:
+        """Wait for every write (raising the first error unless told not to); idempotent."""
+        if self._pool is None:
+            return
+        try:
+            while self._pending:
+                f = self._pending.pop(0)
+                if raise_errors:
+                    f.result()
+                else:
+                    f.exception()
+        finally:
+            for f in self._pending:
+                f.cancel()
+            self._pending.clear()
+            self._pool.shutdown(wait=True)
+            self._pool = None
