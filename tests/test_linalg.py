@@ -114,3 +114,55 @@ def test_factor_at_n_16000_on_two_threads():
     res = np.linalg.norm(AV - LLtV, axis=0) / (norm_a * np.linalg.norm(V, axis=0))
     assert res.max() < 1e-13
     assert np.abs(np.tril(L[:1500, :1500]) - lead).max() <= 1e-12 * np.abs(lead).max()
+
+
+# -- the eigenvalue range EOF reports (eigenvalue_range, top_ritz) -------------------------------
+
+def test_top_ritz_finds_a_separated_top_eigenvalue_in_a_few_passes():
+    # A known spectrum with a gap below the top (as turbulence has): converged long before the
+    # pass limit, to round-off, with its eigenvector; float32 iterations to float32 round-off.
+    rng = np.random.default_rng(21)
+    N = 600
+    Q = np.linalg.qr(rng.standard_normal((N, N)))[0]
+    w = np.concatenate([np.linspace(0.1, 1.0, N - 1), [3.0]])
+    A = (Q * w) @ Q.T
+    calls = []
+
+    def apply(V):
+        calls.append(V.shape[1])
+        return A @ V
+
+    theta, Y = la.top_ritz(apply, N, block=8, passes=30, tol=1e-12)
+    assert theta == pytest.approx(3.0, rel=1e-12) and theta <= 3.0 * (1 + 1e-14)
+    assert len(calls) < 30 and set(calls) == {8}
+    assert abs(Y[:, 0] @ Q[:, -1]) == pytest.approx(1.0, abs=1e-10)
+    A32 = A.astype(np.float32)
+    theta32, _ = la.top_ritz(lambda V: A32 @ V, N, block=8, passes=30, dtype=np.float32)
+    assert theta32 == pytest.approx(3.0, rel=1e-5)
+
+
+@pytest.mark.parametrize("data", ["turbulence", "random"])
+def test_eigenvalue_range_against_the_exact_spectrum(data):
+    """The range EOF reports above N = 2 000 (float32 iterations, float64 values) against the
+    exact eigvalsh: λ_max within 1e-3 (a lower bound), λ_min within 1e-2 of λ_min + α (an upper
+    bound), on a frozen-flow gram (steep spectrum) and a random one (continuous edges, the slow
+    case)."""
+    from test_eof import frozen_flow
+
+    from telemetry_tools.control.covariance import normal_equations
+
+    n = 11
+    if data == "turbulence":
+        X, alpha = frozen_flow(6000, side=14, speed=0.37, seed=3), 50.0
+    else:
+        X = np.random.default_rng(22).standard_normal((6000, 196)) * np.linspace(0.5, 2, 196)
+        alpha = 10.0
+    G = np.array(normal_equations(X, n, 2).gram, order="F")  # N = 2 156
+    lam = np.linalg.eigvalsh(G)
+    g32 = G.astype(np.float32, order="F")
+    L = la.cholesky_inplace(G, alpha)
+    lo, hi = la.eigenvalue_range(L, alpha, g32)
+    assert lam[-1] * (1 - 1e-3) <= hi <= lam[-1] * (1 + 1e-12)
+    assert -1e-12 <= (lo - lam[0]) / (lam[0] + alpha) <= 1e-2
+    lo2, hi2 = la.eigenvalue_range(L, alpha)  # without the float32 gram: on L Lᵀ
+    assert hi2 == pytest.approx(hi, rel=1e-3) and lo2 == lo

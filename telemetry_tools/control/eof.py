@@ -229,8 +229,7 @@ class EOF(ParamsMixin):
         from threadpoolctl import threadpool_limits
 
         from telemetry_tools.control.linalg import (
-            cho_solve_blocked,
-            largest_eigenvalue,
+            eigenvalue_range,
             ridge_df,
             ridge_df_from_factor,
             solve_ridge,
@@ -246,17 +245,13 @@ class EOF(ParamsMixin):
                                 check_finite=False)[::-1].copy()
         s_tol = m * np.finfo(float).eps * max(float(spectrum[0]), 0.0)
         full_rank = n * int(np.count_nonzero(spectrum > s_tol))
-        lam = None
+        lam = gram32 = None
         if N <= SPECTRUM_EXACT_MAX:
             with threadpool_limits(limits=1, user_api="blas"):
                 lam = eigvalsh(np.array(eq.gram), overwrite_a=True, check_finite=False)
             ev = (float(lam[0]), float(lam[-1]))
-        else:
-            gram = eq.gram
-            # The range is reported to 3 digits: a dozen block iterations (each reads the whole
-            # matrix) give that; 30 cost 2 s more at N = 9 020 for digits nobody reads. The
-            # products are GEMMs (no thread guard needed: only dsyrk / dpotrf crashed).
-            ev_max = largest_eigenvalue(lambda V: gram @ V, N, iters=12)
+        else:  # for the λ_max iterations (the factor overwrites the gram): see eigenvalue_range
+            gram32 = np.asarray(eq.gram, dtype=np.float32, order="F")
         sol = solve_ridge(eq.gram, eq.cross, alpha, overwrite=True)
         if sol.method == "eigh":
             lam = sol.eigenvalues
@@ -266,12 +261,8 @@ class EOF(ParamsMixin):
         else:
             L = sol.factor
             df = ridge_df_from_factor(L, alpha)[0]
-
-            def apply_inv(V: np.ndarray) -> np.ndarray:
-                return cho_solve_blocked(L, np.array(V, order="F"))
-
-            mu = largest_eigenvalue(apply_inv, N, iters=8)
-            ev = (max(1.0 / mu - alpha, 0.0), ev_max)
+            ev = eigenvalue_range(L, alpha, gram32)
+        del gram32
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
                   "eigenvalues_": ev, "rank_": rank, "full_rank_": full_rank,

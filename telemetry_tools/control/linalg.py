@@ -19,7 +19,9 @@ float64 matrix is 651 MB at ``N = 9 020``: no extra copies).
   positive definite.
 - :func:`ridge_df` / :func:`ridge_df_from_factor`: the effective rank
   ``Σ λᵢ / (λᵢ + α) = N − α·tr((gram + αI)⁻¹)``.
-- :func:`largest_eigenvalue`: block subspace iteration on an operator (cheap extreme eigenvalues).
+- :func:`top_ritz`: block Krylov (Rayleigh–Ritz) for the largest eigenvalue of an operator;
+  :func:`eigenvalue_range`: both ends of ``gram``'s spectrum from its factor (float32
+  iterations, float64 values).
 """
 
 from __future__ import annotations
@@ -408,32 +410,126 @@ def ridge_df_from_factor(L: np.ndarray, alpha: float, sizes: list[int] | None = 
     return [float(s - alpha * sq[s - 1] / probes) for s in sizes]
 
 
-def largest_eigenvalue(apply: Callable[[np.ndarray], np.ndarray], N: int, block: int = 8,
-                       iters: int = 60, tol: float = 1e-3, seed: int = 0) -> float:
-    """Largest eigenvalue of a symmetric positive semi-definite operator (LOBPCG).
+def top_ritz(apply: Callable[[np.ndarray], np.ndarray], N: int, block: int = 16,
+             passes: int = 12, tol: float = 1e-4, seed: int = 0, dtype: type = np.float64,
+             vectors: int = 4) -> tuple[float, np.ndarray]:
+    """Largest eigenvalue of a symmetric operator and its leading Ritz vectors (block Krylov).
 
-    ``apply(V)`` maps an ``(N, k)`` array to ``A V``. A block method, so each step is a few
-    BLAS-3 products; for a matrix it costs about ``2·N²·block`` flops per iteration (and reads
-    the whole matrix once). ``tol`` is relative: iterations stop once the residual norms are
-    below ``tol`` times the operator's scale, which puts the eigenvalue within about ``tol²``
-    of the true one. The result is a Rayleigh quotient, a lower bound of the true value.
+    Rayleigh–Ritz on the whole block Krylov space ``[V, A V, A² V, …]`` (``V``: ``block``
+    random vectors from ``default_rng(seed)``, every new block orthogonalised twice against all
+    earlier ones), ``apply(V)`` once per pass. Stops after ``passes`` passes or once the largest
+    Ritz value moved by less than ``tol`` (relative) in one pass. For a matrix one pass reads it
+    once (memory-bound for small blocks: the block size is nearly free), so the cost is the
+    number of passes. The largest Ritz value is a lower bound of the largest eigenvalue; its
+    error falls like the square of the Ritz vector's angle (a spectrum with a gap below the top
+    converges in a few passes; a continuous edge, as of a random matrix, like ``1/passes²``).
+
+    Returns the largest Ritz value and the ``vectors`` leading Ritz vectors ``(N, vectors)``
+    (float64). ``apply`` is given blocks in ``dtype`` (float32 halves the bytes a matrix
+    operator reads per pass).
     """
-    from scipy.sparse.linalg import LinearOperator, lobpcg
-
     rng = np.random.default_rng(seed)
-    k = min(block, max(N // 5, 1))
-    if N < 5 * k or N <= 64:  # small: lobpcg is meant for large problems
-        M = apply(np.eye(N))
-        return float(np.linalg.eigvalsh(0.5 * (M + M.T))[-1])
-    op = LinearOperator((N, N), matvec=lambda v: apply(v.reshape(N, 1)).ravel(),
-                        matmat=apply, dtype=np.float64)
-    X0 = rng.standard_normal((N, k))
-    # lobpcg's tol is absolute: scale it by the operator (‖A x‖ / ‖x‖ of the start block, a
-    # lower bound of the largest eigenvalue), or a 1e10-scale D Dᵀ never "converges".
-    AX = apply(X0)
-    scale = float(np.max(np.linalg.norm(AX, axis=0) / np.linalg.norm(X0, axis=0)))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "did not converge" only means less than tol
-        w, _ = lobpcg(op, X0, largest=True, tol=tol * max(scale, np.finfo(float).tiny),
-                      maxiter=iters)
-    return float(np.max(w))
+    b = max(1, min(int(block), N))
+    if N <= max(64, 4 * b):  # small: the dense operator is cheaper than any iteration
+        M = np.asarray(apply(np.eye(N, dtype=dtype)), dtype=np.float64)
+        w, U = np.linalg.eigh(0.5 * (M + M.T))
+        return float(w[-1]), U[:, ::-1][:, :vectors]
+    passes = max(1, min(int(passes), N // b - 1))
+    # The basis and the projection stay float64 whatever ``dtype``: float32 orthogonalisation
+    # loses the basis' orthogonality against a dominant direction (a Ritz value above the top
+    # eigenvalue, measured on a turbulence gram with λ₁/λ₂ = 2·10⁴).
+    K = np.empty((N, b * (passes + 1)), order="F")  # orthonormal basis
+    T = np.zeros((b * passes, b * passes))  # Kᵀ A K
+    K[:, :b] = np.linalg.qr(rng.standard_normal((N, b)))[0]
+    theta, prev, u = 0.0, None, None
+    for j in range(passes):
+        q0, q1 = j * b, (j + 1) * b
+        AQ = np.asarray(apply(np.asfortranarray(K[:, q0:q1], dtype=dtype)), dtype=np.float64)
+        # The rest is small (N × a few hundred): on one thread. Two threads' hand-overs cost
+        # more than these products themselves, badly so on a busy machine (measured: 0.3 s per
+        # 200 × 200 eigh under load).
+        with _one_blas_thread():
+            C = K[:, :q1].T @ AQ  # new columns of the projected operator
+            T[:q1, q0:q1] = C
+            T[q0:q1, :q0] = C[:q0].T
+            w, U = np.linalg.eigh(0.5 * (T[:q1, :q1] + T[:q1, :q1].T))
+            theta, u = float(w[-1]), U[:, ::-1][:, :vectors]
+            if prev is not None and abs(theta - prev) <= tol * abs(theta):
+                break
+            prev = theta
+            if j + 1 < passes:
+                W = AQ - K[:, :q1] @ C
+                W -= K[:, :q1] @ (K[:, :q1].T @ W)  # twice is enough (Kahan)
+                K[:, q1:q1 + b] = np.linalg.qr(W)[0]
+    with _one_blas_thread():
+        return theta, K[:, :u.shape[0]] @ u
+
+
+def _one_blas_thread() -> contextlib.AbstractContextManager[object]:
+    """BLAS on one thread for the enclosed (small) calls."""
+    return _blas_controller().limit(limits=1, user_api="blas")
+
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller() -> object:
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
+                     passes: tuple[int, int] = (12, 12), block: int = 16, tol: float = 1e-4,
+                     seed: int = 0) -> tuple[float, float]:
+    """Smallest and largest eigenvalue of ``gram`` from its Cholesky factor ``L Lᵀ = gram + αI``.
+
+    Both by :func:`top_ritz` (block Krylov, stopping early once the value settles), iterating
+    on a float32 copy of ``L`` (the cost is the bytes read per pass: half of float64's), the
+    values returned computed in float64 from ``L`` on the leading Ritz vectors ``Q``
+    (orthonormal):
+
+    - largest: iterations on ``gram32`` (a float32 copy of ``gram`` made before the factor
+      overwrote it: one GEMM per pass, faster than two triangular products under load) or, without
+      one, on ``L Lᵀ``; then ``λ_max = max eig((Lᵀ Q)ᵀ Lᵀ Q) − α``, a Rayleigh quotient of
+      ``gram`` itself: a lower bound;
+    - smallest: iterations on ``(L Lᵀ)⁻¹``, then ``μ = max eig((L⁻¹ Q)ᵀ L⁻¹ Q)`` and
+      ``λ_min = 1/μ − α``: an upper bound, accurate relative to ``λ_min + α``.
+
+    Float32 only decides where ``Q`` points, and a Rayleigh quotient's error is second order
+    in that (equal to float64 iterations to 4 digits on turbulence and on random data, measured).
+    The error falls like the square of the Ritz vectors' angle: two or three passes for the
+    top of a turbulence spectrum, ``≈ 1/passes²`` at a continuous edge (random data: N = 9 020
+    Marchenko–Pastur, 12 passes: ≈ 3e-3 at both ends; ``benchmarks/bench_linalg.py``).
+    Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read).
+    """
+    from scipy.linalg import blas
+
+    N = L.shape[0]
+    f32 = np.float32
+    kw = {"block": block, "tol": tol, "dtype": f32}
+    with blas_guard(N):  # (triangular products and solves of the whole matrix, one call each)
+        L32 = np.asfortranarray(L, dtype=f32)
+
+        def llt(V: np.ndarray) -> np.ndarray:  # (L Lᵀ) V in float32
+            X = blas.strmm(1.0, L32, np.asfortranarray(V, dtype=f32), lower=1, trans_a=1)
+            return blas.strmm(1.0, L32, X, lower=1, overwrite_b=1)
+
+        def inv(V: np.ndarray) -> np.ndarray:  # (L Lᵀ)⁻¹ V in float32
+            X = blas.strsm(1.0, L32, np.asfortranarray(V, dtype=f32), lower=1)
+            return blas.strsm(1.0, L32, X, lower=1, trans_a=1, overwrite_b=1)
+
+        if gram32 is not None:
+            Y_max = top_ritz(lambda V: gram32 @ V, N, passes=passes[0], seed=seed, **kw)[1]
+        else:
+            Y_max = top_ritz(llt, N, passes=passes[0], seed=seed, **kw)[1]
+        Y_min = top_ritz(inv, N, passes=passes[1], seed=seed + 1, **kw)[1]
+        if not np.isfinite(Y_min).all():  # float32 over/underflowed (an extreme scale): redo
+            def inv64(V: np.ndarray) -> np.ndarray:
+                return cho_solve_blocked(L, np.array(V, dtype=np.float64, order="F"))
+
+            Y_min = top_ritz(inv64, N, block=block, passes=passes[1], tol=tol,
+                             seed=seed + 1)[1]
+        B = blas.dtrmm(1.0, L, np.linalg.qr(Y_max)[0], lower=1, trans_a=1)
+        Z = blas.dtrsm(1.0, L, np.linalg.qr(Y_min)[0], lower=1)
+    lam_max = float(np.linalg.eigvalsh(B.T @ B)[-1]) - alpha
+    mu = float(np.linalg.eigvalsh(Z.T @ Z)[-1])
+    return max(1.0 / mu - alpha, 0.0), lam_max
