@@ -44,6 +44,7 @@ _DEFER = 0
 _PENDING: list[int] = []
 _DONE: list[int] = []  # the exit code once the command has finished: a late signal only exits
 _RECEIVED: list[int] = []  # every signal handled so far (see signal_received)
+_HELD: list[bool] = []  # hold_signals() was called (undone when signals_as_exceptions ends)
 
 
 def _raise_for(signum: int) -> None:
@@ -97,6 +98,16 @@ def signal_received() -> int | None:
     return _RECEIVED[0] if _RECEIVED else None
 
 
+def hold_signals() -> None:
+    """From now until :func:`signals_as_exceptions` ends, SIGINT / SIGTERM are recorded
+    (:func:`signal_received`) but never raised: the command is reporting how it ended (every
+    clean-up has run), and a second signal must not cut that report short and escape as an
+    uncaught ``KeyboardInterrupt`` (which makes Python die of SIGINT after the message)."""
+    global _DEFER
+    _DEFER += 1
+    _HELD.append(True)
+
+
 def command_finished(code: int) -> None:
     """Mark the command as done with exit code ``code``: until :func:`signals_as_exceptions`
     ends, SIGINT / SIGTERM exit at once with that code instead of raising."""
@@ -126,6 +137,10 @@ def signals_as_exceptions(restore: bool = True) -> Iterator[None]:
     finally:
         for s, handler in old.items():
             signal.signal(s, handler if restore else signal.SIG_IGN)
+        global _DEFER
+        _DEFER -= len(_HELD)
+        _HELD.clear()
+        _PENDING.clear()
         _DONE.clear()
         _RECEIVED.clear()
 

@@ -189,6 +189,52 @@ def test_sigterm_raises_terminated_and_waits_out_a_deferred_block():
     assert signal.getsignal(signal.SIGTERM) is before
 
 
+def test_a_second_signal_while_the_interruption_is_reported(tmp_path, monkeypatch):
+    """Ctrl-C, then another while ``tt`` prints its one-line message: the second must not escape
+    ``main`` as a KeyboardInterrupt (the program would die of SIGINT after the message, exit -2
+    instead of 130, as a loaded CI run of test_faults once did). Deterministic: the first signal
+    is sent from inside the run, the second by the write of the message itself."""
+    import io
+    import signal
+
+    from telemetry_tools import cli
+
+    def interrupted(args):  # the run: Ctrl-C lands in it
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(1000):  # the handler runs at the next bytecode boundary
+            pass
+        return ()
+
+    class Stderr(io.StringIO):
+        def write(self, text):
+            n = super().write(text)
+            if not getattr(self, "sent", False):
+                self.sent = True
+                os.kill(os.getpid(), signal.SIGINT)  # the second Ctrl-C, mid-message
+                for _ in range(1000):
+                    pass
+            return n
+
+    err = Stderr()
+    monkeypatch.setattr(cli, "input_paths", interrupted)
+    monkeypatch.setattr("sys.stderr", err)
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        code = cli.main(["info", str(tmp_path / "x.mcap")])
+    except KeyboardInterrupt:
+        pytest.fail("the second SIGINT escaped main() after the message: " + err.getvalue())
+    assert code == 130
+    assert err.getvalue().splitlines() == ["tt info: interrupted; no partial output was kept"]
+    assert signal.getsignal(signal.SIGINT) is before
+    # and the next command in this process handles signals as before (nothing left held)
+    from telemetry_tools.fileio import signals_as_exceptions
+
+    with signals_as_exceptions(), pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(1000):
+            pass
+
+
 # -- the same rules through every command ---------------------------------------------------------
 
 @pytest.fixture(scope="module")

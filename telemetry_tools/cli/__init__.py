@@ -137,10 +137,11 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     from telemetry_tools import fileio
 
-    raw = sys.argv[1:] if argv is None else argv
-    first = next((a for a in raw if not a.startswith("-")), "")
-    command = first if first in COMMANDS else "?"  # for messages before the parser is built
-    try:
+    command = "?"
+    try:  # (all of it: a signal on any line gives the one-line message)
+        raw = sys.argv[1:] if argv is None else argv
+        first = next((a for a in raw if not a.startswith("-")), "")
+        command = first if first in COMMANDS else "?"  # for messages before the parser is built
         parser = build_parser()
         args = parser.parse_args(argv)
         command = getattr(args, "command", None) or "?"
@@ -148,10 +149,16 @@ def _main(argv: list[str] | None) -> int:
             parser.print_help()
             return 2
         with fileio.protect_inputs(input_paths(args)):
-            return int(args.run(args) or 0)
+            code = int(args.run(args) or 0)
+        fileio.command_finished(code)  # done: a signal from here on exits with this code
+        return code
     except SystemExit:  # argparse: usage errors (2), --help, --version
         raise
     except BaseException as exc:
+        # Every clean-up has run on the way here; a second signal (or one raised again late)
+        # must not cut the report short: it would escape main as an uncaught KeyboardInterrupt
+        # and Python would die of SIGINT after printing the message (exit -2, not 130).
+        fileio.hold_signals()
         return _report(command, exc)
 
 
