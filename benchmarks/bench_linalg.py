@@ -10,8 +10,10 @@
    random frames, then every step of ``EOF._solve`` timed the way it ran before (scipy
    ``eigvalsh`` on 2 threads, ``dpotrf``, ``dpotrs``, ``dtrsm``) and as it runs now (one thread for
    the ``m × m`` spectrum, the blocked factor and solves), and the whole ``EOF._solve``; target
-   ≤ 5 s on 2 idle cores (11.7 s in issue 10). The eigenvalue range's two block iterations are
-   the same code in both (their operator products only change backend).
+   ≤ 5 s on 2 idle cores (11.7 s in issue 10). The eigenvalue range before (LOBPCG on the
+   float64 gram and on ``(L Lᵀ)⁻¹``) against now (:func:`~telemetry_tools.control.linalg.eigenvalue_range`:
+   block Krylov with float32 passes, float64 values), with ``--exact`` their errors against
+   ``eigvalsh``.
 """
 
 from __future__ import annotations
@@ -77,7 +79,26 @@ def child_gemm(size: int) -> dict:
     return {"gflops": 2 * size ** 3 / best / 1e9}
 
 
-def child_solve(m: int, n: int, l: int) -> dict:  # noqa: E741
+def old_largest_eigenvalue(apply, N: int, block: int = 8, iters: int = 60, tol: float = 1e-3,
+                           seed: int = 0) -> float:
+    """The eigenvalue-range step as it was before (LOBPCG on 8-vector blocks), for the baseline."""
+    import warnings
+
+    from scipy.sparse.linalg import LinearOperator, lobpcg
+
+    rng = np.random.default_rng(seed)
+    op = LinearOperator((N, N), matvec=lambda v: apply(v.reshape(N, 1)).ravel(), matmat=apply,
+                        dtype=np.float64)
+    X0 = rng.standard_normal((N, block))
+    AX = apply(X0)
+    scale = float(np.max(np.linalg.norm(AX, axis=0) / np.linalg.norm(X0, axis=0)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        w, _ = lobpcg(op, X0, largest=True, tol=tol * scale, maxiter=iters)
+    return float(np.max(w))
+
+
+def child_solve(m: int, n: int, l: int, exact: bool = False) -> dict:  # noqa: E741
     import warnings
 
     from scipy.linalg import blas, eigvalsh, lapack
@@ -102,53 +123,69 @@ def child_solve(m: int, n: int, l: int) -> dict:  # noqa: E741
     x = c()
     eigvalsh(np.array(g0[:m, :m]), overwrite_a=True, check_finite=False)
     t["old m×m spectrum (2 threads)"] = c() - x
+    x = c()
+    old_max = old_largest_eigenvalue(lambda V: g0 @ V, N, iters=12)
+    t["old λ_max: LOBPCG on the float64 gram"] = c() - x
     A = g0.copy(order="F")
     A[np.arange(N), np.arange(N)] += RAD2_NM2
     x = c()
     L, _ = lapack.dpotrf(A, lower=1, clean=0, overwrite_a=1)
     t["old dpotrf"] = c() - x
+    B = np.array(c0.T, order="F")  # (touched before the clock starts: see 'fresh' below)
     x = c()
-    F_old, _ = lapack.dpotrs(L, np.array(c0.T, order="F"), lower=1, overwrite_b=1)
+    F_old, _ = lapack.dpotrs(L, B, lower=1, overwrite_b=1)
     t["old dpotrs (filter)"] = c() - x
     Om = np.asfortranarray(np.random.default_rng(0).choice([-1.0, 1.0], size=(N, 64)))
     x = c()
     blas.dtrsm(1.0, L, Om, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
     t["old dtrsm (rank, 64 probes)"] = c() - x
-    V = np.asfortranarray(np.random.default_rng(0).standard_normal((N, 24)))
     x = c()
-    for _ in range(8):  # λ_min: 8 block iterations of ≈ 3 blocks of 8 vectors each
-        lapack.dpotrs(L, V, lower=1)
-    t["old dpotrs × 8 (λ_min iterations)"] = c() - x
-    del L, A
+    mu = old_largest_eigenvalue(
+        lambda V, L=L: la.cho_solve_blocked(L, np.array(V, order="F")), N, iters=8)
+    t["old λ_min: LOBPCG on (L Lᵀ)⁻¹"] = c() - x
+    old_ev = (max(1.0 / mu - RAD2_NM2, 0.0), old_max)
+    del L, A, B
     # -- now ---------------------------------------------------------------------------------
     x = c()
     with threadpool_limits(limits=1, user_api="blas"):
         eigvalsh(np.array(g0[:m, :m]), overwrite_a=True, check_finite=False)
     t["new m×m spectrum (1 thread)"] = c() - x
+    x = c()
+    g32 = np.asarray(g0, dtype=np.float32, order="F")
+    t["new float32 copy of the gram"] = c() - x
     A = g0.copy(order="F")
     x = c()
     la.cholesky_inplace(A, RAD2_NM2)
     t["new cholesky_inplace (dpotrf ≤ 12 000, else blocked)"] = c() - x
+    B = np.array(c0.T, order="F")
     x = c()
-    F_new = la.cho_solve_blocked(A, np.array(c0.T, order="F"))
+    F_new = la.cho_solve_blocked(A, B)
     t["new blocked solves (filter)"] = c() - x
+    x = c()
+    la.cho_solve_blocked(A, np.array(c0.T, order="F"))
+    fresh = c() - x  # the same with its right-hand side a fresh copy inside the clock
     Om = np.asfortranarray(np.random.default_rng(0).choice([-1.0, 1.0], size=(N, 64)))
     x = c()
     la.trsm_blocked(A, Om)
     t["new blocked trsm (rank)"] = c() - x
     x = c()
-    for _ in range(8):
-        la.cho_solve_blocked(A, V.copy(order="F"))
-    t["new blocked solves × 8 (λ_min)"] = c() - x
+    new_ev = la.eigenvalue_range(A, RAD2_NM2, g32)
+    t["new λ range: eigenvalue_range"] = c() - x
     diff = float(np.abs(F_new - F_old).max() / np.abs(F_old).max())
-    del A
+    del A, B, g32
     x = c()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         fitted = EOF(n=n, alpha=RAD2_NM2)._solve(eq)
     t["EOF._solve now (all of it)"] = c() - x
-    return {"N": N, "seconds": t, "filter_diff": diff, "rank": fitted["rank_"],
-            "eig": list(fitted["eigenvalues_"])}
+    out = {"N": N, "seconds": t, "filter_diff": diff, "rank": fitted["rank_"],
+           "eig": list(fitted["eigenvalues_"]), "old_eig": list(old_ev),
+           "new_eig": list(new_ev), "fresh_filter": fresh}
+    if exact:  # (N³ work on one thread: minutes)
+        with threadpool_limits(limits=1, user_api="blas"):
+            lam = eigvalsh(g0, overwrite_a=True, check_finite=False)
+        out["exact"] = [float(lam[0]), float(lam[-1])]
+    return out
 
 
 CHILDREN = {"factor": child_factor, "gemm": child_gemm, "solve": child_solve}
@@ -167,6 +204,8 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
     ap.add_argument("--skip-16000", action="store_true")
     ap.add_argument("--skip-solve", action="store_true")
+    ap.add_argument("--exact", action="store_true",
+                    help="also the exact spectrum's ends (eigvalsh, minutes) for the errors")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
@@ -190,17 +229,32 @@ def main() -> int:
               f"{one['seconds'] / blk['seconds']:.2f}× (target ≥ 1.4×)", flush=True)
     if not a.skip_solve:
         m, n, l = (400, 5, 4000) if a.quick else (1804, 5, 20_000)  # noqa: E741
-        r = run_child("solve", m=m, n=n, l=l)
+        r = run_child("solve", m=m, n=n, l=l, exact=a.exact)
         print(f"\nEOF solve stage, m = {m}, n = {n}, N = {r['N']} (normal equations of {l} "
               "random frames)")
         for k, v in r["seconds"].items():
-            print(f"  {k:<40}{v:>8.2f} s")
+            print(f"  {k:<52}{v:>8.2f} s")
         old = sum(v for k, v in r["seconds"].items() if k.startswith("old"))
         new = sum(v for k, v in r["seconds"].items() if k.startswith("new"))
-        print(f"  {'steps that changed, before':<40}{old:>8.2f} s")
-        print(f"  {'steps that changed, now':<40}{new:>8.2f} s  ({old / new:.2f}×)")
-        print(f"  max |F_new − F_old| / max |F_old| = {r['filter_diff']:.1e}; rank "
-              f"{r['rank']}, eigenvalues {r['eig'][0]:.3g} … {r['eig'][1]:.3g}")
+        print(f"  {'steps, before':<52}{old:>8.2f} s")
+        print(f"  {'steps, now':<52}{new:>8.2f} s  ({old / new:.2f}×)")
+        so = sum(v for k, v in r["seconds"].items() if k.startswith("old λ"))
+        sn = r["seconds"]["new λ range: eigenvalue_range"] + \
+            r["seconds"]["new float32 copy of the gram"]
+        print(f"  {'eigenvalue range, before / now':<52}{so:>8.2f} / {sn:.2f} s  ({so / sn:.2f}×)")
+        print(f"  {'filter solves with a fresh right-hand side':<52}{r['fresh_filter']:>8.2f} s  "
+              "(first touch of the copy inside the clock, as this bench timed it before)")
+        print(f"  max |F_new − F_old| / max |F_old| = {r['filter_diff']:.1e}; rank {r['rank']}")
+        ref = r.get("exact")
+        for name, ev in (("before", r["old_eig"]), ("now", r["new_eig"]),
+                         ("EOF._solve", r["eig"])):
+            line = f"  eigenvalues {name:<11}{ev[0]:.6g} … {ev[1]:.6g}"
+            if ref:
+                line += (f"   error {(ev[0] - ref[0]) / (ref[0] + RAD2_NM2):+.1e} (of λ_min + α), "
+                         f"{(ev[1] - ref[1]) / ref[1]:+.1e}")
+            print(line)
+        if ref:
+            print(f"  eigenvalues exact      {ref[0]:.6g} … {ref[1]:.6g} (eigvalsh)")
     return 0
 
 
