@@ -229,9 +229,10 @@ class EOF(ParamsMixin):
         from threadpoolctl import threadpool_limits
 
         from telemetry_tools.control.linalg import (
-            eigenvalue_range,
+            largest_from_factor,
             ridge_df,
             ridge_df_from_factor,
+            smallest_from_factor,
             solve_ridge,
         )
 
@@ -250,7 +251,7 @@ class EOF(ParamsMixin):
             with threadpool_limits(limits=1, user_api="blas"):
                 lam = eigvalsh(np.array(eq.gram), overwrite_a=True, check_finite=False)
             ev = (float(lam[0]), float(lam[-1]))
-        else:  # for the λ_max iterations (the factor overwrites the gram): see eigenvalue_range
+        else:  # for the λ_max iterations (the factor overwrites the gram): see largest_from_factor
             gram32 = np.asarray(eq.gram, dtype=np.float32, order="F")
         sol = solve_ridge(eq.gram, eq.cross, alpha, overwrite=True)
         if sol.method == "eigh":
@@ -261,8 +262,10 @@ class EOF(ParamsMixin):
         else:
             L = sol.factor
             df = ridge_df_from_factor(L, alpha)[0]
-            ev = eigenvalue_range(L, alpha, gram32)
-        del gram32
+            # (the float32 gram is freed before the factor's float32 copy is made)
+            hi = largest_from_factor(L, alpha, gram32)
+            del gram32
+            ev = (smallest_from_factor(L, alpha), hi)
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
                   "eigenvalues_": ev, "rank_": rank, "full_rank_": full_rank,

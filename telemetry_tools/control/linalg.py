@@ -501,35 +501,55 @@ def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = No
     Marchenko–Pastur, 12 passes: ≈ 3e-3 at both ends; ``benchmarks/bench_linalg.py``).
     Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read).
     """
+    hi = largest_from_factor(L, alpha, gram32, passes[0], block, tol, seed)
+    return smallest_from_factor(L, alpha, passes[1], block, tol, seed + 1), hi
+
+
+def largest_from_factor(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
+                        passes: int = 12, block: int = 16, tol: float = 1e-4,
+                        seed: int = 0) -> float:
+    """``λ_max`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
+    ``gram32``, or on ``L Lᵀ`` without it; a float64 Rayleigh quotient from ``L``)."""
     from scipy.linalg import blas
 
     N = L.shape[0]
     f32 = np.float32
-    kw = {"block": block, "tol": tol, "dtype": f32}
-    with blas_guard(N):  # (triangular products and solves of the whole matrix, one call each)
-        L32 = np.asfortranarray(L, dtype=f32)
+    with blas_guard(N):  # (triangular products of the whole matrix, one call each)
+        if gram32 is not None:
+            Y = top_ritz(lambda V: gram32 @ V, N, block, passes, tol, seed, f32)[1]
+        else:
+            L32 = np.asfortranarray(L, dtype=f32)
 
-        def llt(V: np.ndarray) -> np.ndarray:  # (L Lᵀ) V in float32
-            X = blas.strmm(1.0, L32, np.asfortranarray(V, dtype=f32), lower=1, trans_a=1)
-            return blas.strmm(1.0, L32, X, lower=1, overwrite_b=1)
+            def llt(V: np.ndarray) -> np.ndarray:  # (L Lᵀ) V in float32
+                X = blas.strmm(1.0, L32, V, lower=1, trans_a=1)
+                return blas.strmm(1.0, L32, X, lower=1, overwrite_b=1)
+
+            Y = top_ritz(llt, N, block, passes, tol, seed, f32)[1]
+        B = blas.dtrmm(1.0, L, np.linalg.qr(Y)[0], lower=1, trans_a=1)  # Lᵀ Q
+    return float(np.linalg.eigvalsh(B.T @ B)[-1]) - alpha
+
+
+def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = 12, block: int = 16,
+                         tol: float = 1e-4, seed: int = 1) -> float:
+    """``λ_min`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
+    ``(L Lᵀ)⁻¹``; ``1/μ − α`` from a float64 Rayleigh quotient ``μ`` through ``L``)."""
+    from scipy.linalg import blas
+
+    N = L.shape[0]
+    f32 = np.float32
+    with blas_guard(N):  # (triangular solves of the whole matrix, one call each)
+        L32 = np.asfortranarray(L, dtype=f32)  # (only its lower triangle is read)
 
         def inv(V: np.ndarray) -> np.ndarray:  # (L Lᵀ)⁻¹ V in float32
-            X = blas.strsm(1.0, L32, np.asfortranarray(V, dtype=f32), lower=1)
+            X = blas.strsm(1.0, L32, V, lower=1)
             return blas.strsm(1.0, L32, X, lower=1, trans_a=1, overwrite_b=1)
 
-        if gram32 is not None:
-            Y_max = top_ritz(lambda V: gram32 @ V, N, passes=passes[0], seed=seed, **kw)[1]
-        else:
-            Y_max = top_ritz(llt, N, passes=passes[0], seed=seed, **kw)[1]
-        Y_min = top_ritz(inv, N, passes=passes[1], seed=seed + 1, **kw)[1]
-        if not np.isfinite(Y_min).all():  # float32 over/underflowed (an extreme scale): redo
+        Y = top_ritz(inv, N, block, passes, tol, seed, f32)[1]
+        if not np.isfinite(Y).all():  # float32 over/underflowed (an extreme scale): redo
             def inv64(V: np.ndarray) -> np.ndarray:
-                return cho_solve_blocked(L, np.array(V, dtype=np.float64, order="F"))
+                return cho_solve_blocked(L, np.array(V, order="F"))
 
-            Y_min = top_ritz(inv64, N, block=block, passes=passes[1], tol=tol,
-                             seed=seed + 1)[1]
-        B = blas.dtrmm(1.0, L, np.linalg.qr(Y_max)[0], lower=1, trans_a=1)
-        Z = blas.dtrsm(1.0, L, np.linalg.qr(Y_min)[0], lower=1)
-    lam_max = float(np.linalg.eigvalsh(B.T @ B)[-1]) - alpha
+            Y = top_ritz(inv64, N, block, passes, tol, seed)[1]
+        Z = blas.dtrsm(1.0, L, np.linalg.qr(Y)[0], lower=1)  # L⁻¹ Q
     mu = float(np.linalg.eigvalsh(Z.T @ Z)[-1])
-    return max(1.0 / mu - alpha, 0.0), lam_max
+    return max(1.0 / mu - alpha, 0.0)
