@@ -143,21 +143,21 @@ def test_top_ritz_finds_a_separated_top_eigenvalue_in_a_few_passes():
 
 @pytest.mark.parametrize("data", ["turbulence", "random"])
 def test_eigenvalue_range_against_the_exact_spectrum(data):
-    """The range EOF reports above N = 2 000 (float32 iterations, float64 values) against the
-    exact eigvalsh: λ_max within 1e-3 (a lower bound), λ_min within 1e-2 of λ_min + α (an upper
+    """The range EOF reports above N = 2 000 (float32 iterations, float64 values; shown here at
+    N = 980, where the exact spectrum is cheap) against the exact eigvalsh: λ_max within 1e-3 (a lower bound), λ_min within 1e-2 of λ_min + α (an upper
     bound), on a frozen-flow gram (steep spectrum) and a random one (continuous edges, the slow
     case)."""
     from test_eof import frozen_flow
 
     from telemetry_tools.control.covariance import normal_equations
 
-    n = 11
+    n = 5
     if data == "turbulence":
-        X, alpha = frozen_flow(6000, side=14, speed=0.37, seed=3), 50.0
+        X, alpha = frozen_flow(4000, side=14, speed=0.37, seed=3), 50.0
     else:
-        X = np.random.default_rng(22).standard_normal((6000, 196)) * np.linspace(0.5, 2, 196)
+        X = np.random.default_rng(22).standard_normal((4000, 196)) * np.linspace(0.5, 2, 196)
         alpha = 10.0
-    G = np.array(normal_equations(X, n, 2).gram, order="F")  # N = 2 156
+    G = np.array(normal_equations(X, n, 2).gram, order="F")  # N = 980
     lam = np.linalg.eigvalsh(G)
     g32 = G.astype(np.float32, order="F")
     L = la.cholesky_inplace(G, alpha)

@@ -478,7 +478,7 @@ def _blas_controller() -> object:
 
 
 def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
-                     passes: tuple[int, int] = (12, 12), block: int = 16, tol: float = 1e-4,
+                     passes: tuple[int, int] = (12, 10), block: int = 32, tol: float = 1e-4,
                      seed: int = 0) -> tuple[float, float]:
     """Smallest and largest eigenvalue of ``gram`` from its Cholesky factor ``L Lᵀ = gram + αI``.
 
@@ -497,8 +497,10 @@ def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = No
     Float32 only decides where ``Q`` points, and a Rayleigh quotient's error is second order
     in that (equal to float64 iterations to 4 digits on turbulence and on random data, measured).
     The error falls like the square of the Ritz vectors' angle: two or three passes for the
-    top of a turbulence spectrum, ``≈ 1/passes²`` at a continuous edge (random data: N = 9 020
-    Marchenko–Pastur, 12 passes: ≈ 3e-3 at both ends; ``benchmarks/bench_linalg.py``).
+    top of a turbulence spectrum, ``≈ 1/passes²`` at a continuous edge until the edge's
+    eigenvalues separate (random data, N = 9 020 Marchenko–Pastur: λ_max 1.5e-3 low after 12
+    passes, λ_min 4e-4 of ``λ_min + α`` high after 10, where the LOBPCG runs before were 3.5e-3
+    and 3.8e-3 off; 32-vector blocks cost about what 16 do, the passes being memory-bound).
     Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read).
     """
     hi = largest_from_factor(L, alpha, gram32, passes[0], block, tol, seed)
@@ -506,7 +508,7 @@ def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = No
 
 
 def largest_from_factor(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
-                        passes: int = 12, block: int = 16, tol: float = 1e-4,
+                        passes: int = 12, block: int = 32, tol: float = 1e-4,
                         seed: int = 0) -> float:
     """``λ_max`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
     ``gram32``, or on ``L Lᵀ`` without it; a float64 Rayleigh quotient from ``L``)."""
@@ -529,7 +531,7 @@ def largest_from_factor(L: np.ndarray, alpha: float, gram32: np.ndarray | None =
     return float(np.linalg.eigvalsh(B.T @ B)[-1]) - alpha
 
 
-def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = 12, block: int = 16,
+def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = 10, block: int = 32,
                          tol: float = 1e-4, seed: int = 1) -> float:
     """``λ_min`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
     ``(L Lᵀ)⁻¹``; ``1/μ − α`` from a float64 Rayleigh quotient ``μ`` through ``L``)."""
