@@ -166,3 +166,4 @@ def test_eigenvalue_range_against_the_exact_spectrum(data):
     assert -1e-12 <= (lo - lam[0]) / (lam[0] + alpha) <= 1e-2
     lo2, hi2 = la.eigenvalue_range(L, alpha)  # without the float32 gram: on L Lᵀ
     assert hi2 == pytest.approx(hi, rel=1e-3) and lo2 == lo
+    assert la.smallest_from_factor(L, alpha, work=g32) == lo  # as EOF runs it: in g32's memory

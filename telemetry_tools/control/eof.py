@@ -262,10 +262,10 @@ class EOF(ParamsMixin):
         else:
             L = sol.factor
             df = ridge_df_from_factor(L, alpha)[0]
-            # (the float32 gram is freed before the factor's float32 copy is made)
             hi = largest_from_factor(L, alpha, gram32)
-            del gram32
-            ev = (smallest_from_factor(L, alpha), hi)
+            # (the float32 gram's memory then holds the factor's float32 copy)
+            ev = (smallest_from_factor(L, alpha, work=gram32), hi)
+        del gram32
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
                   "eigenvalues_": ev, "rank_": rank, "full_rank_": full_rank,

@@ -532,15 +532,27 @@ def largest_from_factor(L: np.ndarray, alpha: float, gram32: np.ndarray | None =
 
 
 def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = 10, block: int = 32,
-                         tol: float = 1e-4, seed: int = 1) -> float:
+                         tol: float = 1e-4, seed: int = 1,
+                         work: np.ndarray | None = None) -> float:
     """``λ_min`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
-    ``(L Lᵀ)⁻¹``; ``1/μ − α`` from a float64 Rayleigh quotient ``μ`` through ``L``)."""
+    ``(L Lᵀ)⁻¹``; ``1/μ − α`` from a float64 Rayleigh quotient ``μ`` through ``L``).
+
+    ``work``: an F-ordered float32 ``(N, N)`` array to hold the float32 copy of ``L`` (its
+    contents are overwritten), e.g. the float32 gram :func:`largest_from_factor` is done with:
+    memory already touched costs no page faults (a fresh 325 MB array took seconds of them on
+    the busy machine).
+    """
     from scipy.linalg import blas
 
     N = L.shape[0]
     f32 = np.float32
     with blas_guard(N):  # (triangular solves of the whole matrix, one call each)
-        L32 = np.asfortranarray(L, dtype=f32)  # (only its lower triangle is read)
+        if work is not None and work.shape == L.shape and work.dtype == f32 \
+                and work.flags.f_contiguous:
+            L32 = work
+            L32[...] = L  # (only its lower triangle is read)
+        else:
+            L32 = np.asfortranarray(L, dtype=f32)
 
         def inv(V: np.ndarray) -> np.ndarray:  # (L Lᵀ)⁻¹ V in float32
             X = blas.strsm(1.0, L32, V, lower=1)
