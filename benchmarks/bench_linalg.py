@@ -169,8 +169,9 @@ def child_solve(m: int, n: int, l: int, exact: bool = False) -> dict:  # noqa: E
     la.trsm_blocked(A, Om)
     t["new blocked trsm (rank)"] = c() - x
     x = c()
-    new_ev = la.eigenvalue_range(A, RAD2_NM2, g32)
-    t["new λ range: eigenvalue_range"] = c() - x
+    hi = la.largest_from_factor(A, RAD2_NM2, g32)  # as EOF._solve runs them
+    new_ev = (la.smallest_from_factor(A, RAD2_NM2, work=g32), hi)
+    t["new λ range: largest/smallest_from_factor"] = c() - x
     diff = float(np.abs(F_new - F_old).max() / np.abs(F_old).max())
     del A, B, g32
     x = c()
@@ -239,7 +240,7 @@ def main() -> int:
         print(f"  {'steps, before':<52}{old:>8.2f} s")
         print(f"  {'steps, now':<52}{new:>8.2f} s  ({old / new:.2f}×)")
         so = sum(v for k, v in r["seconds"].items() if k.startswith("old λ"))
-        sn = r["seconds"]["new λ range: eigenvalue_range"] + \
+        sn = r["seconds"]["new λ range: largest/smallest_from_factor"] + \
             r["seconds"]["new float32 copy of the gram"]
         print(f"  {'eigenvalue range, before / now':<52}{so:>8.2f} / {sn:.2f} s  ({so / sn:.2f}×)")
         print(f"  {'filter solves with a fresh right-hand side':<52}{r['fresh_filter']:>8.2f} s  "
