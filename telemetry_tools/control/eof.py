@@ -14,7 +14,8 @@ Public API
   ``fit`` solves before it returns. ``predict(X)`` returns the predictions made at
   ``t = n-1 … T-1``, shape ``(T-n+1, m)``. Fitted: ``filter_ (m, N)`` (columns grouped newest
   frame first), ``n_train_``, ``alpha_`` (absolute α used), ``eigenvalues_`` (min, max of
-  ``D Dᵀ``), ``rank_`` (effective rank, see below), ``full_rank_`` (``n`` × the numerical rank of
+  ``D Dᵀ``; exact up to ``N = 2 000``, above it Rayleigh-quotient bounds from the factor,
+  :func:`~telemetry_tools.control.linalg.eigenvalue_range`), ``rank_`` (effective rank, see below), ``full_rank_`` (``n`` × the numerical rank of
   one frame's covariance), ``spectrum_`` (eigenvalues of the lag-0 block ``Σ x_t x_tᵀ``,
   descending), ``method_`` (``"cholesky"`` or ``"eigh"``), ``n_features_in_`` (``m``).
   ``get_params`` / ``set_params`` as in scikit-learn (:class:`~telemetry_tools.control.base.ParamsMixin`).
