@@ -478,7 +478,7 @@ def _blas_controller() -> object:
 
 
 def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
-                     passes: tuple[int, int] = (12, 10), block: int = 32, tol: float = 1e-4,
+                     passes: tuple[int, int] = (14, 10), block: int = 16, tol: float = 1e-4,
                      seed: int = 0) -> tuple[float, float]:
     """Smallest and largest eigenvalue of ``gram`` from its Cholesky factor ``L Lᵀ = gram + αI``.
 
@@ -498,9 +498,10 @@ def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = No
     in that (equal to float64 iterations to 4 digits on turbulence and on random data, measured).
     The error falls like the square of the Ritz vectors' angle: two or three passes for the
     top of a turbulence spectrum, ``≈ 1/passes²`` at a continuous edge until the edge's
-    eigenvalues separate (random data, N = 9 020 Marchenko–Pastur: λ_max 1.5e-3 low after 12
-    passes, λ_min 4e-4 of ``λ_min + α`` high after 10, where the LOBPCG runs before were 3.5e-3
-    and 3.8e-3 off; 32-vector blocks cost about what 16 do, the passes being memory-bound).
+    eigenvalues separate (random data, N = 9 020 Marchenko–Pastur: λ_max 2.1e-3 low after 14
+    passes, λ_min 1.2e-3 of ``λ_min + α`` high after 10, where the LOBPCG runs before were
+    3.5e-3 and 3.8e-3 off; 32-vector blocks gain a little accuracy per pass, 1.5e-3 and 4e-4,
+    but cost 1.7× per pass on the busy machine, where the passes are not memory-bound).
     Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read).
     """
     hi = largest_from_factor(L, alpha, gram32, passes[0], block, tol, seed)
@@ -508,7 +509,7 @@ def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = No
 
 
 def largest_from_factor(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
-                        passes: int = 12, block: int = 32, tol: float = 1e-4,
+                        passes: int = 14, block: int = 16, tol: float = 1e-4,
                         seed: int = 0) -> float:
     """``λ_max`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
     ``gram32``, or on ``L Lᵀ`` without it; a float64 Rayleigh quotient from ``L``)."""
@@ -531,7 +532,7 @@ def largest_from_factor(L: np.ndarray, alpha: float, gram32: np.ndarray | None =
     return float(np.linalg.eigvalsh(B.T @ B)[-1]) - alpha
 
 
-def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = 10, block: int = 32,
+def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = 10, block: int = 16,
                          tol: float = 1e-4, seed: int = 1,
                          work: np.ndarray | None = None) -> float:
     """``λ_min`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
