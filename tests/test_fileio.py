@@ -336,3 +336,27 @@ def test_an_output_under_a_file_is_one_line(inputs, args, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert code == 1 and err.count("\n") == 1, err
     assert "t.csv is a file, not a folder" in err and "Traceback" not in err
+
+
+def test_a_signal_surfacing_outside_the_report_does_not_escape_main(monkeypatch, capsys):
+    """A KeyboardInterrupt that surfaces in ``main`` itself, after the command returned its code
+    (while the handlers are taken down) or before ``_main`` could report: ``main`` returns a
+    code, never raises (escaping, Python would die of SIGINT: exit -2 after tt's one line, as a
+    CI run of test_faults did twice)."""
+    from telemetry_tools import cli, fileio
+
+    def late(code):
+        raise KeyboardInterrupt  # the signal's handler ran here
+
+    monkeypatch.setattr(cli, "_main", lambda argv: 0)
+    monkeypatch.setattr(fileio, "command_finished", late)
+    assert cli.main(["info"]) == 0  # the command had finished: its own code
+    assert capsys.readouterr().err == ""
+
+    def early(argv):
+        raise fileio.Terminated("terminated (SIGTERM)")  # before _main's own try
+
+    monkeypatch.setattr(cli, "_main", early)
+    assert cli.main(["info"]) == 143
+    assert capsys.readouterr().err.splitlines() == [
+        "tt ?: terminated (SIGTERM); no partial output was kept"]

@@ -128,9 +128,18 @@ def main(argv: list[str] | None = None) -> int:
 
     # Signals first, before the parser imports the command modules (numpy, ...): Ctrl-C or
     # SIGTERM at any moment gives one line, and the outputs' clean-up runs.
-    with fileio.signals_as_exceptions(restore=argv is not None):
-        code = _main(argv)
-        fileio.command_finished(code)
+    code: int | None = None
+    try:
+        with fileio.signals_as_exceptions(restore=argv is not None):
+            code = _main(argv)
+            fileio.command_finished(code)
+    except (KeyboardInterrupt, fileio.Terminated) as exc:
+        # A signal that surfaces while the handlers are set up or taken down, outside _main's
+        # report: escaping here, Python would die of SIGINT (exit -2) after tt's one line (seen
+        # in CI). The command's own code when it had one, else the signal's line and code.
+        if code is not None:
+            return code
+        return _report("?", exc)
     return code
 
 
