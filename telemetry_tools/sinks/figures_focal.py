@@ -49,6 +49,10 @@ def images_png(res: Any, path: str | Path, force: bool = False, dpi: int = DPI) 
         stack = [getattr(f.controllers[k], key) for k in names]
         hi = max(float(s.max()) for s in stack)
         lo = hi * (1e-5 if key == "psf" else 1e-4)
+        if key == "coronagraph":  # every dark zone on the scale: a floor set by the brightest
+            # image drew a 100x better controller (EOF, 1e-7) as black
+            dz = [f.controllers[k].contrast for k in names if f.controllers[k].contrast > 0]
+            lo = min([lo] + [0.1 * v for v in dz])
         norm = LogNorm(vmin=lo, vmax=hi)
         im = None
         for c, (k, img) in enumerate(zip(names, stack, strict=True)):
