@@ -230,10 +230,9 @@ class EOF(ParamsMixin):
         from threadpoolctl import threadpool_limits
 
         from telemetry_tools.control.linalg import (
-            largest_from_factor,
+            eigenvalue_range,
             ridge_df,
             ridge_df_from_factor,
-            smallest_from_factor,
             solve_ridge,
         )
 
@@ -263,9 +262,7 @@ class EOF(ParamsMixin):
         else:
             L = sol.factor
             df = ridge_df_from_factor(L, alpha)[0]
-            hi = largest_from_factor(L, alpha, gram32)
-            # (the float32 gram's memory then holds the factor's float32 copy)
-            ev = (smallest_from_factor(L, alpha, work=gram32), hi)
+            ev = eigenvalue_range(L, alpha, gram32)
         del gram32
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,

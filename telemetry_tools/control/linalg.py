@@ -502,10 +502,12 @@ def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = No
     passes, λ_min 1.2e-3 of ``λ_min + α`` high after 10, where the LOBPCG runs before were
     3.5e-3 and 3.8e-3 off; 32-vector blocks gain a little accuracy per pass, 1.5e-3 and 4e-4,
     but cost 1.7× per pass on the busy machine, where the passes are not memory-bound).
-    Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read).
+    Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read),
+    ``gram32`` is overwritten.
     """
     hi = largest_from_factor(L, alpha, gram32, passes[0], block, tol, seed)
-    return smallest_from_factor(L, alpha, passes[1], block, tol, seed + 1), hi
+    # gram32 is done with: its memory (already touched) holds the factor's float32 copy
+    return smallest_from_factor(L, alpha, passes[1], block, tol, seed + 1, work=gram32), hi
 
 
 def largest_from_factor(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
