@@ -10,7 +10,13 @@ import pytest
 from telemetry_tools.control.covariance import GridCovariance, normal_equations
 from telemetry_tools.control.eof import EOF, residual_rms
 from telemetry_tools.control.filters import EigenFilters, FactoredFilters, parse_alpha
-from telemetry_tools.control.linalg import blas_guard, ridge_df, ridge_df_from_factor, solve_ridge
+from telemetry_tools.control.linalg import (
+    RANGE_ACCURACY,
+    blas_guard,
+    ridge_df,
+    ridge_df_from_factor,
+    solve_ridge,
+)
 from telemetry_tools.control.metrics import rms
 from telemetry_tools.errors import NotFittedError, TTError
 
@@ -284,8 +290,10 @@ def test_large_n_estimates_agree_with_the_exact_spectrum():
         model = EOF(n=n, alpha=10.0, lag=1).fit(X)
     G = normal_equations(X, n, 1).gram
     lam = np.linalg.eigvalsh(G)
-    assert model.eigenvalues_[1] == pytest.approx(lam[-1], rel=1e-3)
-    assert model.eigenvalues_[0] == pytest.approx(lam[0], rel=0.05)
+    # the stated accuracy of the diagnostic (random data: its slowest case), as bounds
+    acc = RANGE_ACCURACY
+    assert lam[-1] * (1 - acc) <= model.eigenvalues_[1] <= lam[-1] * (1 + 1e-12)
+    assert 0 <= model.eigenvalues_[0] - lam[0] <= acc * (lam[0] + 10.0)
     assert model.rank_ == round(ridge_df(lam, 10.0))
 
 

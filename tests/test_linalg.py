@@ -143,10 +143,11 @@ def test_top_ritz_finds_a_separated_top_eigenvalue_in_a_few_passes():
 
 @pytest.mark.parametrize("data", ["turbulence", "random"])
 def test_eigenvalue_range_against_the_exact_spectrum(data):
-    """The range EOF reports above N = 2 000 (float32 iterations, float64 values; shown here at
-    N = 980, where the exact spectrum is cheap) against the exact eigvalsh: λ_max within 1e-3 (a lower bound), λ_min within 1e-2 of λ_min + α (an upper
-    bound), on a frozen-flow gram (steep spectrum) and a random one (continuous edges, the slow
-    case)."""
+    """The range EOF reports above N = 2 000 (float64 block Krylov on the factor; shown here at
+    N = 980, where the exact spectrum is cheap) against the exact eigvalsh: λ_max a lower bound
+    and λ_min an upper bound, both within RANGE_ACCURACY (of λ_max; of λ_min + α), on a
+    frozen-flow gram (steep spectrum: its top converged to 1e-3, and early) and a random one
+    (continuous edges, the slow case)."""
     from test_eof import frozen_flow
 
     from telemetry_tools.control.covariance import normal_equations
@@ -159,11 +160,44 @@ def test_eigenvalue_range_against_the_exact_spectrum(data):
         alpha = 10.0
     G = np.array(normal_equations(X, n, 2).gram, order="F")  # N = 980
     lam = np.linalg.eigvalsh(G)
-    g32 = G.astype(np.float32, order="F")
     L = la.cholesky_inplace(G, alpha)
-    lo, hi = la.eigenvalue_range(L, alpha, g32)
-    assert lam[-1] * (1 - 1e-3) <= hi <= lam[-1] * (1 + 1e-12)
-    assert -1e-12 <= (lo - lam[0]) / (lam[0] + alpha) <= 1e-2
-    lo2, hi2 = la.eigenvalue_range(L, alpha)  # without the float32 gram: on L Lᵀ
-    assert hi2 == pytest.approx(hi, rel=1e-3) and lo2 == lo
-    assert la.smallest_from_factor(L, alpha, work=g32) == lo  # as EOF runs it: in g32's memory
+    before = L.copy()
+    lo, hi = la.eigenvalue_range(L, alpha)
+    assert np.array_equal(L, before)  # the factor (and the gram in its upper triangle) intact
+    acc = la.RANGE_ACCURACY
+    top = acc if data == "random" else 1e-3  # (the top of turbulence's spectrum has a gap)
+    assert lam[-1] * (1 - top) <= hi <= lam[-1] * (1 + 1e-12)
+    assert -1e-12 <= (lo - lam[0]) / (lam[0] + alpha) <= acc
+    assert (lo, hi) == (la.smallest_from_factor(L, alpha), la.largest_from_factor(L, alpha))
+    # more passes: closer (the defaults trade accuracy for time; the bounds hold at any count)
+    lo2, hi2 = la.eigenvalue_range(L, alpha, passes=(14, 14))
+    assert hi <= hi2 <= lam[-1] * (1 + 1e-12) and lam[0] * (1 - 1e-12) <= lo2 <= lo
+
+
+def test_eigenvalue_range_makes_no_copy_of_the_matrix():
+    """No N × N work array (a fresh one costs page faults: seconds per GB on a first call):
+    numpy's allocations during the range (the Krylov basis, N × 16·7) stay below a quarter of
+    one float32 copy of L."""
+    import tracemalloc
+
+    N = 3000
+    L = la.cholesky_inplace(_spd(N, 4, rank=200), 1.0)
+    tracemalloc.start()
+    la.eigenvalue_range(L, 1.0)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 0.25 * 4 * N * N
+
+
+def test_cho_solve_is_dpotrs_in_place_and_equals_the_blocked_solves(small_tiles, monkeypatch):
+    N, r = 400, 30
+    L = la.cholesky_inplace(_spd(N, 6), 0.5)
+    rng = np.random.default_rng(2)
+    C = rng.standard_normal((r, N))
+    want = la.cho_solve_blocked(L, np.array(C.T, order="F"))
+    for above in (N, N - 1):  # dpotrs (N ≤ threshold) / blocked (N above it)
+        monkeypatch.setattr(la, "SINGLE_THREAD_ABOVE", above)
+        B = C.copy()
+        X = la.cho_solve(L, B.T)
+        assert np.shares_memory(X, B)
+        assert np.abs(X - want).max() <= 1e-12 * np.abs(want).max()

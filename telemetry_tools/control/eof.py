@@ -246,13 +246,12 @@ class EOF(ParamsMixin):
                                 check_finite=False)[::-1].copy()
         s_tol = m * np.finfo(float).eps * max(float(spectrum[0]), 0.0)
         full_rank = n * int(np.count_nonzero(spectrum > s_tol))
-        lam = gram32 = None
+        lam = None
         if N <= SPECTRUM_EXACT_MAX:
             with threadpool_limits(limits=1, user_api="blas"):
                 lam = eigvalsh(np.array(eq.gram), overwrite_a=True, check_finite=False)
             ev = (float(lam[0]), float(lam[-1]))
-        else:  # for the λ_max iterations (the factor overwrites the gram): see largest_from_factor
-            gram32 = np.asarray(eq.gram, dtype=np.float32, order="F")
+        # (above it the range comes from the factor: no N × N work array anywhere in the solve)
         sol = solve_ridge(eq.gram, eq.cross, alpha, overwrite=True)
         if sol.method == "eigh":
             lam = sol.eigenvalues
@@ -262,8 +261,7 @@ class EOF(ParamsMixin):
         else:
             L = sol.factor
             df = ridge_df_from_factor(L, alpha)[0]
-            ev = eigenvalue_range(L, alpha, gram32)
-        del gram32
+            ev = eigenvalue_range(L, alpha)
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
                   "eigenvalues_": ev, "rank_": rank, "full_rank_": full_rank,

@@ -14,14 +14,16 @@ float64 matrix is 651 MB at ``N = 9 020``: no extra copies).
   worked on where they lie (the f2py wrappers would copy a non-contiguous block).
 - :func:`cholesky_inplace` ``(A, alpha)``: ``A + αI = L Lᵀ`` in place (lower; blocked above
   ``N = 12 000``); on failure restores ``A`` and returns ``None``.
+- :func:`cho_solve` ``(L, B)``: ``(L Lᵀ)⁻¹ B`` in place (``dpotrs`` up to ``N = 12 000``, blocked
+  above).
 - :func:`solve_ridge` ``(gram, cross, alpha)``: ``F = cross (gram + αI)⁻¹`` by Cholesky, or by an
   eigen-decomposition (with a warning giving the eigenvalue range) when the matrix is not
   positive definite.
 - :func:`ridge_df` / :func:`ridge_df_from_factor`: the effective rank
   ``Σ λᵢ / (λᵢ + α) = N − α·tr((gram + αI)⁻¹)``.
 - :func:`top_ritz`: block Krylov (Rayleigh–Ritz) for the largest eigenvalue of an operator;
-  :func:`eigenvalue_range`: both ends of ``gram``'s spectrum from its factor (float32
-  iterations, float64 values).
+  :func:`eigenvalue_range`: both ends of ``gram``'s spectrum from its factor (float64
+  passes on the factor itself, no ``N × N`` copy; a diagnostic, to a few per cent).
 """
 
 from __future__ import annotations
@@ -51,6 +53,15 @@ FEW_RHS = 64
 CALL_MAX = 8_192
 #: Up to this size the effective rank is exact (an ``N³/3`` triangular inverse); above, estimated.
 EXACT_RANK_MAX = 4_000
+#: Block Krylov of the eigenvalue range (:func:`eigenvalue_range`): vectors per block, passes
+#: for (λ_max, λ_min), early stop once the value moves by less than this (relative) in a pass.
+#: 16-vector blocks reached a given accuracy sooner than 32 or 64 (N = 9 020 random, measured
+#: under load: a pass costs 1.5× / 2.3× as much and gains less).
+RANGE_BLOCK = 16
+RANGE_PASSES = (6, 6)
+RANGE_TOL = 1e-3
+#: What the eigenvalue range is tested to (relative to λ_max; to λ_min + α) at its slowest case.
+RANGE_ACCURACY = 5e-2
 _EPS = np.finfo(np.float64).eps
 
 
@@ -239,6 +250,28 @@ def cho_solve_blocked(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     return trsm_blocked(L, trsm_blocked(L, B), trans=True)
 
 
+def cho_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``(L Lᵀ)⁻¹ B`` in place on ``B`` (F-ordered float64): LAPACK ``dpotrs`` up to
+    ``SINGLE_THREAD_ABOVE`` (one call, safe there with two threads), blocked above.
+
+    ``dpotrs`` was faster than :func:`cho_solve_blocked` at ``N = 9 020``, ``m = 1 804``
+    right-hand sides (2.13 vs 2.41 s idle; 4.3 vs 4.7 s under load), equal to 1.5e-15.
+    """
+    N = L.shape[0]
+    # (a view that is not contiguous, e.g. a leading block, would be copied by the wrapper)
+    if N > SINGLE_THREAD_ABOVE or not (L.flags.f_contiguous and B.flags.f_contiguous) \
+            or L.dtype != np.float64 or B.dtype != np.float64:
+        return cho_solve_blocked(L, B)
+    from scipy.linalg import lapack
+
+    X, info = lapack.dpotrs(L, B, lower=1, overwrite_b=1)
+    if info != 0:  # pragma: no cover  (only for an illegal argument)
+        raise RuntimeError(f"dpotrs failed (info = {info})")
+    if not np.shares_memory(X, B):  # pragma: no cover  (a wrapper copied)
+        B[...] = X
+    return B
+
+
 def _add_diagonal(A: np.ndarray, value: float) -> None:
     if value:
         i = np.arange(A.shape[0])
@@ -334,7 +367,7 @@ def solve_ridge(gram: np.ndarray, cross: np.ndarray, alpha: float,
         Bt = np.array(Bt, order="F")
     L = cholesky_inplace(A, alpha)
     if L is not None:
-        X = cho_solve_blocked(L, Bt)
+        X = cho_solve(L, Bt)
         return Solution(X.T, "cholesky", L, None)
     w, V = _eigh_inplace(A)
     warnings.warn(
@@ -477,96 +510,64 @@ def _blas_controller() -> object:
     return ThreadpoolController()
 
 
-def eigenvalue_range(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
-                     passes: tuple[int, int] = (14, 10), block: int = 16, tol: float = 1e-4,
+def eigenvalue_range(L: np.ndarray, alpha: float, passes: tuple[int, int] = RANGE_PASSES,
+                     block: int = RANGE_BLOCK, tol: float = RANGE_TOL,
                      seed: int = 0) -> tuple[float, float]:
     """Smallest and largest eigenvalue of ``gram`` from its Cholesky factor ``L Lᵀ = gram + αI``.
 
-    Both by :func:`top_ritz` (block Krylov, stopping early once the value settles), iterating
-    on a float32 copy of ``L`` (the cost is the bytes read per pass: half of float64's), the
-    values returned computed in float64 from ``L`` on the leading Ritz vectors ``Q``
-    (orthonormal):
+    Both by :func:`top_ritz` (block Krylov, stopping early once the value settles) in float64
+    on ``L`` itself: no copy of an ``N × N`` matrix (a fresh one costs page faults, seconds per
+    GB on the first call), one pass reads the lower triangle twice (``8·N²`` bytes, what one
+    product with a full float32 copy read; float32 triangular solves were slower than float64
+    ones in OpenBLAS):
 
-    - largest: iterations on ``gram32`` (a float32 copy of ``gram`` made before the factor
-      overwrote it: one GEMM per pass, faster than two triangular products under load) or, without
-      one, on ``L Lᵀ``; then ``λ_max = max eig((Lᵀ Q)ᵀ Lᵀ Q) − α``, a Rayleigh quotient of
-      ``gram`` itself: a lower bound;
-    - smallest: iterations on ``(L Lᵀ)⁻¹``, then ``μ = max eig((L⁻¹ Q)ᵀ L⁻¹ Q)`` and
-      ``λ_min = 1/μ − α``: an upper bound, accurate relative to ``λ_min + α``.
+    - largest: iterations on ``L Lᵀ`` (two ``dtrmm``); ``λ_max = θ − α`` with ``θ`` the largest
+      Ritz value, a Rayleigh quotient: a lower bound;
+    - smallest: iterations on ``(L Lᵀ)⁻¹`` (two ``dtrsm``); ``λ_min = 1/μ − α`` with ``μ`` the
+      largest Ritz value: an upper bound, accurate relative to ``λ_min + α``.
 
-    Float32 only decides where ``Q`` points, and a Rayleigh quotient's error is second order
-    in that (equal to float64 iterations to 4 digits on turbulence and on random data, measured).
-    The error falls like the square of the Ritz vectors' angle: two or three passes for the
-    top of a turbulence spectrum, ``≈ 1/passes²`` at a continuous edge until the edge's
-    eigenvalues separate (random data, N = 9 020 Marchenko–Pastur: λ_max 2.1e-3 low after 14
-    passes, λ_min 1.2e-3 of ``λ_min + α`` high after 10, where the LOBPCG runs before were
-    3.5e-3 and 3.8e-3 off; 32-vector blocks gain a little accuracy per pass, 1.5e-3 and 4e-4,
-    but cost 1.7× per pass on the busy machine, where the passes are not memory-bound).
-    Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read),
-    ``gram32`` is overwritten.
+    A diagnostic (the conditioning of the ridge system), reported to a few per cent: the error
+    falls like the square of the Ritz vectors' angle, fast where the spectrum has a gap below
+    its end (turbulence: converged to ``tol`` in a few passes), slowest at a continuous edge
+    (random data, Marchenko–Pastur; ``N = 9 020``, 16-vector blocks, measured: λ_max 3.2e-2
+    low after 6 passes, 7.6e-3 after 10; λ_min 2.6e-2 of ``λ_min + α`` high after 6, 1.2e-3
+    after 10). The default passes (``RANGE_PASSES``) keep both within ``RANGE_ACCURACY`` there.
+    Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read).
     """
-    hi = largest_from_factor(L, alpha, gram32, passes[0], block, tol, seed)
-    # gram32 is done with: its memory (already touched) holds the factor's float32 copy
-    return smallest_from_factor(L, alpha, passes[1], block, tol, seed + 1, work=gram32), hi
+    hi = largest_from_factor(L, alpha, passes[0], block, tol, seed)
+    return smallest_from_factor(L, alpha, passes[1], block, tol, seed + 1), hi
 
 
-def largest_from_factor(L: np.ndarray, alpha: float, gram32: np.ndarray | None = None,
-                        passes: int = 14, block: int = 16, tol: float = 1e-4,
+def largest_from_factor(L: np.ndarray, alpha: float, passes: int = RANGE_PASSES[0],
+                        block: int = RANGE_BLOCK, tol: float = RANGE_TOL,
                         seed: int = 0) -> float:
-    """``λ_max`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
-    ``gram32``, or on ``L Lᵀ`` without it; a float64 Rayleigh quotient from ``L``)."""
+    """``λ_max`` of ``gram`` as :func:`eigenvalue_range` computes it (passes on ``L Lᵀ``)."""
     from scipy.linalg import blas
 
     N = L.shape[0]
-    f32 = np.float32
+
+    def llt(V: np.ndarray) -> np.ndarray:  # (L Lᵀ) V
+        X = blas.dtrmm(1.0, L, V, lower=1, trans_a=1)  # (V may be the basis: no overwrite)
+        return blas.dtrmm(1.0, L, X, lower=1, overwrite_b=1)
+
     with blas_guard(N):  # (triangular products of the whole matrix, one call each)
-        if gram32 is not None:
-            Y = top_ritz(lambda V: gram32 @ V, N, block, passes, tol, seed, f32)[1]
-        else:
-            L32 = np.asfortranarray(L, dtype=f32)
-
-            def llt(V: np.ndarray) -> np.ndarray:  # (L Lᵀ) V in float32
-                X = blas.strmm(1.0, L32, V, lower=1, trans_a=1)
-                return blas.strmm(1.0, L32, X, lower=1, overwrite_b=1)
-
-            Y = top_ritz(llt, N, block, passes, tol, seed, f32)[1]
-        B = blas.dtrmm(1.0, L, np.linalg.qr(Y)[0], lower=1, trans_a=1)  # Lᵀ Q
-    return float(np.linalg.eigvalsh(B.T @ B)[-1]) - alpha
+        theta = top_ritz(llt, N, block, passes, tol, seed, vectors=1)[0]
+    return theta - alpha
 
 
-def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = 10, block: int = 16,
-                         tol: float = 1e-4, seed: int = 1,
-                         work: np.ndarray | None = None) -> float:
-    """``λ_min`` of ``gram`` as :func:`eigenvalue_range` computes it (float32 passes on
-    ``(L Lᵀ)⁻¹``; ``1/μ − α`` from a float64 Rayleigh quotient ``μ`` through ``L``).
-
-    ``work``: an F-ordered float32 ``(N, N)`` array to hold the float32 copy of ``L`` (its
-    contents are overwritten), e.g. the float32 gram :func:`largest_from_factor` is done with:
-    memory already touched costs no page faults (a fresh 325 MB array took seconds of them on
-    the busy machine).
-    """
+def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = RANGE_PASSES[1],
+                         block: int = RANGE_BLOCK, tol: float = RANGE_TOL,
+                         seed: int = 1) -> float:
+    """``λ_min`` of ``gram`` as :func:`eigenvalue_range` computes it (passes on
+    ``(L Lᵀ)⁻¹``; ``1/μ − α`` from its largest Ritz value ``μ``)."""
     from scipy.linalg import blas
 
     N = L.shape[0]
-    f32 = np.float32
+
+    def inv(V: np.ndarray) -> np.ndarray:  # (L Lᵀ)⁻¹ V
+        X = blas.dtrsm(1.0, L, V, lower=1)  # (V may be the basis: no overwrite)
+        return blas.dtrsm(1.0, L, X, lower=1, trans_a=1, overwrite_b=1)
+
     with blas_guard(N):  # (triangular solves of the whole matrix, one call each)
-        if work is not None and work.shape == L.shape and work.dtype == f32 \
-                and work.flags.f_contiguous:
-            L32 = work
-            L32[...] = L  # (only its lower triangle is read)
-        else:
-            L32 = np.asfortranarray(L, dtype=f32)
-
-        def inv(V: np.ndarray) -> np.ndarray:  # (L Lᵀ)⁻¹ V in float32
-            X = blas.strsm(1.0, L32, V, lower=1)
-            return blas.strsm(1.0, L32, X, lower=1, trans_a=1, overwrite_b=1)
-
-        Y = top_ritz(inv, N, block, passes, tol, seed, f32)[1]
-        if not np.isfinite(Y).all():  # float32 over/underflowed (an extreme scale): redo
-            def inv64(V: np.ndarray) -> np.ndarray:
-                return cho_solve_blocked(L, np.array(V, order="F"))
-
-            Y = top_ritz(inv64, N, block, passes, tol, seed)[1]
-        Z = blas.dtrsm(1.0, L, np.linalg.qr(Y)[0], lower=1)  # L⁻¹ Q
-    mu = float(np.linalg.eigvalsh(Z.T @ Z)[-1])
+        mu = top_ritz(inv, N, block, passes, tol, seed, vectors=1)[0]
     return max(1.0 / mu - alpha, 0.0)
