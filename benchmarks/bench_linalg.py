@@ -7,13 +7,13 @@
    at this size with OpenBLAS 0.3.31), each in its own subprocess; target ≥ 1.4×. Residual
    ``‖A v − L Lᵀ v‖ / (‖A‖ ‖v‖)`` on random vectors.
 2. EOF's solve stage at 48 px, n = 5 (m = 1 804, N = 9 020): the normal equations of 20 000
-   random frames, then every step of ``EOF._solve`` timed the way it ran before (scipy
-   ``eigvalsh`` on 2 threads, ``dpotrf``, ``dpotrs``, ``dtrsm``) and as it runs now (one thread for
-   the ``m × m`` spectrum, the blocked factor and solves), and the whole ``EOF._solve``; target
-   ≤ 5 s on 2 idle cores (11.7 s in issue 10). The eigenvalue range before (LOBPCG on the
-   float64 gram and on ``(L Lᵀ)⁻¹``) against now (:func:`~telemetry_tools.control.linalg.eigenvalue_range`:
-   block Krylov with float32 passes, float64 values), with ``--exact`` their errors against
-   ``eigvalsh``.
+   random frames, then every step of ``EOF._solve`` timed as it ran before (3edd805: a float32
+   copy of the gram, blocked filter solves, the eigenvalue range by float32 passes, 14 + 10)
+   and as it runs now (no ``N × N`` copy, ``dpotrs``, float64 passes on the factor, 6 + 6),
+   alternating in one process (the faster of two runs each); both once more in a fresh process
+   each (the first-call figure, with its system time and the fresh huge pages it touched:
+   fresh memory costs this VM seconds per GB), and the whole ``EOF._solve``; target ≤ 5 s on
+   2 idle cores (11.7 s in issue 10). With ``--exact`` the ranges' errors against ``eigvalsh``.
 """
 
 from __future__ import annotations
@@ -79,32 +79,94 @@ def child_gemm(size: int) -> dict:
     return {"gflops": 2 * size ** 3 / best / 1e9}
 
 
-def old_largest_eigenvalue(apply, N: int, block: int = 8, iters: int = 60, tol: float = 1e-3,
-                           seed: int = 0) -> float:
-    """The eigenvalue-range step as it was before (LOBPCG on 8-vector blocks), for the baseline."""
-    import warnings
+def old_range(L: np.ndarray, alpha: float, gram32: np.ndarray) -> tuple[float, float]:
+    """The eigenvalue range as it ran before (3edd805), for the baseline: block Krylov with
+    float32 passes (λ_max on a float32 copy of the gram, λ_min through a float32 copy of the
+    factor put in the gram copy's memory), 16-vector blocks, 14 and 10 passes, float64 values
+    from ``L`` on the Ritz vectors."""
+    from scipy.linalg import blas
 
-    from scipy.sparse.linalg import LinearOperator, lobpcg
+    from telemetry_tools.control import linalg as la
 
-    rng = np.random.default_rng(seed)
-    op = LinearOperator((N, N), matvec=lambda v: apply(v.reshape(N, 1)).ravel(), matmat=apply,
-                        dtype=np.float64)
-    X0 = rng.standard_normal((N, block))
-    AX = apply(X0)
-    scale = float(np.max(np.linalg.norm(AX, axis=0) / np.linalg.norm(X0, axis=0)))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        w, _ = lobpcg(op, X0, largest=True, tol=tol * scale, maxiter=iters)
-    return float(np.max(w))
+    N, f32 = L.shape[0], np.float32
+    Y = la.top_ritz(lambda V: gram32 @ V, N, 16, 14, 1e-4, 0, f32)[1]
+    B = blas.dtrmm(1.0, L, np.linalg.qr(Y)[0], lower=1, trans_a=1)
+    hi = float(np.linalg.eigvalsh(B.T @ B)[-1]) - alpha
+    gram32[...] = L
+    L32 = gram32
+
+    def inv(V: np.ndarray) -> np.ndarray:
+        X = blas.strsm(1.0, L32, V, lower=1)
+        return blas.strsm(1.0, L32, X, lower=1, trans_a=1, overwrite_b=1)
+
+    Y = la.top_ritz(inv, N, 16, 10, 1e-4, 1, f32)[1]
+    Z = blas.dtrsm(1.0, L, np.linalg.qr(Y)[0], lower=1)
+    lo = max(1.0 / float(np.linalg.eigvalsh(Z.T @ Z)[-1]) - alpha, 0.0)
+    return lo, hi
 
 
-def child_solve(m: int, n: int, l: int, exact: bool = False) -> dict:  # noqa: E741
-    import warnings
-
-    from scipy.linalg import blas, eigvalsh, lapack
+def _steps(how: str, g: np.ndarray, c: np.ndarray, m: int, t: dict | None = None) -> dict:
+    """EOF._solve's steps on ``g`` (factored in place) and ``c`` (overwritten), as they ran
+    before (``how="old"``: float32 gram copy, blocked solves, float32 range) or now."""
+    from scipy.linalg import eigvalsh
     from threadpoolctl import threadpool_limits
 
     from telemetry_tools.control import linalg as la
+
+    t = {} if t is None else t
+    c_ = time.perf_counter
+    x = c_()
+    with threadpool_limits(limits=1, user_api="blas"):
+        eigvalsh(np.array(g[:m, :m]), overwrite_a=True, check_finite=False)
+    t["m×m spectrum (1 thread)"] = c_() - x
+    g32 = None
+    if how == "old":
+        x = c_()
+        g32 = np.asarray(g, dtype=np.float32, order="F")
+        t["float32 copy of the gram"] = c_() - x
+    x = c_()
+    L = la.cholesky_inplace(g, RAD2_NM2)
+    t["factor (cholesky_inplace: dpotrf)"] = c_() - x
+    B = c.T  # (F-ordered view, solved in place, as solve_ridge does)
+    x = c_()
+    F = la.cho_solve_blocked(L, B) if how == "old" else la.cho_solve(L, B)
+    t["filter solves (before: blocked; now: dpotrs)"] = c_() - x
+    x = c_()
+    la.ridge_df_from_factor(L, RAD2_NM2)
+    t["rank (64 probes)"] = c_() - x
+    x = c_()
+    ev = old_range(L, RAD2_NM2, g32) if how == "old" else la.eigenvalue_range(L, RAD2_NM2)
+    t["λ range (before: f32, 14+10; now: f64 on L, {}+{})".format(*la.RANGE_PASSES)] = c_() - x
+    return {"seconds": t, "eig": list(ev), "F": F}
+
+
+def _fresh_mb() -> float:
+    """Fresh transparent huge pages this machine has handed out so far (MB)."""
+    with open("/proc/vmstat") as f:
+        for line in f:
+            if line.startswith("thp_fault_alloc "):
+                return 2.0 * int(line.split()[1])
+    return float("nan")
+
+
+def child_first(how: str, path: str, m: int) -> dict:
+    """The solve's steps once in a fresh process (the gram read from disk, as an accumulator
+    would have left it: touched): the first-call figure, page faults of fresh memory included."""
+    g = np.load(os.path.join(path, "gram.npy"))
+    c = np.load(os.path.join(path, "cross.npy"))
+    mb, r0, x = _fresh_mb(), os.times(), time.perf_counter()
+    _steps(how, g, c, m)
+    r1 = os.times()
+    return {"seconds": time.perf_counter() - x, "sys": r1.system - r0.system,
+            "fresh_mb": _fresh_mb() - mb}
+
+
+def child_solve(m: int, n: int, l: int, path: str, exact: bool = False) -> dict:  # noqa: E741
+    import warnings
+
+    from scipy.linalg import eigvalsh
+    from threadpoolctl import threadpool_limits
+
     from telemetry_tools.control.covariance import LagCovariances
     from telemetry_tools.control.eof import EOF
 
@@ -117,71 +179,31 @@ def child_solve(m: int, n: int, l: int, exact: bool = False) -> dict:  # noqa: E
     del acc
     N = eq.N
     g0, c0 = np.array(eq.gram, order="F"), np.array(eq.cross)
-    t: dict[str, float] = {}
-    c = time.perf_counter
-    # -- before: the calls as they were (N < 12 000: 2 threads everywhere) -------------------
-    x = c()
-    eigvalsh(np.array(g0[:m, :m]), overwrite_a=True, check_finite=False)
-    t["old m×m spectrum (2 threads)"] = c() - x
-    x = c()
-    old_max = old_largest_eigenvalue(lambda V: g0 @ V, N, iters=12)
-    t["old λ_max: LOBPCG on the float64 gram"] = c() - x
-    A = g0.copy(order="F")
-    A[np.arange(N), np.arange(N)] += RAD2_NM2
-    x = c()
-    L, _ = lapack.dpotrf(A, lower=1, clean=0, overwrite_a=1)
-    t["old dpotrf"] = c() - x
-    B = np.array(c0.T, order="F")  # (touched before the clock starts: see 'fresh' below)
-    x = c()
-    F_old, _ = lapack.dpotrs(L, B, lower=1, overwrite_b=1)
-    t["old dpotrs (filter)"] = c() - x
-    Om = np.asfortranarray(np.random.default_rng(0).choice([-1.0, 1.0], size=(N, 64)))
-    x = c()
-    blas.dtrsm(1.0, L, Om, side=0, lower=1, trans_a=0, diag=0, overwrite_b=1)
-    t["old dtrsm (rank, 64 probes)"] = c() - x
-    x = c()
-    mu = old_largest_eigenvalue(
-        lambda V, L=L: la.cho_solve_blocked(L, np.array(V, order="F")), N, iters=8)
-    t["old λ_min: LOBPCG on (L Lᵀ)⁻¹"] = c() - x
-    old_ev = (max(1.0 / mu - RAD2_NM2, 0.0), old_max)
-    del L, A, B
-    # -- now ---------------------------------------------------------------------------------
-    x = c()
-    with threadpool_limits(limits=1, user_api="blas"):
-        eigvalsh(np.array(g0[:m, :m]), overwrite_a=True, check_finite=False)
-    t["new m×m spectrum (1 thread)"] = c() - x
-    x = c()
-    g32 = np.asarray(g0, dtype=np.float32, order="F")
-    t["new float32 copy of the gram"] = c() - x
-    A = g0.copy(order="F")
-    x = c()
-    la.cholesky_inplace(A, RAD2_NM2)
-    t["new cholesky_inplace (dpotrf ≤ 12 000, else blocked)"] = c() - x
-    B = np.array(c0.T, order="F")
-    x = c()
-    F_new = la.cho_solve_blocked(A, B)
-    t["new blocked solves (filter)"] = c() - x
-    x = c()
-    la.cho_solve_blocked(A, np.array(c0.T, order="F"))
-    fresh = c() - x  # the same with its right-hand side a fresh copy inside the clock
-    Om = np.asfortranarray(np.random.default_rng(0).choice([-1.0, 1.0], size=(N, 64)))
-    x = c()
-    la.trsm_blocked(A, Om)
-    t["new blocked trsm (rank)"] = c() - x
-    x = c()
-    hi = la.largest_from_factor(A, RAD2_NM2, g32)  # as EOF._solve runs them
-    new_ev = (la.smallest_from_factor(A, RAD2_NM2, work=g32), hi)
-    t["new λ range: largest/smallest_from_factor"] = c() - x
+    np.save(os.path.join(path, "gram.npy"), g0)
+    np.save(os.path.join(path, "cross.npy"), c0)
+    # Each way on copies made outside the clock (touched memory: the steps' own allocations
+    # are inside it), old and new alternating twice; the faster of the two runs of each step.
+    t: dict[str, dict[str, float]] = {"old": {}, "new": {}}
+    res = {}
+    for _ in range(2):
+        for how in ("old", "new"):
+            g, c = g0.copy(order="F"), c0.copy()
+            tt: dict[str, float] = {}
+            res[how] = _steps(how, g, c, m, tt)
+            for k, v in tt.items():
+                t[how][k] = min(v, t[how].get(k, np.inf))
+            del g, c
+    F_old, F_new = res["old"].pop("F"), res["new"].pop("F")
     diff = float(np.abs(F_new - F_old).max() / np.abs(F_old).max())
-    del A, B, g32
-    x = c()
+    del F_old, F_new
+    x = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         fitted = EOF(n=n, alpha=RAD2_NM2)._solve(eq)
-    t["EOF._solve now (all of it)"] = c() - x
-    out = {"N": N, "seconds": t, "filter_diff": diff, "rank": fitted["rank_"],
-           "eig": list(fitted["eigenvalues_"]), "old_eig": list(old_ev),
-           "new_eig": list(new_ev), "fresh_filter": fresh}
+    whole = time.perf_counter() - x
+    out = {"N": N, "seconds": t, "whole": whole, "filter_diff": diff, "rank": fitted["rank_"],
+           "eig": list(fitted["eigenvalues_"]), "old_eig": res["old"]["eig"],
+           "new_eig": res["new"]["eig"]}
     if exact:  # (N³ work on one thread: minutes)
         with threadpool_limits(limits=1, user_api="blas"):
             lam = eigvalsh(g0, overwrite_a=True, check_finite=False)
@@ -189,7 +211,8 @@ def child_solve(m: int, n: int, l: int, exact: bool = False) -> dict:  # noqa: E
     return out
 
 
-CHILDREN = {"factor": child_factor, "gemm": child_gemm, "solve": child_solve}
+CHILDREN = {"factor": child_factor, "gemm": child_gemm, "solve": child_solve,
+            "first": child_first}
 
 
 def run_child(name: str, **kw) -> dict:
@@ -229,23 +252,32 @@ def main() -> int:
         print(f"speed-up blocked (2 threads) / dpotrf (1 thread): "
               f"{one['seconds'] / blk['seconds']:.2f}× (target ≥ 1.4×)", flush=True)
     if not a.skip_solve:
+        import tempfile
+
         m, n, l = (400, 5, 4000) if a.quick else (1804, 5, 20_000)  # noqa: E741
-        r = run_child("solve", m=m, n=n, l=l, exact=a.exact)
+        with tempfile.TemporaryDirectory() as path:
+            r = run_child("solve", m=m, n=n, l=l, path=path, exact=a.exact)
+            first = {how: run_child("first", how=how, path=path, m=m) for how in ("old", "new")}
         print(f"\nEOF solve stage, m = {m}, n = {n}, N = {r['N']} (normal equations of {l} "
-              "random frames)")
-        for k, v in r["seconds"].items():
-            print(f"  {k:<52}{v:>8.2f} s")
-        old = sum(v for k, v in r["seconds"].items() if k.startswith("old"))
-        new = sum(v for k, v in r["seconds"].items() if k.startswith("new"))
-        print(f"  {'steps, before':<52}{old:>8.2f} s")
-        print(f"  {'steps, now':<52}{new:>8.2f} s  ({old / new:.2f}×)")
-        so = sum(v for k, v in r["seconds"].items() if k.startswith("old λ"))
-        sn = r["seconds"]["new λ range: largest/smallest_from_factor"] + \
-            r["seconds"]["new float32 copy of the gram"]
-        print(f"  {'eigenvalue range, before / now':<52}{so:>8.2f} / {sn:.2f} s  ({so / sn:.2f}×)")
-        print(f"  {'filter solves with a fresh right-hand side':<52}{r['fresh_filter']:>8.2f} s  "
-              "(first touch of the copy inside the clock, as this bench timed it before)")
-        print(f"  max |F_new − F_old| / max |F_old| = {r['filter_diff']:.1e}; rank {r['rank']}")
+              "random frames); before = 3edd805's steps, now = this code's, same run")
+        old, new = r["seconds"]["old"], r["seconds"]["new"]
+        print(f"  {'step':<48}{'before':>8}{'now':>8}")
+        keys = list(old) + [k for k in new if k not in old]
+        for k in keys:
+            o = f"{old[k]:>8.2f}" if k in old else f"{'':>8}"
+            w = f"{new[k]:>8.2f}" if k in new else f"{'—':>8}"
+            print(f"  {k:<48}{o}{w}")
+        so, sn = sum(old.values()), sum(new.values())
+        print(f"  {'steps, total (second call in a process)':<48}{so:>8.2f}{sn:>8.2f}  "
+              f"({so / sn:.2f}×; target ≤ 5 s on 2 idle cores)")
+        fo, fn = first["old"], first["new"]
+        print(f"  {'first call (fresh process), wall':<48}{fo['seconds']:>8.2f}{fn['seconds']:>8.2f}  "
+              f"({fo['seconds'] / fn['seconds']:.2f}×)")
+        print(f"  {'  of which system time (page faults)':<48}{fo['sys']:>8.2f}{fn['sys']:>8.2f}")
+        print(f"  {'  fresh huge pages touched, MB':<48}{fo['fresh_mb']:>8.0f}{fn['fresh_mb']:>8.0f}")
+        print(f"  {'EOF._solve now (all of it)':<48}{'':>8}{r['whole']:>8.2f}")
+        print(f"  max |F_now − F_before| / max |F_before| = {r['filter_diff']:.1e} "
+              f"(contract: ≤ 1e-12); rank {r['rank']}")
         ref = r.get("exact")
         for name, ev in (("before", r["old_eig"]), ("now", r["new_eig"]),
                          ("EOF._solve", r["eig"])):
