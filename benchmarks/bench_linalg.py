@@ -140,25 +140,27 @@ def _steps(how: str, g: np.ndarray, c: np.ndarray, m: int, t: dict | None = None
     return {"seconds": t, "eig": list(ev), "F": F}
 
 
-def _fresh_mb() -> float:
-    """Fresh transparent huge pages this machine has handed out so far (MB)."""
-    with open("/proc/vmstat") as f:
-        for line in f:
-            if line.startswith("thp_fault_alloc "):
-                return 2.0 * int(line.split()[1])
-    return float("nan")
-
-
 def child_first(how: str, path: str, m: int) -> dict:
     """The solve's steps once in a fresh process (the gram read from disk, as an accumulator
-    would have left it: touched): the first-call figure, page faults of fresh memory included."""
+    would have left it: touched): the first-call figure, page faults of fresh memory included
+    (this process's own: its system time, minor faults and peak-RSS growth; the machine-wide
+    huge-page counter also counts the other users' faults)."""
+    import resource
+
+    import scipy.linalg  # noqa: F401  (imports outside the clock: the first call is of the work)
+    import threadpoolctl  # noqa: F401
+
+    import telemetry_tools.control.linalg  # noqa: F401
+
     g = np.load(os.path.join(path, "gram.npy"))
     c = np.load(os.path.join(path, "cross.npy"))
-    mb, r0, x = _fresh_mb(), os.times(), time.perf_counter()
+    u0 = resource.getrusage(resource.RUSAGE_SELF)
+    r0, x = os.times(), time.perf_counter()
     _steps(how, g, c, m)
-    r1 = os.times()
+    r1, u1 = os.times(), resource.getrusage(resource.RUSAGE_SELF)
     return {"seconds": time.perf_counter() - x, "sys": r1.system - r0.system,
-            "fresh_mb": _fresh_mb() - mb}
+            "user": r1.user - r0.user, "faults": u1.ru_minflt - u0.ru_minflt,
+            "peak_mb": (u1.ru_maxrss - u0.ru_maxrss) / 1024.0}
 
 
 def child_solve(m: int, n: int, l: int, path: str, exact: bool = False) -> dict:  # noqa: E741
@@ -273,8 +275,11 @@ def main() -> int:
         fo, fn = first["old"], first["new"]
         print(f"  {'first call (fresh process), wall':<48}{fo['seconds']:>8.2f}{fn['seconds']:>8.2f}  "
               f"({fo['seconds'] / fn['seconds']:.2f}×)")
-        print(f"  {'  of which system time (page faults)':<48}{fo['sys']:>8.2f}{fn['sys']:>8.2f}")
-        print(f"  {'  fresh huge pages touched, MB':<48}{fo['fresh_mb']:>8.0f}{fn['fresh_mb']:>8.0f}")
+        print(f"  {'  user / system CPU seconds':<48}{fo['user']:>8.2f}{fn['user']:>8.2f}  /"
+              f"{fo['sys']:>6.2f}{fn['sys']:>6.2f}")
+        print(f"  {'  minor page faults':<48}{fo['faults']:>8d}{fn['faults']:>8d}")
+        print(f"  {'  peak RSS growth, MB (fresh memory touched)':<48}{fo['peak_mb']:>8.0f}"
+              f"{fn['peak_mb']:>8.0f}")
         print(f"  {'EOF._solve now (all of it)':<48}{'':>8}{r['whole']:>8.2f}")
         print(f"  max |F_now − F_before| / max |F_before| = {r['filter_diff']:.1e} "
               f"(contract: ≤ 1e-12); rank {r['rank']}")
