@@ -519,7 +519,7 @@ def eigenvalue_range(L: np.ndarray, alpha: float, passes: tuple[int, int] = RANG
     on ``L`` itself: no copy of an ``N × N`` matrix (a fresh one costs page faults, seconds per
     GB on the first call), one pass reads the lower triangle twice (``8·N²`` bytes, what one
     product with a full float32 copy read; float32 triangular solves were slower than float64
-    ones in OpenBLAS):
+    ones in OpenBLAS), on one BLAS thread (memory-bound; see :func:`largest_from_factor`):
 
     - largest: iterations on ``L Lᵀ`` (two ``dtrmm``); ``λ_max = θ − α`` with ``θ`` the largest
       Ritz value, a Rayleigh quotient: a lower bound;
@@ -534,6 +534,8 @@ def eigenvalue_range(L: np.ndarray, alpha: float, passes: tuple[int, int] = RANG
     after 10). The default passes (``RANGE_PASSES``) keep both within ``RANGE_ACCURACY`` there.
     Returns ``(λ_min, λ_max)``; ``L`` is not modified (its strict upper triangle is not read).
     """
+    # (Both ends at once in two threads, one BLAS thread each, was no faster under load:
+    # 3.5 vs 3.2 s at N = 9 020, measured.)
     hi = largest_from_factor(L, alpha, passes[0], block, tol, seed)
     return smallest_from_factor(L, alpha, passes[1], block, tol, seed + 1), hi
 
@@ -550,7 +552,10 @@ def largest_from_factor(L: np.ndarray, alpha: float, passes: int = RANGE_PASSES[
         X = blas.dtrmm(1.0, L, V, lower=1, trans_a=1)  # (V may be the basis: no overwrite)
         return blas.dtrmm(1.0, L, X, lower=1, overwrite_b=1)
 
-    with blas_guard(N):  # (triangular products of the whole matrix, one call each)
+    # One BLAS thread: a product with 16 columns is memory-bound and OpenBLAS splits it by
+    # columns, so two threads each stream all of L (N = 9 020 under load, measured: dtrmm
+    # 0.075 s on one thread, 0.12-0.13 s on two; dtrsm alike).
+    with _one_blas_thread():
         theta = top_ritz(llt, N, block, passes, tol, seed, vectors=1)[0]
     return theta - alpha
 
@@ -568,6 +573,6 @@ def smallest_from_factor(L: np.ndarray, alpha: float, passes: int = RANGE_PASSES
         X = blas.dtrsm(1.0, L, V, lower=1)  # (V may be the basis: no overwrite)
         return blas.dtrsm(1.0, L, X, lower=1, trans_a=1, overwrite_b=1)
 
-    with blas_guard(N):  # (triangular solves of the whole matrix, one call each)
+    with _one_blas_thread():  # (memory-bound: see largest_from_factor)
         mu = top_ritz(inv, N, block, passes, tol, seed, vectors=1)[0]
     return max(1.0 / mu - alpha, 0.0)
