@@ -6,6 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
+import scipy.linalg as sl
+from threadpoolctl import threadpool_limits
 
 from telemetry_tools.control.covariance import GridCovariance, normal_equations
 from telemetry_tools.control.eof import EOF, residual_rms
@@ -288,8 +290,16 @@ def test_large_n_estimates_agree_with_the_exact_spectrum():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model = EOF(n=n, alpha=10.0, lag=1).fit(X)
-    G = normal_equations(X, n, 1).gram
+    eq = normal_equations(X, n, 1)
+    G = eq.gram
     lam = np.linalg.eigvalsh(G)
+    # the filter solves the ridge system; the frame spectrum (computed alongside the range's
+    # passes, in a second thread) is the same call's values as on its own: bit-equal
+    want = np.linalg.solve(G + 10.0 * np.eye(n * m), eq.cross.T).T
+    assert np.abs(model.filter_ - want).max() <= 1e-10 * np.abs(want).max()
+    with threadpool_limits(limits=1, user_api="blas"):
+        frame = sl.eigvalsh(np.array(G[:m, :m]), overwrite_a=True, check_finite=False)[::-1]
+    assert np.array_equal(model.spectrum_, frame)
     # the stated accuracy of the diagnostic (random data: its slowest case), as bounds
     acc = RANGE_ACCURACY
     assert lam[-1] * (1 - acc) <= model.eigenvalues_[1] <= lam[-1] * (1 + 1e-12)
