@@ -137,7 +137,22 @@ def _steps(how: str, g: np.ndarray, c: np.ndarray, m: int, t: dict | None = None
     x = c_()
     ev = old_range(L, RAD2_NM2, g32) if how == "old" else la.eigenvalue_range(L, RAD2_NM2)
     t["λ range (before: f32, 14+10; now: f64 on L, {}+{})".format(*la.RANGE_PASSES)] = c_() - x
+    if how == "new":  # as EOF._solve runs them: the frame spectrum in a second thread
+        from concurrent.futures import ThreadPoolExecutor
+
+        g11 = np.array(g[:m, :m].T)  # (gram's off-diagonal, L's diagonal: for the time only)
+        x = c_()
+        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(1) as pool:
+            pending = pool.submit(eigvalsh, g11, overwrite_a=True, check_finite=False)
+            la.eigenvalue_range(L, RAD2_NM2)
+            pending.result()
+        t[CONCURRENT] = c_() - x
     return {"seconds": t, "eig": list(ev), "F": F}
+
+
+#: The row of the spectrum and the range at once (EOF._solve); "now" totals use it instead of
+#: the two rows of those steps timed one by one.
+CONCURRENT = "m×m spectrum ‖ λ range, at once (as EOF._solve)"
 
 
 def child_first(how: str, path: str, m: int) -> dict:
@@ -146,17 +161,29 @@ def child_first(how: str, path: str, m: int) -> dict:
     (this process's own: its system time, minor faults and peak-RSS growth; the machine-wide
     huge-page counter also counts the other users' faults)."""
     import resource
+    import warnings
 
     import scipy.linalg  # noqa: F401  (imports outside the clock: the first call is of the work)
     import threadpoolctl  # noqa: F401
 
     import telemetry_tools.control.linalg  # noqa: F401
+    from telemetry_tools.control.covariance import NormalEquations
+    from telemetry_tools.control.eof import EOF
 
     g = np.load(os.path.join(path, "gram.npy"))
     c = np.load(os.path.join(path, "cross.npy"))
+    with open(os.path.join(path, "eq.json")) as f:
+        meta = json.load(f)
+    eq = NormalEquations(g, c, meta["l"], meta["n"], meta["lag"], m, meta["target"],
+                         meta["alpha_unit"])
     u0 = resource.getrusage(resource.RUSAGE_SELF)
     r0, x = os.times(), time.perf_counter()
-    _steps(how, g, c, m)
+    if how == "old":
+        _steps(how, g, c, m)
+    else:  # the whole EOF._solve
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            EOF(n=meta["n"], alpha=RAD2_NM2)._solve(eq)
     r1, u1 = os.times(), resource.getrusage(resource.RUSAGE_SELF)
     return {"seconds": time.perf_counter() - x, "sys": r1.system - r0.system,
             "user": r1.user - r0.user, "faults": u1.ru_minflt - u0.ru_minflt,
@@ -183,6 +210,9 @@ def child_solve(m: int, n: int, l: int, path: str, exact: bool = False) -> dict:
     g0, c0 = np.array(eq.gram, order="F"), np.array(eq.cross)
     np.save(os.path.join(path, "gram.npy"), g0)
     np.save(os.path.join(path, "cross.npy"), c0)
+    with open(os.path.join(path, "eq.json"), "w") as f:
+        json.dump({"l": eq.l, "n": eq.n, "lag": eq.lag, "target": eq.target,
+                   "alpha_unit": eq.alpha_unit}, f)
     # Each way on copies made outside the clock (touched memory: the steps' own allocations
     # are inside it), old and new alternating twice; the faster of the two runs of each step.
     t: dict[str, dict[str, float]] = {"old": {}, "new": {}}
@@ -269,11 +299,13 @@ def main() -> int:
             o = f"{old[k]:>8.2f}" if k in old else f"{'':>8}"
             w = f"{new[k]:>8.2f}" if k in new else f"{'—':>8}"
             print(f"  {k:<48}{o}{w}")
-        so, sn = sum(old.values()), sum(new.values())
+        so = sum(old.values())
+        sn = sum(v for k, v in new.items()
+                 if not (k.startswith("m×m spectrum (") or k.startswith("λ range")))
         print(f"  {'steps, total (second call in a process)':<48}{so:>8.2f}{sn:>8.2f}  "
               f"({so / sn:.2f}×; target ≤ 5 s on 2 idle cores)")
         fo, fn = first["old"], first["new"]
-        print(f"  {'first call (fresh process), wall':<48}{fo['seconds']:>8.2f}{fn['seconds']:>8.2f}  "
+        print(f"  {'first call (fresh process; now: EOF._solve), wall':<48}{fo['seconds']:>8.2f}{fn['seconds']:>8.2f}  "
               f"({fo['seconds'] / fn['seconds']:.2f}×)")
         print(f"  {'  user / system CPU seconds':<48}{fo['user']:>8.2f}{fn['user']:>8.2f}  /"
               f"{fo['sys']:>6.2f}{fn['sys']:>6.2f}")
