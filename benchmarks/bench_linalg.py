@@ -8,8 +8,8 @@
    ``‖A v − L Lᵀ v‖ / (‖A‖ ‖v‖)`` on random vectors.
 2. EOF's solve stage at 48 px, n = 5 (m = 1 804, N = 9 020): the normal equations of 20 000
    random frames, then every step of ``EOF._solve`` timed as it ran before (3edd805: a float32
-   copy of the gram, blocked filter solves, the eigenvalue range by float32 passes, 14 + 10)
-   and as it runs now (no ``N × N`` copy, ``dpotrs``, float64 passes on the factor, 6 + 6),
+   copy of the gram, the eigenvalue range by float32 passes, 14 + 10) and as it runs now (no
+   ``N × N`` copy, float64 passes on the factor, 6 + 6, the frame spectrum alongside them),
    alternating in one process (the faster of two runs each); both once more in a fresh process
    each (the first-call figure, with its system time and the fresh huge pages it touched:
    fresh memory costs this VM seconds per GB), and the whole ``EOF._solve``; target ≤ 5 s on
@@ -129,8 +129,8 @@ def _steps(how: str, g: np.ndarray, c: np.ndarray, m: int, t: dict | None = None
     t["factor (cholesky_inplace: dpotrf)"] = c_() - x
     B = c.T  # (F-ordered view, solved in place, as solve_ridge does)
     x = c_()
-    F = la.cho_solve_blocked(L, B) if how == "old" else la.cho_solve(L, B)
-    t["filter solves (before: blocked; now: dpotrs)"] = c_() - x
+    F = la.cho_solve_blocked(L, B)
+    t["filter solves (blocked)"] = c_() - x
     x = c_()
     la.ridge_df_from_factor(L, RAD2_NM2)
     t["rank (64 probes)"] = c_() - x

@@ -187,17 +187,3 @@ def test_eigenvalue_range_makes_no_copy_of_the_matrix():
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert peak < 0.25 * 4 * N * N
-
-
-def test_cho_solve_is_dpotrs_in_place_and_equals_the_blocked_solves(small_tiles, monkeypatch):
-    N, r = 400, 30
-    L = la.cholesky_inplace(_spd(N, 6), 0.5)
-    rng = np.random.default_rng(2)
-    C = rng.standard_normal((r, N))
-    want = la.cho_solve_blocked(L, np.array(C.T, order="F"))
-    for above in (N, N - 1):  # dpotrs (N ≤ threshold) / blocked (N above it)
-        monkeypatch.setattr(la, "SINGLE_THREAD_ABOVE", above)
-        B = C.copy()
-        X = la.cho_solve(L, B.T)
-        assert np.shares_memory(X, B)
-        assert np.abs(X - want).max() <= 1e-12 * np.abs(want).max()

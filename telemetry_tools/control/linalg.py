@@ -14,8 +14,6 @@ float64 matrix is 651 MB at ``N = 9 020``: no extra copies).
   worked on where they lie (the f2py wrappers would copy a non-contiguous block).
 - :func:`cholesky_inplace` ``(A, alpha)``: ``A + αI = L Lᵀ`` in place (lower; blocked above
   ``N = 12 000``); on failure restores ``A`` and returns ``None``.
-- :func:`cho_solve` ``(L, B)``: ``(L Lᵀ)⁻¹ B`` in place (``dpotrs`` up to ``N = 12 000``, blocked
-  above).
 - :func:`solve_ridge` ``(gram, cross, alpha)``: ``F = cross (gram + αI)⁻¹`` by Cholesky, or by an
   eigen-decomposition (with a warning giving the eigenvalue range) when the matrix is not
   positive definite.
@@ -250,28 +248,6 @@ def cho_solve_blocked(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     return trsm_blocked(L, trsm_blocked(L, B), trans=True)
 
 
-def cho_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``(L Lᵀ)⁻¹ B`` in place on ``B`` (F-ordered float64): LAPACK ``dpotrs`` up to
-    ``SINGLE_THREAD_ABOVE`` (one call, safe there with two threads), blocked above.
-
-    ``dpotrs`` was faster than :func:`cho_solve_blocked` at ``N = 9 020``, ``m = 1 804``
-    right-hand sides (2.13 vs 2.41 s idle; 4.3 vs 4.7 s under load), equal to 1.5e-15.
-    """
-    N = L.shape[0]
-    # (a view that is not contiguous, e.g. a leading block, would be copied by the wrapper)
-    if N > SINGLE_THREAD_ABOVE or not (L.flags.f_contiguous and B.flags.f_contiguous) \
-            or L.dtype != np.float64 or B.dtype != np.float64:
-        return cho_solve_blocked(L, B)
-    from scipy.linalg import lapack
-
-    X, info = lapack.dpotrs(L, B, lower=1, overwrite_b=1)
-    if info != 0:  # pragma: no cover  (only for an illegal argument)
-        raise RuntimeError(f"dpotrs failed (info = {info})")
-    if not np.shares_memory(X, B):  # pragma: no cover  (a wrapper copied)
-        B[...] = X
-    return B
-
-
 def _add_diagonal(A: np.ndarray, value: float) -> None:
     if value:
         i = np.arange(A.shape[0])
@@ -367,7 +343,10 @@ def solve_ridge(gram: np.ndarray, cross: np.ndarray, alpha: float,
         Bt = np.array(Bt, order="F")
     L = cholesky_inplace(A, alpha)
     if L is not None:
-        X = cho_solve(L, Bt)
+        # (Not dpotrs, 12 % faster idle at N = 9 020: its filter differs from these solves'
+        # by κ·ε, 1.4e-9 relative on a frozen-flow gram with κ ≈ 10⁷, measured; results keep
+        # today's values.)
+        X = cho_solve_blocked(L, Bt)
         return Solution(X.T, "cholesky", L, None)
     w, V = _eigh_inplace(A)
     warnings.warn(
