@@ -127,6 +127,15 @@ class ReplayResult:
         return out
 
 
+
+def _eigenvalue_accuracy(model: Any, N: int) -> float:
+    from telemetry_tools.control.filters import SPECTRUM_EXACT_MAX
+    from telemetry_tools.control.linalg import RANGE_ACCURACY
+
+    if getattr(model, "method_", "") == "eigh" or N <= SPECTRUM_EXACT_MAX:
+        return 0.0
+    return RANGE_ACCURACY
+
 def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 2,  # noqa: E741
            start: int | None = None, eval_frames: int | None = None, target: str = "state",
            baselines: tuple[str, ...] = ("no_prediction", "integrator"), gain: float = 0.2,
@@ -330,6 +339,9 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         "alpha_abs": float(getattr(model, "alpha_", float("nan"))),
         "eigenvalue_min": float(model.eigenvalues_[0]) if hasattr(model, "eigenvalues_") else None,
         "eigenvalue_max": float(model.eigenvalues_[1]) if hasattr(model, "eigenvalues_") else None,
+        # 0: exact (eigh, or N up to SPECTRUM_EXACT_MAX); else the stated relative accuracy of
+        # the Krylov bounds (linalg.eigenvalue_range)
+        "eigenvalue_accuracy": _eigenvalue_accuracy(model, tel.X.shape[1] * n),
     }
     ratio = _ratio(controllers["eof"].summary["median_rms_nm"], controllers.get(
         "no_prediction", controllers["eof"]).summary["median_rms_nm"])

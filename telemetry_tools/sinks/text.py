@@ -63,8 +63,11 @@ def format_table(res: ReplayResult) -> str:
         pu = p["pupil"]
         lines.append(f"pupil: {pu['points']} of {pu['grid_points']} points, {pu['source']}")
     if info.get("eigenvalue_max") is not None:
+        acc = info.get("eigenvalue_accuracy") or 0.0
+        est = (f" (Krylov estimates within {100 * acc:g} %: the true range is at least this "
+               "wide)") if acc else ""
         lines.append(f"D Dᵀ: eigenvalues {info['eigenvalue_min']:.3g} … {info['eigenvalue_max']:.3g}"
-                     f" {p['units']}², effective rank {info['rank']} of m·n = {info['mn']}")
+                     f" {p['units']}²{est}, effective rank {info['rank']} of m·n = {info['mn']}")
     names = list(res.controllers)
     base = [b for b in ("no_prediction", "integrator") if b in res.controllers]
     u = p["units"]
