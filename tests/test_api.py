@@ -251,3 +251,20 @@ def test_bench_replay_and_aot_round_trip_equal_the_cli(bench_log, tmp_path, caps
     aot = as_json(tt.replay(tmp_path / "aot.mcap", l=1500, n=2).to_dict())
     assert drop_timings(aot) == drop_timings(aot_cli)
     assert aot["channel"] == "/pol/commands" and aot["pupil"] == cli["pupil"]
+
+
+def test_the_eigenvalue_range_says_when_it_is_an_estimate():
+    # m·n = 2 112 > SPECTRUM_EXACT_MAX: Krylov bounds, stated; m·n = 384: eigvalsh, exact
+    from telemetry_tools.control.linalg import RANGE_ACCURACY
+    from telemetry_tools.sinks.text import format_table
+
+    rng = np.random.default_rng(3)
+    x = np.cumsum(rng.standard_normal((24_000, 528)), axis=0) * 0.1
+    big = tt.replay(tt.Telemetry.from_array(x, rate=1000.0, lag=2), l=22_000, n=4,
+                    focal=False, ci_draws=0)
+    assert big.eof_info["eigenvalue_accuracy"] == RANGE_ACCURACY
+    assert "Krylov estimates within 5 %" in format_table(big)
+    small = tt.replay(tt.Telemetry.from_array(x[:6000, :96], rate=1000.0, lag=2), l=5000,
+                      n=4, focal=False, ci_draws=0)
+    assert small.eof_info["eigenvalue_accuracy"] == 0.0
+    assert "Krylov" not in format_table(small) and "D Dᵀ: eigenvalues" in format_table(small)
