@@ -123,20 +123,6 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     present = np.zeros(span, dtype=bool)
     present[fr - fr[0]] = True
     ns = s.shape[1]
-    # Dense grids indexed by frame (missing rows stay zero and are never used: see `ok`).
-    sg = np.zeros((span, ns))
-    cg = np.zeros((span, ns))                    # commands seen through the sensor, D c
-    for a in range(0, fr.size, _BLOCK):
-        idx = fr[a:a + _BLOCK] - fr[0]
-        sg[idx] = s[a:a + _BLOCK]
-        cg[idx] = np.asarray(c[a:a + _BLOCK], dtype=np.float64) @ D.T
-    ds = np.zeros_like(sg)
-    ds[1:] = sg[1:] - sg[:-1]                    # Δs(t)
-    dcs = np.zeros_like(cg)
-    dcs[1:] = cg[1:] - cg[:-1]                   # Δ(Dc)(t)
-    u = np.zeros_like(ds)
-    u[1:] = ds[1:] - ds[:-1]                     # Δ²s(t)
-    del sg, cg
     back = max(Dmax + 2, lags + 3)               # oldest frame a sum reaches
     if span <= back:
         raise TTError(f"only {span} frames; the latency scan up to {max_latency} frames needs "
@@ -147,24 +133,63 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     if ok.size < 16:
         raise TTError(f"only {ok.size} frames have {back} recorded frames before them; the "
                       "latency scan needs a longer gap-free stretch")
+    # Everything below works on rows of `s` and `c`, not on a frame-indexed grid: the window
+    # of `back` frames before every scanned frame was recorded, so those frames are the `back`
+    # rows before its row. Nothing of the length of the input is formed but the commands seen
+    # through the sensor (float64, turned into their increments in place): the increments of
+    # the slopes are formed block by block in two reused buffers, with the same float64
+    # operations on the same values as a whole-length array would get, so every dot product
+    # below sees the same bytes (the scan's results are bit-equal to the grid form's).
+    if s.dtype not in (np.float32, np.float64):
+        s = np.asarray(s, dtype=np.float64)
+    row_of = np.full(span, -1, dtype=np.int64)
+    row_of[fr - fr[0]] = np.arange(fr.size)
+    cg = np.empty((fr.size, ns))                 # commands seen through the sensor, D c
+    DT = D.T
+    for a in range(0, fr.size, _BLOCK):
+        np.matmul(np.asarray(c[a:a + _BLOCK], dtype=np.float64), DT, out=cg[a:a + _BLOCK])
+    # Δ(Dc) in place, last rows first so each row's predecessor is still unchanged when used
+    # (row r − 1 is frame t − 1 wherever it is read: see above).
+    step_rows = 1024
+    for hi in range(fr.size, 1, -step_rows):
+        lo = max(hi - step_rows, 1)
+        cg[lo:hi] -= cg[lo - 1:hi - 1]
+    cg[0] = 0.0
+    dcs = cg
     ks = np.arange(2, lags + 2)
+    h = lags + 3                                  # slope rows before a block its sums reach
+    ds_w = np.empty((min(_BLOCK, ok.size) + h - 1, ns))
+    u_w = np.empty_like(ds_w)
     # S[k] = Σ Δs(t)·u(t−k), C[j, k] = Σ Δ(Dc)(t−j)·u(t−k), j = 1 … Dmax + 1.
     S = np.zeros(ks.size)
     C = np.zeros((Dmax + 2, ks.size))
     for a in range(0, ok.size, _BLOCK):
-        t = ok[a:a + _BLOCK]
-        if t[-1] - t[0] == t.size - 1:
-            # gap-free block: shifted row ranges are views, not gathered copies (the same
-            # contiguous bytes, so every dot product and its rounding are the same)
-            t0, t1 = int(t[0]), int(t[-1]) + 1
+        r = row_of[ok[a:a + _BLOCK]]
+        if r[-1] - r[0] == r.size - 1:
+            # gap-free block: Δs(t) = s(t) − s(t − 1) and u(t) = Δs(t) − Δs(t − 1) for the
+            # block's rows and the h before them, then shifted row ranges are views
+            r0, r1 = int(r[0]), int(r[-1]) + 1
+            lo = r0 - h
+            nw = r1 - lo - 1
+            ds = ds_w[:nw]                        # ds[i] = Δs at row lo + 1 + i
+            np.subtract(s[lo + 1:r1], s[lo:r1 - 1], out=ds, dtype=np.float64)
+            uu = u_w[:nw - 1]                     # uu[i] = u at row lo + 2 + i
+            np.subtract(ds[1:], ds[:-1], out=uu)
+            A = ds[r0 - lo - 1:r1 - lo - 1]
+            U = [uu[r0 - int(k) - lo - 2:r1 - int(k) - lo - 2] for k in ks]
 
-            def rows(arr: np.ndarray, shift: int, t0: int = t0, t1: int = t1) -> np.ndarray:
-                return arr[t0 - shift:t1 - shift]
+            def rows(arr: np.ndarray, shift: int, r0: int = r0, r1: int = r1) -> np.ndarray:
+                return arr[r0 - shift:r1 - shift]
         else:
-            def rows(arr: np.ndarray, shift: int, t: np.ndarray = t) -> np.ndarray:
-                return arr[t - shift]
-        U = [rows(u, int(k)) for k in ks]
-        A = rows(ds, 0)
+            def dsr(shift: int, r: np.ndarray = r) -> np.ndarray:
+                return np.subtract(s[r - shift], s[r - shift - 1], dtype=np.float64)
+
+            dsl = [dsr(q) for q in range(lags + 3)]
+            A = dsl[0]
+            U = [dsl[int(k)] - dsl[int(k) + 1] for k in ks]
+
+            def rows(arr: np.ndarray, shift: int, r: np.ndarray = r) -> np.ndarray:
+                return arr[r - shift]
         for i, Uk in enumerate(U):
             S[i] += np.vdot(A, Uk)
         for j in range(1, Dmax + 2):
