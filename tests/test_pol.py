@@ -140,3 +140,96 @@ def test_dm_metric_is_the_pupil_rms_of_the_surface(run2):
     direct = np.sqrt((surf ** 2).mean(axis=1))
     np.testing.assert_allclose(met.rms_nm(c), direct, rtol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(met.to_modes(c), axis=1), direct, rtol=1e-9)
+
+
+def _grid_scan_cost(s, c, D, frames, dmax=6, lags=8, block=8192):
+    """The scan's sums formed the straightforward way (frame-indexed float64 grids of Δs,
+    Δ(Dc) and Δ²s, the same blocks of dot products); its smallest cost over the whole-frame and
+    closed-form fractional latencies, as estimate_latency's minimum."""
+    span = int(frames[-1] - frames[0] + 1)
+    idx = frames - frames[0]
+    sg = np.zeros((span, s.shape[1]))
+    cg = np.zeros((span, s.shape[1]))
+    sg[idx] = s
+    for a in range(0, frames.size, block):
+        cg[idx[a:a + block]] = np.asarray(c[a:a + block], dtype=np.float64) @ D.T
+    ds, dcs, u = np.zeros_like(sg), np.zeros_like(sg), np.zeros_like(sg)
+    ds[1:] = sg[1:] - sg[:-1]
+    dcs[1:] = cg[1:] - cg[:-1]
+    u[1:] = ds[1:] - ds[:-1]
+    back = max(dmax + 2, lags + 3)
+    present = np.zeros(span, bool)
+    present[idx] = True
+    run = np.convolve(present.astype(int), np.ones(back + 1, int), "full")[:span]
+    ok = np.flatnonzero(run == back + 1)
+    ok = ok[ok >= back]
+    ks = range(2, lags + 2)
+    S, C = np.zeros(lags), np.zeros((dmax + 2, lags))
+    for a in range(0, ok.size, block):
+        t = ok[a:a + block]
+        if t[-1] - t[0] == t.size - 1:               # views (gathers cost fresh memory)
+            t = slice(int(t[0]), int(t[-1]) + 1)
+
+        def rows(arr, q, t=t):
+            return arr[t.start - q:t.stop - q] if isinstance(t, slice) else arr[t - q]
+        U = [rows(u, k) for k in ks]
+        A = [rows(ds, 0)] + [rows(dcs, j) for j in range(1, dmax + 2)]
+        for i, Uk in enumerate(U):
+            S[i] += np.vdot(A[0], Uk)
+            for j in range(1, dmax + 2):
+                C[j, i] += np.vdot(A[j], Uk)
+    S, C = S / ok.size, C / ok.size
+    best = np.inf
+    for d in range(1, dmax + 1):
+        av, bv = S + C[d], C[d + 1] - C[d]
+        aa, ab, bb = float(av @ av), float(av @ bv), float(bv @ bv)
+        fopt = min(max(-ab / bb, 0.0), 1.0 if d < dmax else 0.0)
+        best = min(best, aa, aa + 2 * fopt * ab + fopt * fopt * bb,
+                   aa + 2 * ab + bb if d < dmax else np.inf)
+    return best, ok.size
+
+
+@pytest.mark.parametrize("gaps", [False, True])
+def test_latency_scan_cost_is_bit_equal_to_the_frame_grid_sums(gaps):
+    # The scan works on rows and per-block buffers; its cost (written in a bench log's
+    # metadata) must be the same bits as the whole-length grid form, over more than one block
+    # of dot products, with and without dropped frames, on float32 input as the ingest gives
+    # (the arithmetic, not the physics, is under test: random streams).
+    rng = np.random.default_rng(5)
+    T, ns, m = 9000, 632, 448
+    s32 = rng.standard_normal((T, ns), dtype=np.float32)
+    c32 = rng.standard_normal((T, m), dtype=np.float32)
+    R = rng.standard_normal((m, ns))
+    D = rng.standard_normal((ns, m))
+    keep = np.ones(T, bool)
+    if gaps:
+        keep[[300, 4000, 4001]] = False
+        keep[8300:8320] = False                      # inside the second block of sums
+    fr = np.flatnonzero(keep)
+    s32, c32 = s32[keep], c32[keep]
+    est = estimate_latency(s32, c32, R, frames=fr, interaction_matrix=D)
+    cost, used = _grid_scan_cost(s32, c32, D, fr)
+    assert est.frames_used == used > 8192
+    assert est.cost == cost                          # bit-equal, not approximately
+
+
+def test_latency_scan_holds_one_float64_copy_not_a_grid_per_difference():
+    # The ingest estimates on 20 000 frames x 632 slopes: five float64 frame grids (s, Dc
+    # and three differences) were 0.5 GB of fresh memory. Now: Dc (one float64 copy of the
+    # slopes' size), two block buffers and one block of float64 commands.
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    T, ns, m = 20_000, 632, 448
+    s = rng.standard_normal((T, ns), dtype=np.float32)
+    c = rng.standard_normal((T, m), dtype=np.float32)
+    R = rng.standard_normal((m, ns))
+    D = rng.standard_normal((ns, m))
+    copy64 = T * ns * 8
+    tracemalloc.start()
+    try:
+        estimate_latency(s, c, R, interaction_matrix=D)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2.3 * copy64, f"peak {peak / 1e6:.0f} MB, one float64 copy {copy64 / 1e6:.0f} MB"
