@@ -87,6 +87,12 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
     bar.callback(writes.close, False)         # on an error: wait, but keep the first error
     held: list[BenchBlock] = []
     held_n = 0
+    # The held frames' float32 slopes and commands are written straight into one buffer each
+    # (the rows the estimate reads, in order), instead of per-block arrays concatenated into a
+    # second copy for the estimate: fewer fresh bytes (on a VM, first touch is the cost).
+    cap = min(max(estimate_frames, 1) - 1 + sc.block, sc.frames)   # most frames ever held
+    hold_s = np.empty((cap, ns), dtype=np.float32)
+    hold_c = np.empty((cap, m), dtype=np.float32)
     rec = None
     est = None
     pol_frames = 0
@@ -99,17 +105,26 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
                 b = bench.step(k)
                 done += k
                 keep = b.recorded
-                fr = b.frames[keep]
+                every = bool(keep.all())
+                fr = b.frames if every else b.frames[keep]
                 t_ns = np.round(fr * dt_ns).astype(np.int64)
-                s32 = b.slopes[keep].astype(np.float32)
-                c32 = b.commands[keep].astype(np.float32)
+                if rec is None:
+                    # the same float32 rounding as astype, into the held buffers
+                    s32 = hold_s[held_n:held_n + fr.size]
+                    c32 = hold_c[held_n:held_n + fr.size]
+                    s32[...] = b.slopes if every else b.slopes[keep]
+                    c32[...] = b.commands if every else b.commands[keep]
+                else:
+                    s32 = (b.slopes if every else b.slopes[keep]).astype(np.float32)
+                    c32 = (b.commands if every else b.commands[keep]).astype(np.float32)
+                truth = b.truth if every else b.truth[keep]
             _refuse_non_finite(sc, fr, s32, c32)
             if fr.size:
                 writes.write("/wfs/slopes", fr, t_ns, s32)
                 writes.write("/dm/commands", fr, t_ns, c32)
-                writes.write("/truth/dm_projection", fr, t_ns, b.truth[keep].astype(np.float32))
+                writes.write("/truth/dm_projection", fr, t_ns, truth.astype(np.float32))
                 if sc.truth_phase:
-                    writes.write("/truth/phase", fr, t_ns, surfaces(b.truth[keep]))
+                    writes.write("/truth/phase", fr, t_ns, surfaces(truth))
             blk = BenchBlock(fr, s32, c32, None, None)  # type: ignore[arg-type]
             if rec is None:
                 held.append(blk)
@@ -118,10 +133,8 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
                     prog.update(k)
                     continue
                 hf = np.concatenate([h.frames for h in held])
-                est = estimate_latency(np.concatenate([h.slopes for h in held]),
-                                              np.concatenate([h.commands for h in held]),
-                                              R32, frames=hf,
-                                              interaction_matrix=D32)
+                est = estimate_latency(hold_s[:held_n], hold_c[:held_n], R32, frames=hf,
+                                       interaction_matrix=D32)
                 rec = POLReconstructor(R32, est.latency)
                 todo, held = held, []
             else:
