@@ -13,7 +13,7 @@ Prints three tables (the SEAL-like default: 24 actuators across, m = 448, 632 sl
 3. Latency scan: ``estimate_latency`` time (closed-form minimum over 1 … 6 frames) and the
    latency it finds, for a whole and a fractional simulated latency.
 4. ``--end-to-end [--baseline-rev REV]``: ``tt ingest sample_data/bench_seal.toml`` (70 000
-   frames; wall time of the fresh process and the SHA-256 of the log) and ``tt replay`` of it
+   frames; wall time and peak RSS of the fresh process and the SHA-256 of the log) and ``tt replay`` of it
    without the check, with it, and with the focal metrics, each a fresh process; with
    ``--baseline-rev`` the same commands run on the code of that git revision in the same run
    (old/new ratios, and whether the old code wrote the same log bytes). Then, in process, the
@@ -183,18 +183,28 @@ def end_to_end(baseline_rev: str | None = None) -> None:
             if old:
                 trees["old"] = old
 
-        def tt_cli(tree: str, *argv: str) -> float:
+        rss: dict[str, float] = {}
+
+        def tt_cli(tree: str, *argv: str, rss_key: str | None = None) -> float:
             env = dict(os.environ, RERUN_ANALYTICS="off", PYTHONPATH=tree)
             t = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "telemetry_tools", *argv], check=True, env=env,
-                           cwd=tmp, stdout=subprocess.DEVNULL)
+            proc = subprocess.Popen([sys.executable, "-m", "telemetry_tools", *argv], env=env,
+                                    cwd=tmp, stdout=subprocess.DEVNULL)
+            # wait4: this child's own peak RSS (getrusage(RUSAGE_CHILDREN) is the largest of
+            # all children so far)
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            if proc.returncode:
+                raise subprocess.CalledProcessError(proc.returncode, argv)
+            if rss_key:
+                rss[rss_key] = usage.ru_maxrss / 1024.0          # KiB -> MiB on Linux
             return time.perf_counter() - t
 
         src = str(default_bench_path())
         logs, t_ing = {}, {}
         for who, tree in trees.items():     # the same SOURCE string: the same metadata
             logs[who] = Path(tmp) / f"bench-{who}.mcap"
-            t_ing[who] = tt_cli(tree, "ingest", src, "-o", str(logs[who]), "-q")
+            t_ing[who] = tt_cli(tree, "ingest", src, "-o", str(logs[who]), "-q", rss_key=who)
         shas = {who: sha(p) for who, p in logs.items()}
         log = logs["new"]
         replays = {}
@@ -227,6 +237,7 @@ def end_to_end(baseline_rev: str | None = None) -> None:
         print(line)
 
     row("tt ingest bench_seal.toml", t_ing)
+    row("tt ingest bench_seal.toml: peak RSS (MiB, not s)", rss)
     for label, t in replays.items():
         row("tt replay " + label, t)
     print(f"{'closed-loop check alone (replay filter), in process':<52}{t_new:>8.1f}"
