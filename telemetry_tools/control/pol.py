@@ -94,7 +94,10 @@ class POLReconstructor:
         self._last = int(fr[-1])
         d, f = self.d_, self.f_
         allf = np.concatenate([self._tail_frames, fr])
-        allc = np.concatenate([self._tail_cmds, np.asarray(c, dtype=np.float64)])
+        nt = self._tail_frames.size
+        allc = np.empty((nt + fr.size, m))      # one float64 copy (not a cast, then a concat)
+        allc[:nt] = self._tail_cmds
+        allc[nt:] = c
         i0 = np.searchsorted(allf, fr - d)
         i0c = np.minimum(i0, allf.size - 1)
         ok = allf[i0c] == fr - d
@@ -107,18 +110,27 @@ class POLReconstructor:
         RT = self.R_.T
         for a in range(0, rows.size, _BLOCK):
             r = rows[a:a + _BLOCK]
-            ca = allc[i0c[r]]
+            # consecutive rows (no dropped frame) are views, not gathered copies: the same
+            # values in the same layout, so the same products
+            ca = _take(allc, i0c[r])
             if f:
-                ca = (1.0 - f) * ca + f * allc[i1c[r]]
+                ca = (1.0 - f) * ca + f * _take(allc, i1c[r])
             if self.K_ is not None:
                 ca = ca @ self.K_.T
-            acc = np.asarray(s[r], dtype=np.float64) @ RT
+            acc = np.asarray(_take(s, r), dtype=np.float64) @ RT
             acc += ca
             out[a:a + r.size] = acc
         keep = allf >= allf[-1] - d - 1
         self._tail_frames = allf[keep]
         self._tail_cmds = allc[keep]
         return fr[rows], out
+
+
+def _take(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``a[idx]`` for increasing row numbers: a view when they are consecutive."""
+    if idx.size and idx[-1] - idx[0] == idx.size - 1:
+        return a[int(idx[0]):int(idx[-1]) + 1]
+    return a[idx]
 
 
 def reconstruct(slopes: np.ndarray, commands: np.ndarray, control_matrix: np.ndarray,
