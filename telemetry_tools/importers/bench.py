@@ -133,6 +133,7 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
                     prog.update(k)
                     continue
                 hf = np.concatenate([h.frames for h in held])
+                del b, truth                      # the block's float64 arrays: written, let go
                 est = estimate_latency(hold_s[:held_n], hold_c[:held_n], R32, frames=hf,
                                        interaction_matrix=D32)
                 rec = POLReconstructor(R32, est.latency)
