@@ -310,3 +310,45 @@ def test_truth_phase_maps_are_the_dm_projection_through_the_influence_functions(
     want = (x.astype(np.float64) @ IF.reshape(len(IF), -1).astype(np.float64)) * pm
     np.testing.assert_allclose(maps, want, atol=1e-6 * np.abs(want).max())
     assert np.all(maps[:, ~pm] == 0)
+
+
+def test_ingest_pol_and_latency_are_those_of_the_whole_recorded_streams(tmp_path):
+    # The ingest holds the leading frames in one float32 buffer, estimates the latency on them
+    # and reconstructs POL block by block; the log must carry exactly (bit for bit) what the
+    # whole-stream functions give on the recorded float32 streams: the latency and its cost
+    # in the metadata, and the /pol/commands frames and values. Blocks of 300, a drop inside
+    # the held frames, the estimate on the first four blocks (held past estimate_frames).
+    from telemetry_tools.control.latency import estimate_latency
+    from telemetry_tools.control.pol import reconstruct
+    from telemetry_tools.importers.bench import ingest_bench
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.log.writer import LogWriter
+
+    text = ('type = "bench"\nseed = 3\nframes = 2500\n[dm]\nactuators = 8\nn_pix = 16\n'
+            '[wfs]\nsubapertures = 6\n[control]\nlatency = 2.3\n'
+            '[record]\nblock = 300\ndrop_frames = [[700, 4]]\n')
+    out = tmp_path / "b.mcap"
+    with open(out, "wb") as fh, LogWriter(fh) as w:
+        ingest_bench(text, w, estimate_frames=1000)
+    sc = scenarios_bench.load_bench_scenario(text)
+    b = Bench(sc)
+    blk = b.step(2500)
+    keep = blk.recorded
+    fr = blk.frames[keep]
+    s32 = blk.slopes[keep].astype(np.float32)
+    c32 = blk.commands[keep].astype(np.float32)
+    R32 = b.control_matrix.astype(np.float32).astype(np.float64)
+    D32 = b.interaction_matrix.astype(np.float32).astype(np.float64)
+    held = int(np.searchsorted(fr, 1200))             # the recorded frames of blocks 1-4
+    est = estimate_latency(s32[:held], c32[:held], R32, frames=fr[:held],
+                           interaction_matrix=D32)
+    pf, P = reconstruct(s32, c32, R32, est.latency, frames=fr)
+    with LogReader(out) as r:
+        pm = r.metadata["pol"]
+        assert pm["latency_frames"] == repr(est.latency)
+        assert pm["latency_cost"] == repr(est.cost)
+        assert pm["latency_frames_used"] == str(est.frames_used)
+        np.testing.assert_array_equal(r.read("/wfs/slopes").data, s32)
+        pol = r.read("/pol/commands")
+        np.testing.assert_array_equal(pol.frames, pf)
+        np.testing.assert_array_equal(pol.data, P)
