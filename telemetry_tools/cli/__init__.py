@@ -151,6 +151,8 @@ def _main(argv: list[str] | None) -> int:
         raw = sys.argv[1:] if argv is None else argv
         first = next((a for a in raw if not a.startswith("-")), "")
         command = first if first in COMMANDS else "?"  # for messages before the parser is built
+        if command == "ingest":
+            _idle_blas_threads_sleep()
         parser = build_parser()
         args = parser.parse_args(argv)
         command = getattr(args, "command", None) or "?"
@@ -169,6 +171,19 @@ def _main(argv: list[str] | None) -> int:
         # and Python would die of SIGINT after printing the message (exit -2, not 130).
         fileio.hold_signals()
         return _report(command, exc)
+
+
+def _idle_blas_threads_sleep() -> None:
+    """Before numpy loads (OpenBLAS reads it only then): its idle threads sleep at once.
+
+    By default an OpenBLAS thread spins for 2^28 cycles (~0.1 s) after each call, holding a
+    core; the bench ingest's writer thread (MCAP assembly, CRCs, compression) needs that core
+    between the emulator's products (measured on 2 cores: 13.4 -> 10.4 s user time, the same
+    log bytes). Its BLAS calls are large, so waking the threads costs nothing that shows. A value
+    the user set is kept; other BLAS libraries ignore the variable.
+    """
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
 
 
 def _report(command: str, exc: BaseException) -> int:
