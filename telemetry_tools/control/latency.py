@@ -146,8 +146,12 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     row_of[fr - fr[0]] = np.arange(fr.size)
     cg = np.empty((fr.size, ns))                 # commands seen through the sensor, D c
     DT = D.T
+    c64 = np.empty((min(_BLOCK, fr.size), c.shape[1]))   # one block of commands, reused
     for a in range(0, fr.size, _BLOCK):
-        np.matmul(np.asarray(c[a:a + _BLOCK], dtype=np.float64), DT, out=cg[a:a + _BLOCK])
+        cb = c64[:min(_BLOCK, fr.size - a)]
+        cb[...] = c[a:a + _BLOCK]
+        np.matmul(cb, DT, out=cg[a:a + _BLOCK])
+    del c64, cb
     # Δ(Dc) in place, last rows first so each row's predecessor is still unchanged when used
     # (row r − 1 is frame t − 1 wherever it is read: see above).
     step_rows = 1024
