@@ -290,7 +290,7 @@ def test_fast_closed_loop_check_equals_the_reference_path(latency, handover, mon
 
     sc = load_bench_scenario(default_bench_path()).replace(latency=latency, block=256)
     bench = Bench(sc)
-    fresh = [bench.copy(), bench.copy()]
+    fresh = [bench.copy(), bench.copy(), bench.copy()]
     metric = bench.metric()
     kw = dict(l=1500, n=1, alpha=6333.0, lag=2, eval_frames=300, gain=sc.gain, block=256)
     if handover:
@@ -306,7 +306,8 @@ def test_fast_closed_loop_check_equals_the_reference_path(latency, handover, mon
         return real(self, x, noise, controller, outputs=outputs)
 
     monkeypatch.setattr(ClosedLoop, "run_disturbance", spy)
-    fast = closed_loop_check(fresh[0], metric.rms_nm, **kw).as_dict()
+    f32 = fresh[2]
+    fast = closed_loop_check(fresh[0], metric.rms_nm, filter_dtype=np.float64, **kw).as_dict()
     n_lean = sum(lean_calls)
     ref = closed_loop_check(fresh[1], metric.rms_nm, reference=True, **kw).as_dict()
     assert sum(lean_calls) == n_lean                  # the reference forms every frame
@@ -318,3 +319,47 @@ def test_fast_closed_loop_check_equals_the_reference_path(latency, handover, mon
             assert fast[k] == pytest.approx(v, rel=1e-9, abs=0), k
         else:
             assert fast[k] == v, k
+    # The default fast path runs the EOF branch's filter product in float32: the compared
+    # medians stay within 1e-4 relative of float64 (the loop does not amplify the rounding),
+    # the numbers that do not involve that product are unchanged, and the output says so.
+    low = closed_loop_check(f32, metric.rms_nm, **kw).as_dict()
+    assert ref["loop_filter_dtype"] == "float64" and low["loop_filter_dtype"] == "float32"
+    for k, v in ref.items():
+        if isinstance(v, float):
+            in_loop = k.startswith("eof_closed_loop") or k == "gain_closed_loop"
+            assert low[k] == pytest.approx(v, rel=1e-4 if in_loop else 1e-9, abs=0), k
+    assert low["eof_closed_loop_nm"] != ref["eof_closed_loop_nm"]  # float32 did run
+
+
+@pytest.mark.parametrize("latency,ctl_latency,mix", [(2.0, None, 1.0), (2.3, None, 1.0),
+                                                     (3.0, 2.0, 0.7), (1.0, None, 0.5),
+                                                     (2.6, 3.4, 1.0)])
+def test_predictive_block_path_equals_the_per_frame_loop(bench, latency, ctl_latency, mix):
+    """``ClosedLoop.run_predictive`` (one filter product per ``d`` frames, the closed-loop
+    check's EOF branch) runs the recursion of the per-frame :meth:`ClosedLoop.run`: the same
+    commands and mirror shapes to rounding, from a cold start (the first ``n`` frames hold)
+    and across blocks, and it leaves loop and controller where ``run`` does (``run``
+    continues either)."""
+    rng = np.random.default_rng(7)
+    m, n, k = bench.m, 3, 230
+    # A stable filter: a damped mix of the last frames (the loop stays bounded).
+    F = np.hstack([0.5 * np.eye(m), 0.3 * np.eye(m), 0.1 * np.eye(m)])
+    F += 1e-3 * rng.standard_normal(F.shape)
+    y = rng.standard_normal((k, m)).cumsum(axis=0)
+    loops = [ClosedLoop(bench.interaction_matrix, bench.control_matrix, latency)
+             for _ in range(2)]
+    ctls = [PredictiveController(F, n, latency=ctl_latency, mix=mix, gain=0.3) for _ in range(2)]
+    slow = [loops[0].run(y[a:b], ctls[0]) for a, b in ((0, 1), (1, 100), (100, 200))]
+    fast = [loops[1].run_predictive(y[a:b], ctls[1]) for a, b in ((0, 1), (1, 100), (100, 200))]
+    for a, b in zip(slow, fast, strict=True):
+        scale = np.abs(a.commands).max()
+        np.testing.assert_allclose(b.commands, a.commands, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(b.applied, a.applied, rtol=0, atol=1e-12 * scale)
+    # the loop and the controller continue the same way on the per-frame path
+    np.testing.assert_allclose(loops[1].hist_, loops[0].hist_, rtol=0,
+                               atol=1e-12 * np.abs(loops[0].hist_).max())
+    a, b = loops[0].run(y[200:], ctls[0]), loops[1].run(y[200:], ctls[1])
+    np.testing.assert_allclose(b.commands, a.commands, rtol=0,
+                               atol=1e-12 * np.abs(a.commands).max())
+    assert np.abs(a.commands).max() > 0.1  # the filter did act
+    assert loops[1].run_predictive(y[:0], ctls[1]).commands.shape == (0, m)

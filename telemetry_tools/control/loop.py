@@ -87,18 +87,25 @@ class PredictiveController:
         ``gain`` (``mix = 1``: pure prediction).
     gain : float
         Integrator gain used for the ``1 − mix`` part.
+    dtype : numpy dtype
+        Precision of the filter product (float64 default). ``float32`` reads half the bytes
+        per frame (the product is memory-bound on the filter); the POL history, commands and
+        the rest of the loop stay float64. The closed-loop check uses it with a tested bound.
     """
 
     def __init__(self, filter_: np.ndarray, n: int, latency: float | None = None,
-                 mix: float = 1.0, gain: float = 0.2) -> None:
+                 mix: float = 1.0, gain: float = 0.2, dtype: type = np.float64) -> None:
         self.filter_ = filter_
         self.n = n
         self.latency = latency
         self.mix = mix
         self.gain = gain
+        self.dtype = dtype
 
     def reset(self, m: int) -> None:
-        F = np.ascontiguousarray(self.filter_, dtype=np.float64)
+        F = np.ascontiguousarray(self.filter_, dtype=self.dtype)
+        if F.dtype not in (np.float64, np.float32):
+            raise TTError(f"the filter product runs in float64 or float32, not {F.dtype}")
         n = int(self.n)
         if F.shape != (m, m * n):
             raise TTError(f"prediction filter has shape {F.shape} but a loop with {m} actuators and "
@@ -148,7 +155,11 @@ class PredictiveController:
             pred = pol
         else:
             i = self._pos * self._m
-            pred = self._F @ self._h[i:i + self._m * self._n]
+            h = self._h[i:i + self._m * self._n]
+            if self._F.dtype == np.float64:
+                pred = self._F @ h
+            else:
+                pred = (self._F @ h.astype(self._F.dtype)).astype(np.float64)
         mix = float(self.mix)
         if mix == 1.0:
             c = pred
@@ -292,6 +303,106 @@ class ClosedLoop:
             if on_frame is not None:
                 on_frame(j, r, c)
         return LoopBlock(commands=cmd, _applied=app)
+
+    def run_predictive(self, y: np.ndarray, controller: PredictiveController) -> LoopBlock:
+        """:meth:`run` for a :class:`PredictiveController`, ``q`` frames per step.
+
+        With a latency of ``d`` whole frames, the shapes on the mirror during frames
+        ``t … t + d − 1`` are all made of commands issued before ``t``, so their reconstructions
+        and POL frames are formed together (one ``q``-row product with ``M``, ``q = d``, capped
+        by the whole frames of the controller's own latency when it has one); each history is
+        a view of one POL buffer (no ring buffer copies), and each prediction one mat-vec with
+        the filter in the controller's ``dtype``. The same recursion as :meth:`run` (equal to
+        rounding), and loop and controller are left as :meth:`run` leaves them, so either
+        method may continue the run.
+        """
+        y = np.asarray(y, dtype=np.float64)
+        if y.ndim != 2 or y.shape[1] != self.m:
+            raise TTError(f"disturbance has shape {y.shape}, expected (frames, {self.m})")
+        ctl = controller
+        self._ready(ctl, self.m)
+        k, m = y.shape
+        d, f = self.d, self.f
+        n = ctl._n
+        q = max(1, d)
+        if ctl._lat is not None:
+            q = max(1, min(q, ctl._lat[0]))
+        # Until the controller has n POL frames it holds; run those frames one by one.
+        j0 = min(k, max(0, n - ctl._filled))
+        if j0 == k:
+            return self.run(y, ctl)
+        head = self.run(y[:j0], ctl) if j0 else None
+        depth = d + 1
+        # Every command in flight and issued, oldest first: row depth + j is c(t_j).
+        C = np.empty((depth + k - j0, m))
+        C[:depth] = self.hist_[::-1]
+        # POL history oldest first: row n − 1 + j is POL(t_j).
+        P = np.empty((n - 1 + k - j0, m))
+        i = ctl._pos * m
+        P[:n - 1] = ctl._h[i:i + m * n].reshape(n, m)[::-1][1:] if n > 1 else P[:0]
+        # The filter with its history blocks oldest first, so a window of P rows (a contiguous
+        # slice) is a history.
+        Fr = np.ascontiguousarray(ctl._F.reshape(m, n, m)[:, ::-1, :].reshape(m, n * m))
+        f64 = Fr.dtype == np.float64
+        lat = ctl._lat
+        if lat is not None:
+            # The controller's own memory of its commands (for its c_a estimate), oldest first.
+            depth_c = ctl.cmd_.shape[0]
+            Cc = np.empty((depth_c + k - j0, m))
+            Cc[:depth_c] = ctl.cmd_[::-1]
+        mix, g = float(ctl.mix), float(ctl.gain)
+        Mt = self.M.T
+        c_prev = np.array(ctl.c_, dtype=np.float64)
+        app = np.empty((k - j0, m))
+        pred = np.empty((q, m))
+        for j in range(0, k - j0, q):
+            e = min(j + q, k - j0)
+            b = e - j
+            # c_a(t_j + i) = (1 − f) c(t_j + i − d) + f c(t_j + i − d − 1): rows before t_j.
+            ca = C[depth + j - d:depth + e - d]
+            if f:
+                ca = (1.0 - f) * ca + f * C[depth + j - d - 1:depth + e - d - 1]
+            app[j:e] = ca
+            r = y[j0 + j:j0 + e] - ca @ Mt
+            if lat is None:
+                P[n - 1 + j:n - 1 + e] = r + ca
+            else:
+                dc, fc = lat
+                cc = Cc[depth_c + j - dc:depth_c + e - dc]
+                if fc:
+                    cc = (1.0 - fc) * cc + fc * Cc[depth_c + j - dc - 1:depth_c + e - dc - 1]
+                P[n - 1 + j:n - 1 + e] = r + cc
+            # One mat-vec per frame: a product with b columns cost b mat-vecs here (OpenBLAS,
+            # one thread), and the windows are views.
+            for i in range(b):
+                w = P[j + i:j + i + n].reshape(-1)
+                pred[i] = Fr @ w if f64 else Fr @ w.astype(Fr.dtype)
+            if mix == 1.0:
+                C[depth + j:depth + e] = pred[:b]
+            else:
+                for i in range(b):
+                    c_prev = mix * pred[i] + (1.0 - mix) * (c_prev + g * r[i])
+                    C[depth + j + i] = c_prev
+            if lat is not None:
+                Cc[depth_c + j:depth_c + e] = C[depth + j:depth + e]
+        cmd = C[depth:]
+        # Leave the loop and the controller as the per-frame path would.
+        self.hist_ = C[-depth:][::-1].copy()
+        last = P[-n:][::-1].ravel()
+        ctl._pos = 0
+        ctl._h[:m * n] = last
+        ctl._h[m * n:] = last
+        ctl._filled = n
+        if lat is not None:
+            ctl.cmd_ = Cc[-depth_c:][::-1].copy()
+        else:
+            dq = ctl.cmd_.shape[0]
+            ctl.cmd_ = np.concatenate([ctl.cmd_[::-1], cmd[-dq:]])[-dq:][::-1].copy()
+        ctl.c_ = C[-1].copy()
+        if head is None:
+            return LoopBlock(commands=cmd, _applied=app)
+        return LoopBlock(commands=np.concatenate([head.commands, cmd]),
+                         _applied=np.concatenate([head.applied, app]))
 
     def run_disturbance(self, x: np.ndarray, noise: np.ndarray,
                         controller: Controller, *, outputs: bool = True) -> LoopBlock | None:

@@ -31,9 +31,11 @@ def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[s
                                    mix: float = 1.0, latency: float | None = None,
                                    model: Any = None, trained_on: tuple[int, int] | None = None,
                                    progress: ProgressArg = None,
-                                   reference: bool = False) -> ClosedLoopCheck:
+                                   reference: bool = False,
+                                   filter_dtype: type | None = None) -> ClosedLoopCheck:
     """Run :func:`experiments.closed_loop.closed_loop_check` on a fresh bench of this scenario
-    (``latency``, ``model``: the POL latency and a fitted filter to reuse, see there)."""
+    (``latency``, ``model``: the POL latency and a fitted filter to reuse; ``filter_dtype``:
+    the loop's filter precision; see there)."""
     from threadpoolctl import threadpool_limits
 
     sc = scenario if isinstance(scenario, BenchScenario) else load_bench_scenario(scenario)
@@ -45,7 +47,8 @@ def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[s
     return closed_loop_check(bench, metric.rms_nm, l=l, n=n, alpha=alpha, lag=lag,
                              eval_frames=eval_frames, gain=sc.gain, leak=sc.leak, mix=mix,
                              latency=latency, model=model, trained_on=trained_on,
-                             block=sc.block, progress=progress, reference=reference)
+                             block=sc.block, progress=progress, reference=reference,
+                             filter_dtype=filter_dtype)
 
 
 def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], **kwargs: Any
@@ -127,7 +130,8 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                       eval_frames: int = 10_000, gain: float = 0.2, leak: float = 0.0,
                       latency: float | None = None, mix: float = 1.0, block: int = 4096,
                       model: Any = None, trained_on: tuple[int, int] | None = None,
-                      progress: ProgressArg = None, reference: bool = False) -> ClosedLoopCheck:
+                      progress: ProgressArg = None, reference: bool = False,
+                      filter_dtype: type | None = None) -> ClosedLoopCheck:
     """Train EOF on POL from an integrator run, close the loop with it, compare with the replay.
 
     Timeline (frames of the plant): the integrator runs frames ``[0, T0)`` with
@@ -165,6 +169,11 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         reference the tests and ``benchmarks/bench_bench.py`` compare with): every frame's
         slopes, commands and POL formed, the integrator replayed from the first frame, the EOF
         branch re-simulated and run on the default BLAS threads.
+    filter_dtype : numpy dtype, optional
+        Precision of the EOF branch's per-frame filter product (:class:`PredictiveController`
+        ``dtype``): float32 by default on the fast path (half the bytes read per frame; the
+        compared medians stay within 1e-4 relative of float64, ``tests/test_closed_loop.py``),
+        float64 on the reference path. The check's ``extra`` says which.
 
     Notes
     -----
@@ -318,7 +327,10 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         hold_rep = Hold(lag=lag).residuals(P, p0, p1)
 
         # EOF in the loop from the state at T0: same commands in flight, same POL history.
-        ctl = PredictiveController(model.filter_, n, mix=mix, gain=gain)
+        if filter_dtype is None:
+            filter_dtype = np.float64 if reference else np.float32
+        filter_dtype = np.dtype(filter_dtype).type
+        ctl = PredictiveController(model.filter_, n, mix=mix, gain=gain, dtype=filter_dtype)
         ctl.reset(m)
         ctl._tt_ready = True
         ctl.prime(P[T0 - off - n:T0 - off], cmds[T0 - s0 - ctl.cmd_.shape[0]:T0 - s0])
@@ -327,17 +339,18 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
             k = min(block, E - t)
             if reference:
                 x, blk = advance(branch, ctl, k)
-                slopes_k = blk.slopes
+                eof_wfs[t:t + k] = blk.slopes @ R.T
             else:
-                # run_disturbance's general path, the per-frame loop on one BLAS thread
+                # run_disturbance's general path, the filter read once per d frames
+                # (run_predictive) on one BLAS thread
                 x, noise = compared.pop(0)
-                slopes_k = x @ loop.D.T
-                slopes_k += noise
-                y = slopes_k @ R.T
+                y = x @ loop.D.T
+                y += noise
+                y = y @ R.T
                 with threadpool_limits(limits=1, user_api="blas"):
-                    blk = branch_loop.run(y, ctl)
-                slopes_k -= blk.applied @ loop.D.T
-            eof_wfs[t:t + k] = slopes_k @ R.T
+                    blk = branch_loop.run_predictive(y, ctl)
+                # What the WFS sees, reconstructed: R (D (x − c_a) + n) = y − M c_a.
+                eof_wfs[t:t + k] = y - blk.applied @ loop.M.T
             eof_true[t:t + k] = x - blk.applied
             t += k
             prog.update(k)
@@ -357,4 +370,5 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                           "trained by the check (the replay's filter was trained on compared "
                           "frames)" if in_sample else "trained by the check"),
                "loop_latency_frames": float(loop.latency),
-               "pol_latency_split": [d, f], "first_compared_frame": T0})
+               "pol_latency_split": [d, f], "first_compared_frame": T0,
+               "loop_filter_dtype": np.dtype(filter_dtype).name})
