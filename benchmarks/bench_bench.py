@@ -233,12 +233,19 @@ def end_to_end(baseline_rev: str | None = None) -> None:
           f"{t_ref:>8.1f}{t_ref / t_new:>8.2f}   (old = reference=True, same run)")
     rd, nd = ref.as_dict(), new.as_dict()
     nums = [k for k, v in rd.items() if isinstance(v, float)]
-    worst = max(abs(nd[k] / rd[k] - 1) if rd[k] else abs(nd[k]) for k in nums)
+
+    def apart(keys: list[str]) -> float:
+        return max((abs(nd[k] / rd[k] - 1) if rd[k] else abs(nd[k]) for k in keys), default=0.0)
+
+    # The fast check's EOF branch runs its filter product in float32 (tested bound 1e-4).
+    in_loop = [k for k in nums if k.startswith("eof_closed_loop") or k == "gain_closed_loop"]
+    worst = apart([k for k in nums if k not in in_loop])
     same = {who: "yes" if shas[who] == shas["new"] else "NO" for who in shas}
     print(f"# log sha256 {shas['new']}" + (f"; old code's log identical: {same['old']}"
                                              if old_col else ""))
     print(f"# the check's numbers, new against old: at most {worst:.1e} relative apart "
-          f"({len(nums)} values)")
+          f"({len(nums) - len(in_loop)} values); EOF in the loop ({nd.get('loop_filter_dtype')} "
+          f"filter product): {apart(in_loop):.1e} ({len(in_loop)} values, bound 1e-4)")
 
 
 if __name__ == "__main__":

@@ -235,8 +235,10 @@ def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log_
     meta = tt.load(bench_log_no_drops, stop=10).metadata
     alpha = res.eof_info["alpha_abs"]
     again = closed_loop_check_for_log(meta, alpha=alpha, model=res.model,
-                                      latency=chk.latency_frames, **kw)
-    assert again.as_dict() == chk.as_dict()
+                                      latency=chk.latency_frames, **kw).as_dict()
+    # the replay ran it on its own thread with one BLAS thread: equal to rounding
+    for k, v in chk.as_dict().items():
+        assert again[k] == (pytest.approx(v, rel=1e-12, abs=0) if isinstance(v, float) else v), k
     own = closed_loop_check_for_log(meta, alpha=alpha, **kw)
     assert own.extra["filter"] == "trained by the check"
     for name in ("eof_closed_loop_nm", "eof_replay_nm", "eof_closed_loop_true_nm"):
@@ -363,3 +365,53 @@ def test_predictive_block_path_equals_the_per_frame_loop(bench, latency, ctl_lat
                                atol=1e-12 * np.abs(a.commands).max())
     assert np.abs(a.commands).max() > 0.1  # the filter did act
     assert loops[1].run_predictive(y[:0], ctls[1]).commands.shape == (0, m)
+
+
+def test_replay_runs_the_check_next_to_its_own_work(bench_log_no_drops, monkeypatch):
+    """``tt.replay`` starts the closed-loop check on another thread once the filter is
+    trained: the numbers are those of the check run after the replay (to rounding), its
+    progress is reported after the replay's own bars with every frame counted, the process
+    gets its BLAS threads back, and an error in the check reaches the caller as the error."""
+    from threadpoolctl import threadpool_info
+
+    import telemetry_tools as tt
+    from telemetry_tools.errors import TTError
+    from telemetry_tools.experiments import closed_loop as cl
+
+    class Reporter:
+        def __init__(self):
+            self.events = []
+
+        def start(self, total, label="", unit="frames"):
+            self.events.append(["start", label, int(total), 0])
+
+        def update(self, k):
+            self.events[-1][3] += int(k)
+
+        def close(self):
+            self.events.append(["close"])
+
+    threads = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+    rep = Reporter()
+    kw = dict(l=20000, n=3, eval_frames=500, closed_loop_eval=500, focal=False, rrd=None)
+    res = tt.replay(bench_log_no_drops, progress=rep, **kw)
+    assert [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"] == threads
+    starts = [e for e in rep.events if e[0] == "start"]
+    assert starts[-1][1] == "closed-loop check" and starts[-1][3] == starts[-1][2] > 0
+    assert "closed-loop check" not in [e[1] for e in starts[:-1]]
+    after = tt.replay(bench_log_no_drops, closed_loop="off", **kw)
+    meta = tt.load(bench_log_no_drops, stop=10).metadata
+    ref = cl.closed_loop_check_for_log(
+        meta, l=20000, n=3, lag=2, eval_frames=500, alpha=after.eof_info["alpha_abs"],
+        model=after.model, latency=res.closed_loop.latency_frames,
+        trained_on=after.frame_range(after.split.train_frames)).as_dict()
+    for k, v in res.closed_loop.as_dict().items():
+        assert ref[k] == (pytest.approx(v, rel=1e-12, abs=0) if isinstance(v, float) else v), k
+
+    def broken(*a, **k):
+        raise TTError("closed-loop check: broken on purpose")
+
+    monkeypatch.setattr(cl, "closed_loop_check_for_log", broken)
+    with pytest.raises(TTError, match="broken on purpose"):
+        tt.replay(bench_log_no_drops, **kw)
+    assert [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"] == threads

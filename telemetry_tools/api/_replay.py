@@ -127,19 +127,34 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
             pupil_geometry(tel)
         except TTError as exc:  # RMS still works; say why the focal plane is missing
             cfg, focal_skipped = None, f"no focal-plane metrics: {exc}"
-    res = _replay(tel, l=l, n=n, alpha=alpha, lag=lag, start=start, eval_frames=eval_frames,
-                  target=target, baselines=tuple(baselines), gain=gain, leak=leak,
-                  gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg,
-                  ci_draws=ci_draws, ci_seed=ci_seed, score=score, rolling=rolling)
+    check: _Background | None = None
+
+    def start_check(model: Any, sp: Any) -> None:
+        # The check needs only the trained filter: it runs on another thread while the replay
+        # evaluates, scores the baselines and forms the focal plane.
+        nonlocal check
+        from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
+
+        kw = dict(l=l, n=n, alpha=float(getattr(model, "alpha_", float("nan"))), lag=lag,
+                  eval_frames=closed_loop_eval,
+                  **_handover(tel, model, tel.frames, sp.train_frames, target))
+        check = _Background(lambda p: closed_loop_check_for_log(tel.metadata, progress=p, **kw))
+
+    run_check = bench_log and closed_loop != "off"
+    try:
+        res = _replay(tel, l=l, n=n, alpha=alpha, lag=lag, start=start, eval_frames=eval_frames,
+                      target=target, baselines=tuple(baselines), gain=gain, leak=leak,
+                      gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg,
+                      ci_draws=ci_draws, ci_seed=ci_seed, score=score, rolling=rolling,
+                      on_fit=start_check if run_check else None)
+        if check is not None:
+            res.closed_loop = check.wait(progress)
+    finally:
+        if check is not None:
+            check.release()
     res.metric = metric
     if tel.warnings:  # what from_array assumed comes first
         res.warnings[:0] = [w for w in tel.warnings if w not in res.warnings]
-    if bench_log and closed_loop != "off":
-        from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
-
-        res.closed_loop = closed_loop_check_for_log(
-            tel.metadata, l=l, n=n, alpha=float(res.eof_info["alpha_abs"]), lag=lag,
-            eval_frames=closed_loop_eval, progress=progress, **_handover(tel, res, target))
     from telemetry_tools.sinks.outputs import write_replay_outputs
 
     write_replay_outputs(res, rrd=rrd, figures=figures, force=force)
@@ -148,16 +163,95 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
     return res
 
 
-def _handover(tel: Telemetry, res: Any, target: str) -> dict[str, Any]:
+def _handover(tel: Telemetry, model: Any, frames: Any, train: tuple[int, int], target: str
+              ) -> dict[str, Any]:
     """What the closed-loop check can reuse from a replay of a bench log: the filter just
     trained and the POL latency it was trained at, when that filter is one the loop can run
-    (state target, actuator-space ``/pol/commands``); else nothing (the check trains its own)."""
+    (state target, actuator-space ``/pol/commands``); else nothing (the check trains its own).
+    ``frames``: the frame number of every position; ``train``: the training positions."""
     latency = tel.metadata.get("pol", {}).get("latency_frames", "")
     if (tel.channel != "/pol/commands" or tel.space != "actuator" or target != "state"
-            or res.model is None or not latency):
+            or model is None or not latency):
         return {}
     try:
-        return {"model": res.model, "latency": float(latency),
-                "trained_on": res.frame_range(res.split.train_frames)}
+        return {"model": model, "latency": float(latency),
+                "trained_on": (int(frames[train[0]]), int(frames[train[1] - 1]) + 1)}
     except ValueError:
         return {}
+
+
+class _Reported:
+    """A progress reporter that only records (the check's, while it runs on its own thread;
+    the caller's bar shows it once the replay's own bars are done)."""
+
+    def __init__(self) -> None:
+        self.total: int | None = None
+        self.label, self.unit, self.done = "", "frames", 0
+
+    def start(self, total: int, label: str = "", unit: str = "frames") -> None:
+        self.total, self.label, self.unit, self.done = int(total), label, unit, 0
+
+    def update(self, k: int) -> None:
+        self.done += int(k)
+
+    def close(self) -> None:
+        pass
+
+
+class _Background:
+    """``fn(progress)`` on a daemon thread, the process's BLAS on one thread meanwhile.
+
+    The check's per-frame loop runs on one BLAS thread (waking a second one every frame made
+    it 5-10x slower) and the focal plane's blocks run one per thread, both under
+    ``threadpool_limits``, which is process-wide: with the two on different threads, one
+    leaving its limit would hand the other two BLAS threads. One limit held around both
+    (every inner one then restores 1) gives each core one job. Daemon: an interrupted
+    ``tt replay`` does not wait for it.
+    """
+
+    def __init__(self, fn: Any) -> None:
+        import threading
+
+        from threadpoolctl import threadpool_limits
+
+        self._limits = threadpool_limits(limits=1, user_api="blas")
+        self._seen = _Reported()
+        self._result: Any = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(fn,), daemon=True,
+                                        name="tt-closed-loop-check")
+        self._thread.start()
+
+    def _run(self, fn: Any) -> None:
+        try:
+            self._result = fn(self._seen)
+        except BaseException as exc:  # re-raised on the caller's thread by wait()
+            self._error = exc
+
+    def wait(self, progress: Any) -> Any:
+        """The result (or the job's exception), showing its progress on ``progress``."""
+        from telemetry_tools.progress import track
+
+        t = self._thread
+        while t.is_alive() and self._seen.total is None:
+            t.join(0.05)
+        if t.is_alive():
+            seen = self._seen
+            with track(progress, seen.total or 0, seen.label, seen.unit) as bar:
+                shown = 0
+                while True:
+                    alive = t.is_alive()
+                    done = seen.done
+                    if done > shown:
+                        bar.update(done - shown)
+                        shown = done
+                    if not alive:
+                        break
+                    t.join(0.1)
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+    def release(self) -> None:
+        """Give the process its BLAS threads back."""
+        self._limits.restore_original_limits()

@@ -245,11 +245,14 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     integ = IntegratorController(gain, leak)
     n_st = T0 + E
     slopes = cmds = None
-    int_true = np.empty((E, m))
-    int_wfs = np.empty((E, m))
-    eof_wfs = np.empty((E, m))
-    eof_true = np.empty((E, m))
-    compared: list[tuple[np.ndarray, np.ndarray]] = []   # (x, noise) of each compared block
+    # Per-frame RMS of the compared frames, taken block by block: the (E, m) residual series
+    # themselves are never kept (fresh memory costs this class of machine seconds per GB).
+    int_true = np.empty(E)
+    int_wfs = np.empty(E)
+    eof_wfs = np.empty(E)
+    eof_true = np.empty(E)
+    # (x, R (D x + n)) of each compared block, for the EOF branch
+    compared: list[tuple[np.ndarray, np.ndarray]] = []
 
     def advance(p: LoopPlant, ctl: Controller, k: int):
         x, noise = p.disturbance(k)
@@ -265,6 +268,9 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
             cmds = np.empty((n_st - t, m), dtype=np.float32)
         slopes[t - s0:t - s0 + k] = blk.slopes
         cmds[t - s0:t - s0 + k] = blk.commands
+
+    def med(a: np.ndarray) -> float:
+        return float(np.median(rms_nm(a)))
 
     s0 = 0
     with track(progress, T0 + 2 * E, "closed-loop check") as prog:
@@ -289,10 +295,13 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
             x, noise = plant.disturbance(k)
             blk = plant.loop.run_disturbance(x, noise, integ)
             if not reference:
-                compared.append((x, noise))
+                y = x @ loop.D.T
+                y += noise
+                compared.append((x, y @ R.T))
+                del y
             store(T0 + t, blk)
-            int_true[t:t + k] = x - blk.applied
-            int_wfs[t:t + k] = blk.slopes @ R.T
+            int_true[t:t + k] = rms_nm(x - blk.applied)
+            int_wfs[t:t + k] = rms_nm(blk.slopes @ R.T)
             t += k
             prog.update(k)
 
@@ -322,9 +331,12 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         pred = model.predict(P[p0 - n + 1:p1])
         if pred.shape[0] < E:
             raise TTError(f"internal: EOF.predict returned {pred.shape[0]} rows, expected {E}")
-        eof_rep = P[p0 + lag:p1 + lag] - pred[:E]
-        int_rep = Integrator(gain=gain, leak=leak, lag=lag, warmup=warm).residuals(P, p0, p1)
-        hold_rep = Hold(lag=lag).residuals(P, p0, p1)
+        pred = pred[:E]
+        np.subtract(P[p0 + lag:p1 + lag], pred, out=pred)
+        eof_rep = med(pred)
+        del pred
+        int_rep = med(Integrator(gain=gain, leak=leak, lag=lag, warmup=warm).residuals(P, p0, p1))
+        hold_rep = med(Hold(lag=lag).residuals(P, p0, p1))
 
         # EOF in the loop from the state at T0: same commands in flight, same POL history.
         if filter_dtype is None:
@@ -339,31 +351,28 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
             k = min(block, E - t)
             if reference:
                 x, blk = advance(branch, ctl, k)
-                eof_wfs[t:t + k] = blk.slopes @ R.T
+                eof_wfs[t:t + k] = rms_nm(blk.slopes @ R.T)
             else:
                 # run_disturbance's general path, the filter read once per d frames
                 # (run_predictive) on one BLAS thread
-                x, noise = compared.pop(0)
-                y = x @ loop.D.T
-                y += noise
-                y = y @ R.T
+                x, y = compared.pop(0)
                 with threadpool_limits(limits=1, user_api="blas"):
                     blk = branch_loop.run_predictive(y, ctl)
                 # What the WFS sees, reconstructed: R (D (x − c_a) + n) = y − M c_a.
-                eof_wfs[t:t + k] = y - blk.applied @ loop.M.T
-            eof_true[t:t + k] = x - blk.applied
+                y -= blk.applied @ loop.M.T
+                eof_wfs[t:t + k] = rms_nm(y)
+                del y
+            x -= blk.applied
+            eof_true[t:t + k] = rms_nm(x)
             t += k
             prog.update(k)
 
-    def med(a: np.ndarray) -> float:
-        return float(np.median(rms_nm(a)))
-
     d, f = split_latency(latency_used)
     return ClosedLoopCheck(
-        eof_closed_loop_nm=med(eof_wfs), eof_replay_nm=med(eof_rep),
-        integrator_closed_loop_nm=med(int_wfs), integrator_replay_nm=med(int_rep),
-        eof_closed_loop_true_nm=med(eof_true), integrator_closed_loop_true_nm=med(int_true),
-        hold_replay_nm=med(hold_rep), latency_frames=float(latency_used), l=l, n=n,
+        eof_closed_loop_nm=float(np.median(eof_wfs)), eof_replay_nm=eof_rep,
+        integrator_closed_loop_nm=float(np.median(int_wfs)), integrator_replay_nm=int_rep,
+        eof_closed_loop_true_nm=float(np.median(eof_true)),
+        integrator_closed_loop_true_nm=float(np.median(int_true)), hold_replay_nm=hold_rep, latency_frames=float(latency_used), l=l, n=n,
         alpha=float(alpha), lag=lag, eval_frames=E,
         extra={"eof_rank": int(getattr(model, "rank_", -1)),
                "filter": ("handed over by the replay" if not own_model else

@@ -133,7 +133,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
            leak: float = 0.0, gain_scan: bool = False, map_every: int = 100,
            max_maps: int = 200, progress: ProgressArg = None, focal: Any = None,
            score: str = "measured", rolling: dict[str, Any] | None = None,
-           ci_draws: int = 1000, ci_seed: int = 0, ci_level: float = 0.95) -> ReplayResult:
+           ci_draws: int = 1000, ci_seed: int = 0, ci_level: float = 0.95,
+           on_fit: Any = None) -> ReplayResult:
     """Train EOF on the training window of ``tel`` and score it and the baselines after it.
 
     Parameters
@@ -162,6 +163,9 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     ci_draws, ci_seed, ci_level
         Circular block bootstrap of each controller's per-frame RMS: a ``ci_level`` interval
         on its median (``ControllerResult.median_ci``) from ``ci_draws`` resamples (0: none).
+    on_fit : callable, optional
+        ``on_fit(model, split)`` is called once the filter is trained, before the evaluation
+        (``tt replay`` starts the closed-loop check there, next to the rest of the replay).
     """
     from telemetry_tools.control import metrics
     from telemetry_tools.control.baselines import Hold, Integrator
@@ -211,6 +215,8 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         _fit_runs(model, tel.X, train_runs, n, lag, 8192, progress)
     notes.extend(str(w.message) for w in caught)
     timings["train"] = time.perf_counter() - t0
+    if on_fit is not None:
+        on_fit(model, sp)
 
     # Evaluation: histories may reach back into the training frames (they are past measurements).
     t1 = time.perf_counter()

@@ -365,14 +365,9 @@ def dm_scoring(X: np.ndarray, IF: np.ndarray, pm: np.ndarray, space: str  # noqa
                ) -> tuple[np.ndarray, Any, Any]:
     """DM command rows ``X`` scored in nm on the pupil ``pm`` through the influence functions:
     ``(X, rms_fn, map_fn)``, ``X`` turned into modal coefficients for ``space="modal"``."""
-    from threadpoolctl import threadpool_limits
-
     from telemetry_tools.optics.dm import DMMetric, MirrorSurfaces
 
-    # The metric's m x m eigh on one BLAS thread: two threads on a busy 2-core machine took
-    # 3.2 s against 0.04 s for the same eigh on one (blas.eigh_one_thread says why).
-    with threadpool_limits(limits=1, user_api="blas"):
-        metric = DMMetric(IF, pm)
+    metric = DMMetric(IF, pm)
     if space == "modal":
         return metric.to_modes(X).astype(np.float32), _modal_rms, None
     return X, metric.rms_nm, (MirrorSurfaces(IF, pm) if IF.ndim == 3 else None)
