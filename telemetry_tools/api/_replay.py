@@ -141,23 +141,24 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
         check = _Background(lambda p: closed_loop_check_for_log(tel.metadata, progress=p, **kw))
 
     run_check = bench_log and closed_loop != "off"
+    from telemetry_tools.sinks.outputs import write_replay_outputs
+
     try:
         res = _replay(tel, l=l, n=n, alpha=alpha, lag=lag, start=start, eval_frames=eval_frames,
                       target=target, baselines=tuple(baselines), gain=gain, leak=leak,
                       gain_scan=gain_scan, map_every=map_every, progress=progress, focal=cfg,
                       ci_draws=ci_draws, ci_seed=ci_seed, score=score, rolling=rolling,
                       on_fit=start_check if run_check else None)
+        res.metric = metric
+        if tel.warnings:  # what from_array assumed comes first
+            res.warnings[:0] = [w for w in tel.warnings if w not in res.warnings]
+        # The recording and the figures do not show the check: written while it runs.
+        write_replay_outputs(res, rrd=rrd, figures=figures, force=force)
         if check is not None:
             res.closed_loop = check.wait(progress)
     finally:
         if check is not None:
             check.release()
-    res.metric = metric
-    if tel.warnings:  # what from_array assumed comes first
-        res.warnings[:0] = [w for w in tel.warnings if w not in res.warnings]
-    from telemetry_tools.sinks.outputs import write_replay_outputs
-
-    write_replay_outputs(res, rrd=rrd, figures=figures, force=force)
     if focal_skipped:
         res.warnings.append(focal_skipped)
     return res
