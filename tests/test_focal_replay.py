@@ -266,3 +266,49 @@ def test_mean_psd_is_scipys_welch_summed_over_the_columns(frames, cols, seg, dty
     np.testing.assert_allclose(p, p_ref.sum(axis=1) / cols, rtol=1e-12)
     with pytest.raises(TTError, match="nperseg"):
         mean_psd(x, 800.0, nperseg=frames + 1)
+
+
+def _peak_traced(fn, *args):
+    """Result of ``fn(*args)`` and the peak bytes it allocated (numpy reports to tracemalloc)."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        tracemalloc.reset_peak()
+        out = fn(*args)
+        return out, tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_mode_variance_makes_no_copy_of_the_series(dtype):
+    """Per-mode variance equals numpy's var but allocates a small fraction of the series
+    (fresh pages are what this machine pays for: ``x.var`` made two float64 temporaries the
+    size of the series)."""
+    from telemetry_tools.control.temporal import mode_variance
+
+    rng = np.random.default_rng(3)
+    x = (rng.standard_normal((20_000, 300)) * 40 + 7).astype(dtype)
+    v, peak = _peak_traced(mode_variance, x)
+    np.testing.assert_allclose(v, x.astype(np.float64).var(axis=0), rtol=1e-12)
+    assert peak < 0.4 * x.shape[0] * x.shape[1] * 8, peak
+
+
+def test_modal_rows_are_to_modes_in_one_reused_buffer():
+    """The modal rows of the PSDs: the GEMM of ``DMMetric.to_modes`` (float32 rows cast a
+    block at a time), written into one buffer reused for every controller."""
+    from telemetry_tools.optics.dm import DMMetric
+    from telemetry_tools.playback.focal import modal_rows
+
+    rng = np.random.default_rng(5)
+    metric = DMMetric(rng.standard_normal((60, 200)))
+    buf: list[np.ndarray] = []
+    x32 = rng.standard_normal((20_000, 60)).astype(np.float32)
+    x64 = rng.standard_normal((20_000, 60))
+    m32, peak = _peak_traced(modal_rows, x32, metric.modes_, buf)
+    np.testing.assert_allclose(m32, metric.to_modes(x32), rtol=1e-12, atol=1e-12)
+    assert peak < 1.3 * m32.nbytes  # the output and one block, no float64 copy of the rows
+    m64, peak = _peak_traced(modal_rows, x64, metric.modes_, buf)
+    assert np.shares_memory(m32, m64) and peak < 0.05 * m64.nbytes  # reused
+    np.testing.assert_array_equal(m64, metric.to_modes(x64))

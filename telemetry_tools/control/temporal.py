@@ -13,6 +13,8 @@ from telemetry_tools.validation import check_points
 
 # Columns per block of segments: bounds the float64 copy of one segment.
 _COLS = 512
+# Rows per block of :func:`mode_variance`.
+_ROWS = 2048
 
 
 def mean_psd(rows: np.ndarray, rate: float, nperseg: int | None = None
@@ -50,8 +52,11 @@ def mean_psd(rows: np.ndarray, rate: float, nperseg: int | None = None
     win = (0.5 - 0.5 * np.cos(2 * np.pi * np.arange(seg) / seg))[:, None]  # periodic Hann
     total = np.zeros(seg // 2 + 1)
     for c in range(0, x.shape[1], _COLS):
+        # One float64 segment buffer per block of columns, rewritten for every segment: a
+        # fresh copy per segment touched new pages each time (what this machine pays most for).
+        s = np.empty((seg, min(_COLS, x.shape[1] - c)))
         for i in range(n_seg):
-            s = np.array(x[i * step:i * step + seg, c:c + _COLS], dtype=np.float64)
+            s[...] = x[i * step:i * step + seg, c:c + _COLS]
             s -= s.mean(axis=0)
             s *= win
             f = sfft.rfft(s, axis=0, workers=-1)
@@ -89,7 +94,18 @@ def hold_rejection(freqs: np.ndarray, rate: float, lag: int) -> np.ndarray:
 
 def mode_variance(rows: np.ndarray) -> np.ndarray:
     """(m,) temporal variance of every column (nm²): per-mode residual variance for modal rows."""
-    x = np.asarray(rows, dtype=np.float64)
+    x = np.asarray(rows)
     if x.ndim != 2 or x.shape[0] < 2:
         raise TTError(f"mode variance needs (frames >= 2, modes) rows, got shape {x.shape}")
-    return x.var(axis=0)
+    # Two passes a block of rows at a time into one reused buffer (``x.var`` made two float64
+    # temporaries the size of the series, fresh pages each call).
+    k = x.shape[0]
+    mean = x.mean(axis=0, dtype=np.float64)
+    acc = np.zeros(x.shape[1])
+    tmp = np.empty((min(_ROWS, k), x.shape[1]))
+    for a in range(0, k, _ROWS):
+        t = tmp[:min(_ROWS, k - a)]
+        np.subtract(x[a:a + _ROWS], mean, out=t)
+        np.square(t, out=t)
+        acc += t.sum(axis=0)
+    return acc / k

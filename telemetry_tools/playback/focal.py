@@ -51,6 +51,10 @@ class PupilGeometry:
     basis: np.ndarray | None = None
     """(p, m_pupil) OPD per unit of a row's value when ``to_opd`` is ``rows @ basis`` (DM
     vectors): the focal plane then forms the OPD block by block instead of for every frame."""
+    modes: np.ndarray | None = None
+    """(p, p) float64 matrix with ``to_modes(rows) == rows @ modes`` when known: the modal rows
+    are then formed into one buffer reused for every controller (fresh pages cost more than the
+    GEMM on this machine)."""
 
 
 def pupil_geometry(tel: Any) -> PupilGeometry:
@@ -74,10 +78,14 @@ def pupil_geometry(tel: Any) -> PupilGeometry:
         n_act = actuators_across(flat.shape[0])
         metric = getattr(tel.rms_fn, "__self__", None)
         to_modes = metric.to_modes if metric is not None and hasattr(metric, "to_modes") else None
+        modes = getattr(metric, "modes_", None) if to_modes is not None else None
+        if modes is not None and not (isinstance(modes, np.ndarray) and modes.dtype == np.float64
+                                      and modes.ndim == 2 and modes.shape[0] == flat.shape[0]):
+            modes = None  # not the matrix to_modes multiplies by: use to_modes itself
         return PupilGeometry(amp, lambda r: np.asarray(r, np.float64) @ flat,
                              control_radius_from_actuators(n_act),
                              f"{flat.shape[0]} actuators ≈ {n_act} across (estimated from their "
-                             f"number): control radius {n_act / 2:g} λ/D", to_modes, flat)
+                             f"number): control radius {n_act / 2:g} λ/D", to_modes, flat, modes)
     raise TTError(f"focal-plane metrics need pupil maps or DM vectors with influence functions; "
                   f"{tel.channel} is in {tel.space} space (use --space actuator, or --metric rms)")
 
@@ -186,8 +194,12 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
     idx = idx[: config.short_exposures]
     radius = fp.radius
 
+    buf: list[np.ndarray] = []  # the modal rows of one controller at a time, reused
+
     def modal(rows: np.ndarray) -> tuple[np.ndarray, float]:
         # DM vectors: PSD of the orthonormal modes (nm), summed over modes = pupil variance.
+        if geo.modes is not None:
+            return modal_rows(rows, geo.modes, buf), 1.0
         if geo.to_modes is not None:
             return geo.to_modes(rows), 1.0
         return rows, 1.0 / rows.shape[1]
@@ -225,6 +237,28 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
     return FocalResult(config.wavelength_nm, config.pad, fp.q, fp.n, dz, geo.control_radius,
                        geo.control_note, fp.coordinates(), centres, freqs, p_in,
                        fp.perfect_psf(), out, idx, notes, time.perf_counter() - t0)
+
+
+def modal_rows(rows: np.ndarray, modes: np.ndarray, buf: list[np.ndarray]) -> np.ndarray:
+    """``float64(rows) @ modes`` written into ``buf[0]`` (allocated on first use, or when too
+    small), the same GEMM as ``DMMetric.to_modes``; float32 rows are cast a block at a time so
+    no float64 copy of the whole series is made. The result is overwritten by the next call."""
+    x = np.asarray(rows)
+    k = x.shape[0]
+    if not buf or buf[0].shape[0] < k or buf[0].shape[1] != modes.shape[1]:
+        buf[:] = [np.empty((k, modes.shape[1]))]
+    out = buf[0][:k]
+    if x.dtype == np.float64:
+        np.matmul(x, modes, out=out)
+        return out
+    step = 2048
+    tmp = np.empty((min(step, k), x.shape[1]))
+    for a in range(0, k, step):
+        b = min(a + step, k)
+        t = tmp[:b - a]
+        t[...] = x[a:b]
+        np.matmul(t, modes, out=out[a:b])
+    return out
 
 
 def format_focal(res: Any) -> str:
