@@ -237,3 +237,46 @@ def test_analyse_is_the_same_on_any_thread_count_and_with_a_basis():
     np.testing.assert_allclose(psf, fp.images(coeffs[:3] @ basis), rtol=1e-12, atol=1e-16)
     np.testing.assert_allclose(coro, fp.images(coeffs[:3] @ basis, coronagraph=True),
                                rtol=1e-9, atol=1e-16)
+
+
+@pytest.mark.parametrize("which, rms_nm, basis", [("circle", 3.0, False), ("circle", 3.0, True),
+                                                  ("offset", 60.0, False)])
+def test_float32_ffts_stay_within_1e4_of_float64(which, rms_nm, basis):
+    """``precision="float32"`` (complex64 intensity-grid FFTs, what ``tt replay`` runs): the
+    per-frame Strehl is float64's bit for bit (it needs no FFT), and the per-frame dark-zone
+    contrast, its mean and median, the long-exposure PSF, coronagraphic image and contrast
+    curve stay within 1e-4 relative of float64 (and of the exact per-frame FFTs) on a deep
+    coronagraphic image and on a strong residual (Strehl ~0.5); the bound holds with room
+    (measured ~1e-7)."""
+    amp = circular_mask(24).astype(float) if which == "circle" else offset_apodised_pupil()
+    lam = 1650.0
+    valid = amp != 0
+    opd = small_residuals(valid, 300, rms_nm, seed=7)
+    kw: dict = {}
+    rows = opd
+    if basis:  # coefficients on a basis that spans the residuals: the DM-log path
+        b = np.linalg.qr(opd[:200].T)[0].T * 10.0  # (200, m) orthogonal rows
+        rows, kw = np.linalg.lstsq(b.T, opd.T, rcond=None)[0].T, {"basis": b}
+        opd = rows @ b  # what the basis spans (the first 200 frames exactly)
+    f64 = FocalPlane(amp, lam, pad=4.0, workers=2)
+    f32 = FocalPlane(amp, lam, pad=4.0, workers=2, precision="float32")
+    zone = (2.0, 0.9 * f64.extent)
+    a, s = f64.analyse(rows, dark_zone=zone, **kw), f32.analyse(rows, dark_zone=zone, **kw)
+    assert np.array_equal(s.strehl, a.strehl)
+    np.testing.assert_allclose(s.dark_zone, a.dark_zone, rtol=1e-4)
+    assert np.median(s.dark_zone) == pytest.approx(np.median(a.dark_zone), rel=1e-4)
+    assert s.dark_zone.mean() == pytest.approx(a.dark_zone.mean(), rel=1e-4)
+    for f in ("psf", "coronagraph"):
+        x, y = getattr(s, f), getattr(a, f)
+        assert np.abs(x - y).max() < 1e-4 * y.max(), f
+    _, c64 = contrast_curve(a.coronagraph, f64.radius, 0.5, r_max=f64.extent)
+    _, c32 = contrast_curve(s.coronagraph, f64.radius, 0.5, r_max=f64.extent)
+    np.testing.assert_allclose(c32, c64, rtol=1e-4)
+    # Against the definitions (zero-padded FFT per frame), the same bound.
+    psf, coro, _, dzm = exact_frames(amp, opd, lam, f64.n, f64.dark_zone_mask(zone))
+    np.testing.assert_allclose(s.dark_zone, dzm, rtol=1e-4)
+    assert np.abs(s.coronagraph - coro).max() < 1e-4 * coro.max()
+    # Rounding does show (the test would see a float32 path that is not one).
+    assert not np.array_equal(s.dark_zone, a.dark_zone)
+    with pytest.raises(TTError, match="precision"):
+        FocalPlane(amp, lam, precision="float16")

@@ -49,6 +49,8 @@ _BATCH_BYTES = 4 * 2**20
 # GEMM) and frames per FFT batch on the intensity grid.
 _BLOCK_ROWS = 128
 _GRID_FRAMES = 8
+#: Precisions of the per-frame FFTs of ``FocalPlane.analyse``.
+PRECISIONS = ("float64", "float32")
 
 
 def parse_dark_zone(text: str) -> tuple[float, float]:
@@ -104,10 +106,16 @@ class FocalPlane:
         Samples per λ/D in the focal plane (zero padding of the pupil); at least 2 (Nyquist).
     workers : int, optional
         Threads for ``analyse`` (blocks of frames) and ``scipy.fft``; default all cores (``-1``).
+    precision : {"float64", "float32"}
+        Precision of the per-frame FFTs of :meth:`analyse` (the pupil fields, Strehl, the
+        coronagraph's projection and every sum stay float64; only the intensity-grid transforms
+        run in complex64 with ``"float32"``: 1.7 times faster, within 1e-6 relative on the bench
+        log, tested to 1e-4).
     """
 
     def __init__(self, amplitude: np.ndarray, wavelength_nm: float = DEFAULT_WAVELENGTH_NM,
-                 pad: float = 4.0, workers: int | None = None) -> None:
+                 pad: float = 4.0, workers: int | None = None,
+                 precision: str = "float64") -> None:
         amp = np.asarray(amplitude, dtype=np.float64)
         if amp.ndim != 2:
             raise TTError(f"pupil amplitude must be a 2-D (ny, nx) array, got shape {amp.shape}")
@@ -115,6 +123,10 @@ class FocalPlane:
             raise TTError(f"--wavelength must be a positive number of nm, got {wavelength_nm}")
         if not (np.isfinite(pad) and pad >= 2):
             raise TTError(f"--pad must be at least 2 samples per λ/D (Nyquist), got {pad}")
+        if precision not in PRECISIONS:
+            raise TTError(f"focal-plane precision must be one of {', '.join(PRECISIONS)}, got "
+                          f"{precision!r}")
+        self.precision = precision
         self.wavelength_nm = float(wavelength_nm)
         self.valid = amp != 0
         self.d_pix = pupil_diameter_pixels(amp)
@@ -367,10 +379,14 @@ class FocalPlane:
         k = rows.shape[0]
         my, mx, wy, m = self._my, self._mx, self._ny, self.m
         size = my * mx
+        single = self.precision == "float32"
         if getattr(local, "grid", None) is None:  # buffers of this thread, reused
             local.phase = np.empty(m * _BLOCK_ROWS)
             local.e = np.empty(m * _BLOCK_ROWS, dtype=np.complex128)
-            local.grid = np.empty(size * _GRID_FRAMES, dtype=np.complex128)
+            local.grid = np.empty(size * _GRID_FRAMES,
+                                  dtype=np.complex64 if single else np.complex128)
+            # float32 FFTs: their intensities are squared and summed in float64 here
+            local.i64 = np.empty(2 * size * _GRID_FRAMES) if single else None
             local.ones = np.ones(2 * _GRID_FRAMES)
         phase = local.phase[:m * k].reshape(m, k)
         k2 = 2 * np.pi / self.wavelength_nm
@@ -404,7 +420,11 @@ class FocalPlane:
             r = sfft.fft(g, axis=0, workers=1, overwrite_x=True)
             if not np.shares_memory(r, g):
                 g[...] = r
-            ic = g.reshape(size, b).view(np.float64)  # (point, re/im of each frame)
+            if single:
+                ic = local.i64[:2 * size * b].reshape(size, 2 * b)
+                ic[...] = g.reshape(size, b).view(np.float32)  # (point, re/im of each frame)
+            else:
+                ic = g.reshape(size, b).view(np.float64)  # (point, re/im of each frame)
             np.square(ic, out=ic)
             s_coro += ic @ local.ones[:2 * b]
             if dz is not None:

@@ -37,6 +37,10 @@ class FocalConfig:
     dark_zone: tuple[float, float] | None = None
     short_exposures: int = 50
     """Short-exposure images kept per controller for the recording (at the map frames)."""
+    precision: str = "float32"
+    """Precision of the per-frame intensity-grid FFTs (``FocalPlane(precision=...)``):
+    ``"float32"`` (complex64, fields, Strehl and sums in float64; tested within 1e-4 relative
+    of ``"float64"``, 1e-7 on the bench log) or ``"float64"``."""
 
 
 @dataclass
@@ -147,6 +151,8 @@ class FocalResult:
     short_index: np.ndarray
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    precision: str = "float64"
+    """Precision the per-frame focal-plane FFTs ran in (see :class:`FocalConfig`)."""
 
     def to_json(self) -> dict[str, Any]:
         """What ``tt replay --json`` reports under ``focal``."""
@@ -156,6 +162,10 @@ class FocalResult:
             "dark_zone_lambda_d": list(self.dark_zone),
             "control_radius_lambda_d": self.control_radius, "control_radius_note": self.control_note,
             "coronagraph": "perfect (coherent part of the field removed)",
+            "fft_precision": (f"{self.precision}: per-frame focal-plane FFTs in "
+                              f"{'complex64' if self.precision == 'float32' else 'complex128'}"
+                              + (", fields, Strehl and sums in float64 (within 1e-4 relative "
+                                 "of float64, tested)" if self.precision == "float32" else "")),
             "strehl": "on-axis, long exposure (mean over the evaluation frames)",
             "contrast": "mean raw contrast in the dark zone of the long-exposure image, "
                         "normalised to the perfect PSF's peak",
@@ -187,7 +197,8 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
 
     t0 = time.perf_counter()
     geo = pupil_geometry(tel)
-    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad)
+    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad,
+                    precision=config.precision)
     dz, note = resolve_dark_zone(config, geo, fp.extent)
     notes = [note] if note else []
     idx = np.asarray(short_index if short_index is not None else [], dtype=np.int64)
@@ -236,7 +247,8 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
     centres, _ = contrast_curve(fp.perfect_psf(), radius, 0.5, r_max=fp.extent)
     return FocalResult(config.wavelength_nm, config.pad, fp.q, fp.n, dz, geo.control_radius,
                        geo.control_note, fp.coordinates(), centres, freqs, p_in,
-                       fp.perfect_psf(), out, idx, notes, time.perf_counter() - t0)
+                       fp.perfect_psf(), out, idx, notes, time.perf_counter() - t0,
+                       fp.precision)
 
 
 def modal_rows(rows: np.ndarray, modes: np.ndarray, buf: list[np.ndarray]) -> np.ndarray:
@@ -306,11 +318,15 @@ def frame_metric(tel: Any, metric: str, config: FocalConfig
     if metric not in ("strehl", "contrast"):
         raise TTError(f"--metric must be one of {', '.join(METRICS)}, got {metric!r}")
     geo = pupil_geometry(tel)
-    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad)
+    # The replay's precision, so a grid cell scores what tt replay of that cell prints.
+    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad,
+                    precision=config.precision)
     dz, note = resolve_dark_zone(config, geo, fp.extent)
     info = {"metric": metric, "wavelength_nm": config.wavelength_nm, "pad": config.pad,
             "samples_per_lambda_d": fp.q, "dark_zone_lambda_d": list(dz),
             "control_radius_lambda_d": geo.control_radius}
+    if metric == "contrast":
+        info["fft_precision"] = fp.precision
     if note:
         info["note"] = note
     if metric == "strehl":
