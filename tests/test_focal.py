@@ -280,3 +280,26 @@ def test_float32_ffts_stay_within_1e4_of_float64(which, rms_nm, basis):
     assert not np.array_equal(s.dark_zone, a.dark_zone)
     with pytest.raises(TTError, match="precision"):
         FocalPlane(amp, lam, precision="float16")
+
+
+def test_image_pairs_in_float32_are_the_float64_images_rounded_without_a_float64_stack():
+    """Short exposures kept for the recording: ``dtype=float32`` gives float64's images
+    rounded (bit for bit what ``astype`` gave) and allocates less than the float64 stack
+    (one reused FFT buffer, no float64 copies of the images)."""
+    import tracemalloc
+
+    mask = circular_mask(24)
+    opd = small_residuals(mask, 600, 20.0, seed=2)
+    fp = FocalPlane(mask, 1650.0)
+    psf, coro = fp.image_pairs(opd)
+    tracemalloc.start()
+    try:
+        p32, c32 = fp.image_pairs(opd, dtype=np.float32)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert p32.dtype == c32.dtype == np.float32
+    assert np.array_equal(p32, psf.astype(np.float32))
+    assert np.array_equal(c32, coro.astype(np.float32))
+    # both float32 stacks and the batch buffers: less than the two float64 stacks alone
+    assert peak < 0.75 * (psf.nbytes + coro.nbytes), (peak, psf.nbytes)

@@ -268,15 +268,21 @@ class FocalPlane:
             out[s:s + step] = np.fft.fftshift(np.abs(f) ** 2, axes=(1, 2)) / self.peak
         return out
 
-    def image_pairs(self, opd_nm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`images` without and with the coronagraph, from one FFT per frame."""
+    def image_pairs(self, opd_nm: np.ndarray, dtype: Any = np.float64
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`images` without and with the coronagraph, from one FFT per frame.
+
+        ``dtype`` of the returned images (computed in float64 either way; ``float32`` stores
+        them without a float64 copy of the whole stack).
+        """
         x = self._check(opd_nm)
-        psf = np.empty((x.shape[0], self.n, self.n))
+        psf = np.empty((x.shape[0], self.n, self.n), dtype=dtype)
         coro = np.empty_like(psf)
         step = self.batch_rows()
+        buf = np.empty((min(step, x.shape[0]), self.n, self.n), dtype=np.complex128)
         for s in range(0, x.shape[0], step):
             e = self.pupil_fields(x[s:s + step])
-            f = self._fft(e)
+            f = self._fft(e, buf)
             psf[s:s + step] = np.fft.fftshift(np.abs(f) ** 2, axes=(1, 2)) / self.peak
             f -= ((e @ self.a) / self._aa)[:, None, None] * self._fa
             coro[s:s + step] = np.fft.fftshift(np.abs(f) ** 2, axes=(1, 2)) / self.peak

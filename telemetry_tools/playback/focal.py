@@ -241,8 +241,8 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
                 rejection=rejection(p, p_in),
                 mode_variance=mode_variance(rm) if geo.to_modes is not None else None)
             if idx.size:
-                psf, coro = fp.image_pairs(geo.to_opd(np.asarray(r)[idx]))
-                c.short_psf, c.short_coronagraph = psf.astype(np.float32), coro.astype(np.float32)
+                c.short_psf, c.short_coronagraph = fp.image_pairs(geo.to_opd(np.asarray(r)[idx]),
+                                                                  dtype=np.float32)
             out[name] = c
     centres, _ = contrast_curve(fp.perfect_psf(), radius, 0.5, r_max=fp.extent)
     return FocalResult(config.wavelength_nm, config.pad, fp.q, fp.n, dz, geo.control_radius,
