@@ -14,6 +14,10 @@ dark-zone mean) three ways, in the same run:
 * naive: one ``np.fft.fft2`` of the zero-padded field per frame for the PSF and one more for
   the coronagraph, on a subset of the frames and extrapolated linearly (marked).
 
+Under each row, ours with ``precision="float32"`` (complex64 intensity-grid FFTs, what
+``tt replay`` runs): its time, the ratio to ours in float64, and its largest relative difference
+from float64 in the per-frame dark-zone means and the contrast.
+
 The last columns compare ours and previous with the naive FFTs on that subset: the largest
 difference of the coronagraphic image relative to its maximum, and of the per-frame dark-zone
 means. Times are wall seconds and, since the machine is shared, also the process's CPU seconds.
@@ -143,6 +147,8 @@ def table_analyse(args: argparse.Namespace) -> None:
                 rows = rng.standard_normal((args.frames, basis.shape[0])) * 3.0
                 opd = rows @ basis
             t_ours, c_ours, ours = clock(fp.analyse, rows, zone, basis=basis)
+            fp32 = FocalPlane(mask, lam, pad=args.pad, precision="float32")
+            t_32, c_32, o32 = clock(fp32.analyse, rows, zone, basis=basis)
             t_prev, c_prev, prev = clock(previous, fp, opd, zone)
             k = min(args.naive_frames, args.frames)
             t_n, _, (psf_n, coro_n, dz_n) = clock(naive, mask, opd[:k], lam, fp.n, dz_mask)
@@ -159,6 +165,12 @@ def table_analyse(args: argparse.Namespace) -> None:
                         abs(ours.dark_zone.mean() / prev.dark_zone.mean() - 1))
             print(f"{'':<22}ours vs previous on all frames: per-frame Strehl and dark zone, and "
                   f"the contrast, within {agree:.1e} relative")
+            d32 = float(np.abs(o32.dark_zone / ours.dark_zone - 1).max())
+            c32 = abs(o32.dark_zone.mean() / ours.dark_zone.mean() - 1)
+            print(f"{'':<22}ours float32 FFTs: {t_32:.2f}/{c_32:.2f} s, {t_ours / t_32:.2f}× "
+                  f"(CPU {c_ours / c_32:.2f}×) float64; per-frame dark zone within {d32:.1e}, "
+                  f"contrast {c32:.1e} relative, Strehl bit-equal: "
+                  f"{bool(np.array_equal(o32.strehl, ours.strehl))}")
 
 
 def table_log(path: str) -> None:
@@ -190,12 +202,32 @@ def table_log(path: str) -> None:
           f"{fp._my}²; load average {os.getloadavg()[0]:.1f}; wall s / CPU s)")
     print(f"{'stage':<52}{'wall':>8}{'CPU':>8}")
     rows = []
-    for name, r in resid.items():
-        if geo.basis is not None:
-            t, c, _ = clock(fp.analyse, r, zone, basis=geo.basis)
-        else:
-            t, c, _ = clock(lambda x: fp.analyse(geo.to_opd(x), zone), r)
-        rows.append((f"analyse {name}", t, c))
+    for prec in ("float64", "float32"):
+        f = FocalPlane(geo.amplitude, captured["config"].wavelength_nm, captured["config"].pad,
+                       precision=prec)
+        for name, r in resid.items():
+            if geo.basis is not None:
+                t, c, _ = clock(f.analyse, r, zone, basis=geo.basis)
+            else:
+                t, c, _ = clock(lambda x, f=f: f.analyse(geo.to_opd(x), zone), r)
+            rows.append((f"analyse {name} ({prec} FFTs)", t, c))
+    # The whole focal stage both ways, alternately (old: float64 FFTs and the per-controller
+    # modal copies of to_modes; new: what tt replay runs), the same inputs.
+    import dataclasses
+
+    cfg = captured["config"]
+    old_geo = dataclasses.replace(geo, modes=None)
+    for _ in range(2):
+        for label, g, prec in (("old", old_geo, "float64"), ("new", geo, "float32")):
+            pf_geo = pf.pupil_geometry
+            pf.pupil_geometry = lambda _tel, g=g: g
+            try:
+                t, c, _ = clock(pf.focal_metrics, tel, resid, captured["truth"],
+                                dataclasses.replace(cfg, precision=prec),
+                                short_index=captured["idx"])
+            finally:
+                pf.pupil_geometry = pf_geo
+            rows.append((f"focal_metrics, {label} way", t, c))
     modal = [geo.to_modes(r) if geo.to_modes is not None else r for r in resid.values()]
     t, c, _ = clock(lambda: [mean_psd(x, tel.rate, nperseg=1024) for x in modal])
     t_w, c_w, _ = clock(lambda: [welch(x, fs=tel.rate, nperseg=1024, axis=0) for x in modal])
