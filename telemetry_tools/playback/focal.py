@@ -37,6 +37,10 @@ class FocalConfig:
     dark_zone: tuple[float, float] | None = None
     short_exposures: int = 50
     """Short-exposure images kept per controller for the recording (at the map frames)."""
+    precision: str = "float32"
+    """Precision of the per-frame intensity-grid FFTs (``FocalPlane(precision=...)``):
+    ``"float32"`` (complex64, fields, Strehl and sums in float64; tested within 1e-4 relative
+    of ``"float64"``, 1e-7 on the bench log) or ``"float64"``."""
 
 
 @dataclass
@@ -51,6 +55,10 @@ class PupilGeometry:
     basis: np.ndarray | None = None
     """(p, m_pupil) OPD per unit of a row's value when ``to_opd`` is ``rows @ basis`` (DM
     vectors): the focal plane then forms the OPD block by block instead of for every frame."""
+    modes: np.ndarray | None = None
+    """(p, p) float64 matrix with ``to_modes(rows) == rows @ modes`` when known: the modal rows
+    are then formed into one buffer reused for every controller (fresh pages cost more than the
+    GEMM on this machine)."""
 
 
 def pupil_geometry(tel: Any) -> PupilGeometry:
@@ -74,10 +82,14 @@ def pupil_geometry(tel: Any) -> PupilGeometry:
         n_act = actuators_across(flat.shape[0])
         metric = getattr(tel.rms_fn, "__self__", None)
         to_modes = metric.to_modes if metric is not None and hasattr(metric, "to_modes") else None
+        modes = getattr(metric, "modes_", None) if to_modes is not None else None
+        if modes is not None and not (isinstance(modes, np.ndarray) and modes.dtype == np.float64
+                                      and modes.ndim == 2 and modes.shape[0] == flat.shape[0]):
+            modes = None  # not the matrix to_modes multiplies by: use to_modes itself
         return PupilGeometry(amp, lambda r: np.asarray(r, np.float64) @ flat,
                              control_radius_from_actuators(n_act),
                              f"{flat.shape[0]} actuators ≈ {n_act} across (estimated from their "
-                             f"number): control radius {n_act / 2:g} λ/D", to_modes, flat)
+                             f"number): control radius {n_act / 2:g} λ/D", to_modes, flat, modes)
     raise TTError(f"focal-plane metrics need pupil maps or DM vectors with influence functions; "
                   f"{tel.channel} is in {tel.space} space (use --space actuator, or --metric rms)")
 
@@ -139,6 +151,8 @@ class FocalResult:
     short_index: np.ndarray
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    precision: str = "float64"
+    """Precision the per-frame focal-plane FFTs ran in (see :class:`FocalConfig`)."""
 
     def to_json(self) -> dict[str, Any]:
         """What ``tt replay --json`` reports under ``focal``."""
@@ -148,6 +162,10 @@ class FocalResult:
             "dark_zone_lambda_d": list(self.dark_zone),
             "control_radius_lambda_d": self.control_radius, "control_radius_note": self.control_note,
             "coronagraph": "perfect (coherent part of the field removed)",
+            "fft_precision": (f"{self.precision}: per-frame focal-plane FFTs in "
+                              f"{'complex64' if self.precision == 'float32' else 'complex128'}"
+                              + (", fields, Strehl and sums in float64 (within 1e-4 relative "
+                                 "of float64, tested)" if self.precision == "float32" else "")),
             "strehl": "on-axis, long exposure (mean over the evaluation frames)",
             "contrast": "mean raw contrast in the dark zone of the long-exposure image, "
                         "normalised to the perfect PSF's peak",
@@ -179,15 +197,20 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
 
     t0 = time.perf_counter()
     geo = pupil_geometry(tel)
-    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad)
+    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad,
+                    precision=config.precision)
     dz, note = resolve_dark_zone(config, geo, fp.extent)
     notes = [note] if note else []
     idx = np.asarray(short_index if short_index is not None else [], dtype=np.int64)
     idx = idx[: config.short_exposures]
     radius = fp.radius
 
+    buf: list[np.ndarray] = []  # the modal rows of one controller at a time, reused
+
     def modal(rows: np.ndarray) -> tuple[np.ndarray, float]:
         # DM vectors: PSD of the orthonormal modes (nm), summed over modes = pupil variance.
+        if geo.modes is not None:
+            return modal_rows(rows, geo.modes, buf), 1.0
         if geo.to_modes is not None:
             return geo.to_modes(rows), 1.0
         return rows, 1.0 / rows.shape[1]
@@ -218,13 +241,36 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
                 rejection=rejection(p, p_in),
                 mode_variance=mode_variance(rm) if geo.to_modes is not None else None)
             if idx.size:
-                psf, coro = fp.image_pairs(geo.to_opd(np.asarray(r)[idx]))
-                c.short_psf, c.short_coronagraph = psf.astype(np.float32), coro.astype(np.float32)
+                c.short_psf, c.short_coronagraph = fp.image_pairs(geo.to_opd(np.asarray(r)[idx]),
+                                                                  dtype=np.float32)
             out[name] = c
     centres, _ = contrast_curve(fp.perfect_psf(), radius, 0.5, r_max=fp.extent)
     return FocalResult(config.wavelength_nm, config.pad, fp.q, fp.n, dz, geo.control_radius,
                        geo.control_note, fp.coordinates(), centres, freqs, p_in,
-                       fp.perfect_psf(), out, idx, notes, time.perf_counter() - t0)
+                       fp.perfect_psf(), out, idx, notes, time.perf_counter() - t0,
+                       fp.precision)
+
+
+def modal_rows(rows: np.ndarray, modes: np.ndarray, buf: list[np.ndarray]) -> np.ndarray:
+    """``float64(rows) @ modes`` written into ``buf[0]`` (allocated on first use, or when too
+    small), the same GEMM as ``DMMetric.to_modes``; float32 rows are cast a block at a time so
+    no float64 copy of the whole series is made. The result is overwritten by the next call."""
+    x = np.asarray(rows)
+    k = x.shape[0]
+    if not buf or buf[0].shape[0] < k or buf[0].shape[1] != modes.shape[1]:
+        buf[:] = [np.empty((k, modes.shape[1]))]
+    out = buf[0][:k]
+    if x.dtype == np.float64:
+        np.matmul(x, modes, out=out)
+        return out
+    step = 2048
+    tmp = np.empty((min(step, k), x.shape[1]))
+    for a in range(0, k, step):
+        b = min(a + step, k)
+        t = tmp[:b - a]
+        t[...] = x[a:b]
+        np.matmul(t, modes, out=out[a:b])
+    return out
 
 
 def format_focal(res: Any) -> str:
@@ -272,11 +318,15 @@ def frame_metric(tel: Any, metric: str, config: FocalConfig
     if metric not in ("strehl", "contrast"):
         raise TTError(f"--metric must be one of {', '.join(METRICS)}, got {metric!r}")
     geo = pupil_geometry(tel)
-    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad)
+    # The replay's precision, so a grid cell scores what tt replay of that cell prints.
+    fp = FocalPlane(geo.amplitude, config.wavelength_nm, config.pad,
+                    precision=config.precision)
     dz, note = resolve_dark_zone(config, geo, fp.extent)
     info = {"metric": metric, "wavelength_nm": config.wavelength_nm, "pad": config.pad,
             "samples_per_lambda_d": fp.q, "dark_zone_lambda_d": list(dz),
             "control_radius_lambda_d": geo.control_radius}
+    if metric == "contrast":
+        info["fft_precision"] = fp.precision
     if note:
         info["note"] = note
     if metric == "strehl":
