@@ -242,7 +242,7 @@ def test_analyse_is_the_same_on_any_thread_count_and_with_a_basis():
 @pytest.mark.parametrize("which, rms_nm, basis", [("circle", 3.0, False), ("circle", 3.0, True),
                                                   ("offset", 60.0, False)])
 def test_float32_ffts_stay_within_1e4_of_float64(which, rms_nm, basis):
-    """``precision="float32"`` (complex64 intensity-grid FFTs, what ``tt replay`` runs): the
+    """``precision="float32"`` (complex64 intensity-grid FFTs, an option of ``FocalConfig``): the
     per-frame Strehl is float64's bit for bit (it needs no FFT), and the per-frame dark-zone
     contrast, its mean and median, the long-exposure PSF, coronagraphic image and contrast
     curve stay within 1e-4 relative of float64 (and of the exact per-frame FFTs) on a deep

@@ -66,9 +66,9 @@ def test_eof_darkens_the_dark_zone_of_the_default_scenario(short_default):
     assert js["wavelength_nm"] == 1650.0 and js["pad"] == 4.0
     assert js["dark_zone_lambda_d"] == [3.0, 10.0]
     assert js["controllers"]["eof"]["dark_zone_contrast"] == pytest.approx(c["eof"])
-    # ... and in which precision the focal-plane FFTs ran (float32 by default, bound tested in
-    # test_focal.py::test_float32_ffts_stay_within_1e4_of_float64)
-    assert f.precision == "float32" and js["fft_precision"].startswith("float32: ")
+    # ... and in which precision the focal-plane FFTs ran (float64 by default; float32 is an
+    # option, bound tested in test_focal.py::test_float32_ffts_stay_within_1e4_of_float64)
+    assert f.precision == "float64" and js["fft_precision"].startswith("float64")
 
 
 def test_integrator_rejection_matches_its_transfer_function():

@@ -37,10 +37,13 @@ class FocalConfig:
     dark_zone: tuple[float, float] | None = None
     short_exposures: int = 50
     """Short-exposure images kept per controller for the recording (at the map frames)."""
-    precision: str = "float32"
+    precision: str = "float64"
     """Precision of the per-frame intensity-grid FFTs (``FocalPlane(precision=...)``):
-    ``"float32"`` (complex64, fields, Strehl and sums in float64; tested within 1e-4 relative
-    of ``"float64"``, 1e-7 on the bench log) or ``"float64"``."""
+    ``"float64"`` (the default) or ``"float32"`` (complex64; fields, Strehl and sums stay
+    float64; the reported numbers are tested within 1e-4 relative of float64, 1e-7 on the bench
+    log). Not the default: complex64 rounding is ~1e-7 of the image maximum, the level of a
+    good dark zone, so faint coronagraphic pixels can be off by their own size, for a 1.05-1.15x
+    CPU gain."""
 
 
 @dataclass
