@@ -190,13 +190,37 @@ class LoopBlock:
 
 
 class _Lazy:
-    """Actuator-space ``applied`` computed only if someone reads it (saves a product)."""
+    """Actuator-space ``applied`` computed only if someone reads it (saves a product).
 
-    def __init__(self, modalT: np.ndarray, V: np.ndarray) -> None:
-        self.modalT, self.V = modalT, V
+    Holds the block's modal commands (``full``, the ``d + 1`` in flight first), a buffer of the
+    loop's pool: it goes back to the pool once ``applied`` is formed or the block is dropped,
+    so the next block writes into pages already touched instead of fresh ones.
+    """
+
+    def __init__(self, full: np.ndarray, k: int, f: float, V: np.ndarray,
+                 pool: list[np.ndarray], buf: np.ndarray) -> None:
+        self.full, self.k, self.f, self.V = full, k, f, V
+        self._pool, self._buf = pool, buf
+
+    def _release(self) -> None:
+        buf, self._buf, self.full = self._buf, None, None
+        if buf is not None:
+            self._pool.append(buf)
 
     def __call__(self) -> np.ndarray:
-        return self.modalT.T @ self.V.T
+        full, k, f = self.full, self.k, self.f
+        # The same operations as the loop's residual (bit for bit).
+        if f:
+            appT = (1.0 - f) * full[:, 1:k + 1]
+            appT += f * full[:, 0:k]
+        else:
+            appT = full[:, 1:k + 1]
+        out = appT.T @ self.V.T
+        self._release()
+        return out
+
+    def __del__(self) -> None:
+        self._release()
 
 
 class ClosedLoop:
@@ -262,6 +286,23 @@ class ClosedLoop:
         """Flat mirror, no commands in flight."""
         # hist_[j] = c(t − 1 − j) for the next frame t (j = 0 … d): newest first.
         self.hist_ = np.zeros((self.d + 1, self.m))
+        self._new_work()
+
+    def _new_work(self) -> None:
+        # Work arrays of the modal integrator, reused block after block (flat, so a shorter
+        # block uses a contiguous prefix): on a VM first touch of fresh pages costs more than
+        # the arithmetic. ``_pool`` holds free modal-command buffers (a block's lazy ``applied``
+        # keeps its own until it is formed or dropped).
+        self._wx = np.empty(0)
+        self._wy = np.empty(0)
+        self._pool: list[np.ndarray] = []
+
+    def _work(self, name: str, size: int) -> np.ndarray:
+        buf = getattr(self, name)
+        if buf.size < size:
+            buf = np.empty(size)
+            setattr(self, name, buf)
+        return buf[:size]
 
     def applied_from_history(self) -> np.ndarray:
         """``c_a`` for the next frame from the commands in flight."""
@@ -450,9 +491,9 @@ class ClosedLoop:
         V, mu = self.V, self.mu
         # Work with modes along rows, frames along columns: lfilter then runs on contiguous
         # rows and every product below is one BLAS call with transposed operands, no copies.
-        xtT = V.T @ x.T                           # x̃ᵀ (m, k)
-        ytT = self._VR @ noise.T                  # ỹᵀ = μ x̃ᵀ + Vᵀ R nᵀ
-        ytT += mu[:, None] * xtT
+        # The products write into the loop's work arrays (the same BLAS calls, the same bits).
+        xtT = np.matmul(V.T, x.T, out=self._work("_wx", m * k).reshape(m, k))      # x̃ᵀ (m, k)
+        vrn = np.matmul(self._VR, noise.T, out=self._work("_wy", m * k).reshape(m, k))
         N = d + 1 if f else d
         A = np.zeros((m, max(N, 1) + 1))
         A[:, 0] = 1.0
@@ -468,34 +509,57 @@ class ClosedLoop:
         zi = np.zeros((m, N))
         for q in range(N):
             zi[:, q] = -np.einsum("ji,ij->j", A[:, q + 1:], past[:N - q])
-        full = np.empty((m, d + 1 + k))           # modal commands, the d + 1 in flight first
+        # Modal commands, the d + 1 in flight first: a pooled buffer of that exact size.
+        width = d + 1 + k
+        buf = None
+        while self._pool:
+            try:
+                cand = self._pool.pop()
+            except IndexError:                    # a lazy block released it meanwhile
+                break
+            if cand.size == m * width:
+                buf = cand
+                break
+        if buf is None:
+            buf = np.empty(m * width)
+        full = buf.reshape(m, width)
         full[:, :d + 1] = hm[::-1].T
         b = np.array([g])
+        yt = np.empty(k)
+        # Mode by mode, one pass over each row while it is in cache: ỹ_j = Vᵀ R n_j + μ_j x̃_j
+        # (the sum in the other order: IEEE addition commutes, the same bits), then the filter,
+        # then (with outputs) the residual x̃_j − c̃_{a,j} in place of x̃_j.
+        app = np.empty(k) if f else None
         for j in range(m):
-            full[j, d + 1:], _ = lfilter(b, A[j], ytT[j], zi=zi[j])
-        # Column d + 1 + i is c(t_i): c(t_i − d) is column i + 1, c(t_i − d − 1) column i.
+            np.multiply(xtT[j], mu[j], out=yt)
+            yt += vrn[j]
+            full[j, d + 1:], _ = lfilter(b, A[j], yt, zi=zi[j])
+            if outputs:
+                # Column d + 1 + i is c(t_i): c(t_i − d) is column i + 1, c(t_i − d − 1)
+                # column i.
+                if f:
+                    np.multiply(full[j, 1:k + 1], 1.0 - f, out=app)
+                    app += f * full[j, 0:k]
+                    xtT[j] -= app
+                else:
+                    xtT[j] -= full[j, 1:k + 1]
+        self.hist_ = full[:, -(d + 1):][:, ::-1].T @ V.T
         if not outputs:
-            # Only the state: the same product as below, so the same bits in flight.
-            self.hist_ = full[:, -(d + 1):][:, ::-1].T @ V.T
+            # Only the state: the same product as with outputs, so the same bits in flight.
+            self._pool.append(buf)
             if k:
                 ctl.c_ = self.hist_[0].copy()
             return None
-        if f:
-            appT = (1.0 - f) * full[:, 1:k + 1]
-            appT += f * full[:, 0:k]
-        else:
-            appT = full[:, 1:k + 1]
-        residT = xtT
-        residT -= appT                            # x̃ − c̃_a
-        slopes = residT.T @ self._DV.T
+        slopes = xtT.T @ self._DV.T               # returned: fresh arrays, never a work array
         slopes += noise
         cmd = full[:, d + 1:].T @ V.T
-        self.hist_ = full[:, -(d + 1):][:, ::-1].T @ V.T
         ctl.c_ = cmd[-1].copy() if k else ctl.c_
-        return LoopBlock(commands=cmd, _applied=_Lazy(appT, V), slopes=slopes)
+        return LoopBlock(commands=cmd, _applied=_Lazy(full, k, f, V, self._pool, buf),
+                         slopes=slopes)
 
     def copy(self) -> ClosedLoop:
         """An independent copy (same matrices, same commands in flight)."""
         new = copy.copy(self)
         new.hist_ = self.hist_.copy()
+        new._new_work()                           # its own work arrays (never shared)
         return new
