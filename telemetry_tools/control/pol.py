@@ -67,7 +67,17 @@ class POLReconstructor:
         self._tail_frames = np.empty(0, dtype=np.int64)
         self._tail_cmds = np.empty((0, m))
         self._last = None
+        # Work arrays reused block after block (flat; a prefix is a contiguous array): the
+        # float64 command history, slopes and products are rewritten, not allocated afresh.
+        self._w: dict[str, np.ndarray] = {}
         self._ready = True
+
+    def _work(self, name: str, shape: tuple[int, int]) -> np.ndarray:
+        size = shape[0] * shape[1]
+        buf = self._w.get(name)
+        if buf is None or buf.size < size:
+            buf = self._w[name] = np.empty(size)
+        return buf[:size].reshape(shape)
 
     def step(self, frames: np.ndarray, slopes: np.ndarray,
              commands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -95,7 +105,7 @@ class POLReconstructor:
         d, f = self.d_, self.f_
         allf = np.concatenate([self._tail_frames, fr])
         nt = self._tail_frames.size
-        allc = np.empty((nt + fr.size, m))      # one float64 copy (not a cast, then a concat)
+        allc = self._work("c", (nt + fr.size, m))   # one float64 copy (not a cast, then a concat)
         allc[:nt] = self._tail_cmds
         allc[nt:] = c
         i0 = np.searchsorted(allf, fr - d)
@@ -106,23 +116,33 @@ class POLReconstructor:
             i1c = np.minimum(i1, allf.size - 1)
             ok &= allf[i1c] == fr - d - 1
         rows = np.flatnonzero(ok)
-        out = np.empty((rows.size, m), dtype=self.dtype)
+        out = np.empty((rows.size, m), dtype=self.dtype)   # returned: always a fresh array
         RT = self.R_.T
+        n_s = RT.shape[0]
         for a in range(0, rows.size, _BLOCK):
             r = rows[a:a + _BLOCK]
+            nr = r.size
             # consecutive rows (no dropped frame) are views, not gathered copies: the same
             # values in the same layout, so the same products
             ca = _take(allc, i0c[r])
             if f:
-                ca = (1.0 - f) * ca + f * _take(allc, i1c[r])
+                # (1 − f) ca + f c1, the same two roundings, into work arrays
+                ca = np.multiply(ca, 1.0 - f, out=self._work("a", (nr, m)))
+                ca += np.multiply(_take(allc, i1c[r]), f, out=self._work("b", (nr, m)))
             if self.K_ is not None:
-                ca = ca @ self.K_.T
-            acc = np.asarray(_take(s, r), dtype=np.float64) @ RT
+                ca = np.matmul(ca, self.K_.T, out=self._work("k", (nr, m)))
+            sr = _take(s, r)
+            if sr.dtype != np.float64:
+                # the exact float64 values of the slopes (as asarray would give), rewritten
+                w = self._work("s", (nr, n_s))
+                w[...] = sr
+                sr = w
+            acc = np.matmul(sr, RT, out=self._work("p", (nr, m)))
             acc += ca
-            out[a:a + r.size] = acc
+            out[a:a + nr] = acc
         keep = allf >= allf[-1] - d - 1
         self._tail_frames = allf[keep]
-        self._tail_cmds = allc[keep]
+        self._tail_cmds = allc[keep]              # a copy (boolean index): allc is reused
         return fr[rows], out
 
 
