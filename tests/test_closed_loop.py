@@ -415,3 +415,45 @@ def test_replay_runs_the_check_next_to_its_own_work(bench_log_no_drops, monkeypa
     with pytest.raises(TTError, match="broken on purpose"):
         tt.replay(bench_log_no_drops, **kw)
     assert [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"] == threads
+
+
+@pytest.mark.parametrize("latency", [2.0, 2.3])
+def test_modal_blocks_keep_their_arrays_while_the_loop_reuses_its_work(bench, latency):
+    # The modal integrator rewrites its work arrays block after block; what it returns (and a
+    # block's lazy `applied`, read late) must be the bits of a loop that allocates afresh.
+    rng = np.random.default_rng(7)
+    sizes = (300, 300, 120, 300, 300)
+    x = rng.standard_normal((sum(sizes), bench.m)).cumsum(axis=0)
+    nz = rng.standard_normal((sum(sizes), bench.n_slopes))
+    D, R = bench.interaction_matrix, bench.control_matrix
+    reuse = ClosedLoop(D, R, latency)
+    fresh = ClosedLoop(D, R, latency)
+    ca, cb = IntegratorController(0.2), IntegratorController(0.2)
+    kept, want, t = [], [], 0
+    for i, k in enumerate(sizes):
+        fresh._new_work()                         # nothing carried over: new arrays each block
+        b = fresh.run_disturbance(x[t:t + k], nz[t:t + k], cb)
+        want.append((b.commands.copy(), b.slopes.copy(), b.applied.copy()))
+        a = reuse.run_disturbance(x[t:t + k], nz[t:t + k], ca)
+        if i % 2:
+            a.applied                             # noqa: B018  formed now, the others late
+        kept.append(a)
+        assert np.array_equal(reuse.hist_, fresh.hist_)
+        t += k
+    work = [reuse._wx, reuse._wy, *reuse._pool]
+    for a, (c, s, ap) in zip(kept, want, strict=True):
+        assert np.array_equal(a.commands, c) and np.array_equal(a.slopes, s)
+        assert np.array_equal(a.applied, ap)
+        for arr in (a.commands, a.slopes, a.applied):
+            assert not any(np.shares_memory(arr, w) for w in work)
+    # A dropped block hands its modal-command buffer back; the next block of that size takes it.
+    reuse._new_work()
+    blk = reuse.run_disturbance(x[:300], nz[:300], ca)
+    assert reuse._pool == []
+    del blk
+    assert len(reuse._pool) == 1
+    buf = reuse._pool[0]
+    reuse.run_disturbance(x[:300], nz[:300], ca, outputs=False)
+    assert len(reuse._pool) == 1 and reuse._pool[0] is buf
+    # A copy has work arrays of its own.
+    assert reuse.copy()._pool == []

@@ -233,3 +233,35 @@ def test_latency_scan_holds_one_float64_copy_not_a_grid_per_difference():
     finally:
         tracemalloc.stop()
     assert peak < 2.3 * copy64, f"peak {peak / 1e6:.0f} MB, one float64 copy {copy64 / 1e6:.0f} MB"
+
+
+@pytest.mark.parametrize("latency, with_d, f64", [(2.0, False, False), (2.3, False, True),
+                                                  (2.3, True, False)])
+def test_streaming_pol_reuses_work_arrays_without_changing_a_bit(run2, latency, with_d, f64):
+    # Blocks of changing size (and a dropped frame) through one reconstructor, whose float64 work
+    # arrays are rewritten, give the bits of one that allocates afresh for every block, and the
+    # POL handed out earlier is never touched by later blocks.
+    b, blk = run2
+    R = b.control_matrix.astype(np.float32)
+    D = b.interaction_matrix if with_d else None
+    keep = np.ones(6000, bool)
+    keep[2500:2503] = False
+    fr = np.flatnonzero(keep)
+    dt = np.float64 if f64 else np.float32
+    s, c = blk.slopes[keep].astype(dt), blk.commands[keep].astype(dt)
+    reuse = POLReconstructor(R, latency, D)
+    fresh = POLReconstructor(R, latency, D)
+    cuts = (0, 1500, 1700, 3900, 4000, fr.size)
+    out, want = [], []
+    for a, e in zip(cuts[:-1], cuts[1:], strict=True):
+        out.append(reuse.step(fr[a:e], s[a:e], c[a:e]))
+        if fresh._ready:
+            fresh._w = {}                         # nothing carried over
+        pf, P = fresh.step(fr[a:e], s[a:e], c[a:e])
+        want.append((pf, P.copy()))
+    work = list(reuse._w.values())
+    assert work
+    for (pf, P), (wf, wP) in zip(out, want, strict=True):
+        np.testing.assert_array_equal(pf, wf)
+        assert P.dtype == np.float32 and np.array_equal(P, wP)
+        assert not any(np.shares_memory(P, w) for w in work)
