@@ -515,3 +515,46 @@ def test_bad_parameters_are_one_line_tterrors(make):
     with pytest.raises(TTError) as info:
         make()
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("layer", [
+    {"speed": 30.0},                                   # 0.048 px a frame, j = 1: the bench's
+    {"speed": 100.0, "direction": 60.0, "L0": 30.0},   # j = 2, general direction
+    {"speed_schedule": ((0.0, 12.0), (2.0, 48.0), (2.0, 24.0), (8.0, 24.0))},
+    {"speed": 30.0, "direction_schedule": ((0.0, 0.0), (8.0, 120.0))},
+])
+def test_box_sums_formed_once_give_the_same_bytes_any_blocking(layer):
+    """Each box sum of L fine rows is formed once, when a block first reads it, and kept (moved
+    with the screen rows when old rows are dropped); a later block reading it again must read
+    the sum a fresh one would give. Blocks of 1, 7, 455 (the bench's sub-block), 0 and 1 000
+    frames, through several compactions of the row buffer, give the bytes of one call, and every
+    frame read back equals the mean of its stored fine rows formed from scratch."""
+    def flow():
+        return FrozenFlow([Layer(r0=0.1, **layer)], diameter=10.0, n_pix=16, rate=1000.0,
+                          seed=9)
+
+    whole = flow().step(8000)
+    f = flow()
+    s = f._screens[0]
+    pieces, compactions, bs = [], 0, s.bs
+    for k in (1, 7, 455, 0, 1000, 1, 3000, 3536):
+        pieces.append(f.step(k))
+        compactions += s.bs != bs
+        bs = s.bs
+        # the last frame of this block, from the rows as stored now
+        if k and s.rotation is None:
+            F = f.frame - 1
+            R = int(s.box_starts(F, 1)[0])
+            ref = np.empty(256)
+            for p in range(256):
+                rows = s.buf[R + s.o[p] - s.bs:R + s.o[p] - s.bs + s.L]
+                S = rows[0].copy()
+                for t in range(1, s.L):
+                    S += rows[t]
+                S *= 1.0 / s.L
+                ref[p] = S[s.c0[p]] + s.g[p] * (S[s.c0[p] + 1] - S[s.c0[p]]) \
+                    if not s.axis_aligned else S[s._box_idx[p] % s.W]
+            np.testing.assert_allclose(pieces[-1][-1].ravel(), ref, rtol=0,
+                                       atol=1e-13 * np.abs(ref).max())
+    assert np.concatenate(pieces).tobytes() == whole.tobytes()
+    assert compactions >= 1

@@ -195,6 +195,10 @@ class _ExtrudedScreen:
         rows_per_block = int(math.ceil(self.e * self.kmax)) + 2
         self.cap = 2 * (self.depth_max + window + rows_per_block + 8)
         self.buf = np.zeros((self.cap, self.W))
+        # Box sums of fine rows, indexed as `buf` (row r of the screen at sbuf[r - bs]): each is
+        # formed once, when first needed; consecutive blocks overlap by the pupil's length.
+        self.sbuf = np.zeros((self.cap, self.W)) if motion == "box" else np.zeros((0, self.W))
+        self.SQ = 0          # box sums formed so far (global index of the next one)
         self.bs = 0          # global index of buf[0]
         self.Q = 0           # rows drawn so far (global index of the next row)
         self._keep = 0       # oldest row the pupil still needs
@@ -277,6 +281,8 @@ class _ExtrudedScreen:
         if self.Q - self.bs >= self.cap:
             keep = min(self.Q - self.depth_max, self._keep)
             self.buf[:self.Q - keep] = self.buf[keep - self.bs:self.Q - self.bs]
+            if self.SQ > keep:                   # the box sums still to be read move with it
+                self.sbuf[:self.SQ - keep] = self.sbuf[keep - self.bs:self.SQ - self.bs]
             self.bs = keep
 
     def _append(self, row: np.ndarray) -> None:
@@ -301,16 +307,27 @@ class _ExtrudedScreen:
 
     def _extrude_to(self, q: int) -> None:
         """Draw rows until global row ``q`` exists: row = A z + B xi, z = stencil values."""
-        A, dm, z = self.A, self.depth_max, self._z
+        # The per-row work is three small numpy calls: everything else is kept out of the loop
+        # (the noise batch is read here rather than through _noise_row, with the same batches).
+        A, dm, z, zidx, W = self.A, self.depth_max, self._z, self._zidx, self.W
+        noise, ni, dot = self._noise, self._ni, np.dot
+        buf, flat = self.buf, self.buf.reshape(-1)     # (buf is C-contiguous: flat is a view)
         while self.Q <= q:
-            self._make_room()
+            if self.Q - self.bs >= self.cap:
+                self._make_room()
             top = self.Q - self.bs
-            # The last depth_max rows are contiguous: a fixed index picks the stencil from them.
-            np.take(self.buf[top - dm:top].reshape(-1), self._zidx, out=z)
-            row = self.buf[top]
-            np.dot(A, z, out=row)
-            row += self._noise_row()
+            if ni >= len(noise):
+                noise = self.rng.standard_normal((_NOISE_ROWS, W)) @ self.B.T
+                ni = 0
+            # The last depth_max rows are contiguous: a fixed index picks the stencil from them
+            # ("clip": the indices are valid, and it needs no buffered copy of `out`).
+            flat[(top - dm) * W:top * W].take(zidx, out=z, mode="clip")
+            row = buf[top]
+            dot(A, z, out=row)
+            row += noise[ni]
+            ni += 1
             self.Q += 1
+        self._noise, self._ni = noise, ni
 
     # -- rendering -------------------------------------------------------------------------------
     def _axis_view(self):
@@ -340,15 +357,19 @@ class _ExtrudedScreen:
         last = int(R[-1]) + self.o_max           # the last box start this block reads
         self._keep = lo
         self._extrude_to(last + L - 1)
-        ns = last - lo + 1
         b = lo - self.bs
         # Box sums of L consecutive fine rows, added in a fixed order for every row (so the
-        # bytes do not depend on where a block starts).
-        S = self.buf[b:b + ns].copy()
-        for t in range(1, L):
-            S += self.buf[b + t:b + t + ns]
-        S *= 1.0 / L
-        flat = S.ravel()
+        # bytes do not depend on where a block starts), formed only for rows not summed before.
+        first = max(self.SQ, lo)
+        if first <= last:
+            fb, nn = first - self.bs, last - first + 1
+            S = self.sbuf[fb:fb + nn]
+            np.copyto(S, self.buf[fb:fb + nn])
+            for t in range(1, L):
+                S += self.buf[fb + t:fb + t + nn]
+            S *= 1.0 / L
+            self.SQ = last + 1
+        flat = self.sbuf[b:last - self.bs + 1].reshape(-1)
         out2 = out.reshape(k, self.n * self.n)
         if self.rotation is not None:
             # this frame's wind direction: the pupil's coordinates along / across it
@@ -466,7 +487,7 @@ class _ExtrudedScreen:
 
     @property
     def nbytes(self) -> int:
-        arrays = [self.buf, self.A, self.B, self._noise, self._z, self._zidx, self.ib, self.fb, self.c0, self.g, self._pix,
+        arrays = [self.buf, self.sbuf, self.A, self.B, self._noise, self._z, self._zidx, self.ib, self.fb, self.c0, self.g, self._pix,
                   self.st_d, self.st_c, self._flat]
         arrays += [m for pair in self._mats.values() for m in pair]
         arrays += [getattr(self, a) for a in ("o", "_box_idx") if hasattr(self, a)]
