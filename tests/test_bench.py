@@ -156,6 +156,32 @@ def test_bench_streams_do_not_depend_on_the_block_size():
                                rtol=1e-9, atol=1e-9)
 
 
+def test_disturbance_blocks_are_never_reused_and_copies_step_alone():
+    """The phase frames and the mode-removal product go through buffers reused from block to
+    block: a later block never writes into an earlier one, a smaller block after a larger one
+    reads only its part, and a copy of the bench steps with its own buffers, to the same
+    bytes (the same block sizes give the same bytes; other blockings agree to rounding, as the
+    mode removal's products are blocked differently)."""
+    sc = scenarios_bench.load_bench_scenario(SHORT.format(frames=100, latency=2.0, drops="[]"))
+    a = Bench(sc)
+    b = a.copy()
+    x1, n1 = a.disturbance(300)
+    keep = x1.copy(), n1.copy()
+    x2, n2 = a.disturbance(200)
+    assert x1.tobytes() == keep[0].tobytes() and n1.tobytes() == keep[1].tobytes()
+    c = b.copy()
+    assert c._scr is None
+    y1, m1 = b.disturbance(300)
+    assert b._scr is not a._scr
+    y2, m2 = b.disturbance(200)
+    assert (y1.tobytes(), y2.tobytes(), m1.tobytes(), m2.tobytes()) == \
+        (x1.tobytes(), x2.tobytes(), n1.tobytes(), n2.tobytes())
+    parts = [c.disturbance(k) for k in (1, 299, 150, 50)]
+    np.testing.assert_allclose(np.concatenate([p[0] for p in parts]), np.concatenate([x1, x2]),
+                               rtol=0, atol=1e-12 * np.abs(x1).max())
+    assert np.concatenate([p[1] for p in parts]).tobytes() == np.concatenate([n1, n2]).tobytes()
+
+
 def test_loop_corrects_and_turbulence_is_in_the_dm_range(bench):
     b = bench.copy()
     blk = b.step(3000)

@@ -97,23 +97,34 @@ class Bench:
         # rad at 500 nm -> nm of OPD, then into the DM's linear range.
         self._scale = WAVELENGTH_NM / (2.0 * math.pi) * sc.opd_scale
         self.frame = 0
+        self._scr: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- LoopPlant protocol (used by experiments.closed_loop.closed_loop_check)
 
     def disturbance(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Next ``k`` frames of turbulence ``x (k, m)`` (nm on the DM) and slope noise (k, n_s)."""
-        phase = self._flow.step(k)
+        phase, tmp = self._scratch(k)
+        self._flow.step(k, out=phase)
         # `take` copies the columns straight into a C-contiguous array (a fancy column index
         # gave a non-C-contiguous one, which made every later product 10x slower, and its copy
         # took 8x longer than `take`); the values are the same bytes either way.
         x = np.take(phase.reshape(k, -1), self._act_idx, axis=1)
         if self._ptt is not None:
-            x -= (x @ self._ptt) @ self._ptt.T
+            # the same product into a reused buffer (same bytes as a fresh one)
+            x -= np.matmul(x @ self._ptt, self._ptt.T, out=tmp)
         x *= self._scale
         noise = self._noise_rng.standard_normal((k, self.n_slopes))
         noise *= self.scenario.noise_nm
         self.frame += k
         return x, noise
+
+    def _scratch(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        # Phase frames and the mode-removal product, reused from block to block: fresh arrays
+        # of this size cost more in page faults on a VM than the work done in them.
+        n = self._flow.n_pix
+        if self._scr is None or self._scr[0].shape[0] < k:
+            self._scr = (np.empty((k, n, n)), np.empty((k, self.m)))
+        return self._scr[0][:k], self._scr[1][:k]
 
     def copy(self) -> Bench:
         """An independent bench with the same state (same future turbulence and noise)."""
@@ -123,6 +134,7 @@ class Bench:
         new._drop_rng = copy.deepcopy(self._drop_rng)
         new.loop = self.loop.copy()
         new.controller = copy.deepcopy(self.controller)
+        new._scr = None                           # its own scratch (it may step in a thread)
         return new
 
     def _dropped(self, frames: np.ndarray) -> np.ndarray:
