@@ -157,7 +157,7 @@ def test_bench_streams_do_not_depend_on_the_block_size():
 
 
 def test_disturbance_blocks_are_never_reused_and_copies_step_alone():
-    """The phase frames and the mode-removal product go through buffers reused from block to
+    """The phase frames go through a buffer reused from sub-block to sub-block and block to
     block: a later block never writes into an earlier one, a smaller block after a larger one
     reads only its part, and a copy of the bench steps with its own buffers, to the same
     bytes (the same block sizes give the same bytes; other blockings agree to rounding, as the

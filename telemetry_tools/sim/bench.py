@@ -97,34 +97,40 @@ class Bench:
         # rad at 500 nm -> nm of OPD, then into the DM's linear range.
         self._scale = WAVELENGTH_NM / (2.0 * math.pi) * sc.opd_scale
         self.frame = 0
-        self._scr: tuple[np.ndarray, np.ndarray] | None = None
+        self._scr: np.ndarray | None = None
 
     # -- LoopPlant protocol (used by experiments.closed_loop.closed_loop_check)
 
     def disturbance(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Next ``k`` frames of turbulence ``x (k, m)`` (nm on the DM) and slope noise (k, n_s)."""
-        phase, tmp = self._scratch(k)
-        self._flow.step(k, out=phase)
+        # The phase is rendered a few hundred frames at a time (the flow's own sub-block) into
+        # one small reused buffer and its actuator columns taken from there: no (k, n, n) array,
+        # and the same frames as one call (the flow gives the same bytes for any blocking).
         # `take` copies the columns straight into a C-contiguous array (a fancy column index
         # gave a non-C-contiguous one, which made every later product 10x slower, and its copy
         # took 8x longer than `take`); the values are the same bytes either way.
-        x = np.take(phase.reshape(k, -1), self._act_idx, axis=1)
+        x = np.empty((k, self._act_idx.size))
+        step = self._flow._kmax
+        for a in range(0, k, step):
+            kk = min(step, k - a)
+            phase = self._scratch(kk)
+            self._flow.step(kk, out=phase)
+            np.take(phase.reshape(kk, -1), self._act_idx, axis=1, out=x[a:a + kk], mode="clip")
         if self._ptt is not None:
-            # the same product into a reused buffer (same bytes as a fresh one)
-            x -= np.matmul(x @ self._ptt, self._ptt.T, out=tmp)
+            x -= (x @ self._ptt) @ self._ptt.T
         x *= self._scale
         noise = self._noise_rng.standard_normal((k, self.n_slopes))
         noise *= self.scenario.noise_nm
         self.frame += k
         return x, noise
 
-    def _scratch(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        # Phase frames and the mode-removal product, reused from block to block: fresh arrays
-        # of this size cost more in page faults on a VM than the work done in them.
+    def _scratch(self, k: int) -> np.ndarray:
+        # Phase frames of one sub-block, reused from block to block (~2 MB for the default
+        # bench, where the whole block's frames were 19 MB of fresh memory every block).
         n = self._flow.n_pix
-        if self._scr is None or self._scr[0].shape[0] < k:
-            self._scr = (np.empty((k, n, n)), np.empty((k, self.m)))
-        return self._scr[0][:k], self._scr[1][:k]
+        if self._scr is None or self._scr.shape[0] < k:
+            self._scr = np.empty((self._flow._kmax, n, n))
+        return self._scr[:k]
 
     def copy(self) -> Bench:
         """An independent bench with the same state (same future turbulence and noise)."""
