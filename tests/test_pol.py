@@ -179,22 +179,28 @@ def _grid_scan_cost(s, c, D, frames, dmax=6, lags=8, block=8192):
             for j in range(1, dmax + 2):
                 C[j, i] += np.vdot(A[j], Uk)
     S, C = S / ok.size, C / ok.size
-    best = np.inf
+    best, lat, quads = np.inf, None, []
     for d in range(1, dmax + 1):
         av, bv = S + C[d], C[d + 1] - C[d]
         aa, ab, bb = float(av @ av), float(av @ bv), float(bv @ bv)
+        quads.append((aa, ab, bb))
         fopt = min(max(-ab / bb, 0.0), 1.0 if d < dmax else 0.0)
-        best = min(best, aa, aa + 2 * fopt * ab + fopt * fopt * bb,
-                   aa + 2 * ab + bb if d < dmax else np.inf)
-    return best, ok.size
+        for f in (0.0, fopt, 1.0 if d < dmax else 0.0):
+            v = aa + 2 * f * ab + f * f * bb
+            if v < best:
+                best, lat = v, d + f
+    return best, ok.size, lat, quads
 
 
 @pytest.mark.parametrize("gaps", [False, True])
-def test_latency_scan_cost_is_bit_equal_to_the_frame_grid_sums(gaps):
-    # The scan works on rows and per-block buffers; its cost (written in a bench log's
-    # metadata) must be the same bits as the whole-length grid form, over more than one block
-    # of dot products, with and without dropped frames, on float32 input as the ingest gives
-    # (the arithmetic, not the physics, is under test: random streams).
+def test_latency_scan_cost_equals_the_frame_grid_sums_to_1e_12(gaps):
+    # The scan works on rows and per-block buffers, and sums gap-free blocks as chunked matrix
+    # products (the grid form: one dot product per pair); its cost (written in a bench log's
+    # metadata) must equal the whole-length grid form's to 1e-12 relative (only the order of
+    # the additions differs), over more than one block of sums, with and without dropped
+    # frames (a block with gaps is still summed pair by pair: the same bits there), on float32
+    # input as the ingest gives (the arithmetic, not the physics, is under test: random
+    # streams).
     rng = np.random.default_rng(5)
     T, ns, m = 9000, 632, 448
     s32 = rng.standard_normal((T, ns), dtype=np.float32)
@@ -208,9 +214,38 @@ def test_latency_scan_cost_is_bit_equal_to_the_frame_grid_sums(gaps):
     fr = np.flatnonzero(keep)
     s32, c32 = s32[keep], c32[keep]
     est = estimate_latency(s32, c32, R, frames=fr, interaction_matrix=D)
-    cost, used = _grid_scan_cost(s32, c32, D, fr)
+    cost, used, lat, _ = _grid_scan_cost(s32, c32, D, fr)
     assert est.frames_used == used > 8192
-    assert est.cost == cost                          # bit-equal, not approximately
+    assert est.cost == pytest.approx(cost, rel=1e-12, abs=0)
+    assert est.latency == pytest.approx(lat, rel=1e-12, abs=0)
+
+
+@pytest.mark.parametrize("latency", [2.0, 2.3])
+def test_latency_scan_on_the_bench_equals_the_grid_sums_to_1e_12(latency):
+    """On the bench's own streams (float32, as the ingest holds them; the cost's minimum is a
+    near-cancellation of correlations, where a change of summation order shows most): the
+    latency, its cost, the scan curve and the POL commands from that latency equal the grid
+    form's to 1e-12 relative."""
+    b, blk = _run(latency, 9000, seed=3)
+    s32, c32 = blk.slopes.astype(np.float32), blk.commands.astype(np.float32)
+    R = b.control_matrix.astype(np.float32).astype(np.float64)
+    D = b.interaction_matrix.astype(np.float32).astype(np.float64)
+    fr = np.arange(s32.shape[0])
+    est = estimate_latency(s32, c32, R, frames=fr, interaction_matrix=D)
+    cost, used, lat, quads = _grid_scan_cost(s32, c32, D, fr)
+    assert est.frames_used == used > 8192
+    assert abs(est.latency - latency) < 0.1
+    assert est.latency == pytest.approx(lat, rel=1e-12, abs=0)
+    assert est.cost == pytest.approx(cost, rel=1e-12, abs=0)
+    ref = np.empty_like(est.costs)
+    for i, tau in enumerate(est.taus):
+        d = min(int(np.floor(tau + 1e-9)), 6)
+        aa, ab, bb = quads[d - 1]
+        ref[i] = aa + 2 * (tau - d) * ab + (tau - d) ** 2 * bb
+    np.testing.assert_allclose(est.costs, ref, rtol=1e-12, atol=0)
+    _, P = POLReconstructor(R, est.latency).step(fr, s32, c32)
+    _, Pref = POLReconstructor(R, lat).step(fr, s32, c32)
+    np.testing.assert_allclose(P, Pref, rtol=1e-12, atol=1e-12 * np.abs(Pref).max())
 
 
 def test_latency_scan_holds_one_float64_copy_not_a_grid_per_difference():

@@ -13,6 +13,10 @@ from telemetry_tools.validation import _BLOCK, check_frame_numbers, check_matric
 #: Largest latency (frames) the closed-loop check's latency scan considers.
 _MAX_LATENCY = 6.0
 
+# Rows per chunk of the scan's products: the chunk's shifted copies (2 x 8 x 16 rows, ~1.3 MB
+# for 632 slopes) stay in cache (16 measured faster than 32 or 64 on this machine).
+_CHUNK = 16
+
 
 def split_latency(latency: float) -> tuple[int, float]:
     """``(d, f)`` with ``latency = d + f``, ``d >= 1`` whole frames and ``0 <= f < 1``.
@@ -167,6 +171,12 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     # S[k] = Σ Δs(t)·u(t−k), C[j, k] = Σ Δ(Dc)(t−j)·u(t−k), j = 1 … Dmax + 1.
     S = np.zeros(ks.size)
     C = np.zeros((Dmax + 2, ks.size))
+    # gap-free blocks: G[0] = S, G[j] = C[j] (j >= 1), summed chunk by chunk in two small
+    # reused buffers (the chunk's Δs and Δ(Dc) rows at each shift, and its u rows at each lag)
+    G = np.zeros((Dmax + 2, ks.size))
+    g = np.empty_like(G)
+    xw = np.empty((Dmax + 2, _CHUNK * ns))
+    yw = np.empty((ks.size, _CHUNK * ns))
     for a in range(0, ok.size, _BLOCK):
         r = row_of[ok[a:a + _BLOCK]]
         if r[-1] - r[0] == r.size - 1:
@@ -179,11 +189,24 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
             np.subtract(s[lo + 1:r1], s[lo:r1 - 1], out=ds, dtype=np.float64)
             uu = u_w[:nw - 1]                     # uu[i] = u at row lo + 2 + i
             np.subtract(ds[1:], ds[:-1], out=uu)
-            A = ds[r0 - lo - 1:r1 - lo - 1]
-            U = [uu[r0 - int(k) - lo - 2:r1 - int(k) - lo - 2] for k in ks]
-
-            def rows(arr: np.ndarray, shift: int, r0: int = r0, r1: int = r1) -> np.ndarray:
-                return arr[r0 - shift:r1 - shift]
+            # All (Dmax + 2) x lags sums as one small product per chunk of rows: the shifted
+            # copies of a chunk are cache-resident, so the block is read about once instead of
+            # once per pair (the vdot form read it 2 x 64 times). Only the summation order
+            # differs: results agree with the vdot form to ~1e-14 relative (tested <= 1e-12).
+            nrow = r1 - r0
+            for c0 in range(0, nrow, _CHUNK):
+                c1 = min(c0 + _CHUNK, nrow)
+                m = (c1 - c0) * ns
+                X, Y = xw[:, :m], yw[:, :m]
+                X[0].reshape(c1 - c0, ns)[...] = ds[r0 - lo - 1 + c0:r0 - lo - 1 + c1]
+                for j in range(1, Dmax + 2):
+                    X[j].reshape(c1 - c0, ns)[...] = dcs[r0 - j + c0:r0 - j + c1]
+                for i, k in enumerate(ks):
+                    o = r0 - int(k) - lo - 2
+                    Y[i].reshape(c1 - c0, ns)[...] = uu[o + c0:o + c1]
+                np.matmul(X, Y.T, out=g)
+                G += g
+            continue
         else:
             def dsr(shift: int, r: np.ndarray = r) -> np.ndarray:
                 return np.subtract(s[r - shift], s[r - shift - 1], dtype=np.float64)
@@ -200,6 +223,8 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
             A = rows(dcs, j)
             for i, Uk in enumerate(U):
                 C[j, i] += np.vdot(A, Uk)
+    S += G[0]
+    C[1:] += G[1:]
     n = float(ok.size)
     S /= n
     C /= n
