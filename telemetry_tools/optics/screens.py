@@ -265,16 +265,6 @@ class _ExtrudedScreen:
         return A, B
 
     # -- drawing rows ----------------------------------------------------------------------------
-    def _noise_row(self) -> np.ndarray:
-        """B xi for the next full-stencil row. Normals are drawn, and multiplied by B, in fixed
-        batches of rows, so the stream does not depend on how frames are blocked."""
-        if self._ni >= len(self._noise):
-            self._noise = self.rng.standard_normal((_NOISE_ROWS, self.W)) @ self.B.T
-            self._ni = 0
-        row = self._noise[self._ni]
-        self._ni += 1
-        return row
-
     def _make_room(self) -> None:
         # Drop rows neither the stencil nor the pupil will read again (amortised: the buffer is
         # twice what is ever needed at once, so this runs at most every ~cap/2 rows).
@@ -307,8 +297,9 @@ class _ExtrudedScreen:
 
     def _extrude_to(self, q: int) -> None:
         """Draw rows until global row ``q`` exists: row = A z + B xi, z = stencil values."""
-        # The per-row work is three small numpy calls: everything else is kept out of the loop
-        # (the noise batch is read here rather than through _noise_row, with the same batches).
+        # The per-row work is three small numpy calls: everything else is kept out of the loop.
+        # B xi: normals are drawn, and multiplied by B, in fixed batches of rows, so the stream
+        # does not depend on how frames are blocked.
         A, dm, z, zidx, W = self.A, self.depth_max, self._z, self._zidx, self.W
         noise, ni, dot = self._noise, self._ni, np.dot
         buf, flat = self.buf, self.buf.reshape(-1)     # (buf is C-contiguous: flat is a view)
