@@ -192,6 +192,17 @@ def _grid_scan_cost(s, c, D, frames, dmax=6, lags=8, block=8192):
     return best, ok.size, lat, quads
 
 
+def _scan_equals_the_grid_form(s32, c32, R, D, fr):
+    """``estimate_latency`` against the grid form: more than one block of sums, the cost and
+    the latency to 1e-12 relative. Returns the estimate, the grid form's latency and quads."""
+    est = estimate_latency(s32, c32, R, frames=fr, interaction_matrix=D)
+    cost, used, lat, quads = _grid_scan_cost(s32, c32, D, fr)
+    assert est.frames_used == used > 8192
+    assert est.cost == pytest.approx(cost, rel=1e-12, abs=0)
+    assert est.latency == pytest.approx(lat, rel=1e-12, abs=0)
+    return est, lat, quads
+
+
 @pytest.mark.parametrize("gaps", [False, True])
 def test_latency_scan_cost_equals_the_frame_grid_sums_to_1e_12(gaps):
     # The scan works on rows and per-block buffers, and sums gap-free blocks as chunked matrix
@@ -212,12 +223,7 @@ def test_latency_scan_cost_equals_the_frame_grid_sums_to_1e_12(gaps):
         keep[[300, 4000, 4001]] = False
         keep[8300:8320] = False                      # inside the second block of sums
     fr = np.flatnonzero(keep)
-    s32, c32 = s32[keep], c32[keep]
-    est = estimate_latency(s32, c32, R, frames=fr, interaction_matrix=D)
-    cost, used, lat, _ = _grid_scan_cost(s32, c32, D, fr)
-    assert est.frames_used == used > 8192
-    assert est.cost == pytest.approx(cost, rel=1e-12, abs=0)
-    assert est.latency == pytest.approx(lat, rel=1e-12, abs=0)
+    _scan_equals_the_grid_form(s32[keep], c32[keep], R, D, fr)
 
 
 @pytest.mark.parametrize("latency", [2.0, 2.3])
@@ -231,12 +237,8 @@ def test_latency_scan_on_the_bench_equals_the_grid_sums_to_1e_12(latency):
     R = b.control_matrix.astype(np.float32).astype(np.float64)
     D = b.interaction_matrix.astype(np.float32).astype(np.float64)
     fr = np.arange(s32.shape[0])
-    est = estimate_latency(s32, c32, R, frames=fr, interaction_matrix=D)
-    cost, used, lat, quads = _grid_scan_cost(s32, c32, D, fr)
-    assert est.frames_used == used > 8192
+    est, lat, quads = _scan_equals_the_grid_form(s32, c32, R, D, fr)
     assert abs(est.latency - latency) < 0.1
-    assert est.latency == pytest.approx(lat, rel=1e-12, abs=0)
-    assert est.cost == pytest.approx(cost, rel=1e-12, abs=0)
     ref = np.empty_like(est.costs)
     for i, tau in enumerate(est.taus):
         d = min(int(np.floor(tau + 1e-9)), 6)

@@ -207,20 +207,14 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
                 np.matmul(X, Y.T, out=g)
                 G += g
             continue
-        else:
-            def dsr(shift: int, r: np.ndarray = r) -> np.ndarray:
-                return np.subtract(s[r - shift], s[r - shift - 1], dtype=np.float64)
-
-            dsl = [dsr(q) for q in range(lags + 3)]
-            A = dsl[0]
-            U = [dsl[int(k)] - dsl[int(k) + 1] for k in ks]
-
-            def rows(arr: np.ndarray, shift: int, r: np.ndarray = r) -> np.ndarray:
-                return arr[r - shift]
+        # a block with gaps: rows gathered frame by frame, one dot product per pair
+        dsl = [np.subtract(s[r - q], s[r - q - 1], dtype=np.float64) for q in range(lags + 3)]
+        A = dsl[0]
+        U = [dsl[int(k)] - dsl[int(k) + 1] for k in ks]
         for i, Uk in enumerate(U):
             S[i] += np.vdot(A, Uk)
         for j in range(1, Dmax + 2):
-            A = rows(dcs, j)
+            A = dcs[r - j]
             for i, Uk in enumerate(U):
                 C[j, i] += np.vdot(A, Uk)
     S += G[0]
