@@ -440,7 +440,7 @@ def test_modal_blocks_keep_their_arrays_while_the_loop_reuses_its_work(bench, la
         kept.append(a)
         assert np.array_equal(reuse.hist_, fresh.hist_)
         t += k
-    work = [reuse._wx, reuse._wy, *reuse._pool]
+    work = [*reuse._w.values(), *reuse._pool]
     for a, (c, s, ap) in zip(kept, want, strict=True):
         assert np.array_equal(a.commands, c) and np.array_equal(a.slopes, s)
         assert np.array_equal(a.applied, ap)

@@ -14,6 +14,7 @@ import numpy as np
 from telemetry_tools.control.covariance import (
     NormalEquations,
 )
+from telemetry_tools.control.workspace import work_array
 from telemetry_tools.errors import TTError
 from telemetry_tools.validation import check_points
 
@@ -89,24 +90,6 @@ def _histories(x: np.ndarray, t0: int, t1: int, n: int,
     for b in range(n):
         H[:, b * m:(b + 1) * m] = x[t0 - b:t1 - b]
     return H
-
-
-def _scratch(workspace: dict[str, np.ndarray] | None, name: str, rows: int,
-             cols: int) -> np.ndarray:
-    """A C-ordered float64 ``(rows, cols)`` work array, the leading rows of ``workspace[name]``
-    when that one is large enough (kept there for the next call), else a new one.
-
-    Scoring at the paper's size needs 180 MB of such arrays per call; a grid scores ten
-    ``l`` one after the other, and fresh pages of that size cost seconds to fault in on the
-    2-core VM (freed memory goes back to the host, whose huge-page faults are slow there).
-    """
-    if workspace is None:
-        return np.empty((rows, cols))
-    a = workspace.get(name)
-    if a is None or a.shape[0] < rows or a.shape[1] != cols:
-        workspace.pop(name, None)  # free the old one first
-        a = workspace[name] = np.empty((rows, cols))
-    return a[:rows]
 
 
 def _eval_window(frames: np.ndarray, t0: int, E: int | None, n: int,
@@ -282,8 +265,8 @@ class FactoredFilters:
             return out
         L = self.L[:k, :k]  # a view: the blocked solve takes a leading dimension
         rows, ws = min(chunk, E), self.workspace
-        buf = _scratch(ws, "histories", rows, k)
-        tmp_buf, res_buf = _scratch(ws, "projection", rows, m), _scratch(ws, "residual", rows, m)
+        buf = work_array(ws, "histories", rows, k)
+        tmp_buf, res_buf = work_array(ws, "projection", rows, m), work_array(ws, "residual", rows, m)
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, nmax, buf)
@@ -308,8 +291,8 @@ class FactoredFilters:
         residuals against ``y[t + lag]`` (default ``x``)."""
         m, lag = self.m, self.lag
         Fts = {n: self.filter(n).T for n in ns}  # (m·n, m) F-ordered: GEMM reads it in place
-        tmp = _scratch(self.workspace, "projection", min(chunk, E), m)
-        buf = _scratch(self.workspace, "histories", min(chunk, E), m * ns[-1])
+        tmp = work_array(self.workspace, "projection", min(chunk, E), m)
+        buf = work_array(self.workspace, "histories", min(chunk, E), m * ns[-1])
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, ns[-1], buf)

@@ -12,6 +12,7 @@ import numpy as np
 from telemetry_tools.blas import eigh_one_thread
 from telemetry_tools.control.baselines import _check_gain_leak, integrator_step
 from telemetry_tools.control.latency import split_latency
+from telemetry_tools.control.workspace import work_array
 from telemetry_tools.errors import TTError
 
 
@@ -293,16 +294,8 @@ class ClosedLoop:
         # block uses a contiguous prefix): on a VM first touch of fresh pages costs more than
         # the arithmetic. ``_pool`` holds free modal-command buffers (a block's lazy ``applied``
         # keeps its own until it is formed or dropped).
-        self._wx = np.empty(0)
-        self._wy = np.empty(0)
+        self._w: dict[str, np.ndarray] = {}
         self._pool: list[np.ndarray] = []
-
-    def _work(self, name: str, size: int) -> np.ndarray:
-        buf = getattr(self, name)
-        if buf.size < size:
-            buf = np.empty(size)
-            setattr(self, name, buf)
-        return buf[:size]
 
     def applied_from_history(self) -> np.ndarray:
         """``c_a`` for the next frame from the commands in flight."""
@@ -492,8 +485,8 @@ class ClosedLoop:
         # Work with modes along rows, frames along columns: lfilter then runs on contiguous
         # rows and every product below is one BLAS call with transposed operands, no copies.
         # The products write into the loop's work arrays (the same BLAS calls, the same bits).
-        xtT = np.matmul(V.T, x.T, out=self._work("_wx", m * k).reshape(m, k))      # x̃ᵀ (m, k)
-        vrn = np.matmul(self._VR, noise.T, out=self._work("_wy", m * k).reshape(m, k))
+        xtT = np.matmul(V.T, x.T, out=work_array(self._w, "x", m, k))      # x̃ᵀ (m, k)
+        vrn = np.matmul(self._VR, noise.T, out=work_array(self._w, "vrn", m, k))
         N = d + 1 if f else d
         A = np.zeros((m, max(N, 1) + 1))
         A[:, 0] = 1.0

@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from telemetry_tools.control.latency import split_latency
+from telemetry_tools.control.workspace import work_array
 from telemetry_tools.errors import TTError
 from telemetry_tools.validation import _BLOCK, check_frame_numbers, check_matrices
 
@@ -73,11 +74,7 @@ class POLReconstructor:
         self._ready = True
 
     def _work(self, name: str, shape: tuple[int, int]) -> np.ndarray:
-        size = shape[0] * shape[1]
-        buf = self._w.get(name)
-        if buf is None or buf.size < size:
-            buf = self._w[name] = np.empty(size)
-        return buf[:size].reshape(shape)
+        return work_array(self._w, name, *shape)
 
     def step(self, frames: np.ndarray, slopes: np.ndarray,
              commands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
