@@ -181,6 +181,13 @@ class FrozenFlow:
         return self.frame / self.rate
 
     @property
+    def block_frames(self) -> int:
+        """Frames rendered per internal sub-block: :meth:`step` of at most this many frames
+        works within the screens' kept rows (a caller rendering into its own small buffer
+        steps this many at a time)."""
+        return self._kmax
+
+    @property
     def nbytes(self) -> int:
         """Bytes held in the internal arrays (constant while stepping)."""
         return sum(s.nbytes for s in self._screens)

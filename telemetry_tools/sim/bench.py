@@ -110,7 +110,7 @@ class Bench:
         # gave a non-C-contiguous one, which made every later product 10x slower, and its copy
         # took 8x longer than `take`); the values are the same bytes either way.
         x = np.empty((k, self._act_idx.size))
-        step = self._flow._kmax
+        step = self._flow.block_frames
         for a in range(0, k, step):
             kk = min(step, k - a)
             phase = self._scratch(kk)
@@ -129,7 +129,7 @@ class Bench:
         # bench, where the whole block's frames were 19 MB of fresh memory every block).
         n = self._flow.n_pix
         if self._scr is None or self._scr.shape[0] < k:
-            self._scr = np.empty((self._flow._kmax, n, n))
+            self._scr = np.empty((self._flow.block_frames, n, n))
         return self._scr[:k]
 
     def copy(self) -> Bench:
