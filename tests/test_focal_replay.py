@@ -306,7 +306,7 @@ def test_modal_rows_are_to_modes_in_one_reused_buffer():
 
     rng = np.random.default_rng(5)
     metric = DMMetric(rng.standard_normal((60, 200)))
-    buf: list[np.ndarray] = []
+    buf: dict[str, np.ndarray] = {}
     x32 = rng.standard_normal((20_000, 60)).astype(np.float32)
     x64 = rng.standard_normal((20_000, 60))
     m32, peak = _peak_traced(modal_rows, x32, metric.modes_, buf)

@@ -372,7 +372,8 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         eof_closed_loop_nm=float(np.median(eof_wfs)), eof_replay_nm=eof_rep,
         integrator_closed_loop_nm=float(np.median(int_wfs)), integrator_replay_nm=int_rep,
         eof_closed_loop_true_nm=float(np.median(eof_true)),
-        integrator_closed_loop_true_nm=float(np.median(int_true)), hold_replay_nm=hold_rep, latency_frames=float(latency_used), l=l, n=n,
+        integrator_closed_loop_true_nm=float(np.median(int_true)), hold_replay_nm=hold_rep,
+        latency_frames=float(latency_used), l=l, n=n,
         alpha=float(alpha), lag=lag, eval_frames=E,
         extra={"eof_rank": int(getattr(model, "rank_", -1)),
                "filter": ("handed over by the replay" if not own_model else

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from telemetry_tools.control.workspace import work_array
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics.focal import DEFAULT_WAVELENGTH_NM
 from telemetry_tools.progress import ProgressArg
@@ -208,12 +209,12 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
     idx = idx[: config.short_exposures]
     radius = fp.radius
 
-    buf: list[np.ndarray] = []  # the modal rows of one controller at a time, reused
+    work: dict[str, np.ndarray] = {}  # the modal rows of one controller at a time, reused
 
     def modal(rows: np.ndarray) -> tuple[np.ndarray, float]:
         # DM vectors: PSD of the orthonormal modes (nm), summed over modes = pupil variance.
         if geo.modes is not None:
-            return modal_rows(rows, geo.modes, buf), 1.0
+            return modal_rows(rows, geo.modes, work), 1.0
         if geo.to_modes is not None:
             return geo.to_modes(rows), 1.0
         return rows, 1.0 / rows.shape[1]
@@ -254,15 +255,15 @@ def focal_metrics(tel: Any, resid: dict[str, np.ndarray], truth: np.ndarray,
                        fp.precision)
 
 
-def modal_rows(rows: np.ndarray, modes: np.ndarray, buf: list[np.ndarray]) -> np.ndarray:
-    """``float64(rows) @ modes`` written into ``buf[0]`` (allocated on first use, or when too
-    small), the same GEMM as ``DMMetric.to_modes``; float32 rows are cast a block at a time so
-    no float64 copy of the whole series is made. The result is overwritten by the next call."""
+def modal_rows(rows: np.ndarray, modes: np.ndarray, workspace: dict[str, np.ndarray]
+               ) -> np.ndarray:
+    """``float64(rows) @ modes`` written into ``workspace``'s ``"modal"`` array
+    (:func:`~telemetry_tools.control.workspace.work_array`), the same GEMM as
+    ``DMMetric.to_modes``; float32 rows are cast a block at a time so no float64 copy of the
+    whole series is made. The result is overwritten by the next call."""
     x = np.asarray(rows)
     k = x.shape[0]
-    if not buf or buf[0].shape[0] < k or buf[0].shape[1] != modes.shape[1]:
-        buf[:] = [np.empty((k, modes.shape[1]))]
-    out = buf[0][:k]
+    out = work_array(workspace, "modal", k, modes.shape[1])
     if x.dtype == np.float64:
         np.matmul(x, modes, out=out)
         return out
