@@ -137,22 +137,7 @@ def _steps(how: str, g: np.ndarray, c: np.ndarray, m: int, t: dict | None = None
     x = c_()
     ev = old_range(L, RAD2_NM2, g32) if how == "old" else la.eigenvalue_range(L, RAD2_NM2)
     t["λ range (before: f32, 14+10; now: f64 on L, {}+{})".format(*la.RANGE_PASSES)] = c_() - x
-    if how == "new":  # as EOF._solve runs them: the frame spectrum in a second thread
-        from concurrent.futures import ThreadPoolExecutor
-
-        g11 = np.array(g[:m, :m].T)  # (gram's off-diagonal, L's diagonal: for the time only)
-        x = c_()
-        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(1) as pool:
-            pending = pool.submit(eigvalsh, g11, overwrite_a=True, check_finite=False)
-            la.eigenvalue_range(L, RAD2_NM2)
-            pending.result()
-        t[CONCURRENT] = c_() - x
     return {"seconds": t, "eig": list(ev), "F": F}
-
-
-#: The row of the spectrum and the range at once (EOF._solve); "now" totals use it instead of
-#: the two rows of those steps timed one by one.
-CONCURRENT = "m×m spectrum ‖ λ range, at once (as EOF._solve)"
 
 
 def child_first(how: str, path: str, m: int) -> dict:
@@ -300,8 +285,7 @@ def main() -> int:
             w = f"{new[k]:>8.2f}" if k in new else f"{'—':>8}"
             print(f"  {k:<48}{o}{w}")
         so = sum(old.values())
-        sn = sum(v for k, v in new.items()
-                 if not (k.startswith("m×m spectrum (") or k.startswith("λ range")))
+        sn = sum(new.values())
         print(f"  {'steps, total (second call in a process)':<48}{so:>8.2f}{sn:>8.2f}  "
               f"({so / sn:.2f}×; target ≤ 5 s on 2 idle cores)")
         fo, fn = first["old"], first["new"]

@@ -293,8 +293,8 @@ def test_large_n_estimates_agree_with_the_exact_spectrum():
     eq = normal_equations(X, n, 1)
     G = eq.gram
     lam = np.linalg.eigvalsh(G)
-    # the filter solves the ridge system; the frame spectrum (computed alongside the range's
-    # passes, in a second thread) is the same call's values as on its own: bit-equal
+    # the filter solves the ridge system; the frame spectrum is the one-thread eigvalsh of the
+    # lag-0 block: bit-equal
     want = np.linalg.solve(G + 10.0 * np.eye(n * m), eq.cross.T).T
     assert np.abs(model.filter_ - want).max() <= 1e-10 * np.abs(want).max()
     with threadpool_limits(limits=1, user_api="blas"):

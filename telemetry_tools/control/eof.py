@@ -226,8 +226,6 @@ class EOF(ParamsMixin):
         return self
 
     def _solve(self, eq: NormalEquations, stacklevel: int = 3) -> dict[str, Any]:
-        import functools
-
         from scipy.linalg import eigvalsh
         from threadpoolctl import threadpool_limits
 
@@ -243,44 +241,29 @@ class EOF(ParamsMixin):
         # Tridiagonalisation is memory-bound level-2 BLAS: a second thread barely helps when
         # idle and, with the other core busy, made it 4-20x slower (m = 1 804: 0.7 s on one
         # thread, 3-15 s on two, measured under load).
-        one_thread = functools.partial(threadpool_limits, limits=1, user_api="blas")
-        g11 = np.array(eq.gram[:m, :m])  # (copied before the factor overwrites the gram)
-
-        def frame_spectrum() -> np.ndarray:
-            return eigvalsh(g11, overwrite_a=True, check_finite=False)[::-1].copy()
-
-        spectrum = lam = None
+        with threadpool_limits(limits=1, user_api="blas"):
+            spectrum = eigvalsh(np.array(eq.gram[:m, :m]), overwrite_a=True,
+                                check_finite=False)[::-1].copy()
+        s_tol = m * np.finfo(float).eps * max(float(spectrum[0]), 0.0)
+        full_rank = n * int(np.count_nonzero(spectrum > s_tol))
+        lam = None
         if N <= SPECTRUM_EXACT_MAX:
-            with one_thread():
-                spectrum = frame_spectrum()
+            with threadpool_limits(limits=1, user_api="blas"):
                 lam = eigvalsh(np.array(eq.gram), overwrite_a=True, check_finite=False)
             ev = (float(lam[0]), float(lam[-1]))
-        # (above it the range comes from the factor: no N × N work array anywhere in the solve)
+        # (above it the range comes from the factor: no N × N work array anywhere in the solve;
+        # the frame spectrum beside the range in a second thread gained nothing idle: 1.76 s
+        # against 1.69 s one after the other at N = 9 020, measured)
         sol = solve_ridge(eq.gram, eq.cross, alpha, overwrite=True)
         if sol.method == "eigh":
             lam = sol.eigenvalues
             ev = (float(lam[0]), float(lam[-1]))
         if lam is not None:
             df = ridge_df(lam, alpha)
-            if spectrum is None:
-                with one_thread():
-                    spectrum = frame_spectrum()
         else:
             L = sol.factor
             df = ridge_df_from_factor(L, alpha)[0]
-            # The frame spectrum in a second thread while the range's passes run: both on one
-            # BLAS thread (the range's are memory-bound: see linalg.largest_from_factor), one
-            # core each, so it costs no time of its own on an idle machine (the calls release
-            # the GIL; N = 9 020 under load, measured: 2.5 s for both at once, 2.6-3.2 s one
-            # after the other). The same call on one thread as before: the same values.
-            from concurrent.futures import ThreadPoolExecutor
-
-            with one_thread(), ThreadPoolExecutor(1) as pool:
-                pending = pool.submit(frame_spectrum)
-                ev = eigenvalue_range(L, alpha)
-                spectrum = pending.result()
-        s_tol = m * np.finfo(float).eps * max(float(spectrum[0]), 0.0)
-        full_rank = n * int(np.count_nonzero(spectrum > s_tol))
+            ev = eigenvalue_range(L, alpha)
         rank = int(round(df))
         fitted = {"filter_": sol.filter, "n_train_": eq.l, "alpha_": alpha,
                   "eigenvalues_": ev, "rank_": rank, "full_rank_": full_rank,
