@@ -243,3 +243,40 @@ def test_anneal_best_cell_has_the_interval_the_grid_gives_it():
     assert res.params["bootstrap"]["seed"] == 0
     assert "median_ci_nm" not in api.anneal(tel, l="2000,4000", n="1,2,3", steps=15, seed=1,
                                             ci_draws=0).best
+
+
+def _value_medians(x: np.ndarray, block: int, draws: int, rng: np.random.Generator
+                   ) -> np.ndarray:
+    """The resampled medians by gathering the float32 values themselves (the reference)."""
+    from telemetry_tools.control.bootstrap import _CHUNK
+
+    v32 = np.asarray(x, dtype=np.float32)
+    E = v32.size
+    k = -(-E // block)
+    kth = [(E - 1) // 2, E // 2]
+    w = np.lib.stride_tricks.sliding_window_view(np.concatenate([v32, v32[:block - 1]]), block)
+    out = np.empty(draws)
+    step = max(1, _CHUNK // max(1, k * block))
+    for s in range(0, draws, step):
+        d = min(step, draws - s)
+        v = w[rng.integers(0, E, size=(d, k))].reshape(d, k * block)[:, :E]
+        v.partition(kth, axis=1)
+        out[s:s + d] = 0.5 * (v[:, kth[0]].astype(np.float64) + v[:, kth[1]])
+    return out
+
+
+@pytest.mark.parametrize("E,block", [(2000, 1), (2001, 37), (999, 999)])
+def test_resampled_medians_by_rank_equal_the_values_bit_for_bit(E, block):
+    from telemetry_tools.control.bootstrap import resampled_medians
+
+    a = ar1_rms(E, 5)
+    b = np.round(ar1_rms(E, 6), 2)  # many ties
+    got = resampled_medians([a, b], block, 300, np.random.default_rng(7))
+    rng = np.random.default_rng(7)
+    # paired: both series share each chunk's draws
+    ref = np.stack([_value_medians(a, block, 300, np.random.default_rng(7)),
+                    _value_medians(b, block, 300, np.random.default_rng(7))])
+    np.testing.assert_array_equal(got[0], ref[0])
+    np.testing.assert_array_equal(got[1], ref[1])
+    one = resampled_medians(b, block, 300, rng)
+    np.testing.assert_array_equal(one, ref[1])

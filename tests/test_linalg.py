@@ -187,3 +187,27 @@ def test_eigenvalue_range_makes_no_copy_of_the_matrix():
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert peak < 0.25 * 4 * N * N
+
+
+def test_exact_rank_from_factor_ignores_the_stale_upper_part_and_makes_one_copy():
+    """The exact effective rank ``s − α‖L_s⁻¹‖²_F`` of every leading size, from a factor whose
+    strict upper part holds leftovers (the factored gram's), bit-equal to the sums over
+    ``np.tril`` of the inverse, with one N × N copy (for ``dtrtri``) and no second one: a fresh
+    N × N array is page faults, seconds per GB on this machine."""
+    import tracemalloc
+
+    N, alpha = 700, 0.5
+    L = la.cholesky_inplace(_spd(N, 5), alpha)
+    L[np.triu_indices(N, 1)] = np.random.default_rng(2).standard_normal(N * (N - 1) // 2)
+    before = L.copy(order="K")
+    sizes = [1, 255, 256, 257, 513, N]
+    inv = sl.lapack.dtrtri(np.tril(L), lower=1)[0]
+    want = np.cumsum(np.einsum("ij,ij->i", np.tril(inv), np.tril(inv)))
+    assert la.ridge_df_from_factor(L, alpha, sizes) == [float(s - alpha * want[s - 1])
+                                                       for s in sizes]
+    np.testing.assert_array_equal(L, before)  # L is not modified
+    tracemalloc.start()
+    la.ridge_df_from_factor(L, alpha)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 1.5 * 8 * N * N

@@ -130,8 +130,7 @@ def resampled_medians(series: Sequence[np.ndarray] | np.ndarray, block: int, dra
     """Medians of ``draws`` circular block-bootstrap resamples: ``(k, draws)`` for ``k``
     series of one length resampled with the same frames (paired), ``(draws,)`` for one."""
     one = isinstance(series, np.ndarray) and series.ndim == 1
-    # float32 halves the memory traffic of the gather and the selection, which are the whole
-    # cost; the medians' relative error (1e-7) is far below any interval's width.
+    # float32 values: the medians' relative error (1e-7) is far below any interval's width.
     xs = [np.asarray(s, dtype=np.float32).ravel() for s in ([series] if one else series)]
     E = xs[0].size
     if any(x.size != E for x in xs):
@@ -140,10 +139,22 @@ def resampled_medians(series: Sequence[np.ndarray] | np.ndarray, block: int, dra
     block = max(1, min(int(block), E))
     k = -(-E // block)  # blocks per resample (the last one cut)
     kth = [(E - 1) // 2, E // 2]
+    # The resamples hold ranks, not values: the gather and the selection, the whole cost,
+    # move int16 instead of float32 and select integers (no NaN ordering), and the order
+    # statistic's value is the sorted series at its rank (the same float32 value, ties too:
+    # equal values have equal values whatever their ranks), so the medians are bit-equal.
+    rank_t = np.int16 if E <= np.iinfo(np.int16).max else np.int32
+    sorted_xs, ranks = [], []
+    for x in xs:
+        order = np.argsort(x, kind="stable")
+        r = np.empty(E, dtype=rank_t)
+        r[order] = np.arange(E, dtype=rank_t)
+        sorted_xs.append(x[order])
+        ranks.append(r)
     # Blocks are rows of a sliding-window view of the series wrapped once: copying whole
     # rows is several times faster than gathering E single frames per resample.
-    wins = [np.lib.stride_tricks.sliding_window_view(np.concatenate([x, x[:block - 1]]), block)
-            for x in xs]
+    wins = [np.lib.stride_tricks.sliding_window_view(np.concatenate([r, r[:block - 1]]), block)
+            for r in ranks]
     step = max(1, _CHUNK // max(1, k * block))
     for s in range(0, int(draws), step):
         d = min(step, int(draws) - s)
@@ -151,7 +162,8 @@ def resampled_medians(series: Sequence[np.ndarray] | np.ndarray, block: int, dra
         for j, w in enumerate(wins):
             v = w[starts].reshape(d, k * block)[:, :E]
             v.partition(kth, axis=1)
-            out[j, s:s + d] = 0.5 * (v[:, kth[0]].astype(np.float64) + v[:, kth[1]])
+            srt = sorted_xs[j]
+            out[j, s:s + d] = 0.5 * (srt[v[:, kth[0]]].astype(np.float64) + srt[v[:, kth[1]]])
     return out[0] if one else out
 
 

@@ -390,6 +390,27 @@ def ridge_df(eigenvalues: np.ndarray, alpha: float) -> float:
     return float(np.count_nonzero(w > len(w) * _EPS * (w.max() if len(w) else 0.0)))
 
 
+def _lower_row_squares(A: np.ndarray, rows: int = 256) -> np.ndarray:
+    """``Σ_j A[i, j]²`` over the lower triangle (``j ≤ i``) of every row ``i`` of ``A``.
+
+    The strict upper part of ``A`` is ignored (``dtrtri`` leaves the input's leftovers there).
+    Rows go through a C-ordered buffer of ``rows`` rows, zeroed above the diagonal, so the sums
+    are those of ``einsum`` over ``np.tril(A)`` (bit-equal: each row is summed alone) without
+    a second ``N × N`` array, whose fresh pages cost more than the sums.
+    """
+    N = A.shape[0]
+    out = np.empty(N)
+    buf = np.empty((min(rows, N), A.shape[1]))
+    for i0 in range(0, N, rows):
+        i1 = min(i0 + rows, N)
+        b = buf[:i1 - i0]
+        b[...] = A[i0:i1]
+        for r in range(i1 - i0):
+            b[r, i0 + r + 1:] = 0.0
+        np.einsum("ij,ij->i", b, b, out=out[i0:i1])
+    return out
+
+
 def ridge_df_from_factor(L: np.ndarray, alpha: float, sizes: list[int] | None = None,
                          probes: int = 64, seed: int = 0,
                          exact_max: int = EXACT_RANK_MAX) -> list[float]:
@@ -410,10 +431,9 @@ def ridge_df_from_factor(L: np.ndarray, alpha: float, sizes: list[int] | None = 
         Linv, info = lapack.dtrtri(np.array(L, order="F"), lower=1, overwrite_c=1)
         if info != 0:  # pragma: no cover
             raise RuntimeError(f"dtrtri failed (info = {info})")
-        Linv = np.tril(Linv)  # the strict upper part held leftovers of the input
         # ‖L_s⁻¹‖²_F: row i of a lower-triangular matrix lies inside every leading block
         # that contains row i, so cumulated row sums give every leading size at once.
-        sq = np.cumsum(np.einsum("ij,ij->i", Linv, Linv))
+        sq = np.cumsum(_lower_row_squares(Linv))
         return [float(s - alpha * sq[s - 1]) for s in sizes]
     rng = np.random.default_rng(seed)
     Om = np.asfortranarray(rng.choice([-1.0, 1.0], size=(N, probes)))
