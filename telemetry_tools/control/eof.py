@@ -295,10 +295,21 @@ class EOF(ParamsMixin):
         if T < n:
             raise TTError(f"prediction needs at least n = {n} frames, got {T}")
         out = np.empty((T - n + 1, m))
+        # Two work arrays for every chunk (the float64 frames and their product): fresh ones
+        # per term were new pages each time.
+        rows = min(chunk, T - n + 1)
+        cast = None if x.dtype == np.float64 else np.empty((rows, m))
+        prod = np.empty((rows, m))
         for c0 in range(n - 1, T, chunk):
             c1 = min(c0 + chunk, T)
             o = out[c0 - n + 1:c1 - n + 1]
             o[...] = x[c0:c1] if self.target == "increment" else 0.0
+            p = prod[:c1 - c0]
             for b in range(n):
-                o += x[c0 - b:c1 - b].astype(np.float64, copy=False) @ F[:, b * m:(b + 1) * m].T
+                xb = x[c0 - b:c1 - b]
+                if cast is not None:
+                    xb = cast[:c1 - c0]
+                    xb[...] = x[c0 - b:c1 - b]
+                np.matmul(xb, F[:, b * m:(b + 1) * m].T, out=p)
+                o += p
         return out

@@ -236,7 +236,13 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     truth = (tel.X if score == "measured" else tel.truth)[ea + lag: eb + lag]
     offset = None if score == "measured" else \
         np.asarray(tel.X[ea + lag: eb + lag], np.float64) - truth
-    resid_eof = truth.astype(np.float64) - pred
+    # The maps' prediction rows are kept before the residual is written over the prediction
+    # (in place: a float64 copy of the targets and a new (E, m) result are fresh pages).
+    keep_pos = np.arange(eb - ea) if keep_e is None else np.flatnonzero(keep_e)
+    idx = np.arange(0, len(keep_pos), max(1, map_every))[:max_maps]
+    pred_maps = pred[keep_pos[idx]].astype(np.float32)
+    resid_eof = np.subtract(truth, pred, out=pred)  # float32 targets: exact in float64
+    del pred
     controllers: dict[str, ControllerResult] = {}
     rms = tel.rms(resid_eof)
     controllers["eof"] = ControllerResult(
@@ -320,11 +326,10 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                 c.rms_nm = c.rms_nm[keep_e]
                 c.summary = metrics.summary(c.rms_nm)
         resid = {k: r[keep_e] for k, r in resid.items()}
-        truth, pred, target_frames = truth[keep_e], pred[keep_e], target_frames[keep_e]
-    # Maps of every k-th evaluation frame for the recording.
-    idx = np.arange(0, len(target_frames), max(1, map_every))[:max_maps]
+        truth, target_frames = truth[keep_e], target_frames[keep_e]
+    # Maps of every k-th evaluation frame for the recording (idx: chosen above).
     maps = {"input": tel.to_map(truth[idx])}
-    maps["prediction/eof"] = tel.to_map(pred[idx].astype(np.float32))
+    maps["prediction/eof"] = tel.to_map(pred_maps)
     for name, r in resid.items():
         maps[f"residual/{name}"] = tel.to_map(r[idx].astype(np.float32))
     focal_res = None
