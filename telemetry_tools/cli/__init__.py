@@ -151,7 +151,7 @@ def _main(argv: list[str] | None) -> int:
         raw = sys.argv[1:] if argv is None else argv
         first = next((a for a in raw if not a.startswith("-")), "")
         command = first if first in COMMANDS else "?"  # for messages before the parser is built
-        if command == "ingest":
+        if command in ("ingest", "replay"):
             _idle_blas_threads_sleep()
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -179,8 +179,11 @@ def _idle_blas_threads_sleep() -> None:
     By default an OpenBLAS thread spins for 2^28 cycles (~0.1 s) after each call, holding a
     core; the bench ingest's writer thread (MCAP assembly, CRCs, compression) needs that core
     between the emulator's products (measured on 2 cores: 13.4 -> 10.4 s user time, the same
-    log bytes). Its BLAS calls are large, so waking the threads costs nothing that shows. A value
-    the user set is kept; other BLAS libraries ignore the variable.
+    log bytes). Its BLAS calls are large, so waking the threads costs nothing that shows. In
+    ``tt replay`` the spinning thread held a core between the training's products and through
+    the focal stage's own threads (bench log, ``--closed-loop off``, under load 4: 17.1-26.5 s
+    user without, 13.9-14.5 s with; the same JSON). A value the user set is kept; other BLAS
+    libraries ignore the variable.
     """
     if "numpy" not in sys.modules:
         os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
