@@ -26,3 +26,29 @@ def test_idle_blas_threads_sleep_for_the_heavy_commands(cmd, want):
     out = subprocess.run([sys.executable, "-c", _PROBE.format(cmd=cmd)], env=env,
                          capture_output=True, text=True, check=True).stdout.split()
     assert out[-2] == want
+
+
+_HEAP_PROBE = """
+import numpy as np
+from telemetry_tools import cli
+try:
+    cli.main([{cmd!r}, "--help"])
+except SystemExit:
+    pass
+a = np.ones(8 << 20)  # 64 MB: above glibc's largest mmap threshold
+addr = a.ctypes.data
+for line in open("/proc/self/maps"):
+    lo, hi = (int(v, 16) for v in line.split()[0].split("-"))
+    if lo <= addr < hi:
+        print(line.split()[-1] if len(line.split()) > 5 else "anonymous")
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt, /proc maps")
+@pytest.mark.parametrize("cmd,want", [("replay", "[heap]"), ("info", "anonymous")])
+def test_replay_keeps_large_freed_blocks_on_the_heap(cmd, want):
+    """``tt replay``: a large array comes from the heap (reused after a free), not from a
+    mapping of its own (new pages the kernel zeroes, every time)."""
+    out = subprocess.run([sys.executable, "-c", _HEAP_PROBE.format(cmd=cmd)],
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out[-1] == want

@@ -153,6 +153,8 @@ def _main(argv: list[str] | None) -> int:
         command = first if first in COMMANDS else "?"  # for messages before the parser is built
         if command in ("ingest", "replay"):
             _idle_blas_threads_sleep()
+        if command == "replay":
+            _keep_freed_memory()
         parser = build_parser()
         args = parser.parse_args(argv)
         command = getattr(args, "command", None) or "?"
@@ -187,6 +189,28 @@ def _idle_blas_threads_sleep() -> None:
     """
     if "numpy" not in sys.modules:
         os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+
+
+def _keep_freed_memory() -> None:
+    """glibc: large blocks from the heap, not ``mmap``, and freed memory kept for reuse.
+
+    Each array above 32 MB is otherwise mapped fresh and unmapped when freed, so the next one
+    faults new pages in (the kernel zeroes them: 5-13 s per GB on the 2-core VM) although the
+    process freed as much a moment before. A replay frees and allocates (E, m), N × N and
+    chunk arrays stage after stage; kept, they are rewritten instead (bench log,
+    ``--closed-loop off``, measured under load: 2.3-4.3 s sys without, 1.1-1.5 s with; the same
+    peak RSS and JSON). The process' memory then does not shrink before it exits, which a
+    command does not need (a library caller's process is left alone). Other C libraries: no-op.
+    """
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # no mallopt: not glibc
+        return
+    mallopt(-4, 0)  # M_MMAP_MAX: no block is mapped on its own
+    mallopt(-1, 2**31 - 1)  # M_TRIM_THRESHOLD: freed memory stays with the process
+    mallopt(-2, 64 << 20)  # M_TOP_PAD: the heap grows 64 MB at a time (fewer brk calls)
 
 
 def _report(command: str, exc: BaseException) -> int:
