@@ -105,6 +105,29 @@ def test_replay_matches_a_direct_fit_and_beats_the_hold():
     assert res.maps["input"].shape[0] == len(res.map_frames)
 
 
+def test_replay_maps_are_made_on_first_use_and_hold_the_rows_of_their_frames():
+    from telemetry_tools.control.eof import EOF
+
+    X = frozen_field(3000, side=8, speed=0.3)
+    tel = tel_from(X)
+    res = replay(tel, l=2000, n=2, alpha=1e-3, lag=2, map_every=50)
+    assert set(res.maps) == {"input", "prediction/eof", "residual/eof",
+                             "residual/no_prediction", "residual/integrator"}
+    assert res.maps._maps == {}  # none made yet: a replay without a recording needs none
+    sp = res.split
+    ea, eb = sp.eval_t
+    model = EOF(n=2, alpha=1e-3, lag=2).fit(X[sp.train_frames[0]: sp.train_frames[1]])
+    pred = model.predict(X[ea - 1: eb + 2])[: eb - ea]
+    pos = np.arange(0, eb - ea, 50)[:200]
+    np.testing.assert_array_equal(res.maps["input"], tel.to_map(X[ea + 2 + pos]))
+    np.testing.assert_allclose(res.maps["prediction/eof"],
+                               tel.to_map(pred[pos].astype(np.float32)), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(res.maps["residual/eof"],
+                               tel.to_map((X[ea + 2 + pos] - pred[pos]).astype(np.float32)),
+                               rtol=1e-6, atol=1e-6)
+    assert res.maps["input"] is res.maps["input"]  # made once
+
+
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory):
     """A small real MCAP log made by `tt ingest` from a scenario TOML."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,6 +41,29 @@ class ControllerResult:
     ``window``, ``retrains``)."""
 
 
+class LazyMaps(Mapping[str, np.ndarray]):
+    """Pupil maps ``(k, ny, nx)`` by name, each made from its valid-point rows on first use."""
+
+    def __init__(self, make: Callable[[np.ndarray], np.ndarray],
+                 rows: dict[str, np.ndarray]) -> None:
+        self._make, self._rows = make, rows
+        self._maps: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self._maps:
+            self._maps[key] = self._make(self._rows[key])
+        return self._maps[key]
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._rows
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._rows)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+
 @dataclass
 class ReplayResult:
     """Everything a replay produced; sinks turn it into tables, JSON and rerun recordings."""
@@ -49,7 +73,7 @@ class ReplayResult:
     target_frames: np.ndarray
     controllers: dict[str, ControllerResult]
     eof_info: dict[str, Any]
-    maps: dict[str, np.ndarray]
+    maps: Mapping[str, np.ndarray]
     map_frames: np.ndarray
     spectrum: np.ndarray | None
     timings: dict[str, float]
@@ -328,10 +352,12 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
         resid = {k: r[keep_e] for k, r in resid.items()}
         truth, target_frames = truth[keep_e], target_frames[keep_e]
     # Maps of every k-th evaluation frame for the recording (idx: chosen above).
-    maps = {"input": tel.to_map(truth[idx])}
-    maps["prediction/eof"] = tel.to_map(pred_maps)
+    # Made on first use: a replay without a recording never needs them (DM vectors: each
+    # stack is a product with the influence functions).
+    rows = {"input": truth[idx], "prediction/eof": pred_maps}
     for name, r in resid.items():
-        maps[f"residual/{name}"] = tel.to_map(r[idx].astype(np.float32))
+        rows[f"residual/{name}"] = r[idx].astype(np.float32)
+    maps = LazyMaps(tel.map_maker(), rows)
     focal_res = None
     if focal is not None:
         from telemetry_tools.playback.focal import focal_metrics

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -176,11 +177,22 @@ class Telemetry:
 
     def to_map(self, rows: np.ndarray) -> np.ndarray:
         """Put valid-point rows ``(k, m)`` back on the pupil grid ``(k, ny, nx)`` (NaN outside)."""
-        if self.mask is None:
-            return rows if self.map_fn is None else self.map_fn(rows)
-        out = np.full((rows.shape[0], *self.mask.shape), np.nan, dtype=np.float32)
-        out[:, self.mask] = rows
-        return out
+        return _to_map(self.mask, self.map_fn, rows)
+
+    def map_maker(self) -> Callable[[np.ndarray], np.ndarray]:
+        """:meth:`to_map` as a function that does not hold the telemetry (and its frames)."""
+        import functools
+
+        return functools.partial(_to_map, self.mask, self.map_fn)
+
+
+def _to_map(mask: np.ndarray | None, map_fn: Callable[[np.ndarray], np.ndarray] | None,
+            rows: np.ndarray) -> np.ndarray:
+    if mask is None:
+        return rows if map_fn is None else map_fn(rows)
+    out = np.full((rows.shape[0], *mask.shape), np.nan, dtype=np.float32)
+    out[:, mask] = rows
+    return out
 
 
 def default_channel(reader: Any) -> str:
