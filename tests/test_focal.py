@@ -303,3 +303,27 @@ def test_image_pairs_in_float32_are_the_float64_images_rounded_without_a_float64
     assert np.array_equal(c32, coro.astype(np.float32))
     # both float32 stacks and the batch buffers: less than the two float64 stacks alone
     assert peak < 0.75 * (psf.nbytes + coro.nbytes), (peak, psf.nbytes)
+
+
+def test_analyse_reuses_its_work_arrays_from_call_to_call_and_across_precisions():
+    """One ``FocalPlane`` analyses every controller's residuals: the second call takes the
+    first call's work arrays (no new pages) and gives the same numbers bit for bit; switching
+    the precision rebuilds them."""
+    mask = circular_mask(20)
+    rng = np.random.default_rng(8)
+    opd = rng.standard_normal((300, int(mask.sum()))) * 20.0
+    fp = FocalPlane(mask, 1650.0, pad=4, workers=2)
+    first = fp.analyse(opd, dark_zone=(2, 8))
+    kept = {id(w.e) for w in fp._free_work}
+    assert 1 <= len(kept) <= 2  # one set per block running at once
+    again = fp.analyse(opd, dark_zone=(2, 8))
+    assert {id(w.e) for w in fp._free_work} == kept
+    for f in ("psf", "coronagraph", "strehl", "dark_zone"):
+        assert np.array_equal(getattr(first, f), getattr(again, f)), f
+    fp.precision = "float32"
+    single = fp.analyse(opd, dark_zone=(2, 8))
+    ref = FocalPlane(mask, 1650.0, pad=4, workers=2, precision="float32").analyse(
+        opd, dark_zone=(2, 8))
+    assert all(w.grid.dtype == np.complex64 for w in fp._free_work)
+    for f in ("psf", "coronagraph", "strehl", "dark_zone"):
+        assert np.array_equal(getattr(single, f), getattr(ref, f)), f

@@ -31,8 +31,8 @@ field, so they are sums over the pupil points (no FFT at all).
 from __future__ import annotations
 
 import os
-import threading
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -161,6 +161,7 @@ class FocalPlane:
         self._lag_m = (_lag_index(self._ny, self._my), _lag_index(self._nx, self._mx))
         self._lag_n = (_lag_index(self._ny, n), _lag_index(self._nx, n))
         self._dz_cache: dict[tuple[float, float], np.ndarray] = {}
+        self._free_work: list[SimpleNamespace] = []  # analyse's work arrays, kept
         self._a_col = self.a[:, None]
         self._a_c = self.a.astype(np.complex128)
         self._ones_m = np.ones(self.a.size)
@@ -333,11 +334,14 @@ class FocalPlane:
         step = min(_BLOCK_ROWS, k)
         starts = range(0, k, step)
         threads = max(1, min(self._threads(), len(starts)))
-        local = threading.local()
         basis_t = None if basis is None else basis.T  # a view: BLAS takes it transposed
 
         def one(s: int) -> tuple[Any, ...]:
-            return self._block(x[s:s + step], basis_t, v, local)
+            work = self._take_work()
+            try:
+                return self._block(x[s:s + step], basis_t, v, work)
+            finally:
+                self._free_work.append(work)  # list.append: atomic, no lock needed
 
         size = self._my * self._mx
         s_coro = np.zeros(size)  # Σ_k |G_k − c_k G_A|² on the M grid
@@ -370,7 +374,7 @@ class FocalPlane:
                            self._long_exposure(s_coro) * scale, strehl, dz, k)
 
     def _block(self, rows: np.ndarray, basis_t: np.ndarray | None, v: np.ndarray | None,
-               local: threading.local) -> tuple[Any, ...]:
+               local: SimpleNamespace) -> tuple[Any, ...]:
         """One block of frames: its coronagraphic M-grid intensity sum, the sums the PSF needs,
         and the per-frame values.
 
@@ -386,7 +390,8 @@ class FocalPlane:
         my, mx, wy, m = self._my, self._mx, self._ny, self.m
         size = my * mx
         single = self.precision == "float32"
-        if getattr(local, "grid", None) is None:  # buffers of this thread, reused
+        if getattr(local, "single", None) is not single:  # buffers of one block at a time
+            local.single = single
             local.phase = np.empty(m * _BLOCK_ROWS)
             local.e = np.empty(m * _BLOCK_ROWS, dtype=np.complex128)
             local.grid = np.empty(size * _GRID_FRAMES,
@@ -437,6 +442,15 @@ class FocalPlane:
                 d = v @ ic
                 dz[s:s + b] = d[0::2] + d[1::2]
         return s_coro, ce, float(np.sum(np.abs(c) ** 2)), strehl, dz
+
+    def _take_work(self) -> SimpleNamespace:
+        """Work arrays for one block, from the ones earlier blocks (and earlier ``analyse``
+        calls) returned: a replay analyses several controllers' residuals with one
+        ``FocalPlane``, and fresh arrays per call were new pages each time."""
+        try:
+            return self._free_work.pop()  # atomic: each set is used by one block at a time
+        except IndexError:
+            return SimpleNamespace()
 
     def _long_exposure(self, s: np.ndarray) -> np.ndarray:
         """(N, N) shifted image from its M-grid intensity sum: the autocorrelation (inverse
