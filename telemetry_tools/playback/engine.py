@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,6 +41,29 @@ class ControllerResult:
     ``window``, ``retrains``)."""
 
 
+class LazyMaps(Mapping[str, np.ndarray]):
+    """Pupil maps ``(k, ny, nx)`` by name, each made from its valid-point rows on first use."""
+
+    def __init__(self, make: Callable[[np.ndarray], np.ndarray],
+                 rows: dict[str, np.ndarray]) -> None:
+        self._make, self._rows = make, rows
+        self._maps: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self._maps:
+            self._maps[key] = self._make(self._rows[key])
+        return self._maps[key]
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._rows
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._rows)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+
 @dataclass
 class ReplayResult:
     """Everything a replay produced; sinks turn it into tables, JSON and rerun recordings."""
@@ -49,7 +73,7 @@ class ReplayResult:
     target_frames: np.ndarray
     controllers: dict[str, ControllerResult]
     eof_info: dict[str, Any]
-    maps: dict[str, np.ndarray]
+    maps: Mapping[str, np.ndarray]
     map_frames: np.ndarray
     spectrum: np.ndarray | None
     timings: dict[str, float]
@@ -236,7 +260,13 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
     truth = (tel.X if score == "measured" else tel.truth)[ea + lag: eb + lag]
     offset = None if score == "measured" else \
         np.asarray(tel.X[ea + lag: eb + lag], np.float64) - truth
-    resid_eof = truth.astype(np.float64) - pred
+    # The maps' prediction rows are kept before the residual is written over the prediction
+    # (in place: a float64 copy of the targets and a new (E, m) result are fresh pages).
+    keep_pos = np.arange(eb - ea) if keep_e is None else np.flatnonzero(keep_e)
+    idx = np.arange(0, len(keep_pos), max(1, map_every))[:max_maps]
+    pred_maps = pred[keep_pos[idx]].astype(np.float32)
+    resid_eof = np.subtract(truth, pred, out=pred)  # float32 targets: exact in float64
+    del pred
     controllers: dict[str, ControllerResult] = {}
     rms = tel.rms(resid_eof)
     controllers["eof"] = ControllerResult(
@@ -320,13 +350,14 @@ def replay(tel: Telemetry, l: int, n: int, alpha: float | str = 1.0, lag: int = 
                 c.rms_nm = c.rms_nm[keep_e]
                 c.summary = metrics.summary(c.rms_nm)
         resid = {k: r[keep_e] for k, r in resid.items()}
-        truth, pred, target_frames = truth[keep_e], pred[keep_e], target_frames[keep_e]
-    # Maps of every k-th evaluation frame for the recording.
-    idx = np.arange(0, len(target_frames), max(1, map_every))[:max_maps]
-    maps = {"input": tel.to_map(truth[idx])}
-    maps["prediction/eof"] = tel.to_map(pred[idx].astype(np.float32))
+        truth, target_frames = truth[keep_e], target_frames[keep_e]
+    # Maps of every k-th evaluation frame for the recording (idx: chosen above).
+    # Made on first use: a replay without a recording never needs them (DM vectors: each
+    # stack is a product with the influence functions).
+    rows = {"input": truth[idx], "prediction/eof": pred_maps}
     for name, r in resid.items():
-        maps[f"residual/{name}"] = tel.to_map(r[idx].astype(np.float32))
+        rows[f"residual/{name}"] = r[idx].astype(np.float32)
+    maps = LazyMaps(tel.map_maker(), rows)
     focal_res = None
     if focal is not None:
         from telemetry_tools.playback.focal import focal_metrics
