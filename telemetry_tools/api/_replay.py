@@ -138,7 +138,8 @@ def replay(telemetry: Telemetry | PathLike, *, l: int = 60000, n: int = 5,  # no
         kw = dict(l=l, n=n, alpha=float(getattr(model, "alpha_", float("nan"))), lag=lag,
                   eval_frames=closed_loop_eval,
                   **_handover(tel, model, tel.frames, sp.train_frames, target))
-        check = _Background(lambda p: closed_loop_check_for_log(tel.metadata, progress=p, **kw))
+        check = _Background(lambda p: closed_loop_check_for_log(
+            tel.metadata, path=getattr(tel, "path", None), progress=p, **kw))
 
     run_check = bench_log and closed_loop != "off"
     from telemetry_tools.sinks.outputs import write_replay_outputs

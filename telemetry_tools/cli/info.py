@@ -131,9 +131,18 @@ def format_info(d: dict[str, Any], verified: bool | None) -> str:
     for r in rows:
         lines.append("  " + "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip())
     if d["attachments"]:
+        from telemetry_tools.sim.bench import checkpoint_frame
+
+        # The bench's emulator checkpoints (one per block) in one line of their own.
+        ckpt = {n: a for n, a in d["attachments"].items() if checkpoint_frame(n) is not None}
         lines.append("")
         lines.append("  attachments: " + ", ".join(
-            f"{n} ({a['bytes']:,} B)" for n, a in d["attachments"].items()))
+            f"{n} ({a['bytes']:,} B)" for n, a in d["attachments"].items() if n not in ckpt))
+        if ckpt:
+            fr = sorted(checkpoint_frame(n) for n in ckpt)
+            lines.append(f"  emulator checkpoints: {len(fr)} at frames {fr[0]:,} … {fr[-1]:,} "
+                         f"({sum(a['bytes'] for a in ckpt.values()):,} B; the closed-loop "
+                         "check starts from them)")
     return "\n".join(lines)
 
 

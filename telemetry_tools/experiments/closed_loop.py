@@ -32,10 +32,14 @@ def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[s
                                    model: Any = None, trained_on: tuple[int, int] | None = None,
                                    progress: ProgressArg = None,
                                    reference: bool = False,
-                                   filter_dtype: type | None = None) -> ClosedLoopCheck:
+                                   filter_dtype: type | None = None,
+                                   checkpoints: CheckpointSource | None = None
+                                   ) -> ClosedLoopCheck:
     """Run :func:`experiments.closed_loop.closed_loop_check` on a fresh bench of this scenario
     (``latency``, ``model``: the POL latency and a fitted filter to reuse; ``filter_dtype``:
-    the loop's filter precision; see there)."""
+    the loop's filter precision; see there). ``checkpoints(first, block)``: the latest saved
+    bench state at a block boundary at or before frame ``first``, as ``(frame, state)`` or
+    ``(None, why not)`` (:func:`log_checkpoints`); the check then starts there."""
     from threadpoolctl import threadpool_limits
 
     sc = scenario if isinstance(scenario, BenchScenario) else load_bench_scenario(scenario)
@@ -44,24 +48,100 @@ def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[s
     # blas.eigh_one_thread says), one thread ~0.1 s.
     with threadpool_limits(limits=1, user_api="blas"):
         metric = bench.metric()
+    restore = None
+    if checkpoints is not None:
+        def restore(first: int) -> tuple[Bench, int, str]:
+            frame, state = checkpoints(first, sc.block)
+            if frame is None:
+                return bench, 0, f"re-run from frame 0: {state}"
+            try:
+                # into a copy: a checkpoint that does not fit leaves the fresh bench as it was
+                new = bench.copy()
+                new.set_state(state)
+                if new.frame != frame:
+                    raise TTError(f"it holds frame {new.frame}")
+            except TTError as exc:
+                return bench, 0, (f"re-run from frame 0: the log's checkpoint at frame {frame} "
+                                  f"does not fit this bench ({exc})")
+            return new, frame, f"restored from the log's checkpoint at frame {frame}"
+
     return closed_loop_check(bench, metric.rms_nm, l=l, n=n, alpha=alpha, lag=lag,
                              eval_frames=eval_frames, gain=sc.gain, leak=sc.leak, mix=mix,
                              latency=latency, model=model, trained_on=trained_on,
                              block=sc.block, progress=progress, reference=reference,
-                             filter_dtype=filter_dtype)
+                             filter_dtype=filter_dtype, restore=restore)
 
 
-def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], **kwargs: Any
+#: ``checkpoints(first, block) -> (frame, state)`` or ``(None, reason)``
+CheckpointSource = Callable[[int, int], tuple[Any, Any]]
+
+
+def log_checkpoints(path: str | os.PathLike[str], scenario_toml: str) -> CheckpointSource:
+    """The bench checkpoints of the log at ``path`` (attachments written by ``tt ingest``) as a
+    :data:`CheckpointSource`: the latest one at a block boundary at or before the frame asked
+    for, checked against its CRC, the scenario's hash and this version; else the reason none
+    is used (no checkpoints: a log from before them; another scenario or version; damage)."""
+    import hashlib
+
+    from telemetry_tools._version import __version__
+    from telemetry_tools.log.errors import LogError
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.sim.bench import checkpoint_frame, checkpoint_name, decode_checkpoint
+
+    sha = hashlib.sha256(scenario_toml.encode()).hexdigest()
+
+    def latest(first: int, block: int) -> tuple[Any, Any]:
+        try:
+            reader = LogReader(path)
+        except (LogError, OSError) as exc:
+            return None, f"cannot read the log's checkpoints ({exc})"
+        with reader:
+            frames = sorted(f for f in map(checkpoint_frame, reader.attachment_names)
+                            if f is not None)
+            if not frames:
+                return None, "the log has no emulator checkpoints (ingested before they existed)"
+            usable = [f for f in frames if 0 < f <= first and f % block == 0]
+            if not usable:
+                return None, (f"no checkpoint at a {block}-frame block boundary at or before "
+                              f"frame {first} (the log has {len(frames)}, from frame {frames[0]})")
+            frame = usable[-1]
+            try:
+                meta, state = decode_checkpoint(reader.attachment(checkpoint_name(frame)))
+            except (LogError, TTError) as exc:   # DamagedLog (CRC) is a LogError
+                return None, f"the log's checkpoint at frame {frame} is unreadable ({exc})"
+        if meta["scenario_sha256"] != sha:
+            return None, (f"the log's checkpoint at frame {frame} is of another scenario "
+                          f"(sha256 {meta['scenario_sha256'][:16]}…, the log's scenario "
+                          f"{sha[:16]}…)")
+        if meta["version"] != __version__:
+            return None, (f"the log's checkpoint at frame {frame} was written by "
+                          f"telemetry_tools {meta['version']}, this is {__version__}")
+        return frame, state
+
+    return latest
+
+
+def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], *,
+                              path: str | os.PathLike[str] | None = None, **kwargs: Any
                               ) -> ClosedLoopCheck | None:
     """The closed-loop check for a bench log (its ``telemetry_tools`` metadata), else None.
 
     ``tt replay`` calls this for closed-loop logs: the loop can only be closed again on an
-    emulated bench, rebuilt from the scenario TOML stored in the log.
+    emulated bench, rebuilt from the scenario TOML stored in the log. With the log's ``path``
+    the emulator starts from the log's latest checkpoint before the frames the check reads
+    (:func:`log_checkpoints`; the same numbers as from frame 0); ``extra["emulator"]`` says
+    where it started and why.
     """
     top = metadata.get("telemetry_tools", {})
     if top.get("source") != "bench" or not top.get("scenario_toml"):
         return None
-    return closed_loop_check_for_scenario(load_bench_scenario(top["scenario_toml"]), **kwargs)
+    toml = top["scenario_toml"]
+    if path is not None:
+        src = log_checkpoints(path, toml)
+    else:
+        def src(first: int, block: int) -> tuple[Any, Any]:
+            return None, "no log file given to read checkpoints from"
+    return closed_loop_check_for_scenario(load_bench_scenario(toml), checkpoints=src, **kwargs)
 
 
 @dataclass
@@ -131,7 +211,9 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                       latency: float | None = None, mix: float = 1.0, block: int = 4096,
                       model: Any = None, trained_on: tuple[int, int] | None = None,
                       progress: ProgressArg = None, reference: bool = False,
-                      filter_dtype: type | None = None) -> ClosedLoopCheck:
+                      filter_dtype: type | None = None,
+                      restore: Callable[[int], tuple[LoopPlant, int, str]] | None = None
+                      ) -> ClosedLoopCheck:
     """Train EOF on POL from an integrator run, close the loop with it, compare with the replay.
 
     Timeline (frames of the plant): the integrator runs frames ``[0, T0)`` with
@@ -174,6 +256,13 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         ``dtype``): float32 by default on the fast path (half the bytes read per frame; the
         compared medians stay within 1e-4 relative of float64, ``tests/test_closed_loop.py``),
         float64 on the reference path. The check's ``extra`` says which.
+    restore : callable, optional
+        ``restore(first) -> (plant, frame, message)``: the plant (``plant`` itself or one
+        restored from a checkpoint) at ``frame``, a multiple of ``block`` at or before
+        ``first``, the first frame whose outputs the fast path reads; frames before it are
+        then not run. Only used on the fast path (the others read every frame); ``message``
+        goes to ``extra["emulator"]``. The plant's integrator must continue the same bits as
+        the run from frame 0 (``sim.bench.Bench.state``).
 
     Notes
     -----
@@ -273,8 +362,23 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         return float(np.median(rms_nm(a)))
 
     s0 = 0
+    t_start, emulator = 0, None
+    if restore is not None:
+        if need_all:
+            emulator = ("re-run from frame 0: the check reads every frame (it estimates the "
+                        "latency or trains its own filter)")
+        else:
+            plant, t_start, emulator = restore(first_stored)
+            if t_start < 0 or t_start > first_stored or t_start % block:
+                raise TTError(f"internal: restored at frame {t_start}, not a block boundary "
+                              f"at or before frame {first_stored}")
+            if t_start:
+                # the integrator continues from the restored loop's last command
+                integ.prime(plant.controller.c_)
+                integ._tt_ready = True
     with track(progress, T0 + 2 * E, "closed-loop check") as prog:
-        t = 0
+        t = t_start
+        prog.update(t_start)
         while t < T0:
             k = min(block, T0 - t)
             if t + k <= first_stored:
@@ -381,4 +485,5 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                           "frames)" if in_sample else "trained by the check"),
                "loop_latency_frames": float(loop.latency),
                "pol_latency_split": [d, f], "first_compared_frame": T0,
-               "loop_filter_dtype": np.dtype(filter_dtype).name})
+               "loop_filter_dtype": np.dtype(filter_dtype).name}
+        | ({"emulator": emulator} if emulator is not None else {}))

@@ -13,7 +13,14 @@ from telemetry_tools.errors import TTError
 from telemetry_tools.optics.turbulence import WAVELENGTH_NM
 from telemetry_tools.progress import ProgressArg, track
 from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
-from telemetry_tools.sim.bench import Bench, BenchBlock, scenario_metadata
+from telemetry_tools.sim.bench import (
+    CHECKPOINT_MEDIA_TYPE,
+    Bench,
+    BenchBlock,
+    checkpoint_name,
+    encode_checkpoint,
+    scenario_metadata,
+)
 
 
 def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: Any,
@@ -119,6 +126,15 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
                     c32 = (b.commands if every else b.commands[keep]).astype(np.float32)
                 truth = b.truth if every else b.truth[keep]
             _refuse_non_finite(sc, fr, s32, c32)
+            if done < sc.frames:
+                # The emulator's state before the next block: the closed-loop check of a
+                # replay restores the latest one before the frames it reads instead of running
+                # the emulator from frame 0 again. Every block boundary (the check steps in the
+                # same blocks, so it lands on one): ~0.6 MB each for the default bench, a few %
+                # of the log. Captured here (the next step changes it), encoded and written on
+                # the writer's thread.
+                writes.call(_add_checkpoint, writer, bench.state(), done,
+                            int(round(done * dt_ns)), meta["source_sha256"], __version__)
             if fr.size:
                 writes.write("/wfs/slopes", fr, t_ns, s32)
                 writes.write("/dm/commands", fr, t_ns, c32)
@@ -163,6 +179,13 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
     return meta
 
 
+def _add_checkpoint(writer: Any, state: dict[str, np.ndarray], frame: int, log_time: int,
+                    scenario_sha256: str, version: str) -> None:
+    """One bench checkpoint as an attachment (``sim.bench.checkpoint_name(frame)``)."""
+    data = encode_checkpoint(state, scenario_sha256=scenario_sha256, version=version)
+    writer.add_attachment(checkpoint_name(frame), data, CHECKPOINT_MEDIA_TYPE, log_time=log_time)
+
+
 def _refuse_non_finite(sc: BenchScenario, frames: np.ndarray, slopes: np.ndarray,
                        commands: np.ndarray) -> None:
     """TTError naming the first frame whose slopes or commands (as written, float32) are not
@@ -192,9 +215,13 @@ class _Writes:
         self._depth = depth
 
     def write(self, *args: Any) -> None:
+        self.call(self._writer.write, *args)
+
+    def call(self, fn: Any, *args: Any) -> None:
+        """Run ``fn(*args)`` on the writer's thread, in order with the writes."""
         if self._pool is None:
             raise RuntimeError("the background writes are closed")
-        self._pending.append(self._pool.submit(self._writer.write, *args))
+        self._pending.append(self._pool.submit(fn, *args))
         while len(self._pending) > self._depth or (self._pending and self._pending[0].done()):
             self._pending.pop(0).result()
 

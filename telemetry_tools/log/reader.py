@@ -393,6 +393,15 @@ class LogReader:
                                 ai.offset) from None
         return rec.data
 
+    def attachment(self, name: str) -> bytes:
+        """One attachment's bytes (checked against its CRC: DamagedLog if it fails), reading
+        only that one."""
+        for ai in self.attachment_indexes:
+            if ai.name == name:
+                return self._attachments[name] if self._attachments is not None \
+                    else self._attachment(ai)
+        raise LogError(f"{self.path.name} has no attachment {name!r}")
+
     def array_attachment(self, name: str) -> np.ndarray:
         """An attachment written with ``add_array_attachment`` (``.npy`` bytes) as an array."""
         for ai in self.attachment_indexes:

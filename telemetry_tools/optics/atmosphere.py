@@ -56,7 +56,13 @@ from collections.abc import Iterable
 import numpy as np
 
 from telemetry_tools.errors import TTError
-from telemetry_tools.optics.screens import MOTIONS, _ExtrudedScreen, _one_blas_thread
+from telemetry_tools.optics.screens import (
+    MOTIONS,
+    _ExtrudedScreen,
+    _one_blas_thread,
+    generator_state,
+    set_generator_state,
+)
 from telemetry_tools.optics.turbulence import (
     Layer,
     _positive,
@@ -243,6 +249,41 @@ class FrozenFlow:
                 done += kk
         self.frame += k
         return out
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Everything that changes while stepping, as plain arrays keyed ``frame``,
+        ``screen{i}.*`` and ``boil{i}.*``: :meth:`set_state` on a flow built with the same
+        arguments continues with the same bytes."""
+        out: dict[str, np.ndarray] = {"frame": np.array(self.frame, dtype=np.int64)}
+        for i, s in enumerate(self._screens):
+            out.update({f"screen{i}.{k}": v for k, v in s.state().items()})
+        for i, ex in enumerate(self._extra):
+            if ex["boil"] is not None:
+                out[f"boil{i}.theta"] = np.array(ex["boil"]["theta"], dtype=np.float64)
+                out[f"boil{i}.rng"] = generator_state(ex["boil"]["rng"])
+        return out
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Continue from :meth:`state` (of a flow with the same layers, seed and geometry)."""
+        boils = {i for i, ex in enumerate(self._extra) if ex["boil"] is not None}
+        want = {"frame"} | {f"boil{i}.{k}" for i in boils for k in ("theta", "rng")}
+        have = {k for k in state if not k.startswith("screen")}
+        screens = {k.split(".", 1)[0] for k in state if k.startswith("screen")}
+        if have != want or screens != {f"screen{i}" for i in range(len(self._screens))}:
+            raise TTError("frozen-flow checkpoint does not match this flow's layers (it has "
+                          f"{len(screens)} screens and {sorted(have)}, this flow "
+                          f"{len(self._screens)} screens and {sorted(want)})")
+        for i, s in enumerate(self._screens):
+            p = f"screen{i}."
+            s.set_state({k[len(p):]: v for k, v in state.items() if k.startswith(p)})
+        for i in boils:
+            b = self._extra[i]["boil"]
+            b["theta"] = float(np.asarray(state[f"boil{i}.theta"]))
+            set_generator_state(b["rng"], state[f"boil{i}.rng"])
+        frame = np.asarray(state["frame"])
+        if frame.shape != () or frame.dtype.kind not in "iu" or int(frame) < 0:
+            raise TTError(f"frozen-flow checkpoint frame must be an integer >= 0, got {frame!r}")
+        self.frame = int(frame)
 
     def _scratch(self, k: int) -> np.ndarray:
         n = self.n_pix

@@ -68,6 +68,32 @@ def _snap(v: float) -> float:
     return v
 
 
+def generator_state(rng: np.random.Generator) -> np.ndarray:
+    """A PCG64 ``Generator``'s exact state as 6 uint64 (state, inc as high/low words, the
+    buffered 32 bits): plain numbers for a checkpoint, never a pickle."""
+    st = rng.bit_generator.state
+    if st.get("bit_generator") != "PCG64":
+        raise TTError(f"cannot checkpoint a {st.get('bit_generator')} generator (PCG64 only)")
+    mask = (1 << 64) - 1
+    s, inc = int(st["state"]["state"]), int(st["state"]["inc"])
+    return np.array([s >> 64, s & mask, inc >> 64, inc & mask, int(st["has_uint32"]),
+                     int(st["uinteger"])], dtype=np.uint64)
+
+
+def set_generator_state(rng: np.random.Generator, words: np.ndarray) -> None:
+    """Put :func:`generator_state` words back into a PCG64 ``Generator``."""
+    w = np.asarray(words)
+    if w.shape != (6,) or w.dtype != np.uint64 or rng.bit_generator.state.get(
+            "bit_generator") != "PCG64" or int(w[4]) not in (0, 1):
+        raise TTError(f"a generator checkpoint is 6 uint64 words of a PCG64 state, got "
+                      f"{w.dtype} {w.shape}")
+    v = [int(x) for x in w]
+    rng.bit_generator.state = {
+        "bit_generator": "PCG64",
+        "state": {"state": (v[0] << 64) | v[1], "inc": (v[2] << 64) | v[3]},
+        "has_uint32": v[4], "uinteger": v[5]}
+
+
 class _ExtrudedScreen:
     """One layer: the extruded screen and its rendering into pupil frames (internal)."""
 
@@ -475,6 +501,54 @@ class _ExtrudedScreen:
             out2 += v0
         else:
             np.add(v1, v0, out=out2)
+
+    # -- state -----------------------------------------------------------------------------------
+    def state(self) -> dict[str, np.ndarray]:
+        """What changes while stepping, as plain arrays (a checkpoint; see :meth:`set_state`).
+
+        Only the live rows are kept: the rows the stencil (the last ``depth_max``) or the pupil
+        (from ``_keep``) will read again, and the box sums formed and not yet passed.
+        """
+        lo = min(self.Q - self.depth_max, self._keep)       # oldest row ever read again
+        s_lo = max(self._keep, self.bs)
+        sums = self.sbuf[s_lo - self.bs:self.SQ - self.bs] if self.SQ > s_lo \
+            else self.sbuf[:0]
+        return {
+            "counters": np.array([self.bs, self.Q, self.SQ, self._keep, lo, s_lo], np.int64),
+            "rows": self.buf[lo - self.bs:self.Q - self.bs].copy(),
+            "sums": sums.copy(),
+            # the normals drawn (times B) and not used yet: the next rows' noise
+            "noise": self._noise[self._ni:].copy(),
+            "rng": generator_state(self.rng),
+        }
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Continue from :meth:`state` of a screen of the same layer (same bytes follow)."""
+        try:
+            bs, q, sq, keep, lo, s_lo = (int(v) for v in np.asarray(state["counters"]))
+            rows = np.asarray(state["rows"], dtype=np.float64)
+            sums = np.asarray(state["sums"], dtype=np.float64)
+            noise = np.asarray(state["noise"], dtype=np.float64)
+            rng = state["rng"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise TTError(f"screen checkpoint incomplete or malformed ({exc})") from None
+        W = self.W
+        ok = (0 <= bs <= lo <= q and lo == min(q - self.depth_max, keep) and q - bs <= self.cap
+              and rows.shape == (q - lo, W) and s_lo == max(keep, bs)
+              and sums.shape == (max(0, sq - s_lo), W) and sq - bs <= self.cap
+              and noise.ndim == 2 and noise.shape[1] == W and noise.shape[0] <= _NOISE_ROWS
+              and (self.motion == "box" or sums.shape[0] == 0))
+        if not ok:
+            raise TTError("screen checkpoint does not fit this layer (its geometry or counters "
+                          "differ)")
+        self.buf[...] = 0.0
+        self.buf[lo - bs:q - bs] = rows
+        if self.motion == "box":
+            self.sbuf[...] = 0.0
+            self.sbuf[s_lo - bs:s_lo - bs + sums.shape[0]] = sums
+        self.bs, self.Q, self.SQ, self._keep = bs, q, sq, keep
+        self._noise, self._ni = noise.copy(), 0
+        set_generator_state(self.rng, rng)
 
     @property
     def nbytes(self) -> int:

@@ -12,6 +12,7 @@ import numpy as np
 from telemetry_tools.control.loop import ClosedLoop, Controller, IntegratorController
 from telemetry_tools.errors import TTError
 from telemetry_tools.optics.dm import DeformableMirror
+from telemetry_tools.optics.screens import generator_state, set_generator_state
 from telemetry_tools.optics.turbulence import WAVELENGTH_NM
 from telemetry_tools.optics.wfs import (
     ShackHartmann,
@@ -143,6 +144,67 @@ class Bench:
         new._scr = None                           # its own scratch (it may step in a thread)
         return new
 
+    # -- checkpoints
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The bench's exact state as plain arrays (no pickle): the frame, the turbulence
+        (``flow.*``: live screen rows, their generators), the noise and drop generators, the
+        commands in flight and the controller's last command. :meth:`from_state` continues it
+        with the same bytes."""
+        ctl = self.controller
+        if not isinstance(ctl, IntegratorController):
+            raise TTError(f"a bench checkpoint holds the integrator's state, not a "
+                          f"{type(ctl).__name__}'s")
+        c = getattr(ctl, "c_", None)
+        out = {f"flow.{k}": v for k, v in self._flow.state().items()}
+        out.update({
+            "frame": np.array(self.frame, dtype=np.int64),
+            "noise_rng": generator_state(self._noise_rng),
+            "drop_rng": generator_state(self._drop_rng),
+            "loop_hist": self.loop.hist_.copy(),
+            # empty: the controller has not run yet (it is reset when it first does)
+            "controller_c": np.zeros(0) if c is None else np.array(c, dtype=np.float64),
+        })
+        return out
+
+    @classmethod
+    def from_state(cls, scenario: BenchScenario, state: dict[str, np.ndarray]) -> Bench:
+        """A bench of ``scenario`` continuing from :meth:`state` (of a bench of that scenario)."""
+        bench = cls(scenario)
+        bench.set_state(state)
+        return bench
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Continue from :meth:`state`; TTError when it does not fit this scenario's bench (the
+        bench may then be part restored: restore into a :meth:`copy`)."""
+        keys = {"frame", "noise_rng", "drop_rng", "loop_hist", "controller_c"}
+        missing = keys - set(state)
+        if missing:
+            raise TTError(f"bench checkpoint lacks {', '.join(sorted(missing))}")
+        hist = np.asarray(state["loop_hist"])
+        c = np.asarray(state["controller_c"])
+        frame = np.asarray(state["frame"])
+        if (hist.shape != self.loop.hist_.shape or hist.dtype != np.float64
+                or c.dtype != np.float64 or c.shape not in ((0,), (self.m,))
+                or frame.shape != () or frame.dtype.kind not in "iu" or int(frame) < 0):
+            raise TTError(f"bench checkpoint does not fit this bench: commands in flight "
+                          f"{hist.shape} (expected {self.loop.hist_.shape}), controller "
+                          f"{c.shape}, frame {frame!r}")
+        flow = {k[5:]: v for k, v in state.items() if k.startswith("flow.")}
+        if int(np.asarray(flow.get("frame", -1))) != int(frame):
+            raise TTError("bench checkpoint: the turbulence and the loop are at different frames")
+        self._flow.set_state(flow)
+        set_generator_state(self._noise_rng, state["noise_rng"])
+        set_generator_state(self._drop_rng, state["drop_rng"])
+        self.loop.reset()
+        self.loop.hist_ = hist.copy()
+        if c.size:
+            self.controller.prime(c)
+            self.controller._tt_ready = True      # primed: the loop must not reset it
+        else:
+            self.controller = IntegratorController(self.scenario.gain, self.scenario.leak)
+        self.frame = int(frame)
+
     def _dropped(self, frames: np.ndarray) -> np.ndarray:
         keep = np.ones(frames.size, dtype=bool)
         for first, count in self.scenario.drop_frames:
@@ -193,3 +255,67 @@ def scenario_metadata(sc: BenchScenario, bench: Bench | None = None) -> dict[str
         "slope_units": "nm (mean OPD gradient x sub-aperture width)",
         "drop_frames": repr([list(x) for x in sc.drop_frames]), "drop_rate": repr(sc.drop_rate),
     }
+
+
+#: Media type of a bench checkpoint attachment: an ``.npz`` of plain arrays (never pickles).
+CHECKPOINT_MEDIA_TYPE = "application/x-npz"
+_CHECKPOINT_PREFIX = "bench_checkpoint_"
+
+
+def checkpoint_name(frame: int) -> str:
+    """Attachment name of the checkpoint taken before ``frame``."""
+    return f"{_CHECKPOINT_PREFIX}{int(frame):09d}.npz"
+
+
+def checkpoint_frame(name: str) -> int | None:
+    """The frame of a :func:`checkpoint_name`, or None for any other attachment."""
+    if not (name.startswith(_CHECKPOINT_PREFIX) and name.endswith(".npz")):
+        return None
+    digits = name[len(_CHECKPOINT_PREFIX):-4]
+    return int(digits) if digits.isdigit() else None
+
+
+def encode_checkpoint(state: dict[str, np.ndarray], *, scenario_sha256: str,
+                      version: str) -> bytes:
+    """:meth:`Bench.state` as ``.npz`` bytes (stored, fixed timestamps: the same state gives the
+    same bytes), with the scenario hash and the writing version beside the arrays."""
+    import io
+    import zipfile
+
+    arrays = dict(state)
+    arrays["meta.scenario_sha256"] = np.array(str(scenario_sha256))
+    arrays["meta.version"] = np.array(str(version))
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as z:
+        for key in sorted(arrays):
+            a = np.asarray(arrays[key])
+            if a.dtype.kind not in "biufU":
+                raise TTError(f"checkpoint array {key} has dtype {a.dtype}: plain arrays only")
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with z.open(info, "w", force_zip64=True) as f:
+                # (ascontiguousarray would turn a 0-d array into 1-d)
+                np.lib.format.write_array(f, a if a.flags.c_contiguous else a.copy(),
+                                          allow_pickle=False)
+    return buf.getvalue()
+
+
+def decode_checkpoint(data: bytes) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+    """``(meta, state)`` from :func:`encode_checkpoint` bytes; TTError if they are not one (no
+    pickle is ever loaded)."""
+    import io
+
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as exc:  # a zip or .npy that does not parse, or an object array
+        raise TTError(f"not a bench checkpoint ({type(exc).__name__}: {exc})") from None
+    meta = {}
+    for key in ("scenario_sha256", "version"):
+        a = arrays.pop(f"meta.{key}", None)
+        if a is None or a.dtype.kind != "U" or a.shape != ():
+            raise TTError(f"bench checkpoint without its {key}")
+        meta[key] = str(a)
+    bad = [k for k, a in arrays.items() if a.dtype.kind not in "biuf"]
+    if bad:
+        raise TTError(f"bench checkpoint arrays of unexpected type: {', '.join(bad)}")
+    return meta, arrays
