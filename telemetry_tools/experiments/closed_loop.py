@@ -84,7 +84,6 @@ def log_checkpoints(path: str | os.PathLike[str], scenario_toml: str) -> Checkpo
     import hashlib
 
     from telemetry_tools._version import __version__
-    from telemetry_tools.log.errors import LogError
     from telemetry_tools.log.reader import LogReader
     from telemetry_tools.sim.bench import checkpoint_frame, checkpoint_name, decode_checkpoint
 
@@ -93,7 +92,7 @@ def log_checkpoints(path: str | os.PathLike[str], scenario_toml: str) -> Checkpo
     def latest(first: int, block: int) -> tuple[Any, Any]:
         try:
             reader = LogReader(path)
-        except (LogError, OSError) as exc:
+        except (TTError, OSError) as exc:      # LogError, DamagedLog
             return None, f"cannot read the log's checkpoints ({exc})"
         with reader:
             frames = sorted(f for f in map(checkpoint_frame, reader.attachment_names)
@@ -107,7 +106,7 @@ def log_checkpoints(path: str | os.PathLike[str], scenario_toml: str) -> Checkpo
             frame = usable[-1]
             try:
                 meta, state = decode_checkpoint(reader.attachment(checkpoint_name(frame)))
-            except (LogError, TTError) as exc:   # DamagedLog (CRC) is a LogError
+            except TTError as exc:   # DamagedLog (a CRC), LogError, a malformed checkpoint
                 return None, f"the log's checkpoint at frame {frame} is unreadable ({exc})"
         if meta["scenario_sha256"] != sha:
             return None, (f"the log's checkpoint at frame {frame} is of another scenario "
