@@ -198,7 +198,6 @@ def test_check_from_the_checkpoint_equals_the_run_from_frame_0(ckpt_log, tmp_pat
     monkeypatch.undo()
     # a log without checkpoints (as one written before they existed)
     from telemetry_tools.experiments.closed_loop import log_checkpoints
-
     from telemetry_tools.log.writer import write_log
 
     plain = tmp_path / "plain.mcap"

@@ -234,7 +234,8 @@ def test_replay_hands_its_filter_and_latency_to_the_closed_loop_check(bench_log_
     assert chk.latency_frames == res.params["pol_latency_frames"]
     meta = tt.load(bench_log_no_drops, stop=10).metadata
     alpha = res.eof_info["alpha_abs"]
-    again = closed_loop_check_for_log(meta, alpha=alpha, model=res.model,
+    assert chk.extra["emulator"] == "restored from the log's checkpoint at frame 16384"
+    again = closed_loop_check_for_log(meta, alpha=alpha, model=res.model, path=bench_log_no_drops,
                                       latency=chk.latency_frames, **kw).as_dict()
     # the replay ran it on its own thread with one BLAS thread: equal to rounding
     for k, v in chk.as_dict().items():
@@ -402,7 +403,8 @@ def test_replay_runs_the_check_next_to_its_own_work(bench_log_no_drops, monkeypa
     after = tt.replay(bench_log_no_drops, closed_loop="off", **kw)
     meta = tt.load(bench_log_no_drops, stop=10).metadata
     ref = cl.closed_loop_check_for_log(
-        meta, l=20000, n=3, lag=2, eval_frames=500, alpha=after.eof_info["alpha_abs"],
+        meta, path=bench_log_no_drops, l=20000, n=3, lag=2, eval_frames=500,
+        alpha=after.eof_info["alpha_abs"],
         model=after.model, latency=res.closed_loop.latency_frames,
         trained_on=after.frame_range(after.split.train_frames)).as_dict()
     for k, v in res.closed_loop.as_dict().items():
