@@ -19,7 +19,10 @@ Prints three tables (the SEAL-like default: 24 actuators across, m = 448, 632 sl
    (old/new ratios, and whether the old code wrote the same log bytes). Then, in process, the
    closed-loop check alone on the replay's filter and POL latency: the straightforward way
    (``reference=True``: every frame formed, the EOF branch re-simulated on the default BLAS
-   threads) against the fast one, with the largest relative difference of their numbers.
+   threads) against the fast one, with the largest relative difference of their numbers; and
+   the fast one started from the log's emulator checkpoint (the ingest stores one per block)
+   against the fast one run from frame 0 (their numbers must be bit-equal), with the bytes the
+   checkpoints add to the log.
 """
 
 from __future__ import annotations
@@ -167,6 +170,20 @@ def end_to_end(baseline_rev: str | None = None) -> None:
 
     import telemetry_tools as tt
     from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
+    from telemetry_tools.log.reader import LogReader
+    from telemetry_tools.sim.bench import checkpoint_frame
+
+    def channels_sha(path: Path) -> str:
+        # the channels' frames, times and values (not the attachments: the checkpoints)
+        h = hashlib.sha256()
+        with LogReader(path) as r:
+            for topic in sorted(r.channels):
+                h.update(topic.encode())
+                for blk in r.iter_blocks(topic):
+                    h.update(blk.frames.tobytes())
+                    h.update(blk.times_ns.tobytes())
+                    h.update(np.ascontiguousarray(blk.data).tobytes())
+        return h.hexdigest()
 
     def sha(path: Path) -> str:
         h = hashlib.sha256()
@@ -224,6 +241,14 @@ def end_to_end(baseline_rev: str | None = None) -> None:
                   trained_on=res.frame_range(res.split.train_frames))
         t_ref, ref = _timed(lambda: closed_loop_check_for_log(meta, reference=True, **kw))
         t_new, new = _timed(lambda: closed_loop_check_for_log(meta, **kw))
+        t_ck, ck = _timed(lambda: closed_loop_check_for_log(meta, path=log, **kw))
+        chan = {who: channels_sha(p) for who, p in logs.items()}
+        with LogReader(log) as r:
+            ck_bytes = sum(a.data_size for a in r.attachment_indexes
+                           if checkpoint_frame(a.name) is not None)
+            ck_count = sum(checkpoint_frame(a.name) is not None for a in r.attachment_indexes)
+        sizes = {who: p.stat().st_size for who, p in logs.items()}
+        size = sizes["new"]
 
     print("\n4. end to end, default bench (70 000 frames; wall clock of fresh processes on a "
           "shared machine)")
@@ -242,6 +267,13 @@ def end_to_end(baseline_rev: str | None = None) -> None:
         row("tt replay " + label, t)
     print(f"{'closed-loop check alone (replay filter), in process':<52}{t_new:>8.1f}"
           f"{t_ref:>8.1f}{t_ref / t_new:>8.2f}   (old = reference=True, same run)")
+    print(f"{'closed-loop check alone, from the log checkpoint':<52}{t_ck:>8.1f}"
+          f"{t_new:>8.1f}{t_new / t_ck:>8.2f}   (old = the same fast check from frame 0)")
+    cd = ck.as_dict()
+    print(f"# checkpoint: {cd['emulator']}; {ck_count} checkpoints, {ck_bytes:,} B "
+          f"({100 * ck_bytes / size:.1f} % of the {size:,} B log); numbers bit-equal to the "
+          f"run from frame 0: " + ("yes" if all(cd[k] == v for k, v in new.as_dict().items()
+                                               if k != "emulator") else "NO"))
     rd, nd = ref.as_dict(), new.as_dict()
     nums = [k for k, v in rd.items() if isinstance(v, float)]
 
@@ -254,6 +286,10 @@ def end_to_end(baseline_rev: str | None = None) -> None:
     same = {who: "yes" if shas[who] == shas["new"] else "NO" for who in shas}
     print(f"# log sha256 {shas['new']}" + (f"; old code's log identical: {same['old']}"
                                              if old_col else ""))
+    if old_col:
+        print("# the channels (frames, times, values) of the old code's log identical: "
+              + ("yes" if chan["old"] == chan["new"] else "NO")
+              + f"; the log is {size - sizes['old']:+,} B")
     print(f"# the check's numbers, new against old: at most {worst:.1e} relative apart "
           f"({len(nums) - len(in_loop)} values); EOF in the loop ({nd.get('loop_filter_dtype')} "
           f"filter product): {apart(in_loop):.1e} ({len(in_loop)} values, bound 1e-4)")
