@@ -459,3 +459,27 @@ def test_modal_blocks_keep_their_arrays_while_the_loop_reuses_its_work(bench, la
     assert len(reuse._pool) == 1 and reuse._pool[0] is buf
     # A copy has work arrays of its own.
     assert reuse.copy()._pool == []
+
+
+def test_the_check_table_says_where_its_filter_latency_and_emulator_came_from():
+    from telemetry_tools.experiments.closed_loop import ClosedLoopCheck
+    from telemetry_tools.sinks.text import format_check
+
+    nums = dict(eof_closed_loop_nm=2.0, eof_replay_nm=2.1, integrator_closed_loop_nm=20.0,
+                integrator_replay_nm=21.0, eof_closed_loop_true_nm=1.9,
+                integrator_closed_loop_true_nm=19.0, hold_replay_nm=25.0, latency_frames=2.0,
+                l=60000, n=5, alpha=6333.0, lag=2, eval_frames=10000)
+    handed = format_check(ClosedLoopCheck(**nums, extra={
+        "filter": "handed over by the replay", "latency_source": "the log's POL latency",
+        "emulator": "restored from the log's checkpoint at frame 57344",
+        "first_compared_frame": 60010}))
+    first = handed.splitlines()[0]
+    assert "handed over by the replay" in first and "the log's POL latency" in first
+    assert "checkpoint at frame 57344" in first and "estimated" not in first
+    own = format_check(ClosedLoopCheck(**nums, extra={
+        "filter": "trained by the check",
+        "latency_source": "estimated from the check's integrator run",
+        "emulator": "re-run from frame 0: the log has no emulator checkpoints"}))
+    first = own.splitlines()[0]
+    assert "trained by the check" in first and "estimated from the check's" in first
+    assert "re-run from frame 0" in first

@@ -482,6 +482,8 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                "filter": ("handed over by the replay" if not own_model else
                           "trained by the check (the replay's filter was trained on compared "
                           "frames)" if in_sample else "trained by the check"),
+               "latency_source": ("estimated from the check's integrator run"
+                                  if latency is None else "the log's POL latency"),
                "loop_latency_frames": float(loop.latency),
                "pol_latency_split": [d, f], "first_compared_frame": T0,
                "loop_filter_dtype": np.dtype(filter_dtype).name}

@@ -11,10 +11,15 @@ def format_check(check: ClosedLoopCheck) -> str:
     c = check
     t0 = c.extra.get("first_compared_frame")
     where = f"frames {t0}–{t0 + c.eval_frames}" if t0 is not None else f"{c.eval_frames} frames"
+    # Say what this run did: the filter and the latency may be the replay's, and the emulator
+    # may have started from the log's checkpoint rather than frame 0.
+    filt = c.extra.get("filter", "trained by the check")
+    lat = c.extra.get("latency_source", "estimated")
+    emu = c.extra.get("emulator", "run from frame 0")
     lines = [
-        f"closed-loop check: the emulated bench rerun from the log's scenario; EOF (n = {c.n}, "
-        f"l = {c.l}, alpha = {c.alpha:.4g}) trained on the POL of an integrator run (latency "
-        f"{c.latency_frames:.3f} frames, estimated), then run inside the loop; {where}",
+        f"closed-loop check: the emulated bench rebuilt from the log's scenario ({emu}); EOF "
+        f"(n = {c.n}, l = {c.l}, alpha = {c.alpha:.4g}) {filt}, on the POL of an integrator "
+        f"run (latency {c.latency_frames:.3f} frames: {lat}), then run inside the loop; {where}",
         f"{'controller':<24}{'replay nm':>12}{'loop (WFS) nm':>16}{'loop (true) nm':>16}",
         "-" * 68,
         f"{'EOF':<24}{c.eof_replay_nm:>12.2f}{c.eof_closed_loop_nm:>16.2f}"
