@@ -7,8 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from telemetry_tools.control.workspace import work_array
 from telemetry_tools.errors import TTError
-from telemetry_tools.validation import _BLOCK, check_frame_numbers, check_matrices
+from telemetry_tools.validation import check_frame_numbers, check_matrices
 
 #: Largest latency (frames) the closed-loop check's latency scan considers.
 _MAX_LATENCY = 6.0
@@ -16,6 +17,10 @@ _MAX_LATENCY = 6.0
 # Rows per chunk of the scan's products: the chunk's shifted copies (2 x 8 x 16 rows, ~1.3 MB
 # for 632 slopes) stay in cache (16 measured faster than 32 or 64 on this machine).
 _CHUNK = 16
+
+# Scanned frames per block of the scan (a multiple of `_CHUNK`): its buffers (Δs, Δ²s, D c and
+# one block of float64 commands, ~5 MB each at 632 slopes) are reused block after block.
+_ROWS = 1024
 
 
 def split_latency(latency: float) -> tuple[int, float]:
@@ -139,34 +144,40 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
                       "latency scan needs a longer gap-free stretch")
     # Everything below works on rows of `s` and `c`, not on a frame-indexed grid: the window
     # of `back` frames before every scanned frame was recorded, so those frames are the `back`
-    # rows before its row. Nothing of the length of the input is formed but the commands seen
-    # through the sensor (float64, turned into their increments in place): the increments of
-    # the slopes are formed block by block in two reused buffers, with the same float64
-    # operations on the same values as a whole-length array would get, so every dot product
-    # below sees the same bytes (the scan's results are bit-equal to the grid form's).
+    # rows before its row. Nothing of the length of the input is formed: the commands seen
+    # through the sensor (D c, float64, then their increments in place) and the increments of
+    # the slopes are formed block by block (`_ROWS` scanned frames) in reused buffers, with the
+    # same float64 operations on the same values as a whole-length array would get. A whole
+    # D c array (101 MB at the ingest's 20 000 x 632) was fresh memory, 1.7 s on first touch
+    # on this VM. The product's rows do not depend on how many rows one call holds (GEMM sums
+    # every element over the same k in the same order), so the sums see the same bytes.
     if s.dtype not in (np.float32, np.float64):
         s = np.asarray(s, dtype=np.float64)
     row_of = np.full(span, -1, dtype=np.int64)
     row_of[fr - fr[0]] = np.arange(fr.size)
-    cg = np.empty((fr.size, ns))                 # commands seen through the sensor, D c
     DT = D.T
-    c64 = np.empty((min(_BLOCK, fr.size), c.shape[1]))   # one block of commands, reused
-    for a in range(0, fr.size, _BLOCK):
-        cb = c64[:min(_BLOCK, fr.size - a)]
-        cb[...] = c[a:a + _BLOCK]
-        np.matmul(cb, DT, out=cg[a:a + _BLOCK])
-    del c64, cb
-    # Δ(Dc) in place, last rows first so each row's predecessor is still unchanged when used
-    # (row r − 1 is frame t − 1 wherever it is read: see above).
-    step_rows = 1024
-    for hi in range(fr.size, 1, -step_rows):
-        lo = max(hi - step_rows, 1)
-        cg[lo:hi] -= cg[lo - 1:hi - 1]
-    cg[0] = 0.0
-    dcs = cg
+    wk: dict[str, np.ndarray] = {}                # this call's work arrays, reused per block
+    jmax = Dmax + 1                               # Δ(Dc) is read up to jmax rows back
+
+    def sensor_increments(q0: int, q1: int) -> np.ndarray:
+        """Δ(D c) at rows ``q0 … q1 − 1`` (row 0's increment is 0), a work array."""
+        p0 = max(q0 - 1, 0)
+        cb = work_array(wk, "c", q1 - p0, c.shape[1])
+        cb[...] = c[p0:q1]
+        dc = np.matmul(cb, DT, out=work_array(wk, "dc", q1 - p0, ns))
+        off = q0 - p0                             # 1, or 0 when q0 = 0
+        # in place, last rows first, so each row's predecessor is still unchanged when used
+        step_rows = 1024
+        for hi in range(dc.shape[0], 1, -step_rows):
+            lo = max(hi - step_rows, 1)
+            dc[lo:hi] -= dc[lo - 1:hi - 1]
+        if off == 0:
+            dc[0] = 0.0
+        return dc[off:]
+
     ks = np.arange(2, lags + 2)
     h = lags + 3                                  # slope rows before a block its sums reach
-    ds_w = np.empty((min(_BLOCK, ok.size) + h - 1, ns))
+    ds_w = np.empty((min(_ROWS, ok.size) + h - 1, ns))
     u_w = np.empty_like(ds_w)
     # S[k] = Σ Δs(t)·u(t−k), C[j, k] = Σ Δ(Dc)(t−j)·u(t−k), j = 1 … Dmax + 1.
     S = np.zeros(ks.size)
@@ -177,8 +188,10 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     g = np.empty_like(G)
     xw = np.empty((Dmax + 2, _CHUNK * ns))
     yw = np.empty((ks.size, _CHUNK * ns))
-    for a in range(0, ok.size, _BLOCK):
-        r = row_of[ok[a:a + _BLOCK]]
+    for a in range(0, ok.size, _ROWS):
+        r = row_of[ok[a:a + _ROWS]]
+        q0 = int(r[0]) - jmax                     # first Δ(Dc) row the block reads
+        dcs = sensor_increments(q0, int(r[-1]))   # dcs[i] = Δ(Dc) at row q0 + i
         if r[-1] - r[0] == r.size - 1:
             # gap-free block: Δs(t) = s(t) − s(t − 1) and u(t) = Δs(t) − Δs(t − 1) for the
             # block's rows and the h before them, then shifted row ranges are views
@@ -193,6 +206,8 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
             # copies of a chunk are cache-resident, so the block is read about once instead of
             # once per pair (the vdot form read it 2 x 64 times). Only the summation order
             # differs: results agree with the vdot form to ~1e-14 relative (tested <= 1e-12).
+            # `_ROWS` is a multiple of `_CHUNK`, so the chunks (and their order of addition)
+            # are those of one gap-free stretch, whatever the block length.
             nrow = r1 - r0
             for c0 in range(0, nrow, _CHUNK):
                 c1 = min(c0 + _CHUNK, nrow)
@@ -200,7 +215,8 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
                 X, Y = xw[:, :m], yw[:, :m]
                 X[0].reshape(c1 - c0, ns)[...] = ds[r0 - lo - 1 + c0:r0 - lo - 1 + c1]
                 for j in range(1, Dmax + 2):
-                    X[j].reshape(c1 - c0, ns)[...] = dcs[r0 - j + c0:r0 - j + c1]
+                    o = r0 - j - q0
+                    X[j].reshape(c1 - c0, ns)[...] = dcs[o + c0:o + c1]
                 for i, k in enumerate(ks):
                     o = r0 - int(k) - lo - 2
                     Y[i].reshape(c1 - c0, ns)[...] = uu[o + c0:o + c1]
@@ -214,7 +230,7 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
         for i, Uk in enumerate(U):
             S[i] += np.vdot(A, Uk)
         for j in range(1, Dmax + 2):
-            A = dcs[r - j]
+            A = dcs[r - j - q0]
             for i, Uk in enumerate(U):
                 C[j, i] += np.vdot(A, Uk)
     S += G[0]
