@@ -472,10 +472,12 @@ class ClosedLoop:
         """The integrator mode by mode: ``c̃_j(t) = a c̃_j(t−1) + g (ỹ_j(t) − μ_j c̃_{a,j}(t))``.
 
         Each mode is an IIR filter ``g / (1 − a z⁻¹ + gμ(1−f) z⁻ᵈ + gμf z⁻ᵈ⁻¹)`` run by
-        ``scipy.signal.lfilter`` over the whole block, its state rebuilt from the commands in
-        flight (so blocks, copies and the general path all continue one another exactly).
+        ``scipy.signal.lfilter``'s routine (:func:`telemetry_tools.control._iir.lfilter`: the
+        same bits without importing ``scipy.signal``, 0.4 s) over the whole block, its state
+        rebuilt from the commands in flight (so blocks, copies and the general path all
+        continue one another exactly).
         """
-        from scipy.signal import lfilter
+        from telemetry_tools.control._iir import lfilter
 
         g, leak = ctl._check()
         a_leak = 1.0 - leak
@@ -526,7 +528,7 @@ class ClosedLoop:
         for j in range(m):
             np.multiply(xtT[j], mu[j], out=yt)
             yt += vrn[j]
-            full[j, d + 1:], _ = lfilter(b, A[j], yt, zi=zi[j])
+            full[j, d + 1:], _ = lfilter(b, A[j], yt, zi[j])
             if outputs:
                 # Column d + 1 + i is c(t_i): c(t_i − d) is column i + 1, c(t_i − d − 1)
                 # column i.
