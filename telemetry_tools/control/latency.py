@@ -149,8 +149,10 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     # the slopes are formed block by block (`_ROWS` scanned frames) in reused buffers, with the
     # same float64 operations on the same values as a whole-length array would get. A whole
     # D c array (101 MB at the ingest's 20 000 x 632) was fresh memory, 1.7 s on first touch
-    # on this VM. The product's rows do not depend on how many rows one call holds (GEMM sums
-    # every element over the same k in the same order), so the sums see the same bytes.
+    # on this VM. With OpenBLAS here a GEMM's rows did not depend on how many rows one call
+    # holds (every element summed over k in the same order), so the sums saw the same bytes
+    # and the ingest log's SHA-256 is unchanged; a BLAS that blocks otherwise would move the
+    # cost by rounding only (tested to 1e-12 against the grid form).
     if s.dtype not in (np.float32, np.float64):
         s = np.asarray(s, dtype=np.float64)
     row_of = np.full(span, -1, dtype=np.int64)
