@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib.machinery
 import importlib.util
 import sys
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -23,6 +24,7 @@ import numpy as np
 _MODULE = "scipy.signal._sigtools"
 _UNSET: Any = object()
 _fast: Any = _UNSET                    # the routine, or None once it proved unusable
+_lock = threading.Lock()               # the closed-loop check may filter on its own thread
 
 
 def _behaves(fn: Callable[..., Any]) -> bool:
@@ -69,7 +71,9 @@ def _linear_filter() -> Callable[..., Any] | None:
     """The routine, loaded once per process (None: use ``scipy.signal.lfilter``)."""
     global _fast
     if _fast is _UNSET:
-        _fast = _load()
+        with _lock:
+            if _fast is _UNSET:
+                _fast = _load()
     return _fast
 
 
