@@ -253,8 +253,8 @@ def test_latency_scan_on_the_bench_equals_the_grid_sums_to_1e_12(latency):
 def test_latency_scan_holds_block_buffers_not_a_copy_of_its_input():
     # The ingest estimates on 20 000 frames x 632 slopes: five float64 frame grids (s, Dc
     # and three differences) were 0.5 GB of fresh memory, then one whole float64 Dc (101 MB,
-    # 1.7 s of first touch on the project's VM). Now only per-block buffers (Δs, Δ²s, Dc and
-    # one block of float64 commands, 1 024 scanned frames each): 27 MB, under 0.3 of one copy.
+    # 1.7 s of first touch on the project's VM). Now only reused buffers (D c and
+    # float64 commands for 4 096 rows, Δs and Δ²s for 1 024): 53 MB, about half of one copy.
     import tracemalloc
 
     rng = np.random.default_rng(0)
@@ -270,7 +270,7 @@ def test_latency_scan_holds_block_buffers_not_a_copy_of_its_input():
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert peak < 0.3 * copy64, f"peak {peak / 1e6:.0f} MB, one float64 copy {copy64 / 1e6:.0f} MB"
+    assert peak < 0.6 * copy64, f"peak {peak / 1e6:.0f} MB, one float64 copy {copy64 / 1e6:.0f} MB"
 
 
 @pytest.mark.parametrize("latency, with_d, f64", [(2.0, False, False), (2.3, False, True),

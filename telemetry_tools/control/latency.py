@@ -18,9 +18,11 @@ _MAX_LATENCY = 6.0
 # for 632 slopes) stay in cache (16 measured faster than 32 or 64 on this machine).
 _CHUNK = 16
 
-# Scanned frames per block of the scan (a multiple of `_CHUNK`): its buffers (Δs, Δ²s, D c and
-# one block of float64 commands, ~5 MB each at 632 slopes) are reused block after block.
+# Scanned frames per block of the scan (a multiple of `_CHUNK`): its buffers (Δs, Δ²s, ~5 MB
+# each at 632 slopes) are reused block after block.
 _ROWS = 1024
+# Rows of D c per product (a few blocks' worth, ~21 MB at 632 slopes).
+_DC_ROWS = 4 * _ROWS
 
 
 def split_latency(latency: float) -> tuple[int, float]:
@@ -177,6 +179,8 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
             dc[0] = 0.0
         return dc[off:]
 
+    win = (0, 0)                                  # rows of Δ(Dc) held in `dcw`
+    dcw = np.empty((0, ns))
     ks = np.arange(2, lags + 2)
     h = lags + 3                                  # slope rows before a block its sums reach
     ds_w = np.empty((min(_ROWS, ok.size) + h - 1, ns))
@@ -192,8 +196,15 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
     yw = np.empty((ks.size, _CHUNK * ns))
     for a in range(0, ok.size, _ROWS):
         r = row_of[ok[a:a + _ROWS]]
-        q0 = int(r[0]) - jmax                     # first Δ(Dc) row the block reads
-        dcs = sensor_increments(q0, int(r[-1]))   # dcs[i] = Δ(Dc) at row q0 + i
+        q0, q1 = int(r[0]) - jmax, int(r[-1])     # the Δ(Dc) rows the block reads
+        if not (win[0] <= q0 and q1 <= win[1]):
+            # the next window: several blocks' rows per product (fewer, larger GEMM calls:
+            # 1 031-row calls took 1.6x the CPU of 4 096-row ones here, and each call waits
+            # for both BLAS threads, which a loaded machine makes worse)
+            win = (q0, max(q1, min(q0 + _DC_ROWS, fr.size)))
+            dcw = sensor_increments(*win)
+        q0 = win[0]
+        dcs = dcw                                 # dcs[i] = Δ(Dc) at row q0 + i
         if r[-1] - r[0] == r.size - 1:
             # gap-free block: Δs(t) = s(t) − s(t − 1) and u(t) = Δs(t) − Δs(t − 1) for the
             # block's rows and the h before them, then shifted row ranges are views
