@@ -201,7 +201,8 @@ def estimate_latency(slopes: np.ndarray, commands: np.ndarray, control_matrix: n
             # the next window: several blocks' rows per product (fewer, larger GEMM calls:
             # 1 031-row calls took 1.6x the CPU of 4 096-row ones here, and each call waits
             # for both BLAS threads, which a loaded machine makes worse)
-            win = (q0, max(q1, min(q0 + _DC_ROWS, fr.size)))
+            # (a block reads jmax rows before its own: _DC_ROWS / _ROWS whole blocks each)
+            win = (q0, max(q1, min(q0 + jmax + _DC_ROWS, fr.size)))
             dcw = sensor_increments(*win)
         q0 = win[0]
         dcs = dcw                                 # dcs[i] = Δ(Dc) at row q0 + i
