@@ -35,20 +35,29 @@ try:
     cli.main([{cmd!r}, "--help"])
 except SystemExit:
     pass
+import threading
+def where(addr):
+    for line in open("/proc/self/maps"):
+        lo, hi = (int(v, 16) for v in line.split()[0].split("-"))
+        if lo <= addr < hi:
+            return line.split()[-1] if len(line.split()) > 5 else "anonymous"
 a = np.ones(8 << 20)  # 64 MB: above glibc's largest mmap threshold
-addr = a.ctypes.data
-for line in open("/proc/self/maps"):
-    lo, hi = (int(v, 16) for v in line.split()[0].split("-"))
-    if lo <= addr < hi:
-        print(line.split()[-1] if len(line.split()) > 5 else "anonymous")
+out = []  # and one from another thread (the closed-loop check's), alive while looked up
+def other():
+    b = np.ones(8 << 20)
+    out.append(where(b.ctypes.data))
+t = threading.Thread(target=other)
+t.start(); t.join()
+print(where(a.ctypes.data), out[0])
 """
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt, /proc maps")
 @pytest.mark.parametrize("cmd,want", [("replay", "[heap]"), ("info", "anonymous")])
 def test_replay_keeps_large_freed_blocks_on_the_heap(cmd, want):
-    """``tt replay``: a large array comes from the heap (reused after a free), not from a
-    mapping of its own (new pages the kernel zeroes, every time)."""
+    """``tt replay``: a large array, on the main thread or another one, comes from the heap
+    (reused after a free), not from a mapping of its own (new pages the kernel zeroes, every
+    time)."""
     out = subprocess.run([sys.executable, "-c", _HEAP_PROBE.format(cmd=cmd)],
                          capture_output=True, text=True, check=True).stdout.split()
-    assert out[-1] == want
+    assert out[-2:] == [want, want]

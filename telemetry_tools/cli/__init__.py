@@ -211,6 +211,10 @@ def _keep_freed_memory() -> None:
     mallopt(-4, 0)  # M_MMAP_MAX: no block is mapped on its own
     mallopt(-1, 2**31 - 1)  # M_TRIM_THRESHOLD: freed memory stays with the process
     mallopt(-2, 64 << 20)  # M_TOP_PAD: the heap grows 64 MB at a time (fewer brk calls)
+    # M_ARENA_MAX: the closed-loop check's thread (and the focal pool's) allocate from the same
+    # heap, so they reuse what the training freed; a thread's own arena maps blocks above its
+    # 64 MB heaps fresh and gives its pages back.
+    mallopt(-8, 1)
 
 
 def _report(command: str, exc: BaseException) -> int:
