@@ -203,6 +203,14 @@ def _scan_equals_the_grid_form(s32, c32, R, D, fr):
     return est, lat, quads
 
 
+def _random_streams(seed: int, T: int, ns: int = 632, m: int = 448):
+    """Float32 slopes and commands (as the ingest holds them) and float64 R, D: random."""
+    rng = np.random.default_rng(seed)
+    return (rng.standard_normal((T, ns), dtype=np.float32),
+            rng.standard_normal((T, m), dtype=np.float32),
+            rng.standard_normal((m, ns)), rng.standard_normal((ns, m)))
+
+
 @pytest.mark.parametrize("gaps", [False, True])
 def test_latency_scan_cost_equals_the_frame_grid_sums_to_1e_12(gaps):
     # The scan works on rows and per-block buffers, and sums gap-free blocks as chunked matrix
@@ -212,12 +220,8 @@ def test_latency_scan_cost_equals_the_frame_grid_sums_to_1e_12(gaps):
     # frames (a block with gaps is still summed pair by pair: the same bits there), on float32
     # input as the ingest gives (the arithmetic, not the physics, is under test: random
     # streams).
-    rng = np.random.default_rng(5)
-    T, ns, m = 9000, 632, 448
-    s32 = rng.standard_normal((T, ns), dtype=np.float32)
-    c32 = rng.standard_normal((T, m), dtype=np.float32)
-    R = rng.standard_normal((m, ns))
-    D = rng.standard_normal((ns, m))
+    T = 9000
+    s32, c32, R, D = _random_streams(5, T)
     keep = np.ones(T, bool)
     if gaps:
         keep[[300, 4000, 4001]] = False
@@ -257,12 +261,8 @@ def test_latency_scan_holds_block_buffers_not_a_copy_of_its_input():
     # float64 commands for 4 096 rows, Δs and Δ²s for 1 024): 53 MB, about half of one copy.
     import tracemalloc
 
-    rng = np.random.default_rng(0)
-    T, ns, m = 20_000, 632, 448
-    s = rng.standard_normal((T, ns), dtype=np.float32)
-    c = rng.standard_normal((T, m), dtype=np.float32)
-    R = rng.standard_normal((m, ns))
-    D = rng.standard_normal((ns, m))
+    T, ns = 20_000, 632
+    s, c, R, D = _random_streams(0, T, ns)
     copy64 = T * ns * 8
     tracemalloc.start()
     try:
