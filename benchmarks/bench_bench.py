@@ -170,8 +170,8 @@ def end_to_end(baseline_rev: str | None = None) -> None:
 
     import telemetry_tools as tt
     from telemetry_tools.experiments.closed_loop import closed_loop_check_for_log
+    from telemetry_tools.log.checkpoints import checkpoint_frame
     from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.sim.bench import checkpoint_frame
 
     def channels_sha(path: Path) -> str:
         # the channels' frames, times and values (not the attachments: the checkpoints)

@@ -8,16 +8,16 @@ import pytest
 
 from telemetry_tools.cli import main
 from telemetry_tools.errors import TTError
-from telemetry_tools.optics.atmosphere import FrozenFlow
-from telemetry_tools.optics.turbulence import Layer
-from telemetry_tools.scenarios.bench import default_bench_path, load_bench_scenario
-from telemetry_tools.sim.bench import (
-    Bench,
+from telemetry_tools.log.checkpoints import (
     checkpoint_frame,
     checkpoint_name,
     decode_checkpoint,
     encode_checkpoint,
 )
+from telemetry_tools.optics.atmosphere import FrozenFlow
+from telemetry_tools.optics.turbulence import Layer
+from telemetry_tools.scenarios.bench import default_bench_path, load_bench_scenario
+from telemetry_tools.sim.bench import Bench
 
 SEVERAL = """
 type = "bench"
@@ -197,7 +197,7 @@ def test_check_from_the_checkpoint_equals_the_run_from_frame_0(ckpt_log, tmp_pat
     assert "written by telemetry_tools" in fallback(ckpt_log)
     monkeypatch.undo()
     # a log without checkpoints (as one written before they existed)
-    from telemetry_tools.experiments.closed_loop import log_checkpoints
+    from telemetry_tools.log.checkpoints import log_checkpoints
     from telemetry_tools.log.writer import write_log
 
     plain = tmp_path / "plain.mcap"

@@ -131,7 +131,7 @@ def format_info(d: dict[str, Any], verified: bool | None) -> str:
     for r in rows:
         lines.append("  " + "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip())
     if d["attachments"]:
-        from telemetry_tools.sim.bench import checkpoint_frame
+        from telemetry_tools.log.checkpoints import checkpoint_frame
 
         # The bench's emulator checkpoints (one per block) in one line of their own.
         ckpt = {n: a for n, a in d["attachments"].items() if checkpoint_frame(n) is not None}

@@ -8,7 +8,7 @@ import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -23,6 +23,9 @@ from telemetry_tools.errors import TTError
 from telemetry_tools.progress import ProgressArg
 from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
 from telemetry_tools.sim.bench import Bench
+
+if TYPE_CHECKING:  # pragma: no cover
+    from telemetry_tools.log.checkpoints import CheckpointSource
 
 
 def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[str], *,
@@ -72,54 +75,6 @@ def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[s
                              filter_dtype=filter_dtype, restore=restore)
 
 
-#: ``checkpoints(first, block) -> (frame, state)`` or ``(None, reason)``
-CheckpointSource = Callable[[int, int], tuple[Any, Any]]
-
-
-def log_checkpoints(path: str | os.PathLike[str], scenario_toml: str) -> CheckpointSource:
-    """The bench checkpoints of the log at ``path`` (attachments written by ``tt ingest``) as a
-    :data:`CheckpointSource`: the latest one at a block boundary at or before the frame asked
-    for, checked against its CRC, the scenario's hash and this version; else the reason none
-    is used (no checkpoints: a log from before them; another scenario or version; damage)."""
-    import hashlib
-
-    from telemetry_tools._version import __version__
-    from telemetry_tools.log.reader import LogReader
-    from telemetry_tools.sim.bench import checkpoint_frame, checkpoint_name, decode_checkpoint
-
-    sha = hashlib.sha256(scenario_toml.encode()).hexdigest()
-
-    def latest(first: int, block: int) -> tuple[Any, Any]:
-        try:
-            reader = LogReader(path)
-        except (TTError, OSError) as exc:      # LogError, DamagedLog
-            return None, f"cannot read the log's checkpoints ({exc})"
-        with reader:
-            frames = sorted(f for f in map(checkpoint_frame, reader.attachment_names)
-                            if f is not None)
-            if not frames:
-                return None, "the log has no emulator checkpoints (ingested before they existed)"
-            usable = [f for f in frames if 0 < f <= first and f % block == 0]
-            if not usable:
-                return None, (f"no checkpoint at a {block}-frame block boundary at or before "
-                              f"frame {first} (the log has {len(frames)}, from frame {frames[0]})")
-            frame = usable[-1]
-            try:
-                meta, state = decode_checkpoint(reader.attachment(checkpoint_name(frame)))
-            except TTError as exc:   # DamagedLog (a CRC), LogError, a malformed checkpoint
-                return None, f"the log's checkpoint at frame {frame} is unreadable ({exc})"
-        if meta["scenario_sha256"] != sha:
-            return None, (f"the log's checkpoint at frame {frame} is of another scenario "
-                          f"(sha256 {meta['scenario_sha256'][:16]}…, the log's scenario "
-                          f"{sha[:16]}…)")
-        if meta["version"] != __version__:
-            return None, (f"the log's checkpoint at frame {frame} was written by "
-                          f"telemetry_tools {meta['version']}, this is {__version__}")
-        return frame, state
-
-    return latest
-
-
 def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], *,
                               path: str | os.PathLike[str] | None = None, **kwargs: Any
                               ) -> ClosedLoopCheck | None:
@@ -128,7 +83,7 @@ def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], *,
     ``tt replay`` calls this for closed-loop logs: the loop can only be closed again on an
     emulated bench, rebuilt from the scenario TOML stored in the log. With the log's ``path``
     the emulator starts from the log's latest checkpoint before the frames the check reads
-    (:func:`log_checkpoints`; the same numbers as from frame 0); ``extra["emulator"]`` says
+    (:func:`telemetry_tools.log.checkpoints.log_checkpoints`; the same numbers as from frame 0); ``extra["emulator"]`` says
     where it started and why.
     """
     top = metadata.get("telemetry_tools", {})
@@ -136,6 +91,8 @@ def closed_loop_check_for_log(metadata: dict[str, dict[str, str]], *,
         return None
     toml = top["scenario_toml"]
     if path is not None:
+        from telemetry_tools.log.checkpoints import log_checkpoints
+
         src = log_checkpoints(path, toml)
     else:
         def src(first: int, block: int) -> tuple[Any, Any]:

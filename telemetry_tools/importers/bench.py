@@ -10,17 +10,15 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.errors import TTError
+from telemetry_tools.log.checkpoints import (
+    CHECKPOINT_MEDIA_TYPE,
+    checkpoint_name,
+    encode_checkpoint,
+)
 from telemetry_tools.optics.turbulence import WAVELENGTH_NM
 from telemetry_tools.progress import ProgressArg, track
 from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
-from telemetry_tools.sim.bench import (
-    CHECKPOINT_MEDIA_TYPE,
-    Bench,
-    BenchBlock,
-    checkpoint_name,
-    encode_checkpoint,
-    scenario_metadata,
-)
+from telemetry_tools.sim.bench import Bench, BenchBlock, scenario_metadata
 
 
 def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: Any,
@@ -181,7 +179,7 @@ def ingest_bench(scenario_path: str | os.PathLike[str] | BenchScenario, writer: 
 
 def _add_checkpoint(writer: Any, state: dict[str, np.ndarray], frame: int, log_time: int,
                     scenario_sha256: str, version: str) -> None:
-    """One bench checkpoint as an attachment (``sim.bench.checkpoint_name(frame)``)."""
+    """One bench checkpoint as an attachment (``log.checkpoints.checkpoint_name(frame)``)."""
     data = encode_checkpoint(state, scenario_sha256=scenario_sha256, version=version)
     writer.add_attachment(checkpoint_name(frame), data, CHECKPOINT_MEDIA_TYPE, log_time=log_time)
 
