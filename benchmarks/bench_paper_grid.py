@@ -3,6 +3,7 @@
     python benchmarks/bench_paper_grid.py            # two l-slices (l = 54 000, 60 000), extrapolated
     python benchmarks/bench_paper_grid.py --full     # the whole 10 × 10 grid, measured
     python benchmarks/bench_paper_grid.py --quick    # small sizes (a smoke run of the script)
+    python benchmarks/bench_paper_grid.py --l 60000  # one l-slice (the paper's largest l)
 
 Frames of the paper scenario ``sample_data/paper_r0-15cm_v11.toml`` are simulated in memory (no
 log: the grid's own stages are timed, not the reader). The grid runs through
@@ -19,6 +20,11 @@ table line times filling one ``l``'s former new arrays fresh against kept ones, 
 the per-cell formula (form ``D``, ``D Dᵀ``, ``P Dᵀ``, Cholesky, solve, predict) counted for all
 100 cells at the GEMM rate of this run (a model: one naive cell at l = 60 000, n = 10 would form an
 8.7 GB ``D``).
+
+Scoring precision (``--precision``, default the grid's float32): after the grid, the filters of
+its largest ``l`` (kept by the scorer) score the same evaluation frames for every ``n`` once in
+float64 and once in float32, in this run: a table of flops, seconds, GFLOP/s and the ratio, and
+the largest relative difference of the medians (the bound ``tests/test_precision.py`` asserts).
 """
 
 from __future__ import annotations
@@ -92,6 +98,45 @@ def fresh_vs_reused(shapes: list[tuple[int, int]], rounds: int = 2,
     return min(fresh), time.perf_counter() - t0, gb
 
 
+def precision_table(sc: object, X: np.ndarray, ns: tuple[int, ...], E: int, m: int,
+                    rate: float) -> None:
+    """The evaluate stage of the grid's largest ``l`` in float64 and in float32, same filters,
+    same frames, this run; and how far the medians moved."""
+    ff = sc.last_filters_  # type: ignore[attr-defined]
+    if ff is None or ff.method_ != "cholesky":
+        print("\n(no Cholesky filters kept: precision comparison skipped)")
+        return
+    t0 = sc.split.start + ff.l  # type: ignore[attr-defined]
+    N = m * max(ns)
+    flop = float(N) * N * E + 2.0 * m * N * E  # z = L⁻¹ h, then Σ_b G_b z_b
+    got = {}
+    for p in ("float64", "float32"):
+        ff.precision = p
+        t = time.perf_counter()
+        out = ff.residual_rms(X, t0, E, ns, scheme="running")
+        got[p] = (time.perf_counter() - t, {n: float(np.median(r)) for n, r in out.items()})
+    ff.precision = sc.precision  # type: ignore[attr-defined]
+    print(f"\nevaluate every n at l = {ff.l} (N = {N}, E = {E}), same filters and frames, "
+          "this run:")
+    print(f"{'precision':<12}{'flop':>10}{'seconds':>9}{'GFLOP/s':>9}{'of f64 GEMM':>13}"
+          f"{'ratio':>7}")
+    s64 = got["float64"][0]
+    for p, (s, _) in got.items():
+        print(f"{p:<12}{flop:>10.3g}{s:>9.1f}{flop / s / 1e9:>9.1f}{flop / s / rate:>13.0%}"
+              f"{s64 / s:>7.2f}")
+    rel = {n: abs(got["float32"][1][n] - got["float64"][1][n]) / got["float64"][1][n]
+           for n in ns}
+    worst = max(rel, key=rel.get)  # type: ignore[arg-type]
+    print(f"medians float32 vs float64: largest relative difference {rel[worst]:.2e} at "
+          f"n = {worst} (median {got['float64'][1][worst]:.4f} nm; bound 1e-4)")
+    from telemetry_tools.control.linalg import largest_from_factor
+
+    lam = largest_from_factor(ff.L, ff.alpha_)
+    print(f"conditioning of these equations: λ_max(D Dᵀ) = {lam:.3e}, λ_max / α = "
+          f"{lam / ff.alpha_:.3e} (tests/test_precision.py checks its case is at least as "
+          "ill-conditioned)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="run the whole 10 × 10 grid")
@@ -99,6 +144,8 @@ def main() -> int:
                     help="the l of the slices (default 54000,60000: the second shows the "
                     "steady per-l cost)")
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
+    ap.add_argument("--precision", choices=["float32", "float64"], default="float32",
+                    help="the grid's scoring precision (default float32, as tt grid)")
     a = ap.parse_args()
 
     from telemetry_tools.control.filters import score_costs
@@ -124,7 +171,7 @@ def main() -> int:
     print(f"# float64 GEMM (square, this run): {rate / 1e9:.1f} GFLOP/s", flush=True)
 
     space = SearchSpace(ls, ns, (RAD2_NM2,))
-    sc = EOFScorer(X, space, lag=lag, eval_frames=E)
+    sc = EOFScorer(X, space, lag=lag, eval_frames=E, precision=a.precision)
     t0 = time.perf_counter()
     res = run_grid(sc)
     wall = time.perf_counter() - t0
@@ -146,7 +193,8 @@ def main() -> int:
               f"{f / max(s, 1e-9) / rate:>9.0%}")
     other = wall - sum(s for _, s, _, _ in stages)
     print(f"{'other (hold, tables)':<24}{other:>9.1f}")
-    print(f"{'grid wall':<24}{wall:>9.1f}   (scoring scheme: {scheme})")
+    print(f"{'grid wall':<24}{wall:>9.1f}   (scoring scheme: {scheme}, precision "
+          f"{a.precision})")
     by_l = sc.timings_by_l_
     print("\nper l: " + "; ".join(f"l = {l_}: " + ", ".join(f"{k_} {v:.1f} s" for k_, v in
                                                            t_.items())
@@ -168,6 +216,7 @@ def main() -> int:
     opt = res.optimum
     print(f"optimum of the cells run: l = {opt['l']}, n = {opt['n']}, "
           f"median {opt['median_nm']:.3f} nm")
+    precision_table(sc, X, ns, E, m, rate)
     fresh, kept, gb = fresh_vs_reused(per_l_arrays(m, max(ns), lag))
     print(f"\nper-l arrays ({gb:.2f} GB: lag-sum copy, P Dᵀ, scoring and stream work arrays), "
           f"this run: new each l (old way) {fresh:.2f} s, kept across l (new way) {kept:.2f} s "

@@ -34,7 +34,8 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
            eval_frames: int | None = None, start: int | None = None,
            channel: str | None = None, space: str = "actuator", keep_series: bool = True,
            metric: str = "rms", focal: Any = None, score: str = "measured",
-           retrain_every: Any = None, blend: Any = None, progress: Any = None) -> Any:
+           retrain_every: Any = None, blend: Any = None, progress: Any = None,
+           precision: str = "float64") -> Any:
     """The :class:`~telemetry_tools.search.scorers.EOFScorer` that :func:`grid` and
     :func:`anneal` use: every cell scored as :func:`replay` scores it with ``start = n_max-1``
     (``score="truth"``: against what was there, as ``replay(score="truth")``). With
@@ -43,14 +44,19 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
 
     A log path is read only as far as the largest cell needs (its split is checked on the
     frame count first). ``metric`` ``strehl`` / ``contrast`` scores each frame in the focal
-    plane (``focal``: a :func:`focal_config`).
+    plane (``focal``: a :func:`focal_config`). ``precision``: the arithmetic of scoring the
+    evaluation frames (``"float64"``, or ``"float32"``: medians within 1e-4 relative, about
+    twice as fast; :class:`~telemetry_tools.search.scorers.EOFScorer`); rolling cells are
+    always float64.
     """
+    from telemetry_tools.control.filters import check_precision
     from telemetry_tools.playback.split import contiguous_runs, grid_split
     from telemetry_tools.playback.telemetry import Telemetry
     from telemetry_tools.search.scorers import EOFScorer
     from telemetry_tools.search.space import SearchSpace
 
     _check_score(score)
+    check_precision(precision)
     ls, ns = _axis(l, "l"), _axis(n, "n")
     ks, bs = rolling_axes(retrain_every, blend)
     if ks and metric != "rms":
@@ -113,7 +119,7 @@ def scorer(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         from telemetry_tools.search.scorers import RollingScorer as EOFScorer  # noqa: N814
     sc = EOFScorer(tel.X, sspace, lag=lag, eval_frames=sp.eval, start=sp.start,
                    keep_series=keep_series, progress=progress, info=info, rms_fn=rms_fn,
-                   targets=targets)
+                   targets=targets, precision=precision)
     sc.telemetry_warnings = list(tel.warnings)
     return sc
 
@@ -126,7 +132,7 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
          score: str = "measured", retrain_every: Any = None, blend: Any = None,
          out: PathLike | None = None, png: PathLike | None = None, rrd: PathLike | None = None,
          series: bool = True, force: bool = False, progress: Any = None,
-         ci_draws: int = 1000, ci_seed: int = 0) -> GridResult:
+         ci_draws: int = 1000, ci_seed: int = 0, precision: str = "float32") -> GridResult:
     """Score every cell of an ``l × n (× alpha)`` grid in one streaming pass.
 
     Parameters
@@ -148,6 +154,11 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     ci_draws, ci_seed : block-bootstrap resamples (0: none) for a 95 % interval on every
         cell's median and the cells indistinguishable from the optimum (columns
         ``median_lo_nm … indistinguishable``; ``params["bootstrap"]`` says how).
+    precision : ``"float32"`` (default) or ``"float64"``: the arithmetic of scoring the
+        evaluation frames (factors and filters are float64 either way). float32 runs the
+        evaluate stage about twice as fast and moves the medians by less than 1e-4 relative
+        at the paper's conditioning (``tests/test_precision.py``); ``params["precision"]``
+        records it. ``"float64"`` gives every cell exactly as :func:`replay` scores it.
 
     Returns
     -------
@@ -162,6 +173,9 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         raise TTError(f"metric must be rms, strehl or contrast (got {metric!r})",
                       params=("metric",))
     _check_score(score)
+    from telemetry_tools.control.filters import check_precision
+
+    check_precision(precision)
     l, n = _axis(l, "l"), _axis(n, "n")  # noqa: E741  (cheap checks before the outputs')
     rolling_axes(retrain_every, blend)
     if retrain_every is not None and metric != "rms":
@@ -178,7 +192,8 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
         cfg = focal_config(wavelength_nm=wavelength_nm, pad=pad, dark_zone=dark_zone)
         sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                     start=start, channel=channel, space=space, keep_series=False,
-                    metric=metric, focal=cfg, score=score, progress=progress)
+                    metric=metric, focal=cfg, score=score, progress=progress,
+                    precision=precision)
         mg = metric_grid(run_grid(sc), sc, metric)
         _add_warnings(mg.params, sc)
         if outs:
@@ -192,7 +207,8 @@ def grid(telemetry: Telemetry | PathLike, *, l: Any = DEFAULT_L,  # noqa: E741
     sc = scorer(telemetry, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames,
                 start=start, channel=channel, space=space,
                 keep_series=bool(ci_draws) or (series and "rrd" in outs), score=score,
-                retrain_every=retrain_every, blend=blend, progress=progress)
+                retrain_every=retrain_every, blend=blend, progress=progress,
+                precision=precision)
     result = run_grid(sc, ci_draws=ci_draws, ci_seed=ci_seed)
     _add_warnings(result.params, sc)
     if outs:
@@ -233,13 +249,15 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
                   space: str = "actuator", metric: str = "rms", wavelength_nm: float = 1650.0,
                   pad: float = 4.0, dark_zone: str | tuple[float, float] | None = None,
                   score: str = "measured", retrain_every: Any = None, blend: Any = None,
-                  progress: Any = None) -> tuple[Any, bool, str | None]:
+                  progress: Any = None, precision: str = "float64"
+                  ) -> tuple[Any, bool, str | None]:
     """The scorer a search walks, whether it knows the whole grid, and the grid table's name.
 
     ``source``: a :class:`~telemetry_tools.search.grid.GridResult` or a grid table path
     (``.csv`` / ``.parquet``: every cell a lookup), else telemetry or a log (cells built).
     ``metric`` ``strehl`` / ``contrast``: the score is log10 of the focal-plane metric (see
     :mod:`~telemetry_tools.search.objectives`; a table must come from ``grid(metric=...)``).
+    ``precision``: of the cells built (as :func:`scorer`; a table's cells are what it holds).
     """
     from telemetry_tools.search.grid import GridResult
     from telemetry_tools.search.objectives import metric_scorer, objective
@@ -274,7 +292,8 @@ def search_scorer(source: Any, *, l: Any = None, n: Any = None, alpha: Any = Non
                 alpha=alpha, lag=lag, eval_frames=eval_frames, start=start, channel=channel,
                 space=space, keep_series=metric == "rms", metric=metric, focal=focal,
                 score=score, retrain_every=retrain_every, blend=blend,
-                progress=progress)  # the series: the best cell's confidence interval
+                progress=progress,  # the series: the best cell's confidence interval
+                precision=precision)
     return metric_scorer(sc, metric), False, None
 
 
@@ -287,7 +306,8 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
            dark_zone: str | tuple[float, float] | None = None, score: str = "measured",
            retrain_every: Any = None, blend: Any = None, out: PathLike | None = None,
            png: PathLike | None = None, rrd: PathLike | None = None, force: bool = False,
-           progress: Any = None, ci_draws: int = 1000, ci_seed: int = 0) -> AnnealResult:
+           progress: Any = None, ci_draws: int = 1000, ci_seed: int = 0,
+           precision: str = "float32") -> AnnealResult:
     """Simulated annealing over the grid (the paper's Appendix A).
 
     Parameters
@@ -311,11 +331,15 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
     out : prefix of the walk / convergence tables, PNGs and recording (None: nothing).
     ci_draws, ci_seed : the best cell's 95 % confidence interval (median RMS walks on a log;
         the same resamples as that cell's in ``grid``), 0 for none.
+    precision : arithmetic of scoring the cells built, as :func:`grid` (default float32).
     """
     from telemetry_tools.control.bootstrap import check_draws
     from telemetry_tools.search.anneal import AnnealResult, anneal_runs, check_anneal_params
 
     check_draws(ci_draws)
+    from telemetry_tools.control.filters import check_precision
+
+    check_precision(precision)
     from telemetry_tools.search.objectives import objective, objective_defaults
     from telemetry_tools.search.scorers import CachingScorer
     from telemetry_tools.sinks import outputs as sink
@@ -336,7 +360,7 @@ def anneal(source: Any, *, l: Any = None, n: Any = None, alpha: Any = None,  # n
         source, l=l, n=n, alpha=alpha, lag=lag, eval_frames=eval_frames, start=start,
         channel=channel, space=space, metric=metric, wavelength_nm=wavelength_nm, pad=pad,
         dark_zone=dark_zone, score=score, retrain_every=retrain_every, blend=blend,
-        progress=progress)
+        progress=progress, precision=precision)
     sspace = inner.space
     cell = _start_cell(start_cell, sspace) if start_cell is not None else None
     cache = CachingScorer(inner)

@@ -10,7 +10,11 @@ from typing import Any
 import numpy as np
 
 from telemetry_tools.cli import HelpFormatter, add_ci_options, add_common, progress_bar
-from telemetry_tools.cli.grid import add_rolling_axes, add_search_data_options
+from telemetry_tools.cli.grid import (
+    add_precision_option,
+    add_rolling_axes,
+    add_search_data_options,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +28,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "it, per step. With --grid TABLE every step is a lookup in a grid from tt grid.",
         formatter_class=HelpFormatter)
     add_search_data_options(p, None, None)
+    add_precision_option(p)
     add_rolling_axes(p)
     p.add_argument("--grid", default=None, metavar="TABLE",
                    help="anneal over a precomputed grid (CSV or Parquet from tt grid) instead of "
@@ -75,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
                  space=args.space, **_focal(args), score=args.score,
                  retrain_every=args.every_range, blend=args.blend_range, out=args.output,
                  png=args.png, rrd=args.rrd, force=args.force, progress=progress_bar(args),
-                 ci_draws=args.ci_draws, ci_seed=args.ci_seed)
+                 ci_draws=args.ci_draws, ci_seed=args.ci_seed, precision=args.precision)
     if args.json:
         json.dump(res.to_dict(), sys.stdout, indent=1)
         sys.stdout.write("\n")
@@ -105,7 +110,8 @@ def _scorer(args: argparse.Namespace) -> tuple[Any, bool]:
     sc, known, _name = search_scorer(
         args.grid or args.log, l=args.l_range, n=args.n_range, alpha=args.alpha_range,
         lag=args.lag, eval_frames=args.eval, start=args.start, channel=args.channel,
-        space=args.space, **_focal(args), score=args.score, progress=progress_bar(args))
+        space=args.space, **_focal(args), score=args.score, progress=progress_bar(args),
+        precision=getattr(args, "precision", "float64"))  # tt tune has no --precision
     return sc, known
 
 

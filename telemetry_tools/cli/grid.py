@@ -51,6 +51,15 @@ def add_rolling_axes(p: argparse.ArgumentParser) -> None:
                    "start:stop:count evenly spaced or a,b,c (default 0; needs --retrain-every)")
 
 
+def add_precision_option(p: argparse.ArgumentParser) -> None:
+    """``--precision float32|float64`` (tt grid, tt anneal): the arithmetic of scoring."""
+    p.add_argument("--precision", choices=["float32", "float64"], default="float32",
+                   help="arithmetic of scoring the evaluation frames (the covariances, factors "
+                   "and filters are float64 either way): float32 is about twice as fast and "
+                   "moves medians by less than 1e-4 relative (tested at the paper's "
+                   "conditioning); float64 scores every cell exactly as tt replay")
+
+
 def add_score_option(p: argparse.ArgumentParser) -> None:
     """``--score measured|truth`` (replay, grid, anneal, tune)."""
     p.add_argument("--score", choices=["measured", "truth"], default="measured",
@@ -69,6 +78,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "map PREFIX.png and a rerun recording PREFIX.rrd.",
         formatter_class=HelpFormatter)
     add_search_data_options(p, "5000:60000:12", "1:10")
+    add_precision_option(p)
     add_rolling_axes(p)
     p.add_argument("-o", "--output", default="grid", metavar="PREFIX",
                    help="prefix of the output files")
@@ -93,7 +103,7 @@ def format_grid(result: Any) -> str:
     p = result.params
     lines = [f"EOF grid on {p.get('log', '?')} {p.get('channel', '')}: m = {p.get('points', '?')} "
              f"points, lag {p.get('lag')}, start {p.get('start')}, {p.get('eval')} evaluation "
-             "frames per cell",
+             f"frames per cell, scored in {p.get('precision', 'float64')}",
              f"median residual RMS ({p.get('units') or 'nm'}), piston removed, scored against "
              + ("the truth (" + str(p.get("truth_channel")) + ")" if p.get("score") == "truth"
                 else "the measurement")]
@@ -170,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
                   retrain_every=args.every_range, blend=args.blend_range,
                   out=args.output, png=args.png, rrd=args.rrd, series=not args.no_series,
                   force=args.force, progress=progress_bar(args),
-                  ci_draws=args.ci_draws, ci_seed=args.ci_seed)
+                  ci_draws=args.ci_draws, ci_seed=args.ci_seed, precision=args.precision)
     if args.json:
         json.dump(result.to_dict(), sys.stdout, indent=1)
         sys.stdout.write("\n")

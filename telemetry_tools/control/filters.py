@@ -24,6 +24,19 @@ SPECTRUM_EXACT_MAX = 2_000
 
 _SCORE_CHUNK = 1024
 
+#: Arithmetic of scoring (:meth:`FactoredFilters.residual_rms`): the factor and ``G`` are
+#: always float64; ``"float32"`` solves and projects the evaluation histories in float32
+#: (SGEMM runs ~2× DGEMM here) and takes the residuals in float64.
+PRECISIONS = ("float64", "float32")
+
+
+def check_precision(value: str) -> str:
+    """``value`` if it is one of :data:`PRECISIONS`, else a TTError saying what to give."""
+    if value not in PRECISIONS:
+        raise TTError(f"precision must be 'float32' or 'float64' (the arithmetic of scoring "
+                      f"the evaluation frames), got {value!r}", params=("precision",))
+    return str(value)
+
 
 #: Measured rate of a triangular solve with many right-hand sides over a GEMM of the same flops
 #: (OpenBLAS 0.3.31, 2 cores: ≈ 38 vs 52 GF/s); weights the two scoring schemes' flop counts.
@@ -76,17 +89,18 @@ def resolve_alpha(value: float | int | str, alpha_unit: float) -> float:
 
 def _histories(x: np.ndarray, t0: int, t1: int, n: int,
                buf: np.ndarray | None = None) -> np.ndarray:
-    """Rows ``h_tᵀ`` for ``t ∈ [t0, t1)``, C-ordered ``(t1 - t0, m·n)`` float64.
+    """Rows ``h_tᵀ`` for ``t ∈ [t0, t1)``, C-ordered ``(t1 - t0, m·n)`` float64 (or the
+    dtype of ``buf``).
 
-    ``buf``: a C-ordered float64 array of at least that many rows and exactly ``m·n`` columns
-    to fill (its leading rows are returned). Scoring reuses one per call: a chunk is 148 MB at
+    ``buf``: a C-ordered array of at least that many rows and exactly ``m·n`` columns to fill
+    (its leading rows are returned). Scoring reuses one per call: a chunk is 148 MB at
     ``N = 18 040``, above malloc's mmap threshold, so a fresh one faults in new pages each time.
     """
     m = x.shape[1]
     if buf is not None and buf.shape[0] >= t1 - t0 and buf.shape[1] == m * n:
         H = buf[:t1 - t0]
     else:
-        H = np.empty((t1 - t0, m * n))
+        H = np.empty((t1 - t0, m * n), dtype=np.float64 if buf is None else buf.dtype)
     for b in range(n):
         H[:, b * m:(b + 1) * m] = x[t0 - b:t1 - b]
     return H
@@ -140,6 +154,13 @@ class FactoredFilters:
     workspace : dict, optional
         Work arrays that scoring reuses across calls and across filters (a grid passes one for
         every ``l``); default new arrays per call. Not thread-safe: one user at a time.
+    precision : {"float64", "float32"}
+        Arithmetic of :meth:`residual_rms`. The factor, ``G`` and :meth:`filter` are float64
+        either way; ``"float32"`` casts the factor's lower triangle and ``G`` once per call
+        into float32 work arrays (kept in ``workspace``), solves and projects the float32
+        histories with SGEMM, and subtracts the predictions from the float64 targets.
+        Measured against float64 (``tests/test_precision.py``): medians within 1e-4 relative
+        at the paper's conditioning. The eigen fallback always scores in float64.
 
     Attributes
     ----------
@@ -155,11 +176,13 @@ class FactoredFilters:
 
     def __init__(self, equations: NormalEquations, alpha: float | str = 1.0,
                  overwrite: bool = False, rms_fn: Any = None,
-                 workspace: dict[str, np.ndarray] | None = None) -> None:
+                 workspace: dict[str, np.ndarray] | None = None,
+                 precision: str = "float64") -> None:
         import time
 
         from telemetry_tools.control.linalg import as_fortran, cholesky_inplace, trsm_blocked
 
+        self.precision = check_precision(precision)
         eq = equations
         self.rms_fn = rms_fn or _rms
         self.workspace = workspace
@@ -263,10 +286,18 @@ class FactoredFilters:
         if scheme == "filters":
             self._score_with_filters(x, t0, E, ns, out, chunk, y)
             return out
-        L = self.L[:k, :k]  # a view: the blocked solve takes a leading dimension
         rows, ws = min(chunk, E), self.workspace
-        buf = work_array(ws, "histories", rows, k)
-        tmp_buf, res_buf = work_array(ws, "projection", rows, m), work_array(ws, "residual", rows, m)
+        if self.precision == "float32":
+            dt = np.float32
+            L = self._single_factor(k)
+            G = work_array(ws, "projection32", m, k, dt)
+            G[...] = self.G[:, :k]
+        else:
+            dt = np.float64
+            L = self.L[:k, :k]  # a view: the blocked solve takes a leading dimension
+            G = self.G
+        buf = work_array(ws, "histories", rows, k, dt)
+        tmp_buf, res_buf = work_array(ws, "projection", rows, m, dt), work_array(ws, "residual", rows, m)
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, nmax, buf)
@@ -278,11 +309,22 @@ class FactoredFilters:
                 R -= x[c0:c1]
             tmp = tmp_buf[:c1 - c0]
             for b in range(nmax):
-                np.matmul(H[:, b * m:(b + 1) * m], self.G[:, b * m:(b + 1) * m].T, out=tmp)
-                R -= tmp
+                np.matmul(H[:, b * m:(b + 1) * m], G[:, b * m:(b + 1) * m].T, out=tmp)
+                R -= tmp  # float64 residual (a float32 prediction is widened exactly)
                 if b + 1 in out:
                     out[b + 1][c0 - t0:c1 - t0] = self.rms_fn(R)
         return out
+
+    def _single_factor(self, k: int) -> np.ndarray:
+        """The lower triangle of ``L[:k, :k]`` in a float32 F-ordered work array (the
+        workspace's ``factor32``: at ``N = 18 040`` it is 1.3 GB, whose fresh pages would cost
+        seconds per ``l``). Its strict upper triangle holds whatever was there (never read)."""
+        F = work_array(self.workspace, "factor32", k, k, np.float32).T  # F-ordered view
+        step = 1024
+        for j0 in range(0, k, step):  # column blocks of the lower part: half the copy
+            j1 = min(j0 + step, k)
+            F[j0:, j0:j1] = self.L[j0:k, j0:j1]
+        return F
 
     def _score_with_filters(self, x: np.ndarray, t0: int, E: int, ns: list[int],
                             out: dict[int, np.ndarray], chunk: int,
@@ -290,9 +332,13 @@ class FactoredFilters:
         """Explicit filters, one GEMM per ``n`` over the shared history rows of a chunk;
         residuals against ``y[t + lag]`` (default ``x``)."""
         m, lag = self.m, self.lag
-        Fts = {n: self.filter(n).T for n in ns}  # (m·n, m) F-ordered: GEMM reads it in place
-        tmp = work_array(self.workspace, "projection", min(chunk, E), m)
-        buf = work_array(self.workspace, "histories", min(chunk, E), m * ns[-1])
+        single = self.precision == "float32"
+        dt = np.float32 if single else np.float64
+        # (m·n, m) F-ordered: GEMM reads it in place
+        Fts = {n: np.asfortranarray(self.filter(n).T, dtype=dt) for n in ns}
+        tmp = work_array(self.workspace, "projection", min(chunk, E), m, dt)
+        res = work_array(self.workspace, "residual", min(chunk, E), m) if single else None
+        buf = work_array(self.workspace, "histories", min(chunk, E), m * ns[-1], dt)
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, ns[-1], buf)
@@ -305,6 +351,10 @@ class FactoredFilters:
                 # a strided view: BLAS uses its lda. GEMM did not crash with 2 threads at
                 # k = 18 040 (only dsyrk / dpotrf did), so it needs no guard.
                 np.matmul(H[:, :k], Fts[n], out=R)
+                if res is not None:  # float32 prediction, float64 residual
+                    np.subtract(R, Y, out=res[:c1 - c0])
+                    out[n][c0 - t0:c1 - t0] = self.rms_fn(res[:c1 - c0])
+                    continue
                 R -= Y  # the sign does not change the RMS
                 out[n][c0 - t0:c1 - t0] = self.rms_fn(R)
 

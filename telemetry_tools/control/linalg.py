@@ -44,6 +44,9 @@ SINGLE_THREAD_ABOVE = 12_000
 BLOCK = 4_000
 #: Diagonal block of the blocked triangular solves and of the Cholesky's panel (the rest GEMM).
 TRSM_BLOCK = 1_024
+#: The same for float32 solves (scoring, :class:`~telemetry_tools.control.filters.
+#: FactoredFilters` with ``precision="float32"``); see the measurement in ``linalg_notes``.
+TRSM_BLOCK32 = 1_024
 #: Up to this many right-hand sides a triangular solve uses the largest blocks (CALL_MAX).
 FEW_RHS = 64
 #: No dimension of one blocked BLAS/LAPACK call exceeds this (OpenBLAS 0.3.31 with 2 threads
@@ -108,6 +111,8 @@ class _Raw:
         self.dgemm = fn(cb, "dgemm", 13)
         self.dsyrk = fn(cb, "dsyrk", 10)
         self.dtrsm = fn(cb, "dtrsm", 11)
+        self.sgemm = fn(cb, "sgemm", 13)
+        self.strsm = fn(cb, "strsm", 11)
         self.dpotrf = fn(cl, "dpotrf", 5)
         self._chars = {c: ctypes.c_char(c.encode()) for c in "LRNTU"}
 
@@ -128,31 +133,41 @@ def _d(v: float) -> ctypes._Pointer:  # type: ignore[type-arg]
     return ctypes.byref(ctypes.c_double(float(v)))
 
 
+def _s(v: float) -> ctypes._Pointer:  # type: ignore[type-arg]
+    return ctypes.byref(ctypes.c_float(float(v)))
+
+
 def _ld(A: np.ndarray) -> int:
-    """Leading dimension of a float64 array whose columns are contiguous (F order, or a view)."""
-    if A.dtype != np.float64 or A.ndim != 2 or (A.shape[0] > 1 and A.strides[0] != 8) \
-            or A.strides[1] % 8 or A.strides[1] < 8 * A.shape[0]:
-        raise ValueError("blocked BLAS needs a float64 array with contiguous columns")
-    return max(A.strides[1] // 8, 1)
+    """Leading dimension (in elements) of a float64 or float32 array whose columns are
+    contiguous (F order, or a view)."""
+    if A.dtype not in (np.float64, np.float32) or A.ndim != 2:
+        raise ValueError("blocked BLAS needs a float64 or float32 array with contiguous columns")
+    size = A.itemsize
+    if (A.shape[0] > 1 and A.strides[0] != size) or A.strides[1] % size \
+            or A.strides[1] < size * A.shape[0]:
+        raise ValueError("blocked BLAS needs a float64 or float32 array with contiguous columns")
+    return max(A.strides[1] // size, 1)
 
 
 def _at(A: np.ndarray, i: int, j: int, ld: int) -> int:
     """Address of ``A[i, j]`` (F layout with leading dimension ``ld``)."""
-    return A.ctypes.data + 8 * (i + j * ld)
+    return A.ctypes.data + A.itemsize * (i + j * ld)
 
 
 def _gemm(ta: str, tb: str, M: int, Nc: int, K: int, alpha: float, a: int, lda: int, b: int,
-          ldb: int, beta: float, c: int, ldc: int) -> None:
-    """``C ← α op(A) op(B) + β C`` with ``M`` and ``Nc`` tiled to at most ``CALL_MAX``."""
+          ldb: int, beta: float, c: int, ldc: int, single: bool = False) -> None:
+    """``C ← α op(A) op(B) + β C`` with ``M`` and ``Nc`` tiled to at most ``CALL_MAX``
+    (``single``: the operands are float32, ``sgemm``)."""
     r = _raw()
+    gemm, scalar, size = (r.sgemm, _s, 4) if single else (r.dgemm, _d, 8)
     for i0 in range(0, M, CALL_MAX):
         mi = min(CALL_MAX, M - i0)
         for j0 in range(0, Nc, CALL_MAX):
             nj = min(CALL_MAX, Nc - j0)
-            ai = a + 8 * (i0 if ta == "N" else i0 * lda)
-            bj = b + 8 * (j0 * ldb if tb == "N" else j0)
-            r.dgemm(r.c(ta), r.c(tb), _i(mi), _i(nj), _i(K), _d(alpha), ai, _i(lda), bj,
-                    _i(ldb), _d(beta), c + 8 * (i0 + j0 * ldc), _i(ldc))
+            ai = a + size * (i0 if ta == "N" else i0 * lda)
+            bj = b + size * (j0 * ldb if tb == "N" else j0)
+            gemm(r.c(ta), r.c(tb), _i(mi), _i(nj), _i(K), scalar(alpha), ai, _i(lda), bj,
+                 _i(ldb), scalar(beta), c + size * (i0 + j0 * ldc), _i(ldc))
 
 
 def cholesky_blocked(A: np.ndarray, block: int = BLOCK) -> int:
@@ -165,8 +180,8 @@ def cholesky_blocked(A: np.ndarray, block: int = BLOCK) -> int:
     every thread at any ``N``. Flops: ``N³/3``, nearly all in ``dgemm`` / ``dsyrk``.
     """
     N = A.shape[0]
-    if A.shape != (N, N):
-        raise ValueError("cholesky_blocked needs a square matrix")
+    if A.shape != (N, N) or A.dtype != np.float64:
+        raise ValueError("cholesky_blocked needs a square float64 matrix")
     ld = _ld(A)
     r = _raw()
     nb = max(1, min(int(block), CALL_MAX))
@@ -202,23 +217,30 @@ def cholesky_blocked(A: np.ndarray, block: int = BLOCK) -> int:
 
 
 def trsm_blocked(L: np.ndarray, B: np.ndarray, trans: bool = False,
-                 block: int = TRSM_BLOCK) -> np.ndarray:
+                 block: int | None = None) -> np.ndarray:
     """Solve ``L X = B`` (or ``Lᵀ X = B`` with ``trans``) in place on ``B`` and return it.
 
     ``L`` (N, N) lower triangular (its strict upper triangle is not read), ``B`` (N, r); both
-    float64 with contiguous columns (``B`` may be the transpose of a C-ordered array). Blocked:
-    ``dtrsm`` on ``block`` rows, ``dgemm`` for the rest (``N²·r`` flops at the GEMM rate), every
-    call at most ``CALL_MAX`` in each dimension. Leading rows nest: rows ``[:s]`` of the
-    forward solution are the solution with ``L[:s, :s]``.
+    float64, or both float32, with contiguous columns (``B`` may be the transpose of a
+    C-ordered array). Blocked: ``?trsm`` on ``block`` rows (default ``TRSM_BLOCK``, float32
+    ``TRSM_BLOCK32``), ``?gemm`` for the rest (``N²·r`` flops at the GEMM rate), every call at
+    most ``CALL_MAX`` in each dimension. Leading rows nest: rows ``[:s]`` of the forward
+    solution are the solution with ``L[:s, :s]``.
     """
     N = L.shape[0]
     if L.shape != (N, N) or B.shape[0] != N:
         raise ValueError(f"trsm_blocked: L {L.shape} and B {B.shape} do not match")
+    if L.dtype != B.dtype:
+        raise ValueError(f"trsm_blocked: L is {L.dtype} and B {B.dtype}; give one precision")
     ldl, ldb = _ld(L), _ld(B)
     nr = B.shape[1]
     if N == 0 or nr == 0:
         return B
     r = _raw()
+    single = L.dtype == np.float32
+    trsm, scalar = (r.strsm, _s) if single else (r.dtrsm, _d)
+    if block is None:
+        block = TRSM_BLOCK32 if single else TRSM_BLOCK
     # Few right-hand sides: reading L is the cost (memory-bound), so fewer, larger calls (each
     # call's threads must meet; on a busy machine that dominated: 4.2 s vs 0.8 s, N = 2 000),
     # and up to SINGLE_THREAD_ABOVE one call, as before (safe there with two threads).
@@ -232,14 +254,14 @@ def trsm_blocked(L: np.ndarray, B: np.ndarray, trans: bool = False,
         b = k1 - k0
         for j0 in range(0, nr, CALL_MAX):
             nj = min(CALL_MAX, nr - j0)
-            r.dtrsm(r.c("L"), r.c("L"), r.c("T" if trans else "N"), r.c("N"), _i(b), _i(nj),
-                    _d(1.0), _at(L, k0, k0, ldl), _i(ldl), _at(B, k0, j0, ldb), _i(ldb))
+            trsm(r.c("L"), r.c("L"), r.c("T" if trans else "N"), r.c("N"), _i(b), _i(nj),
+                 scalar(1.0), _at(L, k0, k0, ldl), _i(ldl), _at(B, k0, j0, ldb), _i(ldb))
         if not trans and k1 < N:  # B[k1:] -= L[k1:, k0:k1] X[k0:k1]
             _gemm("N", "N", N - k1, nr, b, -1.0, _at(L, k1, k0, ldl), ldl,
-                  _at(B, k0, 0, ldb), ldb, 1.0, _at(B, k1, 0, ldb), ldb)
+                  _at(B, k0, 0, ldb), ldb, 1.0, _at(B, k1, 0, ldb), ldb, single)
         elif trans and k0 > 0:  # B[:k0] -= L[k0:k1, :k0]ᵀ X[k0:k1]
             _gemm("T", "N", k0, nr, b, -1.0, _at(L, k0, 0, ldl), ldl,
-                  _at(B, k0, 0, ldb), ldb, 1.0, _at(B, 0, 0, ldb), ldb)
+                  _at(B, k0, 0, ldb), ldb, 1.0, _at(B, 0, 0, ldb), ldb, single)
     return B
 
 

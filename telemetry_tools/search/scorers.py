@@ -237,6 +237,12 @@ class EOFScorer:
     targets : array (T, m), optional
         What the predictions are scored against at ``t + lag`` (``replay(score="truth")``:
         trained on ``frames``, scored against what was there); default ``frames``.
+    precision : {"float64", "float32"}
+        Arithmetic of scoring the evaluation frames
+        (:class:`~telemetry_tools.control.filters.FactoredFilters`): the covariances, factors
+        and filters are float64 either way; ``"float32"`` halves the evaluate stage's time
+        (SGEMM) and moves medians by far less than 1e-4 relative
+        (``tests/test_precision.py``). Recorded in :meth:`describe`.
 
     Attributes
     ----------
@@ -247,13 +253,19 @@ class EOFScorer:
         frames for every ``n``). ``timings_by_l_`` holds those four per ``l``.
     warnings_ : list of str
         Distinct numerical warnings raised while scoring (e.g. an eigen-decomposition fallback).
+    last_filters_ : FactoredFilters or None
+        The filters of the last ``(l, alpha)`` scored (their factor and ``G`` live in the
+        buffers the scorer keeps anyway): a benchmark re-scores them in the other precision.
     """
 
     def __init__(self, frames: np.ndarray, space: SearchSpace, lag: int = 2,
                  eval_frames: int | None = None, start: int | None = None,
                  keep_series: bool = True, progress: ProgressArg = None,
                  info: dict[str, Any] | None = None, rms_fn: Any = None,
-                 targets: np.ndarray | None = None) -> None:
+                 targets: np.ndarray | None = None, precision: str = "float64") -> None:
+        from telemetry_tools.control.filters import check_precision
+
+        self.precision = check_precision(precision)
         x = check_points(frames)
         if targets is not None:
             targets = check_points(targets, "targets")
@@ -275,6 +287,7 @@ class EOFScorer:
         self._cross_buffer: np.ndarray | None = None
         self._workspace: dict[str, np.ndarray] = {}
         self.timings_by_l_: dict[int, dict[str, float]] = {}
+        self.last_filters_: Any = None
 
     @property
     def n_max(self) -> int:
@@ -321,7 +334,8 @@ class EOFScorer:
             last = k == len(alphas) - 1
             e = eq.leading(max(ns)) if last else _copy_equations(eq.leading(max(ns)))
             ff = FactoredFilters(e, a, overwrite=True, rms_fn=self.rms_fn,
-                                 workspace=self._workspace)
+                                 workspace=self._workspace, precision=self.precision)
+            self.last_filters_ = ff
             for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns,
                                         targets=self.targets).items():
                 out[(a, int(n))] = np.asarray(r, dtype=np.float64)
@@ -433,6 +447,7 @@ class EOFScorer:
         other._gram_buffer = None  # its own: the two may score at the same time
         other._cross_buffer = None
         other._workspace = {}
+        other.last_filters_ = None
         return other
 
     def hold_rms(self, l: int) -> np.ndarray:  # noqa: E741
@@ -450,7 +465,7 @@ class EOFScorer:
     def describe(self) -> dict[str, Any]:
         return {"scorer": "eof", "lag": self.lag, "start": self.split.start,
                 "eval": self.split.eval, "frames": self.split.frames,
-                "points": int(self.frames.shape[1]), **self.info}
+                "points": int(self.frames.shape[1]), "precision": self.precision, **self.info}
 
 
 def _copy_equations(eq: Any) -> Any:
@@ -470,7 +485,8 @@ class RollingScorer(EOFScorer):
     ``every ≥ eval`` the two are equal). The space must have the rolling axes.
 
     Every ``(l, n, alpha, every)`` runs one retraining schedule; all its ``blend`` values share
-    the fresh filters of that schedule (a blend is a recursion over them).
+    the fresh filters of that schedule (a blend is a recursion over them). Scored in float64
+    whatever ``precision`` says (:meth:`describe` records ``"float64"``).
     """
 
     def __init__(self, frames: np.ndarray, space: SearchSpace, **kw: Any) -> None:
@@ -478,6 +494,7 @@ class RollingScorer(EOFScorer):
             raise TTError("a rolling search needs retrain_every values (the every axis)",
                           params=("retrain_every",))
         super().__init__(frames, space, **kw)
+        self.precision = "float64"  # RollingEOF and apply_filter are float64
 
     def evaluate(self, cells: Sequence[Cell]) -> list[CellScore]:
         import warnings
