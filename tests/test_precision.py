@@ -86,10 +86,14 @@ def test_float32_path_computes_in_float32(paper24):
     X, space, got = paper24
     (sc64, r64), (sc32, r32) = got["float64"], got["float32"]
     ws = sc32._workspace
-    for name in ("factor32", "projection32", "histories", "projection"):
+    for name in ("factor32", "projection32", "histories32", "product32"):
         assert ws[name].dtype == np.float32, name
     assert ws["residual"].dtype == np.float64  # residuals against float64 targets
-    assert "factor32" not in sc64._workspace
+    # the float64 check of the first CHECK_FRAMES frames passed: no fallback
+    assert sc32.describe()["float64_fallback"] == [] and not sc32.warnings_
+    assert sc32.last_filters_.precision_used_ == "float32"
+    assert sc32.last_filters_.float32_check_["deviation"] < 5e-5
+    assert "factor32" not in sc64._workspace and "histories32" not in sc64._workspace
     assert sc64._workspace["histories"].dtype == np.float64
     by64 = {s.cell: s for s in r64.scores}
     for s in r32.scores:
@@ -165,3 +169,24 @@ def test_precision_is_checked_and_recorded(tmp_path):
     assert roll.params["precision"] == "float64"
     an = tt.anneal(tel, l="600,1000", n="1:2", lag=2, steps=3, ci_draws=0)
     assert an.params["precision"] == "float32"
+
+
+def test_near_exact_predictions_fall_back_to_float64():
+    """Residuals at float32 round-off of the data (a process a filter predicts exactly): the
+    check on the first frames fails, the cells are scored in float64 (equal to a float64
+    grid), and the output says so."""
+    import telemetry_tools as tt
+
+    rng = np.random.default_rng(5)
+    t = np.arange(2600)[:, None]
+    A, B = rng.standard_normal((2, 1, 24)) * 100.0
+    X = (A * np.sin(0.05 * t) + B * np.cos(0.05 * t)).astype(np.float32)  # rank-2 in time
+    tel = tt.Telemetry.from_array(X, rate=1000.0)
+    kw = dict(l="800,1500", n="1:3", alpha=1e-6, lag=2, ci_draws=0)
+    r32 = tt.grid(tel, **kw, precision="float32")
+    r64 = tt.grid(tel, **kw, precision="float64")
+    assert r32.params["precision"] == "float32"
+    assert r32.params["float64_fallback"] == [[800, 1e-6], [1500, 1e-6]]
+    assert any("scored in float64" in w for w in r32.params["warnings"])
+    np.testing.assert_array_equal(r32.frame["median_nm"], r64.frame["median_nm"])
+    assert r64.optimum["median_nm"] < 1e-6 * float(np.median(np.abs(X)))  # near exact

@@ -145,14 +145,24 @@ def test_anneal_on_the_log_builds_each_cell_once(log_path, tmp_path, capsys):
     distinct = {(w["l"], w["n"]) for w in walk}
     assert a["builds"] == len(distinct) <= 9
     assert sum(w["new_build"] for w in walk) == len(distinct)
-    # the scores of the walk are the grid's
+    assert a["params"]["precision"] == "float32"  # tt anneal's default
+    # the scores of the walk are the grid's: in float64 the cell-by-cell path and the grid's
+    # streaming path agree to 1e-6 (in float32 their rounding differs: each is within 1e-4 of
+    # float64, tests/test_precision.py)
     code, gout, err = run_tt(capsys, "grid", log_path, "--l", "600:1800:3", "--n", "1:3",
                              "-o", tmp_path / "g2", "--json", "--quiet", "--rrd", "",
-                             "--png", "")
+                             "--png", "", "--precision", "float64")
     grid = {(c["l"], c["n"]): c["median_nm"] for c in json.loads(gout)["cells"]}
     for w in walk:
+        assert w["median_nm"] == pytest.approx(grid[(w["l"], w["n"])], rel=1e-4)
+    code, out, err = run_tt(capsys, "anneal", log_path, "--l", "600:1800:3", "--n", "1:3",
+                            "--steps", 15, "--temp", 119, "--step-size", 2, "--seed", 0,
+                            "-o", tmp_path / "w64", "--json", "--quiet",
+                            "--precision", "float64")
+    a = json.loads(out)
+    for w in a["walk"]:
         assert w["median_nm"] == pytest.approx(grid[(w["l"], w["n"])], rel=1e-6)
-    assert a["best"]["median_nm"] == min(grid[k] for k in distinct)
+    assert a["best"]["median_nm"] == min(grid[(w["l"], w["n"])] for w in a["walk"])
 
 
 @pytest.mark.parametrize("args, needle", [

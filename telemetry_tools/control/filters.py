@@ -28,6 +28,14 @@ _SCORE_CHUNK = 1024
 #: always float64; ``"float32"`` solves and projects the evaluation histories in float32
 #: (SGEMM runs ~2× DGEMM here) and takes the residuals in float64.
 PRECISIONS = ("float64", "float32")
+#: float32 scoring is checked on the first this many evaluation frames against float64 (the
+#: running scheme, ~2.6 % of the float64 cost at E = 10 000) ...
+CHECK_FRAMES = 256
+#: ... and the whole call is scored in float64 instead when the median over those frames of
+#: ``|rms₃₂ − rms₆₄| / rms₆₄`` exceeds this, for any ``n``. Measured at the paper's
+#: conditioning (tests/test_precision.py): 1e-6 … 3e-5, the medians' own shift below 3e-5;
+#: near-exact predictions (residuals at float32 round-off of the data) give ~1.
+CHECK_TOL = 5e-5
 
 
 def check_precision(value: str) -> str:
@@ -160,7 +168,10 @@ class FactoredFilters:
         into float32 work arrays (kept in ``workspace``), solves and projects the float32
         histories with SGEMM, and subtracts the predictions from the float64 targets.
         Measured against float64 (``tests/test_precision.py``): medians within 1e-4 relative
-        at the paper's conditioning. The eigen fallback always scores in float64.
+        at the paper's conditioning. Each call checks the first ``CHECK_FRAMES`` evaluation
+        frames against float64 and scores in float64 instead, with a warning, when they moved
+        by more than ``CHECK_TOL`` (``precision_used_``, ``float32_check_``). The eigen
+        fallback always scores in float64.
 
     Attributes
     ----------
@@ -183,6 +194,8 @@ class FactoredFilters:
         from telemetry_tools.control.linalg import as_fortran, cholesky_inplace, trsm_blocked
 
         self.precision = check_precision(precision)
+        self.precision_used_ = self.precision
+        self.float32_check_: dict[str, Any] | None = None
         eq = equations
         self.rms_fn = rms_fn or _rms
         self.workspace = workspace
@@ -199,6 +212,7 @@ class FactoredFilters:
                           f"(l = {eq.l}, n = {eq.n}); each n falls back to an eigen-"
                           "decomposition. Use a larger alpha.", RuntimeWarning, stacklevel=2)
             self.method_ = "eigh"
+            self.precision_used_ = "float64"
             self._eq = NormalEquations(A, C, eq.l, eq.n, eq.lag, eq.m, eq.target, eq.alpha_unit)
             self.L = self.G = None
             return
@@ -267,27 +281,53 @@ class FactoredFilters:
     def _residual_rms(self, frames: np.ndarray, t0: int, E: int | None,
                       ns: Sequence[int] | None, chunk: int, scheme: str,
                       targets: np.ndarray | None = None) -> dict[int, np.ndarray]:
-        from telemetry_tools.control.linalg import trsm_blocked
-
         ns = sorted({int(v) for v in (ns if ns is not None else range(1, self.n_max + 1))})
         for n in ns:
             self._check_n(n)
         if self.method_ == "eigh":
             return {n: EigenFilters(self._eq.leading(n), rms_fn=self.rms_fn).residual_rms(
                 frames, t0, E, [self.alpha_], chunk, targets=targets)[self.alpha_] for n in ns}
-        nmax, m, lag = ns[-1], self.m, self.lag
-        x, E = _eval_window(frames, t0, E, self.n_max, lag)
+        x, E = _eval_window(frames, t0, E, self.n_max, self.lag)
         y = _targets(x, targets)
+        if scheme == "auto":
+            cost = score_costs(self.m, ns, E)
+            scheme = "filters" if cost["filters"] < cost["running"] else "running"
+        self.precision_used_ = self.precision
+        if self.precision == "float64":
+            return self._score(x, y, t0, E, ns, chunk, scheme, "float64")
+        S = min(E, CHECK_FRAMES)
+        ref = self._score(x, y, t0, S, ns, chunk, "running", "float64")
+        out = self._score(x, y, t0, E, ns, chunk, scheme, "float32")
+        dev = {n: float(np.median(np.abs(out[n][:S] - ref[n]) / np.maximum(ref[n], 1e-300)))
+               for n in ns}
+        worst = max(dev, key=dev.__getitem__)
+        self.float32_check_ = {"frames": S, "deviation": dev[worst], "n": worst,
+                               "tol": CHECK_TOL}
+        if not dev[worst] <= CHECK_TOL:  # (NaN too)
+            warnings.warn(f"EOF: float32 scoring moved the residual RMS of the first {S} "
+                          f"evaluation frames by {dev[worst]:.2g} relative (median over the "
+                          f"frames, n = {worst}; allowed {CHECK_TOL:g}) at l = {self.l}, "
+                          f"α = {self.alpha_:.4g}: the residuals are near float32 round-off "
+                          "of the data, so these cells were scored in float64",
+                          RuntimeWarning, stacklevel=3)
+            self.precision_used_ = "float64"
+            out = self._score(x, y, t0, E, ns, chunk, scheme, "float64")
+        return out
+
+    def _score(self, x: np.ndarray, y: np.ndarray, t0: int, E: int, ns: list[int],
+               chunk: int, scheme: str, precision: str) -> dict[int, np.ndarray]:
+        """``{n: (E,)}`` by one scheme in one precision (see :meth:`residual_rms`)."""
+        from telemetry_tools.control.linalg import trsm_blocked
+
+        nmax, m, lag = ns[-1], self.m, self.lag
         k = m * nmax
         out = {n: np.empty(E) for n in ns}
-        if scheme == "auto":
-            cost = score_costs(m, ns, E)
-            scheme = "filters" if cost["filters"] < cost["running"] else "running"
         if scheme == "filters":
-            self._score_with_filters(x, t0, E, ns, out, chunk, y)
+            self._score_with_filters(x, t0, E, ns, out, chunk, y, precision)
             return out
         rows, ws = min(chunk, E), self.workspace
-        if self.precision == "float32":
+        single = precision == "float32"
+        if single:
             dt = np.float32
             L = self._single_factor(k)
             G = work_array(ws, "projection32", m, k, dt)
@@ -296,8 +336,10 @@ class FactoredFilters:
             dt = np.float64
             L = self.L[:k, :k]  # a view: the blocked solve takes a leading dimension
             G = self.G
-        buf = work_array(ws, "histories", rows, k, dt)
-        tmp_buf, res_buf = work_array(ws, "projection", rows, m, dt), work_array(ws, "residual", rows, m)
+        # (float32 arrays under their own names: a call's float64 check keeps both)
+        buf = work_array(ws, "histories32" if single else "histories", rows, k, dt)
+        tmp_buf = work_array(ws, "product32" if single else "projection", rows, m, dt)
+        res_buf = work_array(ws, "residual", rows, m)
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, nmax, buf)
@@ -328,17 +370,18 @@ class FactoredFilters:
 
     def _score_with_filters(self, x: np.ndarray, t0: int, E: int, ns: list[int],
                             out: dict[int, np.ndarray], chunk: int,
-                            y: np.ndarray | None = None) -> None:
+                            y: np.ndarray | None = None, precision: str = "float64") -> None:
         """Explicit filters, one GEMM per ``n`` over the shared history rows of a chunk;
         residuals against ``y[t + lag]`` (default ``x``)."""
         m, lag = self.m, self.lag
-        single = self.precision == "float32"
+        single = precision == "float32"
         dt = np.float32 if single else np.float64
         # (m·n, m) F-ordered: GEMM reads it in place
         Fts = {n: np.asfortranarray(self.filter(n).T, dtype=dt) for n in ns}
-        tmp = work_array(self.workspace, "projection", min(chunk, E), m, dt)
-        res = work_array(self.workspace, "residual", min(chunk, E), m) if single else None
-        buf = work_array(self.workspace, "histories", min(chunk, E), m * ns[-1], dt)
+        rows, ws = min(chunk, E), self.workspace
+        tmp = work_array(ws, "product32" if single else "projection", rows, m, dt)
+        res = work_array(ws, "residual", rows, m) if single else None
+        buf = work_array(ws, "histories32" if single else "histories", rows, m * ns[-1], dt)
         for c0 in range(t0, t0 + E, chunk):
             c1 = min(c0 + chunk, t0 + E)
             H = _histories(x, c0, c1, ns[-1], buf)

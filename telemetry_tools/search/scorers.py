@@ -242,7 +242,10 @@ class EOFScorer:
         (:class:`~telemetry_tools.control.filters.FactoredFilters`): the covariances, factors
         and filters are float64 either way; ``"float32"`` halves the evaluate stage's time
         (SGEMM) and moves medians by far less than 1e-4 relative
-        (``tests/test_precision.py``). Recorded in :meth:`describe`.
+        (``tests/test_precision.py``); an ``(l, alpha)`` whose float32 check fails (see
+        :class:`~telemetry_tools.control.filters.FactoredFilters`) is scored in float64 with a
+        warning. Recorded in :meth:`describe` (``precision``, ``float64_fallback``: the
+        ``[l, alpha]`` scored in float64 instead).
 
     Attributes
     ----------
@@ -288,6 +291,7 @@ class EOFScorer:
         self._workspace: dict[str, np.ndarray] = {}
         self.timings_by_l_: dict[int, dict[str, float]] = {}
         self.last_filters_: Any = None
+        self.float64_fallback_: list[tuple[int, float]] = []
 
     @property
     def n_max(self) -> int:
@@ -339,6 +343,8 @@ class EOFScorer:
             for n, r in ff.residual_rms(self.frames, t0, self.split.eval, ns,
                                         targets=self.targets).items():
                 out[(a, int(n))] = np.asarray(r, dtype=np.float64)
+            if ff.precision_used_ != self.precision:
+                self.float64_fallback_.append((int(l), float(a)))
             for stage, sec in ff.timings_.items():  # factor, project, score (per-stage rates)
                 key = "evaluate" if stage == "score" else stage
                 per_l[key] = per_l.get(key, 0.0) + sec
@@ -448,6 +454,7 @@ class EOFScorer:
         other._cross_buffer = None
         other._workspace = {}
         other.last_filters_ = None
+        other.float64_fallback_ = []
         return other
 
     def hold_rms(self, l: int) -> np.ndarray:  # noqa: E741
@@ -465,7 +472,9 @@ class EOFScorer:
     def describe(self) -> dict[str, Any]:
         return {"scorer": "eof", "lag": self.lag, "start": self.split.start,
                 "eval": self.split.eval, "frames": self.split.frames,
-                "points": int(self.frames.shape[1]), "precision": self.precision, **self.info}
+                "points": int(self.frames.shape[1]), "precision": self.precision,
+                **({"float64_fallback": [list(v) for v in sorted(set(self.float64_fallback_))]}
+                   if self.precision == "float32" else {}), **self.info}
 
 
 def _copy_equations(eq: Any) -> Any:
