@@ -115,6 +115,8 @@ def precision_table(sc: object, X: np.ndarray, ns: tuple[int, ...], E: int, m: i
         t = time.perf_counter()
         out = ff.residual_rms(X, t0, E, ns, scheme="running")
         got[p] = (time.perf_counter() - t, {n: float(np.median(r)) for n, r in out.items()})
+        if p == "float32":
+            check = ff.float32_check_
     ff.precision = sc.precision  # type: ignore[attr-defined]
     print(f"\nevaluate every n at l = {ff.l} (N = {N}, E = {E}), same filters and frames, "
           "this run:")
@@ -129,6 +131,9 @@ def precision_table(sc: object, X: np.ndarray, ns: tuple[int, ...], E: int, m: i
     worst = max(rel, key=rel.get)  # type: ignore[arg-type]
     print(f"medians float32 vs float64: largest relative difference {rel[worst]:.2e} at "
           f"n = {worst} (median {got['float64'][1][worst]:.4f} nm; bound 1e-4)")
+    print(f"(float32 includes its float64 check of the first {check['frames']} frames: median "
+          f"per-frame change {check['deviation']:.2e} at n = {check['n']}, allowed "
+          f"{check['tol']:g}; {'passed' if ff.precision_used_ == 'float32' else 'FELL BACK'})")
     from telemetry_tools.control.linalg import largest_from_factor
 
     lam = largest_from_factor(ff.L, ff.alpha_)

@@ -136,7 +136,8 @@ def test_grid_and_anneal_search_every_and_blend(turn_log, tmp_path, capsys):
     rolling row; K beyond the evaluation or b = 1 is the static cell."""
     E = 9000 - (N - 1) - L - 2  # what the largest l leaves: the turn is in the middle
     g = tt.grid(turn_log, l=[2000, L], n=[N], retrain_every=[1000, E], blend="0:1:2")
-    static = tt.grid(turn_log, l=[2000, L], n=[N])
+    # rolling cells are scored in float64: compare with the static grid in float64
+    static = tt.grid(turn_log, l=[2000, L], n=[N], precision="float64")
     assert int(g.frame["eval"].iloc[0]) == E
     f = g.frame
     assert list(f.columns[:5]) == ["l", "n", "alpha", "every", "blend"]

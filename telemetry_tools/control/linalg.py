@@ -44,8 +44,12 @@ SINGLE_THREAD_ABOVE = 12_000
 BLOCK = 4_000
 #: Diagonal block of the blocked triangular solves and of the Cholesky's panel (the rest GEMM).
 TRSM_BLOCK = 1_024
-#: The same for float32 solves (scoring, :class:`~telemetry_tools.control.filters.
-#: FactoredFilters` with ``precision="float32"``); see the measurement in ``linalg_notes``.
+#: The same for float32 solves (scoring with ``precision="float32"``). With many right-hand
+#: sides ``strsm`` is as fast as SGEMM here, so the block size hardly matters: N = 9 020, 1 024
+#: right-hand sides, measured: float64 (1 024-blocks) 0.66 s = 126 GF/s; float32 0.342 /
+#: 0.346 / 0.354 / 0.360 s for 1 024 / 2 048 / 4 096 / 8 192-blocks (244-231 GF/s, 1.9×). (It
+#: is with few right-hand sides, memory-bound, that float32 solves were slower: see
+#: :func:`eigenvalue_range`.)
 TRSM_BLOCK32 = 1_024
 #: Up to this many right-hand sides a triangular solve uses the largest blocks (CALL_MAX).
 FEW_RHS = 64
@@ -539,8 +543,9 @@ def eigenvalue_range(L: np.ndarray, alpha: float, passes: tuple[int, int] = RANG
     Both by :func:`top_ritz` (block Krylov, stopping early once the value settles) in float64
     on ``L`` itself: no copy of an ``N × N`` matrix (a fresh one costs page faults, seconds per
     GB on the first call), one pass reads the lower triangle twice (``8·N²`` bytes, what one
-    product with a full float32 copy read; float32 triangular solves were slower than float64
-    ones in OpenBLAS), on one BLAS thread (memory-bound; see :func:`largest_from_factor`):
+    product with a full float32 copy read; float32 triangular solves with these 16 vectors
+    were slower than float64 ones in OpenBLAS, unlike those with many right-hand sides), on
+    one BLAS thread (memory-bound; see :func:`largest_from_factor`):
 
     - largest: iterations on ``L Lᵀ`` (two ``dtrmm``); ``λ_max = θ − α`` with ``θ`` the largest
       Ritz value, a Rayleigh quotient: a lower bound;
