@@ -79,14 +79,16 @@ def spec():
 
 @pytest.fixture(scope="module")
 def serial(logs):
-    """Serial tt grid on each log (the reference), as DataFrames."""
+    """Serial tt grid on each log (the reference), as DataFrames; in float64, as sweeps
+    score (``api.scorer``'s default; tt grid's is float32)."""
     from telemetry_tools.sinks.tables import read_table
 
     out = {}
     for log in logs:
         prefix = log.with_suffix("")
         assert main(["grid", str(log), "--l", ",".join(map(str, L)), "--n", "1:3", "-q",
-                     "-o", str(prefix) + "_grid", "--png", "", "--rrd", ""]) == 0
+                     "-o", str(prefix) + "_grid", "--png", "", "--rrd", "",
+                     "--precision", "float64"]) == 0
         out[log.stem] = read_table(str(prefix) + "_grid.csv")[0]
     return out
 
