@@ -53,6 +53,7 @@ import numpy as np
 # ISA-L's CRC32 (carry-less multiply folding), ~25x zlib 1.2.13's: reads CRC every chunk
 from isal.isal_zlib import crc32
 
+from telemetry_tools.fileio import DROP_BEHIND_MIN_READ, DropBehindReads
 from telemetry_tools.log import schemas as sch
 from telemetry_tools.log.errors import DamagedLog, LogError
 from telemetry_tools.log.records import (
@@ -142,6 +143,7 @@ class LogReader:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError as exc:
             raise LogError(f"cannot open {self.path}: {exc.strerror or exc}") from None
+        self._big = DropBehindReads(self._f.fileno())
         try:
             self.size = os.fstat(self._f.fileno()).st_size
             self._load_summary()
@@ -164,6 +166,7 @@ class LogReader:
             self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError:
             return None
+        self._big = DropBehindReads(self._f.fileno())
         try:
             self.size = os.fstat(self._f.fileno()).st_size
             self._load_summary()
@@ -180,6 +183,8 @@ class LogReader:
 
     def close(self) -> None:
         """Close the file."""
+        if not self._f.closed:
+            self._big.close()
         self._f.close()
 
     def __enter__(self) -> LogReader:
@@ -191,9 +196,12 @@ class LogReader:
     def _damaged(self, what: str, offset: int | None = None) -> DamagedLog:
         return DamagedLog(self.path, what, offset)
 
-    def _pread(self, offset: int, n: int) -> bytes:
-        self._f.seek(offset)
-        data = self._f.read(n)
+    def _pread(self, offset: int, n: int) -> bytes | bytearray:
+        if n >= DROP_BEHIND_MIN_READ:  # chunks: not left in the page cache of an uncached file
+            data = self._big.pread(offset, n)
+        else:
+            self._f.seek(offset)
+            data = self._f.read(n)
         self.bytes_read += len(data)
         if len(data) != n:
             raise self._damaged(f"truncated at byte {self.size} (needed bytes {offset}-"
@@ -446,6 +454,12 @@ class LogReader:
             self.unchecked_chunks.add(ci.chunk_start_offset)
         return data, raw[ci.chunk_length:], ci.chunk_start_offset + ci.chunk_length
 
+    def _prefetch(self, chunks: list[Any], i: int, ahead: int = 2) -> None:
+        """Before reading ``chunks[i]`` of an uncached log: ask for the next ``ahead`` chunks
+        (the kernel's own readahead is off for it, see DropBehindReads)."""
+        self._big.prefetch((ci.chunk_start_offset, ci.chunk_length + ci.message_index_length)
+                           for ci in chunks[i + 1:i + 1 + ahead])
+
     def _message_offsets(self, ci: Any, cid: int, index_region: bytes, region_offset: int,
                          data: bytes) -> np.ndarray:
         pos = ci.message_index_offsets.get(cid)
@@ -495,7 +509,9 @@ class LogReader:
         codec = self._codecs[topic]
         entry = self._frame_table.get(topic)
         spans = {int(c[0]): c[1:] for c in entry["chunks"]} if entry is not None else {}
-        for ci in self._chunks_for(topic, start, stop):
+        chunks = self._chunks_for(topic, start, stop)
+        for i, ci in enumerate(chunks):
+            self._prefetch(chunks, i)
             data, region, region_off = self._read_chunk(ci)
             offs = self._message_offsets(ci, cid, region, region_off, data)
             try:
@@ -681,7 +697,8 @@ class LogReader:
         Returns a small report dict; raises DamagedLog naming the first damage found.
         """
         checked = 0
-        for ci in self.chunk_indexes:
+        for i, ci in enumerate(self.chunk_indexes):
+            self._prefetch(self.chunk_indexes, i)
             data, region, region_off = self._read_chunk(ci, validate=True)
             for topic, cid in self._cid.items():
                 if ci.message_index_offsets and cid not in ci.message_index_offsets:
@@ -715,14 +732,15 @@ class LogReader:
         (want,) = struct.unpack_from("<I", de, 9)
         if want:
             crc = 0
-            self._f.seek(0)
-            left = self.summary_start - 13
-            while left > 0:
-                piece = self._f.read(min(left, 8 << 20))
+            pos, end, step = 0, self.summary_start - 13, 8 << 20
+            while pos < end:
+                n = min(end - pos, step)
+                self._big.prefetch([(pos + n, min(end - pos - n, step))])
+                piece = self._big.pread(pos, n)
                 if not piece:
                     raise self._damaged(f"truncated at byte {self.size}", self.size)
                 crc = crc32(piece, crc)
-                left -= len(piece)
+                pos += len(piece)
             if crc != want:
                 raise self._damaged("a byte outside the chunks (a message index, metadata or "
                                     "attachment record) is damaged: the data section fails its "

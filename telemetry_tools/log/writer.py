@@ -631,16 +631,20 @@ class LogWriter:
 @contextlib.contextmanager
 def write_log(path: str | os.PathLike[str], force: bool = False, *,
               compression: str = "zstd", chunk_size: int = DEFAULT_CHUNK_SIZE,
-              level: int | None = None, threads: int = 1) -> Iterator[LogWriter]:
+              level: int | None = None, threads: int = 1,
+              write_behind: bool = True) -> Iterator[LogWriter]:
     """Open a :class:`LogWriter` on a temporary file beside ``path``; rename it onto ``path``
     only when the body finishes without error (a killed or failed run leaves any previous
     file intact).
+
+    With ``write_behind`` the log is put on disk and dropped from the page cache every 32 MiB
+    as it is written (:class:`~telemetry_tools.fileio.WriteBehind`; the same bytes).
 
     Raises TTError if ``path`` exists and ``force`` is false.
     """
     from telemetry_tools.fileio import atomic_output
 
-    with atomic_output(path, force) as fh:
+    with atomic_output(path, force, write_behind=write_behind) as fh:
         writer = LogWriter(fh, compression, chunk_size, level=level, threads=threads)
         try:
             yield writer
