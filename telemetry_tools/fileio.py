@@ -466,9 +466,13 @@ def _staged(p: Path, suffix: str, force: bool) -> Iterator[str]:
 
 
 def _fsync(path: str) -> None:
+    """The final fsync before publishing; its failure (EIO from the disk too) is a failure to
+    write the output (:class:`FlushError`)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
+    except OSError as exc:
+        raise FlushError(exc.errno, exc.strerror or str(exc)) from None
     finally:
         os.close(fd)
 
@@ -480,6 +484,39 @@ WRITE_BEHIND_WINDOW = 32 << 20
 WRITE_BEHIND_AVAILABLE = hasattr(os, "fdatasync") and hasattr(os, "posix_fadvise")
 
 
+_SYNC_FILE_RANGE_ALL = 1 | 2 | 4  # WAIT_BEFORE | WRITE | WAIT_AFTER
+_sync_file_range_fn: Any = None
+
+
+def sync_range(fd: int, offset: int, n: int) -> None:
+    """Put bytes ``offset .. offset + n`` of ``fd`` on disk and wait for them: Linux
+    ``sync_file_range`` (no journal commit or disk-cache flush: the fsync before publishing does
+    those once), else ``os.fdatasync``. OSError when the disk reports a failure."""
+    global _sync_file_range_fn
+    if _sync_file_range_fn is None:
+        _sync_file_range_fn = False
+        if sys.platform.startswith("linux"):
+            import ctypes
+
+            try:
+                fn = ctypes.CDLL(None, use_errno=True).sync_file_range
+                fn.argtypes = [ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint]
+                fn.restype = ctypes.c_int
+                _sync_file_range_fn = fn
+            except (OSError, AttributeError):
+                pass
+    if _sync_file_range_fn:
+        if _sync_file_range_fn(fd, offset, n, _SYNC_FILE_RANGE_ALL) == 0:
+            return
+        import ctypes
+
+        e = ctypes.get_errno()
+        if e not in (errno.ENOSYS, errno.EINVAL, errno.ESPIPE, errno.EOPNOTSUPP):
+            raise OSError(e, os.strerror(e))
+        # (a file system without it)
+    os.fdatasync(fd)
+
+
 class FlushError(OSError):
     """Putting written bytes on disk failed (raised in the writer, from the flusher thread's
     error): the output is incomplete and is not published."""
@@ -487,12 +524,12 @@ class FlushError(OSError):
 
 class WriteBehind:
     """A binary file that is written behind: every ``window`` bytes, what was written is handed
-    to a flusher thread, which puts it on disk (``fdatasync``) and drops it from the page cache
-    (``POSIX_FADV_DONTNEED``).
+    to a flusher thread, which puts it on disk (:func:`sync_range`) and drops it from the page
+    cache (``POSIX_FADV_DONTNEED``).
 
     Why: the page cache would otherwise grow by the whole file, and on some VMs every fresh
-    page-cache page costs as much as fresh memory (a 544 MB log: 6.9-7.3 s of system time
-    buffered, 0.35 s written behind, measured on the project's 2-core VM). On a machine where
+    page-cache page costs as much as fresh memory (a 544 MB file: 6.9-7.3 s of system time
+    buffered, 0.35 s written behind with ``fdatasync``, measured on the project's 2-core VM). On a machine where
     pages are cheap nothing is lost: the output is fsynced before it is published anyway, and the
     flusher overlaps that disk work with the producer's.
 
@@ -510,8 +547,8 @@ class WriteBehind:
     max_lag : int
         Windows handed to the flusher and not yet flushed before :meth:`write` waits.
     sync : callable, optional
-        ``sync(fd)`` that puts the file's data on disk (default ``os.fdatasync``, looked up
-        when the writer starts).
+        ``sync(fd)`` that puts the file's data on disk, instead of :func:`sync_range` of each
+        window (tests inject failures here).
     """
 
     def __init__(self, fh: BinaryIO, window: int | None = None, max_lag: int = 2,
@@ -523,7 +560,7 @@ class WriteBehind:
         self._fd = fh.fileno()
         self._window = int(window)
         self._max_lag = int(max_lag)
-        self._sync = os.fdatasync if sync is None else sync
+        self._sync = sync
         self._pos = fh.tell()
         self._handed = self._pos  # bytes before this offset were handed to the flusher
         self._ranges: deque[tuple[int, int]] = deque()
@@ -584,7 +621,10 @@ class WriteBehind:
                 off, n = self._ranges.popleft()
                 self._busy = True
             try:
-                self._sync(self._fd)
+                if self._sync is None:
+                    sync_range(self._fd, off, n)
+                else:
+                    self._sync(self._fd)
                 # only clean pages are dropped: after the sync the whole range is clean
                 os.posix_fadvise(self._fd, off, n, os.POSIX_FADV_DONTNEED)
                 err = None

@@ -162,15 +162,15 @@ def test_a_failed_flush_fails_the_ingest_in_one_line_and_publishes_nothing(
     if force:
         out.write_bytes(SENTINEL)
     monkeypatch.setattr(fileio, "WRITE_BEHIND_WINDOW", 64 << 10)
-    real, calls = os.fdatasync, []
+    real, calls = fileio.sync_range, []
 
-    def failing(fd):
+    def failing(fd, offset, n):  # the real sync, then the failure a dying disk reports
         calls.append(fd)
-        real(fd)
+        real(fd, offset, n)
         if len(calls) >= 3:
             raise OSError(errno.EIO, os.strerror(errno.EIO))
 
-    monkeypatch.setattr(os, "fdatasync", failing)
+    monkeypatch.setattr(fileio, "sync_range", failing)
     code, _, err = tt(capsys, "ingest", tmp_path / "s.toml", "-o", out, "-q",
                       *(["--force"] if force else []))
     lines = err.strip().splitlines()
@@ -185,6 +185,24 @@ def test_a_failed_flush_fails_the_ingest_in_one_line_and_publishes_nothing(
     # no temporary file left behind
     assert sorted(p.name for p in tmp_path.iterdir()) == (["s.mcap", "s.toml"] if force
                                                            else ["s.toml"])
+
+
+def test_a_failed_final_fsync_is_one_line_too(tmp_path, capsys, monkeypatch):
+    """The last window is put on disk by the fsync before publishing; the disk failing there is
+    the same error (it was a traceback)."""
+    (tmp_path / "s.toml").write_text(small_toml(frames=300))
+    out = tmp_path / "s.mcap"
+    out.write_bytes(SENTINEL)
+
+    def failing(fd):
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    monkeypatch.setattr(os, "fsync", failing)
+    code, _, err = tt(capsys, "ingest", tmp_path / "s.toml", "-o", out, "-q", "--force")
+    assert code == 1 and err.strip() == (f"tt ingest: error: cannot write {out}: Input/output "
+                                         "error; nothing was written under that name"), err
+    assert out.read_bytes() == SENTINEL
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.mcap", "s.toml"]
 
 
 def test_force_and_rename_rules_are_those_of_plain_writes(tmp_path, monkeypatch):
