@@ -561,6 +561,11 @@ class WriteBehind:
         self._window = int(window)
         self._max_lag = int(max_lag)
         self._sync = sync
+        try:
+            self._page = max(1, os.sysconf("SC_PAGE_SIZE"))
+        except (OSError, ValueError, AttributeError):
+            self._page = 4096
+        self._window = max(self._window, self._page)
         self._pos = fh.tell()
         self._handed = self._pos  # bytes before this offset were handed to the flusher
         self._ranges: deque[tuple[int, int]] = deque()
@@ -607,9 +612,12 @@ class WriteBehind:
             while (len(self._ranges) + self._busy >= self._max_lag and self._error is None):
                 self._cond.wait()
             self._raise_error()
-            self._ranges.append((self._handed, self._pos - self._handed))
+            # whole pages only (a page cut by the range's end would never be dropped): the
+            # rest goes with the next window
+            end = self._pos - self._pos % self._page
+            self._ranges.append((self._handed, end - self._handed))
             self._cond.notify_all()
-        self._handed = self._pos
+        self._handed = end
 
     def _run(self) -> None:
         while True:

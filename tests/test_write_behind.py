@@ -125,7 +125,8 @@ def test_write_behind_flushes_every_window_with_a_bounded_lag(tmp_path):
         wb.drain()
         handed = wb.flushed
     assert (tmp_path / "x.bin").read_bytes() == bytes(expect)
-    assert len(expect) - handed < window + biggest  # only the last window is left unflushed
+    # only the last window is left unflushed (and the rest of the page it ends in)
+    assert len(expect) - handed < window + biggest + mmap.PAGESIZE
     assert len(seen) >= len(expect) // (window + biggest) - 1
     # at most `lag` windows queued, one being flushed, one being written
     assert max(seen) <= (lag + 2) * (window + biggest), (max(seen), window + biggest)

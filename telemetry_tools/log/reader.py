@@ -15,6 +15,10 @@ the frame table, and frame data for NaN / inf. Damage is reported as
 CRC, a chunk that does not decompress or fails its CRC, ...), in one line that says how to
 recover the rest.
 
+Chunks and attachments are read with :class:`~telemetry_tools.fileio.DropBehindReads`: a log in
+the page cache stays there; one that is not (the writer drops what it writes) is not pulled into
+it, what was read from the disk being dropped behind the reader.
+
 Why not ``mcap.reader.make_reader(f).iter_messages``: ``benchmarks/bench_log.py`` reads the same
 log into the same float32 array both ways (CPU s, best of 5; mcap 1.6.0, a shared 2-core machine
 under load, so figures are indicative; "x" = mcap's time over ours)::
