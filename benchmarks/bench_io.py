@@ -14,8 +14,9 @@ disk, not tmpfs; default: the system's temporary folder), then in one run:
    reads, and drop-behind on the cached file (must cost what plain reads of a cached file do);
 3. a window read (13 000 frames of 70 000 through ``count=``): the share of the file's bytes read.
 
-Each row gives wall and system seconds of this process and the MB of the file left in the page
-cache afterwards (``mincore``). On the project's 2-core VM fresh page-cache pages cost 5-13 s/GB
+Each row gives the best and worst wall and system seconds of this process over the rounds (the
+worst is where fresh pages were paid) and the MB of the file left in the page cache afterwards
+(``mincore``); the ratio is of the best times. On the project's 2-core VM fresh page-cache pages cost 5-13 s/GB
 on first touch; on a machine where they are cheap both ways take about the same time. Rounds
 alternate the order, with a pause between steps so that freed pages are not simply reused.
 """
@@ -149,18 +150,20 @@ def main() -> None:
         drop(plain)
         window = read(plain, True, count=13000)
     print(f"# log of {args.frames} frames, 4 channels, {size / 1e6:.0f} MB uncompressed; "
-          f"{args.repeat} rounds, best of each (every round: wall/sys s); shared 2-core machine")
-    print(f"{'step':40s} {'MB':>6s} {'wall s':>7s} {'sys s':>6s} {'cached MB':>9s}  rounds")
+          f"{args.repeat} rounds, best and worst (every round: wall/sys s); shared 2-core machine")
+    print(f"{'step':40s} {'MB':>6s} {'wall s':>7s} {'worst':>6s} {'sys s':>6s} {'worst':>6s} "
+          f"{'cached MB':>9s}  rounds")
     base = {"write": "write, plain",
             "read 2 channels, uncached": "read 2 channels, uncached, plain"}
     for label, vals in rows.items():
         w, s = min(v[0] for v in vals), min(v[1] for v in vals)
+        ww, ws = max(v[0] for v in vals), max(v[1] for v in vals)
         ref = next((b for k, b in base.items() if label.startswith(k)), None)
         ratio = (f"  plain/this {min(v[0] for v in rows[ref]) / w:.2f}"
                  if ref is not None and ref != label and ref in rows else "")
         each = " ".join(f"{v[0]:.2f}/{v[1]:.2f}" for v in vals)
-        print(f"{label:40s} {vals[-1][3]:6.0f} {w:7.2f} {s:6.2f} {vals[-1][2]:9.0f}  "
-              f"{each}{ratio}")
+        print(f"{label:40s} {vals[-1][3]:6.0f} {w:7.2f} {ww:6.2f} {s:6.2f} {ws:6.2f} "
+              f"{vals[-1][2]:9.0f}  {each}{ratio}")
     print(f"# same bytes with and without write-behind (SHA-256): {'yes' if same else 'NO'}")
     print(f"# window read (first 13 000 of {args.frames} frames of the 2 channels): "
           f"{window / 1e6:.0f} MB, {100 * window / size:.1f} % of the file's bytes")
