@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
         raise TTError(f"{src} does not exist" if not src.exists() else f"{src} is not a file")
     out = Path(args.output) if args.output else src.with_name(src.stem + ".recovered.mcap")
     check_output(out, args.force, inputs=(src,))
-    with atomic_output(out, args.force) as fh:
+    with atomic_output(out, args.force, write_behind=True) as fh:
         report = recover(src, fh, compression=args.compression, progress=progress_bar(args))
     if args.json:
         d = report.to_dict()
