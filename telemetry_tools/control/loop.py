@@ -114,6 +114,7 @@ class PredictiveController:
         if not 0.0 <= float(self.mix) <= 1.0:
             raise TTError(f"mix must be between 0 and 1, got {self.mix!r}")
         self._F = F
+        self._blocks = None                       # run_predictive's layout, made on first use
         self._m, self._n = m, n
         self._lat = None if self.latency is None else split_latency(self.latency)
         depth = 2 if self._lat is None else self._lat[0] + 1
@@ -170,6 +171,23 @@ class PredictiveController:
         self.cmd_[1:] = self.cmd_[:-1]
         self.cmd_[0] = c
         return c
+
+
+def _filter_blocks(F: np.ndarray, m: int, n: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The filter ``(m, m·n)`` (history blocks newest first) with its blocks oldest first, so
+    a window of oldest-first POL rows (a contiguous slice) is a history, and the same as
+    ``n`` separate contiguous ``(m, m)`` blocks.
+
+    :meth:`ClosedLoop.run_predictive` forms the ``q`` predictions of a step as one
+    ``q``-column product per block (block ``i`` times POL rows ``i … i + q − 1``), reading the
+    filter once per ``q`` frames. One ``q``-column product with the whole filter is no faster
+    than ``q`` mat-vecs (OpenBLAS packs the large operand first); with the ``(m, m)`` blocks
+    it is (measured on one thread, m = 448, n = 5, float32: 0.08-0.10 against 0.15-0.16 ms a
+    frame at q = 2; float64 0.17 against 0.33). The sum over the blocks is grouped
+    differently from one mat-vec: equal to rounding.
+    """
+    Fr = np.ascontiguousarray(F.reshape(m, n, m)[:, ::-1, :].reshape(m, n * m))
+    return Fr, [np.ascontiguousarray(Fr[:, i * m:(i + 1) * m]) for i in range(n)]
 
 
 @dataclass
@@ -345,8 +363,10 @@ class ClosedLoop:
         ``t … t + d − 1`` are all made of commands issued before ``t``, so their reconstructions
         and POL frames are formed together (one ``q``-row product with ``M``, ``q = d``, capped
         by the whole frames of the controller's own latency when it has one); each history is
-        a view of one POL buffer (no ring buffer copies), and each prediction one mat-vec with
-        the filter in the controller's ``dtype``. The same recursion as :meth:`run` (equal to
+        a view of one POL buffer (no ring buffer copies), and the ``q`` predictions of a step
+        are one ``q``-column product per ``(m, m)`` history block of the filter (in the
+        controller's ``dtype``), so the filter is read once per ``q`` frames. The same
+        recursion as :meth:`run` (equal to
         rounding), and loop and controller are left as :meth:`run` leaves them, so either
         method may continue the run.
         """
@@ -374,10 +394,12 @@ class ClosedLoop:
         P = np.empty((n - 1 + k - j0, m))
         i = ctl._pos * m
         P[:n - 1] = ctl._h[i:i + m * n].reshape(n, m)[::-1][1:] if n > 1 else P[:0]
-        # The filter with its history blocks oldest first, so a window of P rows (a contiguous
-        # slice) is a history.
-        Fr = np.ascontiguousarray(ctl._F.reshape(m, n, m)[:, ::-1, :].reshape(m, n * m))
+        if ctl._blocks is None:
+            ctl._blocks = _filter_blocks(ctl._F, m, n)
+        Fr, Fb = ctl._blocks
         f64 = Fr.dtype == np.float64
+        # The POL rows in the filter's precision (the product reads these; P stays float64).
+        Pw = P if f64 else P.astype(Fr.dtype)
         lat = ctl._lat
         if lat is not None:
             # The controller's own memory of its commands (for its c_a estimate), oldest first.
@@ -406,11 +428,17 @@ class ClosedLoop:
                 if fc:
                     cc = (1.0 - fc) * cc + fc * Cc[depth_c + j - dc - 1:depth_c + e - dc - 1]
                 P[n - 1 + j:n - 1 + e] = r + cc
-            # One mat-vec per frame: a product with b columns cost b mat-vecs here (OpenBLAS,
-            # one thread), and the windows are views.
-            for i in range(b):
-                w = P[j + i:j + i + n].reshape(-1)
-                pred[i] = Fr @ w if f64 else Fr @ w.astype(Fr.dtype)
+            if not f64:
+                Pw[n - 1 + j:n - 1 + e] = P[n - 1 + j:n - 1 + e]
+            if b == 1:
+                # one frame: one mat-vec with the whole filter (the window is a view)
+                for i in range(b):
+                    pred[i] = Fr @ Pw[j + i:j + i + n].reshape(-1)
+            else:
+                acc = Fb[0] @ Pw[j:j + b].T
+                for i in range(1, n):
+                    acc += Fb[i] @ Pw[j + i:j + i + b].T
+                pred[:b] = acc.T
             if mix == 1.0:
                 C[depth + j:depth + e] = pred[:b]
             else:
