@@ -238,7 +238,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     from telemetry_tools.control.baselines import Hold, Integrator
     from telemetry_tools.control.eof import EOF
     from telemetry_tools.control.latency import estimate_latency
-    from telemetry_tools.control.pol import reconstruct
+    from telemetry_tools.control.pol import POLReconstructor, reconstruct
     from telemetry_tools.playback.split import split
     from telemetry_tools.progress import track
 
@@ -296,7 +296,8 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     int_wfs = np.empty(E)
     eof_wfs = np.empty(E)
     eof_true = np.empty(E)
-    # (x, R (D x + n)) of each compared block, for the EOF branch
+    # (x, R (D x + n)) of each compared block, for the EOF branch when it runs after the
+    # integrator's (the check trains its own filter, or the reference way)
     compared: list[tuple[np.ndarray, np.ndarray]] = []
 
     def advance(p: LoopPlant, ctl: Controller, k: int):
@@ -317,6 +318,42 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     def med(a: np.ndarray) -> float:
         return float(np.median(rms_nm(a)))
 
+    def integrator_block(t: int, k: int) -> tuple[np.ndarray, np.ndarray | None, Any]:
+        # Compared frames t … t + k − 1 (from T0) with the integrator: its two RMS series,
+        # and (x, R (D x + n)) for the EOF branch, which sees the same turbulence and noise.
+        x, noise = plant.disturbance(k)
+        blk = plant.loop.run_disturbance(x, noise, integ)
+        y = None
+        if not reference:
+            y = x @ loop.D.T
+            y += noise
+            y = y @ R.T
+        int_true[t:t + k] = rms_nm(x - blk.applied)
+        int_wfs[t:t + k] = rms_nm(blk.slopes @ R.T)
+        return x, y, blk
+
+    def eof_block(t: int, x: np.ndarray, y: np.ndarray) -> None:
+        # The EOF branch on the same frames: run_disturbance's general path, the filter read
+        # once per d frames (run_predictive) on one BLAS thread.
+        with threadpool_limits(limits=1, user_api="blas"):
+            blk = branch_loop.run_predictive(y, ctl)
+        k = y.shape[0]
+        # What the WFS sees, reconstructed: R (D (x − c_a) + n) = y − M c_a.
+        y -= blk.applied @ loop.M.T
+        eof_wfs[t:t + k] = rms_nm(y)
+        x -= blk.applied
+        eof_true[t:t + k] = rms_nm(x)
+
+    def eof_controller() -> PredictiveController:
+        nonlocal filter_dtype
+        if filter_dtype is None:
+            filter_dtype = np.float64 if reference else np.float32
+        filter_dtype = np.dtype(filter_dtype).type
+        c = PredictiveController(model.filter_, n, mix=mix, gain=gain, dtype=filter_dtype)
+        c.reset(m)
+        c._tt_ready = True
+        return c
+
     s0 = 0
     t_start, emulator = 0, None
     if restore is not None:
@@ -333,51 +370,111 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                 integ.prime(plant.controller.c_)
                 integ._tt_ready = True
     with track(progress, T0 + 2 * E, "closed-loop check") as prog:
-        t = t_start
-        prog.update(t_start)
-        while t < T0:
-            k = min(block, T0 - t)
-            if t + k <= first_stored:
-                # Nothing of these frames is read: advance the loop state only (same bits).
-                x, noise = plant.disturbance(k)
-                plant.loop.run_disturbance(x, noise, integ, outputs=False)
-            else:
+        if not need_all:
+            # The filter and the latency are known: the POL is formed block by block as the
+            # integrator runs (from the slopes and commands rounded to float32, as the log
+            # stores them), and the EOF branch runs each compared block right after the
+            # integrator's, so no block's slopes, commands or (x, R (D x + n)) are kept:
+            # the same operations on the same values as forming them all first.
+            latency_used = float(latency)
+            rec = POLReconstructor(R, latency_used, dtype=np.float64)
+            pol = np.empty((n_st - first_stored, m))   # row i: frame first_stored + i
+            pol_rows = [n_st, n_st]                      # frames formed so far [first, stop)
+            tail32 = np.empty((0, m), dtype=np.float32)  # the last commands fed, float32
+            s32 = c32 = None
+
+            def feed(t: int, blk: Any) -> None:
+                # rows of frames >= first_stored, rounded to float32 as store() does
+                nonlocal s32, c32, tail32
+                a = max(0, first_stored - t)
+                k = blk.commands.shape[0]
+                if a >= k:
+                    return
+                if s32 is None or s32.shape[0] < k - a:
+                    s32 = np.empty((block, R.shape[1]), dtype=np.float32)
+                    c32 = np.empty((block, m), dtype=np.float32)
+                s, c = s32[:k - a], c32[:k - a]
+                s[...] = blk.slopes[a:]
+                c[...] = blk.commands[a:]
+                fr, rows = rec.step(np.arange(t + a, t + k, dtype=np.int64), s, c)
+                if fr.size:
+                    pol[fr[0] - first_stored:fr[-1] + 1 - first_stored] = rows
+                    pol_rows[0] = min(pol_rows[0], int(fr[0]))
+                    pol_rows[1] = int(fr[-1]) + 1
+                tail32 = np.concatenate([tail32, c])[-(int(math.floor(_MAX_LATENCY)) + 2):]
+
+            t = t_start
+            prog.update(t_start)
+            while t < T0:
+                k = min(block, T0 - t)
+                if t + k <= first_stored:
+                    # Nothing of these frames is read: advance the loop state only (same bits).
+                    x, noise = plant.disturbance(k)
+                    plant.loop.run_disturbance(x, noise, integ, outputs=False)
+                else:
+                    _, blk = advance(plant, integ, k)
+                    feed(t, blk)
+                    del blk
+                t += k
+                prog.update(k)
+            # EOF in the loop from the state at T0: same commands in flight, same POL history.
+            branch_loop = plant.loop.copy()
+            ctl = eof_controller()
+            if pol_rows[1] != T0 or T0 - n < pol_rows[0]:
+                raise TTError(f"internal: POL of frames {pol_rows} does not reach the filter's "
+                              f"history before frame {T0}")
+            ctl.prime(pol[T0 - n - first_stored:T0 - first_stored],
+                      tail32[tail32.shape[0] - ctl.cmd_.shape[0]:])
+            t = 0
+            while t < E:
+                k = min(block, E - t)
+                x, y, blk = integrator_block(t, k)
+                feed(T0 + t, blk)
+                del blk
+                prog.update(k)
+                eof_block(t, x, y)
+                del x, y
+                t += k
+                prog.update(k)
+            off = pol_rows[0]                     # POL row i is frame off + i
+            P = pol[off - first_stored:]
+            if pol_rows[1] != n_st:
+                raise TTError(f"internal: POL of frames {pol_rows}, expected up to {n_st}")
+        else:
+            t = t_start
+            prog.update(t_start)
+            while t < T0:
+                k = min(block, T0 - t)
                 _, blk = advance(plant, integ, k)
                 store(t, blk)
-            t += k
-            prog.update(k)
-        # Both branches see the same future turbulence and noise from the same loop state.
-        branch = plant.copy() if reference else None
-        branch_loop = plant.loop.copy()
-        t = 0
-        while t < E:
-            k = min(block, E - t)
-            x, noise = plant.disturbance(k)
-            blk = plant.loop.run_disturbance(x, noise, integ)
-            if not reference:
-                y = x @ loop.D.T
-                y += noise
-                compared.append((x, y @ R.T))
-                del y
-            store(T0 + t, blk)
-            int_true[t:t + k] = rms_nm(x - blk.applied)
-            int_wfs[t:t + k] = rms_nm(blk.slopes @ R.T)
-            t += k
-            prog.update(k)
+                t += k
+                prog.update(k)
+            # Both branches see the same future turbulence and noise from the same loop state.
+            branch = plant.copy() if reference else None
+            branch_loop = plant.loop.copy()
+            t = 0
+            while t < E:
+                k = min(block, E - t)
+                x, y, blk = integrator_block(t, k)
+                if not reference:
+                    compared.append((x, y))
+                store(T0 + t, blk)
+                t += k
+                prog.update(k)
 
-        # POL of the integrator run; the latency is estimated from the training part only.
-        if latency is None:
-            est = estimate_latency(slopes[:T0], cmds[:T0], R,
-                                          interaction_matrix=loop.D)
-            latency_used = est.latency
-        else:
-            latency_used = float(latency)
-        pf, P = reconstruct(slopes, cmds, R, latency_used, dtype=np.float64,
-                            frames=np.arange(s0, n_st, dtype=np.int64))
-        off = int(pf[0])                          # POL row i is frame off + i
-        if off - s0 > margin or pf.size != n_st - off:
-            raise TTError(f"latency {latency_used:g} frames leaves no POL for the first "
-                          f"{off - s0} frames; the check allows at most {_MAX_LATENCY:g}")
+            # POL of the integrator run; the latency is estimated from the training part only.
+            if latency is None:
+                est = estimate_latency(slopes[:T0], cmds[:T0], R,
+                                       interaction_matrix=loop.D)
+                latency_used = est.latency
+            else:
+                latency_used = float(latency)
+            pf, P = reconstruct(slopes, cmds, R, latency_used, dtype=np.float64,
+                                frames=np.arange(s0, n_st, dtype=np.int64))
+            off = int(pf[0])                          # POL row i is frame off + i
+            if off - s0 > margin or pf.size != n_st - off:
+                raise TTError(f"latency {latency_used:g} frames leaves no POL for the first "
+                              f"{off - s0} frames; the check allows at most {_MAX_LATENCY:g}")
         r0 = margin - off                         # POL row of the split's frame 0
         a, b = sp.train_frames
         if model is None:
@@ -398,34 +495,24 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
         int_rep = med(Integrator(gain=gain, leak=leak, lag=lag, warmup=warm).residuals(P, p0, p1))
         hold_rep = med(Hold(lag=lag).residuals(P, p0, p1))
 
-        # EOF in the loop from the state at T0: same commands in flight, same POL history.
-        if filter_dtype is None:
-            filter_dtype = np.float64 if reference else np.float32
-        filter_dtype = np.dtype(filter_dtype).type
-        ctl = PredictiveController(model.filter_, n, mix=mix, gain=gain, dtype=filter_dtype)
-        ctl.reset(m)
-        ctl._tt_ready = True
-        ctl.prime(P[T0 - off - n:T0 - off], cmds[T0 - s0 - ctl.cmd_.shape[0]:T0 - s0])
-        t = 0
-        while t < E:
-            k = min(block, E - t)
-            if reference:
-                x, blk = advance(branch, ctl, k)
-                eof_wfs[t:t + k] = rms_nm(blk.slopes @ R.T)
-            else:
-                # run_disturbance's general path, the filter read once per d frames
-                # (run_predictive) on one BLAS thread
-                x, y = compared.pop(0)
-                with threadpool_limits(limits=1, user_api="blas"):
-                    blk = branch_loop.run_predictive(y, ctl)
-                # What the WFS sees, reconstructed: R (D (x − c_a) + n) = y − M c_a.
-                y -= blk.applied @ loop.M.T
-                eof_wfs[t:t + k] = rms_nm(y)
-                del y
-            x -= blk.applied
-            eof_true[t:t + k] = rms_nm(x)
-            t += k
-            prog.update(k)
+        if need_all:
+            # EOF in the loop from the state at T0: same commands in flight, same POL history.
+            ctl = eof_controller()
+            ctl.prime(P[T0 - off - n:T0 - off], cmds[T0 - s0 - ctl.cmd_.shape[0]:T0 - s0])
+            t = 0
+            while t < E:
+                k = min(block, E - t)
+                if reference:
+                    x, blk = advance(branch, ctl, k)
+                    eof_wfs[t:t + k] = rms_nm(blk.slopes @ R.T)
+                    x -= blk.applied
+                    eof_true[t:t + k] = rms_nm(x)
+                else:
+                    x, y = compared.pop(0)
+                    eof_block(t, x, y)
+                    del x, y
+                t += k
+                prog.update(k)
 
     d, f = split_latency(latency_used)
     return ClosedLoopCheck(
