@@ -19,6 +19,7 @@ from telemetry_tools.control.loop import (
     IntegratorController,
     PredictiveController,
 )
+from telemetry_tools.control.workspace import work_array
 from telemetry_tools.errors import TTError
 from telemetry_tools.progress import ProgressArg
 from telemetry_tools.scenarios.bench import BenchScenario, load_bench_scenario
@@ -26,6 +27,9 @@ from telemetry_tools.sim.bench import Bench
 
 if TYPE_CHECKING:  # pragma: no cover
     from telemetry_tools.log.checkpoints import CheckpointSource
+
+_ROWS = 1024
+"""Rows per chunk of the check's own products and RMS (not the emulator's blocks)."""
 
 
 def closed_loop_check_for_scenario(scenario: BenchScenario | str | os.PathLike[str], *,
@@ -318,31 +322,60 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     def med(a: np.ndarray) -> float:
         return float(np.median(rms_nm(a)))
 
-    def integrator_block(t: int, k: int) -> tuple[np.ndarray, np.ndarray | None, Any]:
+    # The check's own products run on row chunks of work arrays (a product's rows do not
+    # depend on how many rows one call holds: the same bits): the fresh memory they need
+    # does not grow with the emulator's block.
+    sub = _ROWS
+    wk: dict[str, np.ndarray] = {}
+
+    def rms_rows(out: np.ndarray, a: np.ndarray, minus: np.ndarray | None = None,
+                 times: np.ndarray | None = None) -> None:
+        # out[i] = rms(a_i − minus_i) or rms(a_i @ times), chunk by chunk
+        for i in range(0, a.shape[0], sub):
+            j = min(i + sub, a.shape[0])
+            if times is not None:
+                v = np.matmul(a[i:j], times, out=work_array(wk, "r", j - i, times.shape[1]))
+            elif minus is not None:
+                v = np.subtract(a[i:j], minus[i:j], out=work_array(wk, "r", j - i, a.shape[1]))
+            else:
+                v = a[i:j]
+            out[i:j] = rms_nm(v)
+
+    def integrator_block(t: int, k: int, y_out: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray | None, Any]:
         # Compared frames t … t + k − 1 (from T0) with the integrator: its two RMS series,
         # and (x, R (D x + n)) for the EOF branch, which sees the same turbulence and noise.
         x, noise = plant.disturbance(k)
         blk = plant.loop.run_disturbance(x, noise, integ)
         y = None
         if not reference:
-            y = x @ loop.D.T
-            y += noise
-            y = y @ R.T
-        int_true[t:t + k] = rms_nm(x - blk.applied)
-        int_wfs[t:t + k] = rms_nm(blk.slopes @ R.T)
+            y = np.empty((k, m)) if y_out is None else y_out[:k]
+            for i in range(0, k, sub):
+                j = min(i + sub, k)
+                s = np.matmul(x[i:j], loop.D.T, out=work_array(wk, "s", j - i, loop.D.shape[0]))
+                s += noise[i:j]
+                np.matmul(s, R.T, out=y[i:j])
+        del noise
+        rms_rows(int_true[t:t + k], x, minus=blk.applied)
+        rms_rows(int_wfs[t:t + k], blk.slopes, times=R.T)
         return x, y, blk
 
     def eof_block(t: int, x: np.ndarray, y: np.ndarray) -> None:
         # The EOF branch on the same frames: run_disturbance's general path, the filter read
-        # once per d frames (run_predictive) on one BLAS thread.
-        with threadpool_limits(limits=1, user_api="blas"):
-            blk = branch_loop.run_predictive(y, ctl)
+        # once per d frames (run_predictive) on one BLAS thread, in row chunks (the loop
+        # continues across calls).
         k = y.shape[0]
-        # What the WFS sees, reconstructed: R (D (x − c_a) + n) = y − M c_a.
-        y -= blk.applied @ loop.M.T
-        eof_wfs[t:t + k] = rms_nm(y)
-        x -= blk.applied
-        eof_true[t:t + k] = rms_nm(x)
+        for i in range(0, k, sub):
+            j = min(i + sub, k)
+            with threadpool_limits(limits=1, user_api="blas"):
+                blk = branch_loop.run_predictive(y[i:j], ctl)
+            app = blk.applied
+            # What the WFS sees, reconstructed: R (D (x − c_a) + n) = y − M c_a.
+            y[i:j] -= np.matmul(app, loop.M.T, out=work_array(wk, "r", j - i, m))
+            x[i:j] -= app
+            del blk, app
+        rms_rows(eof_wfs[t:t + k], y)
+        rms_rows(eof_true[t:t + k], x)
 
     def eof_controller() -> PredictiveController:
         nonlocal filter_dtype
@@ -390,18 +423,20 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                 k = blk.commands.shape[0]
                 if a >= k:
                     return
-                if s32 is None or s32.shape[0] < k - a:
-                    s32 = np.empty((block, R.shape[1]), dtype=np.float32)
-                    c32 = np.empty((block, m), dtype=np.float32)
-                s, c = s32[:k - a], c32[:k - a]
-                s[...] = blk.slopes[a:]
-                c[...] = blk.commands[a:]
-                fr, rows = rec.step(np.arange(t + a, t + k, dtype=np.int64), s, c)
-                if fr.size:
-                    pol[fr[0] - first_stored:fr[-1] + 1 - first_stored] = rows
-                    pol_rows[0] = min(pol_rows[0], int(fr[0]))
-                    pol_rows[1] = int(fr[-1]) + 1
-                tail32 = np.concatenate([tail32, c])[-(int(math.floor(_MAX_LATENCY)) + 2):]
+                if s32 is None:
+                    s32 = np.empty((sub, R.shape[1]), dtype=np.float32)
+                    c32 = np.empty((sub, m), dtype=np.float32)
+                for i in range(a, k, sub):
+                    j = min(i + sub, k)
+                    s, c = s32[:j - i], c32[:j - i]
+                    s[...] = blk.slopes[i:j]
+                    c[...] = blk.commands[i:j]
+                    fr, rows = rec.step(np.arange(t + i, t + j, dtype=np.int64), s, c)
+                    if fr.size:
+                        pol[fr[0] - first_stored:fr[-1] + 1 - first_stored] = rows
+                        pol_rows[0] = min(pol_rows[0], int(fr[0]))
+                        pol_rows[1] = int(fr[-1]) + 1
+                    tail32 = np.concatenate([tail32, c])[-(margin + 1):].copy()
 
             t = t_start
             prog.update(t_start)
@@ -412,7 +447,7 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                     x, noise = plant.disturbance(k)
                     plant.loop.run_disturbance(x, noise, integ, outputs=False)
                 else:
-                    _, blk = advance(plant, integ, k)
+                    blk = advance(plant, integ, k)[1]
                     feed(t, blk)
                     del blk
                 t += k
@@ -425,10 +460,11 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
                               f"history before frame {T0}")
             ctl.prime(pol[T0 - n - first_stored:T0 - first_stored],
                       tail32[tail32.shape[0] - ctl.cmd_.shape[0]:])
+            ybuf = np.empty((min(block, E), m))  # each block's R (D x + n), rewritten
             t = 0
             while t < E:
                 k = min(block, E - t)
-                x, y, blk = integrator_block(t, k)
+                x, y, blk = integrator_block(t, k, ybuf)
                 feed(T0 + t, blk)
                 del blk
                 prog.update(k)
