@@ -483,3 +483,38 @@ def test_the_check_table_says_where_its_filter_latency_and_emulator_came_from():
     first = own.splitlines()[0]
     assert "trained by the check" in first and "estimated from the check's" in first
     assert "re-run from frame 0" in first
+
+
+@pytest.mark.filterwarnings("ignore:EOF")  # a short, under-determined filter is fine here
+def test_fast_check_memory_does_not_grow_with_the_compared_frames_beyond_the_pol():
+    """With the filter and the latency handed over, the check forms the POL block by block
+    and runs each compared block's EOF branch right after the integrator's: it keeps no
+    slopes, commands or (x, R (D x + n)) of the compared frames (fresh memory costs this
+    class of machine seconds per GB). Going from 300 to 1 300 compared frames, its traced
+    peak grows by the POL and one EOF prediction of those frames (2 × ΔE × m float64), not
+    by every series of them (the previous way grew by ~5 × that)."""
+    import tracemalloc
+
+    from telemetry_tools.control.eof import EOF
+    from telemetry_tools.control.pol import reconstruct
+
+    sc = load_bench_scenario(default_bench_path()).replace(block=256)
+    bench = Bench(sc)
+    metric = bench.metric()
+    b = bench.copy().step(1000)
+    _, P = reconstruct(b.slopes.astype(np.float32), b.commands.astype(np.float32),
+                       bench.control_matrix, 2.0, dtype=np.float64)
+    kw = dict(l=1000, n=1, alpha=6333.0, lag=2, gain=sc.gain, block=256,
+              model=EOF(n=1, alpha=6333.0, lag=2).fit(P), latency=2.0)
+    peaks = {}
+    for E in (300, 1300):
+        plant = bench.copy()
+        tracemalloc.start()
+        try:
+            closed_loop_check(plant, metric.rms_nm, eval_frames=E, **kw)
+            peaks[E] = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+    per_frame = bench.m * 8                       # one float64 row of actuators
+    growth = (peaks[1300] - peaks[300]) / (1000 * per_frame)
+    assert 1.0 < growth < 3.0, growth
