@@ -12,6 +12,9 @@ Prints three tables (the SEAL-like default: 24 actuators across, m = 448, 632 sl
    against a per-frame loop, checked equal.
 3. Latency scan: ``estimate_latency`` time (closed-form minimum over 1 … 6 frames) and the
    latency it finds, for a whole and a fractional simulated latency.
+5. EOF inside the loop (the closed-loop check's EOF branch, one BLAS thread): ms a frame of
+   ``ClosedLoop.run_predictive`` (one d-column product per history block of the filter)
+   against the per-frame ``ClosedLoop.run`` (one mat-vec a frame), float32 and float64.
 4. ``--end-to-end [--baseline-rev REV]``: ``tt ingest sample_data/bench_seal.toml`` (70 000
    frames; wall time and peak RSS of the fresh process and the SHA-256 of the log) and ``tt replay`` of it
    without the check, with it, and with the focal metrics, each a fresh process; with
@@ -136,6 +139,48 @@ def main() -> None:
         t_est, est = _timed(lambda run=run, b=b: estimate_latency(
             run.slopes, run.commands, b.control_matrix, interaction_matrix=b.interaction_matrix))
         print(f"{lat:>10g}{F:>8}{t_est:>10.3f}{est.latency:>11.4f}{est.contrast():>10.1f}")
+
+    predictive_table(sc, args.naive_frames)
+
+
+def predictive_table(sc, frames: int = 2000, n: int = 5) -> None:
+    """Table 5: EOF inside the loop (the closed-loop check's EOF branch), one BLAS thread:
+    ``ClosedLoop.run_predictive`` (the d predictions of a step as one d-column product per
+    (m, m) history block, the filter read once per d frames) against the per-frame loop
+    ``ClosedLoop.run`` (one mat-vec with the whole (m, m·n) filter a frame), the same filter
+    and disturbance, in float32 and float64."""
+    from threadpoolctl import threadpool_limits
+
+    from telemetry_tools.control.loop import ClosedLoop, PredictiveController
+
+    b = Bench(sc)
+    m = b.m
+    rng = np.random.default_rng(3)
+    # a stable filter (a damped mix of the last frames, weights summing to 0.9) of the
+    # paper's shape
+    w = 0.5 ** np.arange(n)
+    F = np.hstack([v * np.eye(m) for v in 0.9 * w / w.sum()])
+    F += 1e-3 * rng.standard_normal(F.shape)
+    y = rng.standard_normal((frames, m)).cumsum(axis=0)
+    print(f"\n5. EOF in the loop, m = {m}, n = {n} (filter {m} x {m * n}), latency "
+          f"{sc.latency:g}, {frames} frames, one BLAS thread")
+    print(f"{'implementation':<42}{'ms/frame':>10}{'ratio':>8}{'max rel diff':>14}")
+    with threadpool_limits(limits=1, user_api="blas"):
+        for dt in (np.float32, np.float64):
+            out = {}
+            for how in ("run", "run_predictive"):
+                def go(how=how, dt=dt):
+                    loop = ClosedLoop(b.interaction_matrix, b.control_matrix, sc.latency)
+                    ctl = PredictiveController(F, n, dtype=dt)
+                    return getattr(loop, how)(y, ctl).commands
+                out[how] = _timed(go, 3)
+            (t_run, c_run), (t_fast, c_fast) = out["run"], out["run_predictive"]
+            diff = float(np.abs(c_fast - c_run).max() / np.abs(c_run).max())
+            name = np.dtype(dt).name
+            print(f"{'run_predictive (block products), ' + name:<42}"
+                  f"{1e3 * t_fast / frames:>10.4f}{1.0:>8.2f}{diff:>14.1e}")
+            print(f"{'run (one mat-vec a frame), ' + name:<42}"
+                  f"{1e3 * t_run / frames:>10.4f}{t_run / t_fast:>8.2f}")
 
 
 def _old_tree(rev: str, tmp: str) -> str | None:
