@@ -237,7 +237,12 @@ def closed_loop_check(plant: LoopPlant, rms_nm: Callable[[np.ndarray], np.ndarra
     reuses the integrator branch's turbulence and noise (the same draws) instead of drawing
     them again, and its per-frame loop runs on one BLAS thread (each frame is an ``m × m·n``
     matrix-vector product; waking a second BLAS thread every frame made it 5-10x slower on a
-    busy 2-core machine).
+    busy 2-core machine). With ``latency`` and ``model`` given, the POL is formed block by
+    block as the integrator runs and each compared block's EOF branch runs right after the
+    integrator's, so no block's slopes, commands or ``(x, R (D x + n))`` are kept (the same
+    operations on the same values: the same bits), and the check's own products and RMS run
+    on row chunks of reused work arrays (fresh memory costs this class of machine 5-13 s per
+    GB).
     """
     from telemetry_tools.control.baselines import Hold, Integrator
     from telemetry_tools.control.eof import EOF
