@@ -61,3 +61,32 @@ def test_replay_keeps_large_freed_blocks_on_the_heap(cmd, want):
     out = subprocess.run([sys.executable, "-c", _HEAP_PROBE.format(cmd=cmd)],
                          capture_output=True, text=True, check=True).stdout.split()
     assert out[-2:] == [want, want]
+
+
+_HUGE_PROBE = """
+import os, sys
+from telemetry_tools import cli
+try:
+    cli.main([{cmd!r}, "--help"])
+except SystemExit:
+    pass
+import numpy as np
+from numpy._core.multiarray import _get_madvise_hugepage
+a = np.ones(8 << 20)  # 64 MB: numpy madvises arrays above 4 MB when the flag is on
+print(os.environ.get("NUMPY_MADVISE_HUGEPAGE"), _get_madvise_hugepage())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="numpy madvises on Linux only")
+@pytest.mark.parametrize("cmd,user,want", [("replay", None, "False"), ("ingest", None, "False"),
+                                           ("info", None, "True"), ("replay", "1", "True")])
+def test_heavy_commands_do_not_ask_for_huge_pages(cmd, user, want):
+    """``tt replay`` / ``tt ingest``: numpy does not madvise its arrays for transparent huge
+    pages (each first touch zeroed 2 MB: 7.7-8.5 s of sys time in a bench replay on the 2-core
+    VM, 0.9-1.1 s without); a value the user set is kept, other commands are left alone."""
+    env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
+    if user is not None:
+        env["NUMPY_MADVISE_HUGEPAGE"] = user
+    out = subprocess.run([sys.executable, "-c", _HUGE_PROBE.format(cmd=cmd)], env=env,
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out[-1] == want

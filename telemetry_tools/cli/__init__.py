@@ -153,6 +153,7 @@ def _main(argv: list[str] | None) -> int:
         command = first if first in COMMANDS else "?"  # for messages before the parser is built
         if command in ("ingest", "replay"):
             _idle_blas_threads_sleep()
+            _no_numpy_huge_pages()
         if command == "replay":
             _keep_freed_memory()
         parser = build_parser()
@@ -189,6 +190,23 @@ def _idle_blas_threads_sleep() -> None:
     """
     if "numpy" not in sys.modules:
         os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+
+
+def _no_numpy_huge_pages() -> None:
+    """Before numpy loads: its large arrays are not marked for transparent huge pages.
+
+    numpy calls ``madvise`` on every array above 4 MB for huge pages. Where the kernel grants
+    huge pages only on request (``transparent_hugepage/enabled = madvise``, common), every first
+    touch of such an array faults and zeroes 2 MB at once; on the 2-core VM that is what made
+    fresh memory cost 5-13 s per GB. Measured there, ``tt replay`` of the bench log, 3 runs
+    each, alternating: 14.7-15.3 s wall, 7.7-8.5 s sys, 526-544 MB of huge-page faults with
+    them; 9.3-10.4 s wall, 0.9-1.1 s sys, none without; the same JSON. The commands' arrays
+    are streamed and rewritten, not walked at random, so small pages cost them nothing that
+    showed. A value the user set (``NUMPY_MADVISE_HUGEPAGE``) is kept; a library caller's
+    process is left alone.
+    """
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
 
 
 def _keep_freed_memory() -> None:
