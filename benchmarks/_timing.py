@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable
 from typing import Any
@@ -33,3 +34,12 @@ def gemm_seconds(size: int, repeat: int = 3) -> float:
     rng = np.random.default_rng(0)
     a, b = rng.standard_normal((size, size)), rng.standard_normal((size, size))
     return best(lambda: a @ b, repeat)
+
+
+def file_sha256(path: Any) -> str:
+    """SHA-256 of a file's bytes, read 16 MB at a time."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while piece := fh.read(1 << 24):
+            h.update(piece)
+    return h.hexdigest()

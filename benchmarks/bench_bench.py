@@ -34,6 +34,7 @@ import argparse
 import time
 
 import numpy as np
+from _timing import file_sha256
 from _timing import timed as _timed
 
 from telemetry_tools.control.latency import estimate_latency, split_latency
@@ -230,13 +231,6 @@ def end_to_end(baseline_rev: str | None = None) -> None:
                     h.update(np.ascontiguousarray(blk.data).tobytes())
         return h.hexdigest()
 
-    def sha(path: Path) -> str:
-        h = hashlib.sha256()
-        with open(path, "rb") as fh:
-            while piece := fh.read(1 << 24):
-                h.update(piece)
-        return h.hexdigest()
-
     with tempfile.TemporaryDirectory() as tmp:
         here = str(Path(__file__).resolve().parent.parent)
         trees = {"new": here}
@@ -267,7 +261,7 @@ def end_to_end(baseline_rev: str | None = None) -> None:
         for who, tree in trees.items():     # the same SOURCE string: the same metadata
             logs[who] = Path(tmp) / f"bench-{who}.mcap"
             t_ing[who] = tt_cli(tree, "ingest", src, "-o", str(logs[who]), "-q", rss_key=who)
-        shas = {who: sha(p) for who, p in logs.items()}
+        shas = {who: file_sha256(p) for who, p in logs.items()}
         log = logs["new"]
         replays = {}
         for label, extra in (("--no-focal --closed-loop off", ["--no-focal", "--closed-loop",

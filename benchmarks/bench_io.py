@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import hashlib
 import mmap
 import os
 import resource
@@ -35,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _timing import file_sha256
 
 from telemetry_tools import fileio
 from telemetry_tools.log.reader import LogReader
@@ -101,14 +101,6 @@ def read(path: Path, policy: bool, count: int | None = None) -> int:
         fileio._CAN_PROBE = old
 
 
-def sha(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while piece := fh.read(1 << 24):
-            h.update(piece)
-    return h.hexdigest()
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=70000)
@@ -146,7 +138,7 @@ def main() -> None:
             step("read 2 channels, cached, drop-behind", lambda: read(plain, True), plain)
             drop(plain)
         size = plain.stat().st_size
-        same = sha(plain) == sha(behind)
+        same = file_sha256(plain) == file_sha256(behind)
         drop(plain)
         window = read(plain, True, count=13000)
     print(f"# log of {args.frames} frames, 4 channels, {size / 1e6:.0f} MB uncompressed; "
