@@ -398,8 +398,14 @@ class ClosedLoop:
             ctl._blocks = _filter_blocks(ctl._F, m, n)
         Fr, Fb = ctl._blocks
         f64 = Fr.dtype == np.float64
-        # The POL rows in the filter's precision (the product reads these; P stays float64).
-        Pw = P if f64 else P.astype(Fr.dtype)
+        # The POL rows in the filter's precision (the product reads these; P stays float64):
+        # the n − 1 rows known now, the others as the loop forms them (casting the whole array
+        # would read its unset rows).
+        if f64:
+            Pw = P
+        else:
+            Pw = np.empty(P.shape, dtype=Fr.dtype)
+            Pw[:n - 1] = P[:n - 1]
         lat = ctl._lat
         if lat is not None:
             # The controller's own memory of its commands (for its c_a estimate), oldest first.
