@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 from _timing import file_sha256
 
-from telemetry_tools import fileio
+from telemetry_tools import pagecache
 from telemetry_tools.log.reader import LogReader
 from telemetry_tools.log.writer import write_log
 
@@ -89,8 +89,8 @@ def write(path: Path, frames: int, behind: bool) -> None:
 
 
 def read(path: Path, policy: bool, count: int | None = None) -> int:
-    old = fileio._CAN_PROBE
-    fileio._CAN_PROBE = policy and old  # off: the reader's plain reads, as before the policy
+    old = pagecache._CAN_PROBE
+    pagecache._CAN_PROBE = policy and old  # off: the reader's plain reads, as before the policy
     try:
         with LogReader(path) as r:
             for t in READ:
@@ -98,7 +98,7 @@ def read(path: Path, policy: bool, count: int | None = None) -> int:
                     pass
             return r.bytes_read
     finally:
-        fileio._CAN_PROBE = old
+        pagecache._CAN_PROBE = old
 
 
 def main() -> None:
@@ -109,7 +109,7 @@ def main() -> None:
                     help="seconds between steps (freed pages go back to the host meanwhile)")
     ap.add_argument("--dir", default=None, help="folder on a disk (default: the temp folder)")
     args = ap.parse_args()
-    if not (sys.platform.startswith("linux") and fileio.WRITE_BEHIND_AVAILABLE):
+    if not (sys.platform.startswith("linux") and pagecache.WRITE_BEHIND_AVAILABLE):
         sys.exit("bench_io: needs Linux (fdatasync, posix_fadvise, mincore)")
     rows: dict[str, list[tuple[float, float, float, float]]] = {}
     with tempfile.TemporaryDirectory(dir=args.dir) as tmp:

@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from telemetry_tools import fileio
+from telemetry_tools import pagecache
 from telemetry_tools.cli import main
-from telemetry_tools.fileio import FlushError, WriteBehind
 from telemetry_tools.log.errors import DamagedLog
 from telemetry_tools.log.reader import LogReader
 from telemetry_tools.log.writer import write_log
+from telemetry_tools.pagecache import FlushError, WriteBehind
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="page-cache residency is measured with Linux mincore")
@@ -89,11 +89,11 @@ def sha256(path: Path) -> str:
 def test_a_log_written_behind_has_the_same_bytes_and_leaves_the_cache_empty(
         tmp_path, capsys, monkeypatch, droppable):
     (tmp_path / "s.toml").write_text(small_toml())
-    monkeypatch.setattr(fileio, "WRITE_BEHIND_WINDOW", 64 << 10)  # many windows in a small log
+    monkeypatch.setattr(pagecache, "WRITE_BEHIND_WINDOW", 64 << 10)  # many windows in a small log
     code, _, err = tt(capsys, "ingest", tmp_path / "s.toml", "-o", tmp_path / "behind.mcap", "-q")
     assert code == 0, err
     cached = resident(tmp_path / "behind.mcap")  # before anything reads it
-    monkeypatch.setattr(fileio, "WRITE_BEHIND_AVAILABLE", False)  # plain writes, as before
+    monkeypatch.setattr(pagecache, "WRITE_BEHIND_AVAILABLE", False)  # plain writes, as before
     code, _, err = tt(capsys, "ingest", tmp_path / "s.toml", "-o", tmp_path / "plain.mcap", "-q")
     assert code == 0, err
     size = (tmp_path / "plain.mcap").stat().st_size
@@ -162,8 +162,8 @@ def test_a_failed_flush_fails_the_ingest_in_one_line_and_publishes_nothing(
     out = tmp_path / "s.mcap"
     if force:
         out.write_bytes(SENTINEL)
-    monkeypatch.setattr(fileio, "WRITE_BEHIND_WINDOW", 64 << 10)
-    real, calls = fileio.sync_range, []
+    monkeypatch.setattr(pagecache, "WRITE_BEHIND_WINDOW", 64 << 10)
+    real, calls = pagecache.sync_range, []
 
     def failing(fd, offset, n):  # the real sync, then the failure a dying disk reports
         calls.append(fd)
@@ -171,7 +171,7 @@ def test_a_failed_flush_fails_the_ingest_in_one_line_and_publishes_nothing(
         if len(calls) >= 3:
             raise OSError(errno.EIO, os.strerror(errno.EIO))
 
-    monkeypatch.setattr(fileio, "sync_range", failing)
+    monkeypatch.setattr(pagecache, "sync_range", failing)
     code, _, err = tt(capsys, "ingest", tmp_path / "s.toml", "-o", out, "-q",
                       *(["--force"] if force else []))
     lines = err.strip().splitlines()
@@ -207,7 +207,7 @@ def test_a_failed_final_fsync_is_one_line_too(tmp_path, capsys, monkeypatch):
 
 
 def test_force_and_rename_rules_are_those_of_plain_writes(tmp_path, monkeypatch):
-    monkeypatch.setattr(fileio, "WRITE_BEHIND_WINDOW", 4096)
+    monkeypatch.setattr(pagecache, "WRITE_BEHIND_WINDOW", 4096)
     out = tmp_path / "x.mcap"
     out.write_bytes(SENTINEL)
     with pytest.raises(Exception, match="already exists; pass --force"):

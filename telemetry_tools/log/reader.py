@@ -15,7 +15,7 @@ the frame table, and frame data for NaN / inf. Damage is reported as
 CRC, a chunk that does not decompress or fails its CRC, ...), in one line that says how to
 recover the rest.
 
-Chunks and attachments are read with :class:`~telemetry_tools.fileio.DropBehindReads`: a log in
+Chunks and attachments are read with :class:`~telemetry_tools.pagecache.DropBehindReads`: a log in
 the page cache stays there; one that is not (the writer drops what it writes) is not pulled into
 it, what was read from the disk being dropped behind the reader.
 
@@ -57,7 +57,6 @@ import numpy as np
 # ISA-L's CRC32 (carry-less multiply folding), ~25x zlib 1.2.13's: reads CRC every chunk
 from isal.isal_zlib import crc32
 
-from telemetry_tools.fileio import DROP_BEHIND_MIN_READ, DropBehindReads
 from telemetry_tools.log import schemas as sch
 from telemetry_tools.log.errors import DamagedLog, LogError
 from telemetry_tools.log.records import (
@@ -75,6 +74,7 @@ from telemetry_tools.log.records import (
     walk_records,
 )
 from telemetry_tools.log.writer import CHECK_RECORD, FRAMES_RECORD, MAGIC
+from telemetry_tools.pagecache import DROP_BEHIND_MIN_READ, DropBehindReads
 
 
 @dataclass(frozen=True)

@@ -638,7 +638,7 @@ def write_log(path: str | os.PathLike[str], force: bool = False, *,
     file intact).
 
     With ``write_behind`` the log is put on disk and dropped from the page cache every 32 MiB
-    as it is written (:class:`~telemetry_tools.fileio.WriteBehind`; the same bytes).
+    as it is written (:class:`~telemetry_tools.pagecache.WriteBehind`; the same bytes).
 
     Raises TTError if ``path`` exists and ``force`` is false.
     """
