@@ -11,7 +11,7 @@ import telemetry_tools
 PKG = Path(telemetry_tools.__file__).parent
 # Lower numbers are lower layers; a module may import its own folder and anything lower.
 LAYER = {
-    "errors": 0, "validation": 0, "quantities": 0, "progress": 0, "fileio": 0, "_version": 0,
+    "errors": 0, "validation": 0, "quantities": 0, "progress": 0, "fileio": 0, "pagecache": 0, "_version": 0,
     "blas": 0, "serialize": 0,
     "optics": 1,
     "control": 2, "scenarios": 2, "log": 2,
