@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, cast
 
-from telemetry_tools import pagecache
+import telemetry_tools.pagecache as pagecache
 from telemetry_tools.errors import TTError
 
 PathArg = str | os.PathLike[str]
